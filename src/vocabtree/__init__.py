@@ -1,0 +1,13 @@
+"""vocabtree: visual place recognition and image retrieval with a vocabulary tree."""
+
+from .errors import Error, FormatError, ImageError, ParameterError
+from .features import FeatureConfig, Features, extract, extract_many
+from .vocabulary import Vocabulary
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Error", "FormatError", "ImageError", "ParameterError",
+    "FeatureConfig", "Features", "extract", "extract_many",
+    "Vocabulary",
+]

@@ -1,0 +1,428 @@
+"""Hot loops compiled with numba.
+
+Each kernel has a pure-NumPy twin in :mod:`vocabtree._reference` that defines what it computes;
+the tests compare the two on random data. Float descriptors use squared Euclidean distance,
+binary descriptors (``uint8`` rows) Hamming distance. Ties always go to the lowest index.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int32)
+
+# Score kinds understood by :func:`vote` (see vocabtree.scoring for the formulas).
+L1, L2, CHI2, KL, BHATTACHARYYA, DOT = 0, 1, 2, 3, 4, 5
+
+
+@nb.njit(cache=True, fastmath=True)
+def _sqdist(a, i, b, j):
+    """Squared distance of rows a[i] and b[j] (explicit 2-D indexing: slices do not vectorise)."""
+    s = np.float32(0.0)
+    for t in range(a.shape[1]):
+        d = a[i, t] - b[j, t]
+        s += d * d
+    return s
+
+
+@nb.njit(cache=True)
+def _hamming(a, i, b, j):
+    s = 0
+    for t in range(a.shape[1]):
+        s += _POPCOUNT[a[i, t] ^ b[j, t]]
+    return s
+
+
+# --------------------------------------------------------------------------- tree descent
+
+
+@nb.njit(cache=True, parallel=True)
+def descend_l2(x, centres, first_child, n_children, word_of):
+    """Word id of each row of ``x`` by greedy descent of the tree (b comparisons per level)."""
+    out = np.empty(x.shape[0], dtype=np.int32)
+    for i in nb.prange(x.shape[0]):
+        node = 0
+        while n_children[node] > 0:
+            c0 = first_child[node]
+            best = c0
+            bd = _sqdist(x, i, centres, c0)
+            for c in range(c0 + 1, c0 + n_children[node]):
+                d = _sqdist(x, i, centres, c)
+                if d < bd:
+                    bd = d
+                    best = c
+            node = best
+        out[i] = word_of[node]
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def descend_hamming(x, centres, first_child, n_children, word_of):
+    """Binary-descriptor twin of :func:`descend_l2`."""
+    out = np.empty(x.shape[0], dtype=np.int32)
+    for i in nb.prange(x.shape[0]):
+        node = 0
+        while n_children[node] > 0:
+            c0 = first_child[node]
+            best = c0
+            bd = _hamming(x, i, centres, c0)
+            for c in range(c0 + 1, c0 + n_children[node]):
+                d = _hamming(x, i, centres, c)
+                if d < bd:
+                    bd = d
+                    best = c
+            node = best
+        out[i] = word_of[node]
+    return out
+
+
+# --------------------------------------------------------------------------- k-means
+
+
+@nb.njit(cache=True)
+def _seed_l2(x, lo, hi, k, u, c):
+    """k-means++ seeding of rows lo..hi into ``c``; returns the number of distinct centres."""
+    n = hi - lo
+    dmin = np.empty(n, dtype=np.float64)
+    first = lo + min(int(u[0] * n), n - 1)
+    c[0] = x[first]
+    for i in range(n):
+        dmin[i] = _sqdist(x, lo + i, c, 0)
+    kc = 1
+    while kc < k:
+        total = dmin.sum()
+        if total <= 0.0:
+            break
+        r = u[kc] * total
+        acc = 0.0
+        pick = -1
+        for i in range(n):
+            acc += dmin[i]
+            if acc > r and dmin[i] > 0.0:
+                pick = i
+                break
+        if pick < 0:  # rounding at the very end of the cumulative sum
+            for i in range(n - 1, -1, -1):
+                if dmin[i] > 0.0:
+                    pick = i
+                    break
+        c[kc] = x[lo + pick]
+        for i in range(n):
+            d = _sqdist(x, lo + i, c, kc)
+            if d < dmin[i]:
+                dmin[i] = d
+        kc += 1
+    return kc
+
+
+@nb.njit(cache=True)
+def _assign_l2(x, lo, hi, c, kc, labels, dist):
+    changed = 0
+    for i in range(lo, hi):
+        best = 0
+        bd = _sqdist(x, i, c, 0)
+        for j in range(1, kc):
+            d = _sqdist(x, i, c, j)
+            if d < bd:
+                bd = d
+                best = j
+        if labels[i] != best:
+            changed += 1
+            labels[i] = best
+        dist[i - lo] = bd
+    return changed
+
+
+@nb.njit(cache=True)
+def _repair_empty(x, lo, hi, kc, labels, dist, counts, c):
+    """Move each empty centre onto the point farthest from its own centre (in a cluster of >1)."""
+    for j in range(kc):
+        if counts[j] > 0:
+            continue
+        far = -1
+        fd = -1.0
+        for i in range(lo, hi):
+            if counts[labels[i]] > 1 and dist[i - lo] > fd:
+                fd = dist[i - lo]
+                far = i
+        if far < 0:
+            return
+        counts[labels[far]] -= 1
+        labels[far] = j
+        counts[j] = 1
+        dist[far - lo] = 0.0
+        c[j] = x[far]
+
+
+@nb.njit(cache=True)
+def _kmeans_l2_one(x, lo, hi, k, max_iter, tol, u, c, labels):
+    kc = _seed_l2(x, lo, hi, k, u, c)
+    d = x.shape[1]
+    dist = np.empty(hi - lo, dtype=np.float32)
+    # tolerance is relative to the segment's mean squared distance to its mean
+    mean = np.zeros(d, dtype=np.float64)
+    for i in range(lo, hi):
+        for t in range(d):
+            mean[t] += x[i, t]
+    mean /= hi - lo
+    var = 0.0
+    for i in range(lo, hi):
+        for t in range(d):
+            e = x[i, t] - mean[t]
+            var += e * e
+    limit = tol * var / (hi - lo)
+    for i in range(lo, hi):
+        labels[i] = -1
+    sums = np.zeros((kc, d), dtype=np.float64)
+    counts = np.zeros(kc, dtype=np.int64)
+    for _ in range(max_iter):
+        changed = _assign_l2(x, lo, hi, c, kc, labels, dist)
+        if changed == 0:
+            return kc
+        counts[:] = 0
+        for i in range(lo, hi):
+            counts[labels[i]] += 1
+        _repair_empty(x, lo, hi, kc, labels, dist, counts, c)
+        sums[:] = 0.0
+        for i in range(lo, hi):
+            j = labels[i]
+            for t in range(d):
+                sums[j, t] += x[i, t]
+        shift = 0.0
+        for j in range(kc):
+            if counts[j] == 0:
+                continue
+            move = 0.0
+            for t in range(d):
+                v = np.float32(sums[j, t] / counts[j])
+                e = v - c[j, t]
+                move += e * e
+                c[j, t] = v
+            shift = max(shift, move)
+        if shift <= limit:
+            break
+    _assign_l2(x, lo, hi, c, kc, labels, dist)
+    return kc
+
+
+@nb.njit(cache=True)
+def _seed_hamming(x, lo, hi, k, u, c):
+    n = hi - lo
+    dmin = np.empty(n, dtype=np.float64)
+    first = lo + min(int(u[0] * n), n - 1)
+    c[0] = x[first]
+    for i in range(n):
+        h = _hamming(x, lo + i, c, 0)
+        dmin[i] = h * h
+    kc = 1
+    while kc < k:
+        total = dmin.sum()
+        if total <= 0.0:
+            break
+        r = u[kc] * total
+        acc = 0.0
+        pick = -1
+        for i in range(n):
+            acc += dmin[i]
+            if acc > r and dmin[i] > 0.0:
+                pick = i
+                break
+        if pick < 0:
+            for i in range(n - 1, -1, -1):
+                if dmin[i] > 0.0:
+                    pick = i
+                    break
+        c[kc] = x[lo + pick]
+        for i in range(n):
+            h = _hamming(x, lo + i, c, kc)
+            if h * h < dmin[i]:
+                dmin[i] = h * h
+        kc += 1
+    return kc
+
+
+@nb.njit(cache=True)
+def _assign_hamming(x, lo, hi, c, kc, labels, dist):
+    changed = 0
+    for i in range(lo, hi):
+        best = 0
+        bd = _hamming(x, i, c, 0)
+        for j in range(1, kc):
+            d = _hamming(x, i, c, j)
+            if d < bd:
+                bd = d
+                best = j
+        if labels[i] != best:
+            changed += 1
+            labels[i] = best
+        dist[i - lo] = bd
+    return changed
+
+
+@nb.njit(cache=True)
+def _kmeans_hamming_one(x, lo, hi, k, max_iter, u, c, labels):
+    """k-majority: Hamming assignment, centre bit = majority of its members' bits (tie -> 0)."""
+    kc = _seed_hamming(x, lo, hi, k, u, c)
+    nbytes = x.shape[1]
+    dist = np.empty(hi - lo, dtype=np.float32)
+    for i in range(lo, hi):
+        labels[i] = -1
+    bits = np.zeros((kc, nbytes * 8), dtype=np.int64)
+    counts = np.zeros(kc, dtype=np.int64)
+    for _ in range(max_iter):
+        changed = _assign_hamming(x, lo, hi, c, kc, labels, dist)
+        if changed == 0:
+            return kc
+        counts[:] = 0
+        for i in range(lo, hi):
+            counts[labels[i]] += 1
+        _repair_empty(x, lo, hi, kc, labels, dist, counts, c)
+        bits[:] = 0
+        for i in range(lo, hi):
+            j = labels[i]
+            for b in range(nbytes):
+                v = x[i, b]
+                for t in range(8):
+                    if (v >> (7 - t)) & 1:
+                        bits[j, b * 8 + t] += 1
+        moved = False
+        for j in range(kc):
+            if counts[j] == 0:
+                continue
+            for b in range(nbytes):
+                v = 0
+                for t in range(8):
+                    if 2 * bits[j, b * 8 + t] > counts[j]:
+                        v |= 1 << (7 - t)
+                if c[j, b] != v:
+                    moved = True
+                    c[j, b] = v
+        if not moved:
+            break
+    _assign_hamming(x, lo, hi, c, kc, labels, dist)
+    return kc
+
+
+@nb.njit(cache=True, parallel=True)
+def kmeans_segments_l2(x, lo, hi, k, max_iter, tol, uniforms):
+    """k-means (k-means++ seeding, Lloyd) on each segment ``x[lo[s]:hi[s]]`` (non-empty).
+
+    Returns ``(centres (S, k, d) float32, n_centres (S,) int32, labels (n,) int32)``; labels are
+    local to each segment. ``uniforms (S, k)`` are the seeding draws, so results are reproducible.
+    """
+    s_count = lo.shape[0]
+    centres = np.zeros((s_count, k, x.shape[1]), dtype=np.float32)
+    n_centres = np.zeros(s_count, dtype=np.int32)
+    labels = np.empty(x.shape[0], dtype=np.int32)
+    for s in nb.prange(s_count):
+        n_centres[s] = _kmeans_l2_one(
+            x, lo[s], hi[s], k, max_iter, tol, uniforms[s], centres[s], labels
+        )
+    return centres, n_centres, labels
+
+
+@nb.njit(cache=True, parallel=True)
+def kmeans_segments_hamming(x, lo, hi, k, max_iter, uniforms):
+    """Binary-descriptor twin of :func:`kmeans_segments_l2` (k-majority)."""
+    s_count = lo.shape[0]
+    centres = np.zeros((s_count, k, x.shape[1]), dtype=np.uint8)
+    n_centres = np.zeros(s_count, dtype=np.int32)
+    labels = np.empty(x.shape[0], dtype=np.int32)
+    for s in nb.prange(s_count):
+        n_centres[s] = _kmeans_hamming_one(
+            x, lo[s], hi[s], k, max_iter, uniforms[s], centres[s], labels
+        )
+    return centres, n_centres, labels
+
+
+# --------------------------------------------------------------------------- inverted file
+
+
+@nb.njit(cache=True)
+def build_csr(words, images, counts, n_words):
+    """Counting sort of postings by word; postings of a word keep their input order."""
+    offsets = np.zeros(n_words + 1, dtype=np.int64)
+    for p in range(words.shape[0]):
+        offsets[words[p] + 1] += 1
+    for w in range(n_words):
+        offsets[w + 1] += offsets[w]
+    fill = offsets[:-1].copy()
+    out_ids = np.empty(words.shape[0], dtype=np.int32)
+    out_counts = np.empty(words.shape[0], dtype=np.uint16)
+    for p in range(words.shape[0]):
+        q = fill[words[p]]
+        out_ids[q] = images[p]
+        out_counts[q] = counts[p]
+        fill[words[p]] = q + 1
+    return offsets, out_ids, out_counts
+
+
+@nb.njit(cache=True)
+def accumulate_norms(offsets, ids, counts, word_factor, use_count, norm1, norm2):
+    """Add each posting's weight ``f(count) * word_factor[w]`` to its image's L1 and L2 sums."""
+    for w in range(offsets.shape[0] - 1):
+        g = word_factor[w]
+        for p in range(offsets[w], offsets[w + 1]):
+            v = g * counts[p] if use_count else g
+            j = ids[p]
+            norm1[j] += v
+            norm2[j] += v * v
+
+
+@nb.njit(cache=True, parallel=True)
+def vote(acc, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
+    """Accumulate the per-word score terms of a query into ``acc (T, N)``, one row per thread.
+
+    For query word ``i`` the postings ``ids/counts[starts[i]:ends[i]]`` are visited; a posting of
+    image ``j`` has database weight ``d = f(count) * gw[i] * img_scale[j]`` and adds
+    ``term(qw[i], d)`` to ``acc[t, j]``. The postings are split evenly between the T threads.
+    """
+    m = starts.shape[0]
+    cum = np.zeros(m + 1, dtype=np.int64)
+    for i in range(m):
+        cum[i + 1] = cum[i] + ends[i] - starts[i]
+    total = cum[m]
+    n_threads = acc.shape[0]
+    for t in nb.prange(n_threads):
+        a = total * t // n_threads
+        b = total * (t + 1) // n_threads
+        if a >= b:
+            continue
+        i = np.searchsorted(cum, a, side="right") - 1
+        pos = a
+        row = acc[t]
+        while pos < b:
+            stop = min(cum[i + 1], b)
+            p0 = starts[i] + (pos - cum[i])
+            p1 = starts[i] + (stop - cum[i])
+            q = qw[i]
+            g = gw[i]
+            if kind == L1:
+                for p in range(p0, p1):
+                    j = ids[p]
+                    d = (g * counts[p] if use_count else g) * img_scale[j]
+                    row[j] += min(q, d)
+            elif kind == L2 or kind == DOT:
+                for p in range(p0, p1):
+                    j = ids[p]
+                    d = (g * counts[p] if use_count else g) * img_scale[j]
+                    row[j] += q * d
+            elif kind == CHI2:
+                for p in range(p0, p1):
+                    j = ids[p]
+                    d = (g * counts[p] if use_count else g) * img_scale[j]
+                    row[j] += q * d / (q + d)
+            elif kind == KL:
+                le = np.log(np.float32(np.finfo(np.float32).eps))
+                for p in range(p0, p1):
+                    j = ids[p]
+                    d = (g * counts[p] if use_count else g) * img_scale[j]
+                    row[j] += q * (le - np.log(d))
+            else:
+                for p in range(p0, p1):
+                    j = ids[p]
+                    d = (g * counts[p] if use_count else g) * img_scale[j]
+                    row[j] += np.sqrt(q * d)
+            pos = stop
+            i += 1

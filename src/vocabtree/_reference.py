@@ -1,0 +1,112 @@
+"""Pure-NumPy definitions of the numba kernels in :mod:`vocabtree._kernels`.
+
+They are slow and simple on purpose: the tests run both on random data and compare.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._kernels import BHATTACHARYYA, CHI2, KL, L1
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
+
+
+def distances(x: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(n, k) squared Euclidean (float rows) or Hamming (uint8 rows) distances."""
+    if x.dtype == np.uint8:
+        return _POPCOUNT[np.bitwise_xor(x[:, None, :], c[None, :, :])].sum(axis=2)
+    return ((x[:, None, :].astype(np.float64) - c[None, :, :]) ** 2).sum(axis=2)
+
+
+def descend(x, centres, first_child, n_children, word_of) -> np.ndarray:
+    """Reference of ``descend_l2`` / ``descend_hamming``."""
+    node = np.zeros(len(x), dtype=np.int64)
+    while True:
+        active = np.nonzero(n_children[node] > 0)[0]
+        if len(active) == 0:
+            return word_of[node].astype(np.int32)
+        for i in active:
+            kids = np.arange(first_child[node[i]], first_child[node[i]] + n_children[node[i]])
+            node[i] = kids[np.argmin(distances(x[i : i + 1], centres[kids])[0])]
+
+
+def kmeans_one(x: np.ndarray, k: int, max_iter: int, tol: float, u: np.ndarray):
+    """Reference of one segment of ``kmeans_segments_l2`` / ``_hamming``: (centres, labels)."""
+    binary = x.dtype == np.uint8
+    n = len(x)
+    chosen = [min(int(u[0] * n), n - 1)]
+    dmin = distances(x, x[chosen[0] : chosen[0] + 1])[:, 0].astype(np.float64) ** (2 if binary else 1)
+    while len(chosen) < k and dmin.sum() > 0:
+        cum = np.cumsum(dmin)
+        ok = np.nonzero((cum > u[len(chosen)] * dmin.sum()) & (dmin > 0))[0]
+        pick = ok[0] if len(ok) else np.nonzero(dmin > 0)[0][-1]
+        chosen.append(pick)
+        d = distances(x, x[pick : pick + 1])[:, 0].astype(np.float64) ** (2 if binary else 1)
+        dmin = np.minimum(dmin, d)
+    c = x[chosen].copy()
+    kc = len(c)
+    limit = 0.0 if binary else tol * ((x - x.mean(axis=0)) ** 2).sum() / n
+    labels = np.full(n, -1)
+    for _ in range(max_iter):
+        d = distances(x, c)
+        new = np.argmin(d, axis=1)
+        dist = d[np.arange(n), new].astype(np.float64)
+        if np.array_equal(new, labels):
+            return c, labels
+        labels = new
+        counts = np.bincount(labels, minlength=kc)
+        for j in range(kc):  # empty-cluster repair
+            if counts[j] == 0:
+                cand = np.nonzero(counts[labels] > 1)[0]
+                if len(cand) == 0:
+                    break
+                far = cand[np.argmax(dist[cand])]
+                counts[labels[far]] -= 1
+                labels[far] = j
+                counts[j] = 1
+                dist[far] = 0.0
+                c[j] = x[far]
+        old = c.copy()
+        for j in np.nonzero(counts)[0]:
+            members = x[labels == j]
+            if binary:
+                bits = np.unpackbits(members, axis=1).sum(axis=0)
+                c[j] = np.packbits((2 * bits > len(members)).astype(np.uint8))
+            else:
+                c[j] = (members.astype(np.float64).sum(axis=0) / len(members)).astype(np.float32)
+        if binary:
+            if np.array_equal(old, c):
+                break
+        elif ((c.astype(np.float64) - old) ** 2).sum(axis=1).max() <= limit:
+            break
+    labels = np.argmin(distances(x, c), axis=1)
+    return c, labels
+
+
+def build_csr(words, images, counts, n_words):
+    """Reference of ``build_csr``: stable sort of postings by word."""
+    order = np.argsort(words, kind="stable")
+    offsets = np.zeros(n_words + 1, dtype=np.int64)
+    np.add.at(offsets, words + 1, 1)
+    return np.cumsum(offsets), images[order].astype(np.int32), counts[order].astype(np.uint16)
+
+
+def vote(n_images, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
+    """Reference of ``vote``: the summed per-image score terms (float64)."""
+    acc = np.zeros(n_images)
+    for s, e, q, g in zip(starts, ends, qw, gw, strict=True):
+        j = ids[s:e]
+        d = (g * counts[s:e].astype(np.float64) if use_count else np.full(e - s, g)) * img_scale[j]
+        if kind == L1:
+            term = np.minimum(q, d)
+        elif kind == CHI2:
+            term = q * d / (q + d)
+        elif kind == KL:
+            term = q * (np.log(np.finfo(np.float32).eps) - np.log(d))
+        elif kind == BHATTACHARYYA:
+            term = np.sqrt(q * d)
+        else:
+            term = q * d
+        np.add.at(acc, j, term)
+    return acc
