@@ -1,7 +1,9 @@
 """vocabtree: visual place recognition and image retrieval with a vocabulary tree."""
 
+from .database import AddReport, Database, Hit
 from .errors import Error, FormatError, ImageError, ParameterError
 from .features import FeatureConfig, Features, extract, extract_many
+from .invfile import InvertedFile
 from .vocabulary import Vocabulary
 
 __version__ = "0.1.0"
@@ -9,5 +11,5 @@ __version__ = "0.1.0"
 __all__ = [
     "Error", "FormatError", "ImageError", "ParameterError",
     "FeatureConfig", "Features", "extract", "extract_many",
-    "Vocabulary",
+    "Vocabulary", "Database", "Hit", "AddReport", "InvertedFile",
 ]

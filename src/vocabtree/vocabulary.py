@@ -101,6 +101,7 @@ class Vocabulary:
         self.branching = int(meta["branching"])
         self.depth = int(meta["depth"])
         self.n_words = int(meta["n_words"])
+        self._leaf_node: np.ndarray | None = None
 
     @property
     def binary(self) -> bool:
@@ -123,7 +124,7 @@ class Vocabulary:
         branching: int = 10,
         depth: int | None = None,
         sample: int = 1_000_000,
-        max_iter: int = 10,
+        max_iter: int = 25,
         tol: float = 1e-4,
         seed: int = 0,
         show_progress: bool | None = None,
@@ -205,15 +206,26 @@ class Vocabulary:
             self.n_children, self.word_of,
         )
 
-    def ancestor(self, words: np.ndarray, level: int) -> np.ndarray:
-        """Node id at ``level`` (1 = children of the root) above each word's leaf."""
-        leaf_of_word = np.nonzero(self.word_of >= 0)[0]
-        node = leaf_of_word[np.asarray(words)]
-        while True:
-            deeper = self.level[node] > level
-            if not deeper.any():
-                return node
-            node = np.where(deeper, self.parent[node], node)
+    @property
+    def n_nodes(self) -> int:
+        return int(len(self.centres))
+
+    def terms(self, words: np.ndarray, levels: int = 2) -> np.ndarray:
+        """Index terms of features with leaf ``words``: tree node ids, as Nistér & Stewénius score.
+
+        Each feature contributes the nodes on its path that lie in the deepest ``levels`` levels
+        of the tree (its leaf, the leaf's parent, ...), so that near misses of the greedy descent
+        still meet at a coarser node. ``levels=1`` scores leaves only.
+        """
+        if self._leaf_node is None:
+            self._leaf_node = np.nonzero(self.word_of >= 0)[0].astype(np.int32)
+        node = self._leaf_node[np.asarray(words)]
+        lowest = max(1, self.depth - levels + 1)
+        out = [node]
+        for _ in range(levels - 1):
+            node = self.parent[node]
+            out.append(node[self.level[node] >= lowest])
+        return np.concatenate(out).astype(np.int32)
 
     # ------------------------------------------------------------------ files
 

@@ -1,0 +1,197 @@
+"""The ``vocabtree`` command: train, add, query, remove, info, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+import time
+
+from . import __version__
+from .database import Database
+from .errors import Error, ImageError
+from .features import FEATURE_KINDS, FeatureConfig, list_images
+from .scoring import SCORES, WEIGHTINGS
+from .store import is_database
+from .vocabulary import Vocabulary, vocabulary_info
+
+log = logging.getLogger("vocabtree")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="vocabtree",
+        description="Image retrieval and place recognition with a vocabulary tree.",
+        epilog="IMAGES are files, directories (searched recursively for image files) or @listfiles "
+               "(one path per line).",
+    )
+    p.add_argument("--version", action="version", version=f"vocabtree {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="show progress bars (default: when stderr is a terminal)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    t = sub.add_parser("train", help="train a vocabulary tree from images")
+    t.add_argument("images", nargs="+", metavar="IMAGES")
+    t.add_argument("-o", "--output", required=True, metavar="VOCAB", help="vocabulary file to write")
+    t.add_argument("--feature", choices=FEATURE_KINDS, default="sift")
+    t.add_argument("--branching", type=int, default=10, metavar="B")
+    t.add_argument("--depth", type=int, default=None, metavar="L",
+                   help="tree depth (default: deepest <= 6 with >= 8 training descriptors a word)")
+    t.add_argument("--max-features", type=int, default=1000, metavar="N",
+                   help="features per image (default 1000)")
+    t.add_argument("--sample", type=int, default=1_000_000, metavar="N",
+                   help="descriptors kept for training, sampled uniformly (default 1000000)")
+    t.add_argument("--max-iter", type=int, default=25, metavar="N",
+                   help="cap on Lloyd iterations per node (default 25)")
+    t.add_argument("--seed", type=int, default=0, metavar="S")
+
+    a = sub.add_parser("add", help="add images to a database (created when missing)")
+    a.add_argument("db", metavar="DB")
+    a.add_argument("images", nargs="+", metavar="IMAGES")
+    a.add_argument("--vocab", metavar="VOCAB", help="vocabulary file (required to create DB)")
+    a.add_argument("--weighting", choices=WEIGHTINGS, default="tf-idf",
+                   help="word weighting of a new database (default tf-idf)")
+    a.add_argument("--score", choices=tuple(SCORES), default="l1",
+                   help="default score of a new database (default l1)")
+    a.add_argument("--score-levels", type=int, default=2, metavar="N",
+                   help="tree levels scored in a new database, deepest first (default 2)")
+    a.add_argument("--batch-size", type=int, default=256, metavar="N",
+                   help="images per atomic commit (default 256)")
+
+    q = sub.add_parser("query", help="find the database images most similar to each query")
+    q.add_argument("db", metavar="DB")
+    q.add_argument("images", nargs="+", metavar="IMAGES")
+    q.add_argument("--top", type=int, default=10, metavar="K")
+    q.add_argument("--json", action="store_true", help="one JSON object per query and line")
+    q.add_argument("--score", choices=tuple(SCORES), default=None,
+                   help="score (default: the database's)")
+    q.add_argument("--stop-words", type=int, default=0, metavar="N",
+                   help="ignore the N most frequent words (faster, approximate)")
+
+    r = sub.add_parser("remove", help="remove images from a database by id")
+    r.add_argument("db", metavar="DB")
+    r.add_argument("ids", nargs="+", type=int, metavar="ID")
+
+    i = sub.add_parser("info", help="print a database's (or vocabulary's) figures as JSON")
+    i.add_argument("db", metavar="DB")
+
+    d = sub.add_parser("demo", help="build, query and score a database of bundled photos")
+    d.add_argument("--json", action="store_true", help="print the summary as JSON")
+    d.add_argument("--feature", choices=FEATURE_KINDS, default="sift")
+    d.add_argument("--seed", type=int, default=0, metavar="S")
+    d.add_argument("--keep", metavar="DIR", help="keep the demo's images and database in DIR")
+    return p
+
+
+def _cmd_train(args) -> int:
+    paths = list_images(args.images)
+    if not paths:
+        raise Error("train: no images given")
+    t0 = time.perf_counter()
+    voc = Vocabulary.train(
+        paths,
+        feature=FeatureConfig(kind=args.feature, max_features=args.max_features),
+        branching=args.branching, depth=args.depth, sample=args.sample,
+        max_iter=args.max_iter, seed=args.seed, show_progress=args.progress,
+    )
+    size = voc.save(args.output)
+    m = voc.meta
+    print(f"{args.output}: {voc.n_words} words (branching {voc.branching}, depth {voc.depth}, "
+          f"{voc.feature.kind}) from {m['n_train_descriptors']} descriptors of "
+          f"{m['n_train_items']} images, {size / 1e6:.1f} MB, {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _cmd_add(args) -> int:
+    paths = list_images(args.images)
+    if is_database(args.db):
+        db = Database.open(args.db, writable=True)
+    else:
+        if not args.vocab:
+            raise Error(f"{args.db}: no such database; give --vocab VOCAB to create it")
+        db = Database.create(args.db, args.vocab, weighting=args.weighting, score=args.score,
+                             score_levels=args.score_levels)
+    t0 = time.perf_counter()
+    with db:
+        rep = db.add(paths, batch_size=args.batch_size, show_progress=args.progress)
+        total = len(db)
+    dt = time.perf_counter() - t0
+    print(f"{args.db}: added {len(rep.ids)} images in {dt:.1f} s "
+          f"({len(rep.duplicates)} already indexed, {len(rep.skipped)} skipped); {total} in all")
+    for name, reason in rep.skipped:
+        print(f"skipped: {reason}", file=sys.stderr)
+    return 1 if rep.skipped else 0
+
+
+def _cmd_query(args) -> int:
+    paths = list_images(args.images)
+    status = 0
+    with Database.open(args.db) as db:
+        for path in paths:
+            try:
+                hits = db.query(path, top=args.top, score=args.score, stop_words=args.stop_words)
+            except ImageError as e:
+                print(f"vocabtree: error: {e}", file=sys.stderr)
+                status = 1
+                continue
+            if args.json:
+                print(json.dumps({"query": path, "results": [
+                    {"id": h.id, "path": h.path, "score": h.score} for h in hits]}), flush=True)
+            else:
+                print(path)
+                for rank, h in enumerate(hits, 1):
+                    print(f"  {rank:3d}  {h.score:8.4f}  {h.id:7d}  {h.path}")
+    return status
+
+
+def _cmd_remove(args) -> int:
+    with Database.open(args.db, writable=True) as db:
+        db.remove(args.ids)
+        print(f"{args.db}: removed {len(set(args.ids))} images; {len(db)} left")
+    return 0
+
+
+def _cmd_info(args) -> int:
+    if os.path.isfile(args.db):
+        info = vocabulary_info(Vocabulary.load(args.db), args.db)
+    else:
+        with Database.open(args.db) as db:
+            info = db.info()
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    return run_demo(feature=args.feature, seed=args.seed, as_json=args.json, keep=args.keep,
+                    show_progress=args.progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``vocabtree`` console script; returns the exit status."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="vocabtree: %(levelname)s: %(message)s",
+        stream=sys.stderr,
+    )
+    handler = globals()[f"_cmd_{args.command}"]
+    try:
+        return handler(args)
+    except Error as e:
+        print(f"vocabtree: error: {e}", file=sys.stderr)
+    except OSError as e:
+        where = e.filename if e.filename is not None else args.command
+        print(f"vocabtree: error: {where}: {e.strerror or e}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("vocabtree: interrupted", file=sys.stderr)
+        return 130
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

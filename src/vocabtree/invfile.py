@@ -1,0 +1,230 @@
+"""The inverted file: for each visual word, the images it occurs in and how often.
+
+Postings live in immutable CSR segments (``offsets (V+1) int64``, ``ids (P,) int32``,
+``counts (P,) uint16``: 6 bytes a posting); adding images appends a segment, and segments are merged
+(dropping removed images) when there are more than :data:`MAX_SEGMENTS`. Per-image state (number
+of features, alive flag, weight norms) and the document frequency of every word are kept in flat
+arrays, so idf and the normalisation follow every add and remove.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _kernels, scoring
+from .errors import ParameterError
+
+MAX_SEGMENTS = 8
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One CSR block of postings: word w's postings are ``ids/counts[offsets[w]:offsets[w+1]]``."""
+
+    offsets: np.ndarray
+    ids: np.ndarray
+    counts: np.ndarray
+
+    @property
+    def n_postings(self) -> int:
+        return int(len(self.ids))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {"offsets": self.offsets, "ids": self.ids, "counts": self.counts}
+
+    @classmethod
+    def build(cls, bows: list[tuple[np.ndarray, np.ndarray]], first_id: int, n_words: int) -> Segment:
+        """Segment of images ``first_id, first_id + 1, ...`` with bags ``(words, counts)``."""
+        if bows:
+            words = np.concatenate([w for w, _ in bows]).astype(np.int32, copy=False)
+            counts = np.concatenate([c for _, c in bows]).astype(np.uint16, copy=False)
+            lens = np.array([len(w) for w, _ in bows])
+            images = np.repeat(np.arange(first_id, first_id + len(bows), dtype=np.int32), lens)
+        else:
+            words = images = np.empty(0, dtype=np.int32)
+            counts = np.empty(0, dtype=np.uint16)
+        return cls(*_kernels.build_csr(words, images, counts, n_words))
+
+    @classmethod
+    def merge(cls, segments: list[Segment], alive: np.ndarray, n_words: int) -> Segment:
+        """One segment holding the postings of live images from ``segments``, in order."""
+        words, ids, counts = [], [], []
+        for s in segments:
+            w = np.repeat(np.arange(n_words, dtype=np.int32), np.diff(s.offsets))
+            keep = alive[s.ids]
+            words.append(w[keep])
+            ids.append(np.asarray(s.ids)[keep])
+            counts.append(np.asarray(s.counts)[keep])
+        cat = [np.concatenate(a) for a in (words, ids, counts)]
+        # a stable sort by word keeps each word's postings in segment (= image id) order
+        order = np.argsort(cat[0], kind="stable")
+        return cls(*_kernels.build_csr(cat[0][order], cat[1][order], cat[2][order], n_words))
+
+
+class InvertedFile:
+    """Postings, per-image state and document frequencies; votes queries into scores.
+
+    Image ids are dense slots 0..n_slots-1; a removed image's slot stays dead.
+    """
+
+    def __init__(
+        self,
+        n_words: int,
+        weighting: str = "tf-idf",
+        segments: list[Segment] | None = None,
+        n_features: np.ndarray | None = None,
+        alive: np.ndarray | None = None,
+        df: np.ndarray | None = None,
+        norms: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
+        scoring.check(weighting, "l1")
+        self.n_words = int(n_words)
+        self.weighting = weighting
+        self.segments = list(segments or [])
+        self.n_features = np.zeros(0, np.uint32) if n_features is None else n_features
+        self.alive = np.zeros(0, bool) if alive is None else alive.astype(bool)
+        self.df = np.zeros(self.n_words, np.int32) if df is None else df
+        self._stop: dict[int, np.ndarray] = {}
+        if norms is None:
+            self.refresh()
+        else:  # stored with the state: opening does not read the postings
+            self._set_weights(*norms)
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def n_slots(self) -> int:
+        return int(len(self.alive))
+
+    @property
+    def n_images(self) -> int:
+        return int(self.alive.sum())
+
+    @property
+    def n_postings(self) -> int:
+        return sum(s.n_postings for s in self.segments)
+
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """The per-image and per-word arrays (what a commit writes besides new segments)."""
+        return {
+            "n_features": self.n_features, "alive": self.alive.astype(np.uint8), "df": self.df,
+            "norm1": self.norm1, "norm2": self.norm2,
+        }
+
+    def refresh(self) -> None:
+        """Recompute idf and every image's weight norms (after adds and removes)."""
+        g = scoring.word_factor(self.weighting, scoring.idf(self.df, self.n_images))
+        norm1 = np.zeros(self.n_slots, np.float64)
+        norm2 = np.zeros(self.n_slots, np.float64)
+        use_count = scoring.uses_count(self.weighting)
+        for s in self.segments:
+            _kernels.accumulate_norms(s.offsets, s.ids, s.counts, g, use_count, norm1, norm2)
+        self._set_weights(norm1.astype(np.float32), norm2.astype(np.float32))
+
+    def _set_weights(self, norm1: np.ndarray, norm2: np.ndarray) -> None:
+        self.idf = scoring.idf(self.df, self.n_images)
+        self.g = scoring.word_factor(self.weighting, self.idf)
+        self.norm1, self.norm2 = norm1, norm2
+        self._scale: dict[str, np.ndarray] = {}
+        self._stop = {}
+
+    def scale(self, score: str) -> np.ndarray:
+        if score not in self._scale:
+            self._scale[score] = scoring.image_scale(
+                self.norm1, self.norm2, self.n_features, self.weighting, score
+            )
+        return self._scale[score]
+
+    # ------------------------------------------------------------------ changes
+
+    def add(self, bows: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        """Index images given as bags ``(distinct words, counts)``; returns their new ids.
+
+        The new postings form one segment; call :meth:`refresh` (or :meth:`maybe_compact`) after.
+        """
+        first = self.n_slots
+        seg = Segment.build(bows, first, self.n_words)
+        self.segments.append(seg)
+        nf = np.array([int(c.sum()) for _, c in bows], dtype=np.uint32)
+        self.n_features = np.concatenate([self.n_features, nf])
+        self.alive = np.concatenate([self.alive, np.ones(len(bows), bool)])
+        df = self.df.astype(np.int64)
+        for w, _ in bows:
+            df[w] += 1
+        self.df = df.astype(np.int32)
+        return np.arange(first, first + len(bows), dtype=np.int64)
+
+    def remove(self, ids: np.ndarray, bows: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Mark images dead; ``bows`` are their bags (to take them out of the document counts)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if np.any(ids < 0) or np.any(ids >= self.n_slots) or not self.alive[ids].all():
+            raise ParameterError("remove: unknown or already removed image id")
+        alive = self.alive.copy()
+        alive[ids] = False
+        self.alive = alive
+        df = self.df.astype(np.int64)
+        for w, _ in bows:
+            df[w] -= 1
+        self.df = df.astype(np.int32)
+
+    def maybe_compact(self, force: bool = False) -> bool:
+        """Merge all segments into one when there are too many; returns whether it merged."""
+        if len(self.segments) <= MAX_SEGMENTS and not force:
+            return False
+        self.segments = [Segment.merge(self.segments, self.alive, self.n_words)]
+        return True
+
+    # ------------------------------------------------------------------ queries
+
+    def stop_mask(self, n_stop: int) -> np.ndarray:
+        """Boolean mask of the ``n_stop`` words with the highest document frequency."""
+        if n_stop not in self._stop:
+            mask = np.zeros(self.n_words, bool)
+            if n_stop > 0:
+                top = np.argpartition(-self.df, min(n_stop, self.n_words) - 1)[:n_stop]
+                mask[top] = True
+            self._stop[n_stop] = mask
+        return self._stop[n_stop]
+
+    def scores(
+        self, words: np.ndarray, counts: np.ndarray, score: str = "l1", stop_words: int = 0
+    ) -> np.ndarray:
+        """Similarity of a query bag to every slot (float32, ``-inf`` for dead slots).
+
+        Only the postings of the query's words are read. ``stop_words`` ignores that many of the
+        most frequent words (faster, no longer exact).
+        """
+        scoring.check(self.weighting, score)
+        words = np.asarray(words, dtype=np.int32)
+        q = scoring.query_weights(np.asarray(counts), self.g[words], self.weighting, score)
+        keep = ~self.stop_mask(stop_words)[words] if stop_words else slice(None)
+        vw, vq, vg = words[keep], q[keep], self.g[words][keep]
+        n_threads = _kernels.nb.get_num_threads()
+        acc = np.zeros((n_threads, self.n_slots), np.float32)
+        use_count = scoring.uses_count(self.weighting)
+        img_scale = self.scale(score)
+        for s in self.segments:
+            _kernels.vote(
+                acc, s.offsets[vw], s.offsets[vw + 1], vq, vg, s.ids, s.counts, img_scale,
+                use_count, scoring.SCORES[score],
+            )
+        raw = acc.sum(axis=0) if n_threads > 1 else acc[0]
+        out = scoring.finish(raw, score, q).astype(np.float32)
+        out[~self.alive] = -np.inf
+        return out
+
+
+def top_k(scores: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` highest finite scores, best first (ties: lower index first)."""
+    finite = np.isfinite(scores)
+    k = min(k, int(finite.sum()))
+    if k <= 0:
+        return np.empty(0, dtype=np.int64)
+    part = np.argpartition(-scores, k - 1)[:k] if k < len(scores) else np.arange(len(scores))
+    # include every index tied with the k-th score, then order by (-score, index)
+    kth = scores[part].min()
+    cand = np.nonzero(scores >= kth)[0]
+    order = np.lexsort((cand, -scores[cand]))
+    return cand[order][:k].astype(np.int64)
