@@ -403,7 +403,7 @@ def vote(acc, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
                     j = ids[p]
                     d = (g * counts[p] if use_count else g) * img_scale[j]
                     row[j] += min(q, d)
-            elif kind == L2 or kind == DOT:
+            elif kind in (L2, DOT):
                 for p in range(p0, p1):
                     j = ids[p]
                     d = (g * counts[p] if use_count else g) * img_scale[j]

@@ -110,3 +110,48 @@ def vote(n_images, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind
             term = q * d
         np.add.at(acc, j, term)
     return acc
+
+
+def dense_scores(db_bows, q_bow, n_words: int, weighting: str, score: str) -> np.ndarray:
+    """Brute-force definition of every score on dense vectors (see vocabtree.scoring)."""
+    n = len(db_bows)
+
+    def dense(bow):
+        v = np.zeros(n_words)
+        v[bow[0]] = bow[1]
+        return v
+
+    c = np.array([dense(b) for b in db_bows])
+    qc = dense(q_bow)
+    df = (c > 0).sum(axis=0)
+    idf = np.maximum(np.log(max(n, 1) / np.maximum(df, 1)), 1e-3)
+    counted = weighting in ("tf-idf", "tf")
+    g = idf if weighting in ("tf-idf", "idf") else np.ones(n_words)
+    d = (c if counted else (c > 0)) * g
+    q = (qc if counted else (qc > 0)) * g
+    if score == "l2":
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        q /= np.linalg.norm(q)
+    elif score == "dot":
+        if counted:
+            d /= c.sum(axis=1, keepdims=True)
+            q /= qc.sum()
+    else:
+        d /= d.sum(axis=1, keepdims=True)
+        q /= q.sum()
+    if score == "l1":
+        return 1 - 0.5 * np.abs(q - d).sum(axis=1)
+    if score == "l2":
+        return 1 - np.linalg.norm(q - d, axis=1) / np.sqrt(2)
+    if score == "chi2":
+        s = q + d
+        terms = np.where(s > 0, (q - d) ** 2 / np.where(s > 0, s, 1), 0)
+        return 1 - 0.5 * terms.sum(axis=1)
+    if score == "kl":
+        eps = np.finfo(np.float32).eps
+        safe = np.where(d > 0, d, eps)
+        qq = np.where(q > 0, q, 1)
+        return -np.where(q > 0, q * np.log(qq / safe), 0).sum(axis=1)
+    if score == "bhattacharyya":
+        return np.sqrt(q * d).sum(axis=1)
+    return (q * d).sum(axis=1)

@@ -121,7 +121,7 @@ def _cmd_add(args) -> int:
     dt = time.perf_counter() - t0
     print(f"{args.db}: added {len(rep.ids)} images in {dt:.1f} s "
           f"({len(rep.duplicates)} already indexed, {len(rep.skipped)} skipped); {total} in all")
-    for name, reason in rep.skipped:
+    for _name, reason in rep.skipped:
         print(f"skipped: {reason}", file=sys.stderr)
     return 1 if rep.skipped else 0
 

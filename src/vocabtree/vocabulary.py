@@ -263,7 +263,7 @@ def _descriptor_stream(data: Iterable, config: FeatureConfig, show_progress: boo
     if arrays:
         raise ParameterError("give either images or descriptor arrays, not both")
     skipped = 0
-    for src, res in progress(extract_many(items, config), total=len(items), desc="features",
+    for _src, res in progress(extract_many(items, config), total=len(items), desc="features",
                              enabled=show_progress):
         if isinstance(res, Error):
             skipped += 1

@@ -1,0 +1,48 @@
+"""Shared fixtures: the evaluation data beside the repository, and small synthetic images."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+DATA = Path(os.environ.get("VOCABTREE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """``../shared/data``; the tests that need it skip when it is absent."""
+    if not (DATA / "ukbench56" / "images").is_dir():
+        pytest.skip(f"evaluation data not found at {DATA}")
+    return DATA
+
+
+def textured(seed: int = 0, size: tuple[int, int] = (480, 640)) -> np.ndarray:
+    """A random 8-bit BGR image with blobs and edges that detectors find features on."""
+    rng = np.random.default_rng(seed)
+    img = np.full((*size, 3), 128, np.uint8)
+    for _ in range(120):
+        c = tuple(int(v) for v in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, size[1])), int(rng.integers(0, size[0]))
+        if rng.random() < 0.5:
+            cv2.circle(img, (x, y), int(rng.integers(4, 40)), c, -1)
+        else:
+            w, h = int(rng.integers(8, 80)), int(rng.integers(8, 80))
+            cv2.rectangle(img, (x, y), (x + w, y + h), c, -1)
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+@pytest.fixture(scope="session")
+def image_dir(tmp_path_factory) -> Path:
+    """Eight synthetic textured JPEGs: four scenes, each also as a rotated, brighter view."""
+    d = tmp_path_factory.mktemp("images")
+    for s in range(4):
+        img = textured(s)
+        cv2.imwrite(str(d / f"scene{s}_a.jpg"), img)
+        m = cv2.getRotationMatrix2D((320, 240), 12, 0.9)
+        view = cv2.warpAffine(img, m, (640, 480), borderMode=cv2.BORDER_REFLECT)
+        cv2.imwrite(str(d / f"scene{s}_b.jpg"), cv2.convertScaleAbs(view, alpha=1.1, beta=10))
+    return d

@@ -1,0 +1,97 @@
+"""numba kernels against their NumPy references, on random data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vocabtree import Vocabulary, _kernels, _reference
+from vocabtree.kmeans import kmeans, kmeans_segments
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_kmeans_segments_match_reference(binary):
+    rng = np.random.default_rng(1)
+    if binary:
+        x = rng.integers(0, 256, (400, 32), dtype=np.uint8)
+    else:
+        x = rng.normal(size=(400, 24)).astype(np.float32)
+    lo = np.array([0, 150, 300, 395])
+    hi = np.array([150, 300, 395, 400])  # the last segment has fewer rows than k
+    c, kc, labels = kmeans_segments(x, lo, hi, 8, rng=np.random.default_rng(5), max_iter=15)
+    u = np.random.default_rng(5).random((4, 8))
+    for s in range(4):
+        rc, rl = _reference.kmeans_one(x[lo[s] : hi[s]], 8, 15, 1e-4, u[s])
+        assert kc[s] == len(rc)
+        np.testing.assert_array_equal(labels[lo[s] : hi[s]], rl)
+        np.testing.assert_allclose(c[s, : kc[s]], rc, rtol=1e-5, atol=1e-5)
+    assert kc[3] == 5
+
+
+def test_kmeans_duplicates_and_empty_clusters():
+    x = np.repeat(np.eye(3, dtype=np.float32), 50, axis=0)  # 3 distinct points, 150 rows
+    c, labels = kmeans(x, 10, seed=0)
+    assert len(c) == 3  # no duplicate centres for fewer distinct points than k
+    assert len(np.unique(c, axis=0)) == 3
+    np.testing.assert_array_equal(np.bincount(labels), [50, 50, 50])
+    # k-means++ never leaves a cluster empty on data with enough distinct points
+    rng = np.random.default_rng(0)
+    y = rng.normal(size=(300, 8)).astype(np.float32)
+    c, labels = kmeans(y, 16, seed=3)
+    assert len(c) == 16 and np.bincount(labels, minlength=16).min() > 0
+
+
+def test_kmeans_leaves_input_untouched():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(500, 16)).astype(np.float32)
+    before = x.copy()
+    kmeans(x, 10, seed=0)
+    np.testing.assert_array_equal(x, before)
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_descend_matches_reference(binary):
+    rng = np.random.default_rng(2)
+    if binary:
+        x = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    else:
+        x = rng.random((3000, 16), dtype=np.float32)
+    voc = Vocabulary.train([x], feature="orb" if binary else "sift", branching=4, depth=3, seed=0)
+    q = x[:200]
+    got = voc.quantize(q)
+    want = _reference.descend(q, voc.centres, voc.first_child, voc.n_children, voc.word_of)
+    np.testing.assert_array_equal(got, want)
+    assert got.min() >= 0 and got.max() < voc.n_words
+
+
+def test_build_csr_matches_reference():
+    rng = np.random.default_rng(3)
+    words = rng.integers(0, 50, 1000).astype(np.int32)
+    images = np.sort(rng.integers(0, 30, 1000)).astype(np.int32)
+    counts = rng.integers(1, 9, 1000).astype(np.uint16)
+    got = _kernels.build_csr(words, images, counts, 50)
+    want = _reference.build_csr(words, images, counts, 50)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+
+
+@pytest.mark.parametrize("kind", [0, 1, 2, 3, 4, 5])
+@pytest.mark.parametrize("use_count", [True, False])
+def test_vote_matches_reference(kind, use_count):
+    rng = np.random.default_rng(kind)
+    n_img, n_words = 40, 60
+    words = rng.integers(0, n_words, 2000).astype(np.int32)
+    images = np.sort(rng.integers(0, n_img, 2000)).astype(np.int32)
+    counts = rng.integers(1, 5, 2000).astype(np.uint16)
+    offsets, ids, cnt = _kernels.build_csr(words, images, counts, n_words)
+    qwords = rng.choice(n_words, 25, replace=False)
+    qw = rng.random(25).astype(np.float32) + 0.01
+    gw = rng.random(25).astype(np.float32) + 0.1
+    scale = (rng.random(n_img) + 0.1).astype(np.float32) / 10
+    for threads in (1, 3):
+        acc = np.zeros((threads, n_img), np.float32)
+        _kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
+        want = _reference.vote(
+            n_img, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind
+        )
+        np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)

@@ -1,0 +1,88 @@
+"""Voting through the inverted file equals the dense brute-force definition of every score."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vocabtree import InvertedFile, _reference, scoring
+from vocabtree.invfile import top_k
+
+
+def random_bows(rng, n, n_words):
+    bows = []
+    for _ in range(n):
+        words = rng.zipf(1.3, int(rng.integers(5, 60))) % n_words
+        bows.append(scoring.bag_of_words(words))
+    return bows
+
+
+@pytest.mark.parametrize("score", list(scoring.SCORES))
+@pytest.mark.parametrize("weighting", scoring.WEIGHTINGS)
+def test_vote_equals_dense_reference(score, weighting):
+    rng = np.random.default_rng(7)
+    n_words = 200
+    bows = random_bows(rng, 30, n_words)
+    inv = InvertedFile(n_words, weighting)
+    inv.add(bows[:12])
+    inv.add(bows[12:])  # two segments
+    inv.refresh()
+    # votes add up in float32: near q.d = 1, l2's 1 - sqrt(1 - q.d) amplifies that rounding
+    atol = 1e-3 if score == "l2" else 1e-4
+    for q in random_bows(rng, 5, n_words) + [bows[3]]:
+        got = inv.scores(*q, score=score)
+        want = _reference.dense_scores(bows, q, n_words, weighting, score)
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=atol)
+
+
+@pytest.mark.parametrize("score", list(scoring.SCORES))
+def test_remove_and_compact_keep_scores_exact(score):
+    rng = np.random.default_rng(8)
+    n_words = 150
+    bows = random_bows(rng, 20, n_words)
+    inv = InvertedFile(n_words)
+    inv.add(bows)
+    gone = [2, 5, 11]
+    inv.remove(np.array(gone), [bows[i] for i in gone])
+    inv.refresh()
+    live = [i for i in range(20) if i not in gone]
+    q = random_bows(rng, 1, n_words)[0]
+    want = _reference.dense_scores([bows[i] for i in live], q, n_words, "tf-idf", score)
+    got = inv.scores(*q, score=score)
+    assert np.all(np.isneginf(got[gone]))
+    atol = 1e-3 if score == "l2" else 1e-4
+    np.testing.assert_allclose(got[live], want, rtol=1e-4, atol=atol)
+    assert inv.maybe_compact(force=True)
+    inv.refresh()
+    assert inv.n_postings == sum(len(bows[i][0]) for i in live)
+    np.testing.assert_allclose(inv.scores(*q, score=score)[live], want, rtol=1e-4, atol=atol)
+
+
+def test_idf_guards():
+    # one image indexed: every idf would be ln(1/1) = 0; the floor keeps scores meaningful
+    inv = InvertedFile(10)
+    inv.add([scoring.bag_of_words(np.array([1, 2, 3]))])
+    inv.refresh()
+    assert np.all(inv.idf > 0)
+    s = inv.scores(*scoring.bag_of_words(np.array([1, 2, 3])))
+    assert s[0] == pytest.approx(1.0, abs=1e-5)
+    assert scoring.idf(np.array([0, 1, 4]), 4).tolist() == pytest.approx([np.log(4), np.log(4), 1e-3])
+
+
+def test_stop_words_drop_frequent_words():
+    bows = [scoring.bag_of_words(np.array([0, 1, i + 2])) for i in range(5)]
+    inv = InvertedFile(10)
+    inv.add(bows)
+    inv.refresh()
+    q = scoring.bag_of_words(np.array([0, 1, 4]))
+    full = inv.scores(*q)
+    stopped = inv.scores(*q, stop_words=2)  # words 0 and 1 are in every image
+    assert stopped[2] > 0 and np.count_nonzero(stopped > 0) == 1
+    assert np.count_nonzero(full > 0) == 5
+
+
+def test_top_k_orders_and_breaks_ties_by_id():
+    s = np.array([0.5, 0.9, -np.inf, 0.9, 0.1, 0.5], dtype=np.float32)
+    assert top_k(s, 3).tolist() == [1, 3, 0]
+    assert top_k(s, 10).tolist() == [1, 3, 0, 5, 4]
+    assert top_k(np.full(3, -np.inf), 2).tolist() == []
