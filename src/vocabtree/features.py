@@ -116,6 +116,23 @@ def read_bytes(source: str | os.PathLike | bytes) -> bytes:
         raise ImageError(describe(source, f"cannot read ({e.strerror or e})")) from None
 
 
+def _signature(data: bytes) -> str | None:
+    """The image format that the first bytes announce, if any."""
+    if data[:2] == b"\xff\xd8":
+        return "JPEG"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "PNG"
+    if data[:4] in (b"II*\0", b"MM\0*"):
+        return "TIFF"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "WebP"
+    if data[:2] == b"BM":
+        return "BMP"
+    if data[:1] == b"P" and data[1:2] in b"123456" and len(data) > 2 and data[2:3].isspace():
+        return "PNM"
+    return None
+
+
 def _looks_truncated(data: bytes) -> bool:
     if data[:2] == b"\xff\xd8":  # JPEG must end with an EOI marker (small trailers allowed)
         return b"\xff\xd9" not in data[-4096:]
@@ -136,7 +153,9 @@ def decode(data: bytes, name: object = "<bytes>", max_pixels: int = 100_000_000)
     except Image.DecompressionBombError:
         raise ImageError(describe(name, f"image too large (over {max_pixels} pixels)")) from None
     except Exception:  # Pillow raises many types for unknown or broken headers
-        raise ImageError(describe(name, "not an image (unrecognised or damaged header)")) from None
+        kind = _signature(data)
+        reason = f"truncated or damaged {kind} file" if kind else "not an image (unrecognised format)"
+        raise ImageError(describe(name, reason)) from None
     if w * h > max_pixels:
         raise ImageError(
             describe(name, f"image too large ({w}x{h} = {w * h} pixels > {max_pixels})")

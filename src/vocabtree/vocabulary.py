@@ -175,9 +175,8 @@ class Vocabulary:
             "n_train_descriptors": len(x),
             "n_seen_descriptors": reservoir.seen,
             "n_train_items": n_images,
-            "sample_s": round(t1 - t0, 3),
-            "cluster_s": round(time.perf_counter() - t1, 3),
         }
+        log.info("sampled in %.1f s, clustered in %.1f s", t1 - t0, time.perf_counter() - t1)
         return cls(arrays, meta)
 
     # ------------------------------------------------------------------ use

@@ -1,0 +1,87 @@
+"""End-to-end: the real ``vocabtree`` command on real photographs from ../shared/data."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def run(*args, ok=True):
+    out = subprocess.run([sys.executable, "-m", "vocabtree.cli", *map(str, args)],
+                         capture_output=True, text=True, timeout=600)
+    if ok:
+        assert out.returncode == 0, out.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def ukb(shared_data, tmp_path_factory):
+    """First 5 UKBench objects (20 photos) + the skimage distractors: vocabulary and database."""
+    tmp = tmp_path_factory.mktemp("cli")
+    imgs = sorted((shared_data / "ukbench56" / "images").glob("*.jpg"))[:20]
+    lst = tmp / "list.txt"
+    lst.write_text("\n".join(map(str, imgs)) + "\n")
+    distract = shared_data / "distractors" / "skimage"
+    run("train", f"@{lst}", distract, "-o", tmp / "v.vtv", "--depth", "3", "--seed", "1")
+    run("add", tmp / "db", f"@{lst}", distract, "--vocab", tmp / "v.vtv")
+    return tmp, imgs
+
+
+def test_query_json_contract(ukb):
+    tmp, imgs = ukb
+    out = run("query", tmp / "db", imgs[0], imgs[5], "--top", "4", "--json")
+    lines = [json.loads(line) for line in out.stdout.splitlines()]
+    assert [r["query"] for r in lines] == [str(imgs[0]), str(imgs[5])]
+    for q, r in zip((imgs[0], imgs[5]), lines, strict=True):
+        res = r["results"]
+        assert len(res) == 4 and set(res[0]) == {"id", "path", "score"}
+        assert res[0]["path"] == str(q)  # exactly the string given to add
+        assert [x["score"] for x in res] == sorted((x["score"] for x in res), reverse=True)
+        group = int(q.stem[-5:]) // 4
+        same = sum(int(x["path"][-9:-4]) // 4 == group for x in res if "ukbench" in x["path"])
+        assert same >= 3
+
+
+def test_info_remove_and_duplicates(ukb, tmp_path):
+    tmp, imgs = ukb
+    info = json.loads(run("info", tmp / "db").stdout)
+    n = info["images"]
+    assert n >= 30 and info["words"] > 0 and info["postings"] > 0 and info["vocabulary"]["depth"] == 3
+    again = run("add", tmp / "db", imgs[0])
+    assert "1 already indexed" in again.stdout
+    run("remove", tmp / "db", "0")
+    assert json.loads(run("info", tmp / "db").stdout)["images"] == n - 1
+    out = run("query", tmp / "db", imgs[0], "--top", "3", "--json")
+    assert all(r["id"] != 0 for r in json.loads(out.stdout)["results"])
+    bad = run("remove", tmp / "db", "0", ok=False)
+    assert bad.returncode == 1 and bad.stderr.count("\n") == 1 and "no image with id 0" in bad.stderr
+
+
+def test_batch_with_bad_files(ukb, tmp_path):
+    tmp, imgs = ukb
+    (tmp_path / "zero.jpg").write_bytes(b"")
+    (tmp_path / "cut.jpg").write_bytes(imgs[1].read_bytes()[:5000])
+    out = run("add", tmp_path / "db2", imgs[2], tmp_path / "zero.jpg", tmp_path / "cut.jpg", imgs[3],
+              "--vocab", tmp / "v.vtv", ok=False)
+    assert out.returncode == 1
+    assert "added 2 images" in out.stdout
+    assert "zero.jpg: empty file" in out.stderr and "cut.jpg: truncated" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["query", "/nonexistent/db", "x.jpg"], "/nonexistent/db: no such database"),
+        (["add", "/tmp/vt-new-db-without-vocab", "x.jpg"], "give --vocab"),
+        (["info", "/etc"], "/etc: not a vocabtree database"),
+        (["train", "/nonexistent.jpg", "-o", "/tmp/x.vtv"], "no descriptors"),
+    ],
+)
+def test_errors_are_one_line(args, message):
+    out = run(*args, ok=False)
+    assert out.returncode != 0
+    assert message in out.stderr and "Traceback" not in out.stderr

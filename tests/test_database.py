@@ -1,0 +1,156 @@
+"""Database: add / query / remove / reopen, duplicates, bad files, damaged files, crashes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+from conftest import textured
+
+from vocabtree import Database, FormatError, Vocabulary
+from vocabtree.features import FeatureConfig, extract
+
+
+@pytest.fixture(scope="module")
+def vocab(image_dir, tmp_path_factory):
+    voc = Vocabulary.train(sorted(image_dir.glob("*.jpg")), feature=FeatureConfig(max_features=500),
+                           branching=8, depth=3, seed=0)
+    path = tmp_path_factory.mktemp("voc") / "v.vtv"
+    voc.save(path)
+    return path
+
+
+def test_add_query_remove_reopen(vocab, image_dir, tmp_path):
+    imgs = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    db = Database.create(tmp_path / "db", vocab)
+    rep = db.add(imgs)
+    assert rep.ids == list(range(8)) and not rep.skipped
+    for i, p in enumerate(imgs):
+        hits = db.query(p, top=2)
+        assert hits[0].id == i and hits[0].path == p
+        # the other view of the same scene comes second
+        assert hits[1].path.split("_")[0] == p.split("_")[0]
+    db.remove([0])
+    assert len(db) == 7 and all(h.id != 0 for h in db.query(imgs[0], top=8))
+    db.close()
+    with Database.open(tmp_path / "db") as again:
+        assert len(again) == 7
+        assert again.query(imgs[1], top=1)[0].id == 1
+        info = again.info()
+        assert info["images"] == 7 and info["postings"] > 0 and info["bytes_on_disk"] > 0
+        kp = again.keypoints(1)
+        assert len(kp["xy"]) == len(kp["words"]) == again.images()[0]["n_features"]
+
+
+def test_duplicates_and_bad_files_are_skipped(vocab, image_dir, tmp_path):
+    imgs = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    (tmp_path / "empty.jpg").write_bytes(b"")
+    (tmp_path / "text.png").write_text("not a png")
+    with Database.create(tmp_path / "db", vocab) as db:
+        db.add(imgs[:2])
+        rep = db.add([imgs[0], str(tmp_path / "empty.jpg"), imgs[2], str(tmp_path / "text.png"),
+                      str(tmp_path / "gone.jpg"), imgs[2]])
+        assert rep.ids == [2]
+        assert [d[0] for d in rep.duplicates] == [imgs[0], imgs[2]]
+        reasons = [r for _, r in rep.skipped]
+        assert any("empty.jpg: empty file" in r for r in reasons)
+        assert any("text.png: not an image" in r for r in reasons)
+        assert any("gone.jpg: file not found" in r for r in reasons)
+        assert len(db) == 3
+
+
+def test_idf_follows_adds_and_removes(vocab, image_dir, tmp_path):
+    imgs = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    with Database.create(tmp_path / "db", vocab) as db:
+        db.add(imgs[:1])
+        assert db.query(imgs[0], top=1)[0].score == pytest.approx(1.0, abs=1e-4)  # N = 1 works
+        db.add(imgs[1:])
+        before = db.index.idf.copy()
+        db.remove([3, 4])
+        assert not np.array_equal(before, db.index.idf)
+        assert db.index.n_images == 6
+
+
+def test_open_errors(vocab, tmp_path):
+    with pytest.raises(FormatError, match="no such database"):
+        Database.open(tmp_path / "nothing")
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(FormatError, match="not a vocabtree database"):
+        Database.open(tmp_path / "plain")
+    Database.create(tmp_path / "db", vocab).close()
+    header = tmp_path / "db" / "vocabtree.json"
+    h = json.loads(header.read_text())
+    header.write_text(json.dumps({**h, "format_version": 99}))
+    with pytest.raises(FormatError, match="format 99 is newer"):
+        Database.open(tmp_path / "db")
+    header.write_text(json.dumps(h))
+    (tmp_path / "db" / "catalog.sqlite").write_bytes(b"garbage" * 100)
+    with pytest.raises(FormatError, match="catalog.sqlite: damaged catalogue"):
+        Database.open(tmp_path / "db")
+
+
+def test_truncated_array_file_is_reported(vocab, image_dir, tmp_path):
+    with Database.create(tmp_path / "db", vocab) as db:
+        db.add(sorted(str(p) for p in image_dir.glob("*.jpg"))[:3])
+    seg = next((tmp_path / "db" / "data").glob("seg-*.vta"))
+    seg.write_bytes(seg.read_bytes()[:200])
+    with pytest.raises(FormatError, match=f"{seg.name}: file is truncated"):
+        Database.open(tmp_path / "db")
+
+
+def test_second_writer_is_refused(vocab, tmp_path):
+    with Database.create(tmp_path / "db", vocab), pytest.raises(FormatError, match="another process"):
+        Database.open(tmp_path / "db", writable=True)
+
+
+def test_sigkill_during_add_leaves_a_consistent_database(vocab, tmp_path):
+    src = tmp_path / "imgs"
+    src.mkdir()
+    for i in range(24):
+        cv2.imwrite(str(src / f"{i:02d}.png"), textured(100 + i))
+    db = tmp_path / "db"
+    cmd = [sys.executable, "-m", "vocabtree.cli", "add", str(db), str(src), "--vocab", str(vocab),
+           "--batch-size", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    committed = 0
+    while time.time() < deadline and committed < 2:
+        time.sleep(0.05)
+        try:
+            con = sqlite3.connect(f"file:{db / 'catalog.sqlite'}?mode=ro", uri=True)
+            committed = con.execute("SELECT count(*) FROM images").fetchone()[0]
+            con.close()
+        except sqlite3.Error:
+            pass
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert committed >= 2
+    with Database.open(db) as d:
+        n = len(d)
+        assert n < 24 and n == len(d.images())
+        assert d.query(str(src / "00.png"), top=1)[0].path == str(src / "00.png")
+    # re-running the same add finishes the job
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    with Database.open(db) as d:
+        assert len(d) == 24
+        assert sorted(r["path"] for r in d.images()) == sorted(str(p) for p in src.glob("*.png"))
+        for name in ("05.png", "23.png"):
+            assert d.query(str(src / name), top=1)[0].path == str(src / name)
+    leftovers = [p.name for p in (db / "data").iterdir() if p.suffix == ".part"]
+    assert leftovers == []
+
+
+def test_add_features_api(vocab, tmp_path):
+    feats = [extract(cv2.imencode(".png", textured(50 + i))[1].tobytes()) for i in range(3)]
+    with Database.create(tmp_path / "db", vocab) as db:
+        assert db.add_features(feats, ["x", "y", "z"]) == [0, 1, 2]
+        assert db.query(feats[1], top=1)[0].path == "y"

@@ -1,0 +1,132 @@
+"""Decoding every supported format and refusing hostile files with a one-line reason."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+from conftest import textured
+
+from vocabtree import FeatureConfig, ImageError, extract
+from vocabtree.features import decode, extract_gray, extract_many, list_images
+
+
+def encode(img, ext, params=()):
+    ok, buf = cv2.imencode(ext, img, list(params))
+    assert ok
+    return buf.tobytes()
+
+
+@pytest.mark.parametrize("ext", [".jpg", ".png", ".ppm", ".bmp", ".tiff", ".webp"])
+def test_decodes_formats(ext):
+    img = textured(1)
+    gray = decode(encode(img, ext))
+    assert gray.shape == (480, 640) and gray.dtype == np.uint8
+
+
+def test_decodes_16bit_gray_rgba():
+    img = textured(2)
+    g16 = (cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.uint16) * 64)  # 14-bit range
+    for data in (encode(g16, ".png"), encode(g16, ".pgm"), encode(g16, ".tiff")):
+        gray = decode(data)
+        assert gray.dtype == np.uint8 and gray.max() == 255  # stretched, not darkened
+    rgba = cv2.cvtColor(img, cv2.COLOR_BGR2BGRA)
+    assert decode(encode(rgba, ".png")).shape == (480, 640)
+    assert len(extract(encode(g16, ".png"))) > 100
+
+
+def png_header_only(w, h):
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(
+        b"IEND", b""
+    )
+
+
+@pytest.mark.parametrize(
+    ("data", "reason"),
+    [
+        (b"", "empty file"),
+        (b"this is not an image at all" * 10, "not an image"),
+        (png_header_only(30000, 30000), "image too large"),
+    ],
+)
+def test_hostile_bytes(data, reason):
+    with pytest.raises(ImageError, match=reason) as e:
+        decode(data, "evil.png")
+    assert str(e.value).startswith("evil.png: ") and "\n" not in str(e.value)
+
+
+def test_truncated_files():
+    jpg = encode(textured(3), ".jpg")
+    png = encode(textured(3), ".png")
+    for data in (jpg[: len(jpg) // 2], png[: len(png) // 2]):
+        with pytest.raises(ImageError, match="truncated"):
+            decode(data, "cut")
+
+
+def test_tiny_and_featureless_images(tmp_path):
+    one = tmp_path / "one.png"
+    cv2.imwrite(str(one), np.zeros((1, 1), np.uint8))
+    with pytest.raises(ImageError, match="one.png: no features found"):
+        extract(one)
+    flat = encode(np.full((200, 200), 90, np.uint8), ".png")
+    with pytest.raises(ImageError, match="no features"):
+        extract(flat)
+    with pytest.raises(ImageError, match="file not found"):
+        extract(tmp_path / "missing.jpg")
+    with pytest.raises(ImageError, match="is a directory"):
+        extract(tmp_path)
+
+
+def test_tiny_frames_are_upscaled_and_coordinates_stay_original():
+    small = cv2.resize(textured(4), (160, 120), interpolation=cv2.INTER_AREA)
+    f = extract(encode(small, ".png"))
+    assert f.width == 160 and f.height == 120 and len(f) > 100
+    assert f.xy[:, 0].max() < 160 and f.xy[:, 1].max() < 120 and f.xy.min() > -1
+    big = cv2.resize(textured(4), (2560, 1920))
+    f = extract(encode(big, ".jpg"), FeatureConfig(max_side=1024))
+    assert f.width == 2560 and f.xy[:, 0].max() > 1500
+
+
+def test_weak_texture_lowers_threshold():
+    rng = np.random.default_rng(0)
+    faint = (128 + rng.normal(0, 10, (480, 640))).clip(0, 255).astype(np.uint8)
+    faint = cv2.GaussianBlur(faint, (5, 5), 0)
+    cfg = FeatureConfig(kind="orb")
+    f = extract_gray(faint, cfg)
+    first = cv2.ORB_create(nfeatures=1000, fastThreshold=20).detect(faint, None)
+    assert len(f) > len(first)
+
+
+@pytest.mark.parametrize("kind", ["sift", "rootsift", "orb", "brisk", "akaze"])
+def test_every_feature_kind(kind):
+    f = extract(encode(textured(5), ".png"), FeatureConfig(kind=kind, max_features=300))
+    assert 0 < len(f) <= 300
+    assert f.descriptors.dtype == (np.uint8 if kind in ("orb", "brisk", "akaze") else np.float32)
+    assert f.xy.shape == (len(f), 2) and f.size.shape == f.angle.shape == (len(f),)
+    if kind == "rootsift":
+        np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1, atol=1e-3)
+
+
+def test_extract_many_keeps_order_and_reports_errors(tmp_path):
+    good = encode(textured(6), ".png")
+    out = list(extract_many([good, b"", good], FeatureConfig(max_features=100)))
+    assert [isinstance(r, ImageError) for _, r in out] == [False, True, False]
+    assert out[0][1].sha256 == out[2][1].sha256
+
+
+def test_list_images(tmp_path):
+    (tmp_path / "sub").mkdir()
+    for name in ("b.jpg", "a.PNG", "notes.txt", "sub/c.webp"):
+        (tmp_path / name).write_bytes(b"x")
+    lst = tmp_path / "list.txt"
+    lst.write_text("one.jpg\n# comment\n\ntwo.png\n")
+    got = list_images([str(tmp_path), "@" + str(lst)])
+    assert got == [str(tmp_path / "a.PNG"), str(tmp_path / "b.jpg"), str(tmp_path / "sub" / "c.webp"),
+                   "one.jpg", "two.png"]

@@ -1,0 +1,106 @@
+"""Vocabulary training, determinism, depth rule, files."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vocabtree import FormatError, ParameterError, Vocabulary
+from vocabtree.vocabulary import Reservoir, auto_depth
+
+
+def blobs(seed=0, n=4000, d=32):
+    rng = np.random.default_rng(seed)
+    centres = rng.random((40, d)).astype(np.float32) * 100
+    return (centres[rng.integers(0, 40, n)] + rng.normal(0, 2, (n, d))).astype(np.float32)
+
+
+def test_same_seed_same_tree_bit_for_bit(tmp_path):
+    x = blobs()
+    a = Vocabulary.train([x[:2000], x[2000:]], branching=5, depth=3, seed=4, sample=3000)
+    b = Vocabulary.train([x[:2000], x[2000:]], branching=5, depth=3, seed=4, sample=3000)
+    c = Vocabulary.train([x[:2000], x[2000:]], branching=5, depth=3, seed=5, sample=3000)
+    for name, arr in a.arrays().items():
+        np.testing.assert_array_equal(arr, b.arrays()[name])
+    assert not np.array_equal(a.centres, c.centres)
+    a.save(tmp_path / "a.vtv")
+    b.save(tmp_path / "b.vtv")
+    assert (tmp_path / "a.vtv").read_bytes() == (tmp_path / "b.vtv").read_bytes()
+
+
+def test_training_leaves_callers_descriptors_untouched():
+    x = blobs()
+    before = x.copy()
+    Vocabulary.train([x], branching=4, depth=2, seed=0)
+    np.testing.assert_array_equal(x, before)
+
+
+def test_quantize_and_roundtrip(tmp_path):
+    x = blobs()
+    voc = Vocabulary.train([x], branching=6, depth=2, seed=0)
+    assert voc.n_words <= 36 and voc.depth == 2
+    words = voc.quantize(x[:500])
+    assert words.dtype == np.int32 and words.min() >= 0 and words.max() < voc.n_words
+    voc.save(tmp_path / "v.vtv")
+    again = Vocabulary.load(tmp_path / "v.vtv")
+    np.testing.assert_array_equal(again.quantize(x[:500]), words)
+    assert again.feature == voc.feature and again.meta == voc.meta
+
+
+def test_flat_kmeans_is_depth_one():
+    voc = Vocabulary.train([blobs()], branching=20, depth=1, seed=0)
+    assert voc.depth == 1 and voc.n_words == 20 and set(voc.level[1:]) == {1}
+
+
+def test_binary_vocabulary_uses_hamming():
+    rng = np.random.default_rng(0)
+    proto = rng.integers(0, 256, (30, 32), dtype=np.uint8)
+    flips = (rng.random((3000, 32 * 8)) < 0.05).astype(np.uint8)
+    x = proto[rng.integers(0, 30, 3000)] ^ np.packbits(flips, axis=1)
+    voc = Vocabulary.train([x], feature="orb", branching=8, depth=2, seed=0)
+    assert voc.binary and voc.centres.dtype == np.uint8
+    # noisy copies of one prototype mostly land in the prototype's word
+    pw = voc.quantize(proto)
+    xs = x[:600]
+    owner = np.argmin(np.unpackbits(xs[:, None] ^ proto[None], axis=2).sum(axis=2), axis=1)
+    assert np.mean(voc.quantize(xs) == pw[owner]) > 0.9
+    with pytest.raises(ParameterError):
+        voc.quantize(x.astype(np.float32))
+
+
+def test_auto_depth_rule():
+    assert auto_depth(100_000, 10) == 4  # 10^4 words * 8 <= 100k, 10^5 * 8 is not
+    assert auto_depth(10_000_000, 10) == 6
+    assert auto_depth(50, 10) == 1
+    voc = Vocabulary.train([blobs(n=3000)], branching=4, seed=0)
+    assert voc.depth == auto_depth(3000, 4) == 4
+
+
+def test_identical_rows_make_one_leaf():
+    x = np.ones((100, 8), np.float32)
+    voc = Vocabulary.train([x], branching=4, depth=3)
+    assert voc.n_words == 1
+    assert voc.quantize(x[:3]).tolist() == [0, 0, 0]
+
+
+def test_reservoir_is_uniform_and_bounded():
+    r = Reservoir(1000, np.random.default_rng(0))
+    for start in range(0, 20000, 700):
+        r.add(np.arange(start, min(start + 700, 20000), dtype=np.float32)[:, None])
+    s = r.sample()[:, 0]
+    assert len(s) == 1000 and len(np.unique(s)) == 1000
+    assert 7000 < s.mean() < 13000  # uniform over 0..19999
+
+
+def test_bad_vocabulary_files(tmp_path):
+    p = tmp_path / "v.vtv"
+    Vocabulary.train([blobs()], branching=4, depth=2).save(p)
+    data = p.read_bytes()
+    (tmp_path / "short.vtv").write_bytes(data[: len(data) // 2])
+    with pytest.raises(FormatError, match="short.vtv: file is truncated"):
+        Vocabulary.load(tmp_path / "short.vtv")
+    (tmp_path / "junk.vtv").write_bytes(b"hello world, not a vocabulary")
+    with pytest.raises(FormatError, match="junk.vtv: not a VTVOCAB"):
+        Vocabulary.load(tmp_path / "junk.vtv")
+    with pytest.raises(FormatError, match="missing.vtv: file not found"):
+        Vocabulary.load(tmp_path / "missing.vtv")
