@@ -79,19 +79,19 @@ def test_build_csr_matches_reference():
 @pytest.mark.parametrize("use_count", [True, False])
 def test_vote_matches_reference(kind, use_count):
     rng = np.random.default_rng(kind)
-    n_img, n_words = 40, 60
-    words = rng.integers(0, n_words, 2000).astype(np.int32)
-    images = np.sort(rng.integers(0, n_img, 2000)).astype(np.int32)
-    counts = rng.integers(1, 5, 2000).astype(np.uint16)
+    n_words = 60
+    n_img = 20000  # more than one vote block
+    words = rng.integers(0, n_words, 20000).astype(np.int32)
+    images = np.sort(rng.integers(0, n_img, 20000)).astype(np.int32)
+    counts = rng.integers(1, 5, 20000).astype(np.uint16)
     offsets, ids, cnt = _kernels.build_csr(words, images, counts, n_words)
     qwords = rng.choice(n_words, 25, replace=False)
     qw = rng.random(25).astype(np.float32) + 0.01
     gw = rng.random(25).astype(np.float32) + 0.1
     scale = (rng.random(n_img) + 0.1).astype(np.float32) / 10
-    for threads in (1, 3):
-        acc = np.zeros((threads, n_img), np.float32)
-        _kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
-        want = _reference.vote(
-            n_img, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind
-        )
-        np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)
+    acc = np.zeros(n_img, np.float32)
+    _kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
+    want = _reference.vote(
+        n_img, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind
+    )
+    np.testing.assert_allclose(acc, want, rtol=2e-4, atol=2e-4)

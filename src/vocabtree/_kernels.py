@@ -370,59 +370,48 @@ def accumulate_norms(offsets, ids, counts, word_factor, use_count, norm1, norm2)
             norm2[j] += v * v
 
 
+#: Images per block in :func:`vote`: the block's accumulators and scales stay in cache.
+VOTE_BLOCK = 8192
+
+
+@nb.njit(cache=True, fastmath=True)
+def _vote_range(kind, acc, ids, counts, p0, p1, q, g, img_scale, use_count):
+    le = np.log(np.float32(np.finfo(np.float32).eps))
+    for p in range(p0, p1):
+        j = nb.uint32(ids[p])  # unsigned: no negative-index wraparound check
+        d = (g * counts[p] if use_count else g) * img_scale[j]
+        if kind == L1:
+            acc[j] += min(q, d)
+        elif kind == L2 or kind == DOT:
+            acc[j] += q * d
+        elif kind == CHI2:
+            acc[j] += q * d / (q + d)
+        elif kind == KL:
+            acc[j] += q * (le - np.log(d))
+        else:
+            acc[j] += np.sqrt(q * d)
+
+
 @nb.njit(cache=True, parallel=True)
 def vote(acc, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
-    """Accumulate the per-word score terms of a query into ``acc (T, N)``, one row per thread.
+    """Accumulate the per-word score terms of a query into ``acc (N,)``.
 
-    For query word ``i`` the postings ``ids/counts[starts[i]:ends[i]]`` are visited; a posting of
-    image ``j`` has database weight ``d = f(count) * gw[i] * img_scale[j]`` and adds
-    ``term(qw[i], d)`` to ``acc[t, j]``. The postings are split evenly between the T threads.
+    For query word ``i`` the postings ``ids/counts[starts[i]:ends[i]]`` (image ids ascending) are
+    visited; a posting of image ``j`` has database weight ``d = f(count) * gw[i] * img_scale[j]``
+    and adds ``term(qw[i], d)`` to ``acc[j]``. Work is split into blocks of :data:`VOTE_BLOCK`
+    images, one thread a block, so each block's accumulators stay in cache while every query word
+    is visited (frequent words touch nearly every image).
     """
-    m = starts.shape[0]
-    cum = np.zeros(m + 1, dtype=np.int64)
-    for i in range(m):
-        cum[i + 1] = cum[i] + ends[i] - starts[i]
-    total = cum[m]
-    n_threads = acc.shape[0]
-    for t in nb.prange(n_threads):
-        a = total * t // n_threads
-        b = total * (t + 1) // n_threads
-        if a >= b:
-            continue
-        i = np.searchsorted(cum, a, side="right") - 1
-        pos = a
-        row = acc[t]
-        while pos < b:
-            stop = min(cum[i + 1], b)
-            p0 = starts[i] + (pos - cum[i])
-            p1 = starts[i] + (stop - cum[i])
-            q = qw[i]
-            g = gw[i]
-            if kind == L1:
-                for p in range(p0, p1):
-                    j = ids[p]
-                    d = (g * counts[p] if use_count else g) * img_scale[j]
-                    row[j] += min(q, d)
-            elif kind in (L2, DOT):
-                for p in range(p0, p1):
-                    j = ids[p]
-                    d = (g * counts[p] if use_count else g) * img_scale[j]
-                    row[j] += q * d
-            elif kind == CHI2:
-                for p in range(p0, p1):
-                    j = ids[p]
-                    d = (g * counts[p] if use_count else g) * img_scale[j]
-                    row[j] += q * d / (q + d)
-            elif kind == KL:
-                le = np.log(np.float32(np.finfo(np.float32).eps))
-                for p in range(p0, p1):
-                    j = ids[p]
-                    d = (g * counts[p] if use_count else g) * img_scale[j]
-                    row[j] += q * (le - np.log(d))
-            else:
-                for p in range(p0, p1):
-                    j = ids[p]
-                    d = (g * counts[p] if use_count else g) * img_scale[j]
-                    row[j] += np.sqrt(q * d)
-            pos = stop
-            i += 1
+    n = acc.shape[0]
+    n_blocks = (n + VOTE_BLOCK - 1) // VOTE_BLOCK
+    for blk in nb.prange(n_blocks):
+        b0 = blk * VOTE_BLOCK
+        b1 = min(n, b0 + VOTE_BLOCK)
+        for i in range(starts.shape[0]):
+            s, e = starts[i], ends[i]
+            if s == e:
+                continue
+            p0 = s + np.searchsorted(ids[s:e], b0)
+            p1 = s + np.searchsorted(ids[s:e], b1)
+            if p0 < p1:
+                _vote_range(kind, acc, ids, counts, p0, p1, qw[i], gw[i], img_scale, use_count)
