@@ -382,7 +382,7 @@ def _vote_range(kind, acc, ids, counts, p0, p1, q, g, img_scale, use_count):
         d = (g * counts[p] if use_count else g) * img_scale[j]
         if kind == L1:
             acc[j] += min(q, d)
-        elif kind == L2 or kind == DOT:
+        elif kind in (L2, DOT):
             acc[j] += q * d
         elif kind == CHI2:
             acc[j] += q * d / (q + d)

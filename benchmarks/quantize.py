@@ -1,0 +1,52 @@
+"""Vocabulary benchmark: train a tree on synthetic SIFT-like descriptors, time quantisation.
+
+    python benchmarks/quantize.py [--descriptors 1000000] [--branching 10] [--depth 6] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+
+from vocabtree import Vocabulary
+
+
+def sift_like(n: int, seed: int) -> np.ndarray:
+    """Integer-valued 128-d descriptors in 0..255 around 2,000 random prototypes."""
+    rng = np.random.default_rng(seed)
+    protos = rng.gamma(1.0, 20.0, (2000, 128)).astype(np.float32)
+    x = protos[rng.integers(0, 2000, n)] + rng.normal(0, 8, (n, 128)).astype(np.float32)
+    return np.rint(x.clip(0, 255)).astype(np.float32)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--descriptors", type=int, default=1_000_000)
+    p.add_argument("--branching", type=int, default=10)
+    p.add_argument("--depth", type=int, default=6)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+    x = sift_like(args.descriptors, 0)
+    Vocabulary.train([x[:20000]], branching=args.branching, depth=2)  # compile the kernels first
+    t = time.perf_counter()
+    voc = Vocabulary.train([x], branching=args.branching, depth=args.depth, sample=len(x), seed=0)
+    train_s = time.perf_counter() - t
+    q = sift_like(1000, 1)
+    voc.quantize(q)
+    ts = []
+    for _ in range(100):
+        t = time.perf_counter()
+        voc.quantize(q)
+        ts.append(time.perf_counter() - t)
+    out = {"descriptors": len(x), "branching": voc.branching, "depth": voc.depth,
+           "words": voc.n_words, "train_s": round(train_s, 2),
+           "quantize_1000_ms_median": round(statistics.median(ts) * 1e3, 3)}
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
