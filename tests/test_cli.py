@@ -85,3 +85,20 @@ def test_errors_are_one_line(args, message):
     out = run(*args, ok=False)
     assert out.returncode != 0
     assert message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_ukb56_protocol_ns_score(shared_data, tmp_path):
+    """ukb56+d through train/add/query --top 4 (one seed): the N-S score stays above 3.88."""
+    ukb, dis = shared_data / "ukbench56" / "images", shared_data / "distractors"
+    run("train", ukb, dis, "-o", tmp_path / "v.vtv", "--depth", "4", "--seed", "0")
+    run("add", tmp_path / "db", ukb, dis, "--vocab", tmp_path / "v.vtv")
+    lines = run("query", tmp_path / "db", ukb, "--top", "4", "--json").stdout.splitlines()
+
+    def group(path):
+        name = path.rsplit("/", 1)[-1]
+        return int(name[7:12]) // 4 if name.startswith("ukbench") else None
+
+    hits = [sum(group(h["path"]) == group(r["query"]) for h in r["results"])
+            for r in map(json.loads, lines)]
+    assert len(hits) == 56
+    assert sum(hits) / 56 >= 3.88

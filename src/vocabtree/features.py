@@ -3,8 +3,9 @@
 Images are decoded from a path or from bytes (JPEG, PNG, PPM/PGM, BMP, TIFF, WebP; 8 or 16 bit;
 gray, RGB or RGBA), converted to 8-bit gray and resized so that the longer side lies in
 ``[min_side, max_side]`` before extraction. Keypoints are reported in the original image's pixels.
-When a detector finds fewer than a quarter of ``max_features``, its threshold is lowered step by step
-down to a floor (:data:`THRESHOLDS`), as ORB-SLAM does with FAST on weakly textured images.
+When a detector finds fewer than ``max_features``, its threshold is lowered step by step down to a
+floor (:data:`THRESHOLDS`), as ORB-SLAM does with FAST on weakly textured images; the kept keypoints
+are spread over a grid of the image (:func:`spread`).
 """
 
 from __future__ import annotations
@@ -33,14 +34,18 @@ IMAGE_EXTENSIONS = frozenset(
     {".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".pbm", ".pnm", ".bmp", ".tif", ".tiff", ".webp"}
 )
 
-#: Detector thresholds tried in order until enough features are found; the last one is the floor.
+#: Detector thresholds tried in order until ``max_features`` are found; the last one is the floor.
+#: SIFT starts at half OpenCV's default contrast threshold (0.04): on ukb56+d the weaker features
+#: of feature-poor images raised the N-S score from 3.80 to 3.93 (docs/benchmarks.md).
 THRESHOLDS: dict[str, tuple[float, ...]] = {
-    "sift": (0.04, 0.02, 0.01, 0.005),  # contrastThreshold
-    "rootsift": (0.04, 0.02, 0.01, 0.005),
+    "sift": (0.02, 0.01, 0.005),  # contrastThreshold
+    "rootsift": (0.02, 0.01, 0.005),
     "orb": (20, 10, 5),  # FAST threshold
     "brisk": (30, 15, 8, 4),  # AGAST threshold
     "akaze": (1e-3, 5e-4, 2.5e-4, 1e-4),  # detector response threshold
 }
+#: With a grid, the ``CANDIDATES * max_features`` strongest keypoints are spread over the grid.
+CANDIDATES = 1.5
 
 
 @dataclass(frozen=True)
@@ -50,7 +55,8 @@ class FeatureConfig:
     kind: one of :data:`FEATURE_KINDS`. max_features: cap per image (strongest kept).
     max_side: larger images are shrunk to this longer side. min_side: smaller images are enlarged
     to this longer side (tiny robot frames). max_pixels: images with more pixels are refused
-    unread (decompression bombs).
+    unread (decompression bombs). grid: keypoints are spread over a grid x grid partition of the
+    image (:func:`spread`, as ORB-SLAM spreads its features); 0 or 1 keeps the strongest.
     """
 
     kind: str = "sift"
@@ -58,6 +64,7 @@ class FeatureConfig:
     max_side: int = 1024
     min_side: int = 640
     max_pixels: int = 100_000_000
+    grid: int = 4
 
     def __post_init__(self) -> None:
         if self.kind not in FEATURE_KINDS:
@@ -194,14 +201,49 @@ def _detector(kind: str, threshold: float, n: int):
     return cv2.AKAZE_create(threshold=threshold)
 
 
-def _detect(gray: np.ndarray, kind: str, threshold: float, n: int):
-    det = _detector(kind, threshold, n)
-    if kind in ("sift", "rootsift", "orb"):
+def spread(xy: np.ndarray, response: np.ndarray, n: int, width: int, height: int, grid: int) -> np.ndarray:
+    """Indices of ``n`` keypoints spread over a ``grid`` x ``grid`` partition of the image.
+
+    Round robin over the cells: the strongest keypoint of every cell, then the second strongest of
+    every cell, and so on (ties between cells by response), so that textured corners do not take the
+    whole budget. ``grid <= 1`` keeps the ``n`` strongest.
+    """
+    order = np.argsort(-response, kind="stable")
+    if grid <= 1 or len(order) <= n:
+        return order[:n]
+    cx = np.clip((xy[order, 0] * grid / width).astype(np.int64), 0, grid - 1)
+    cy = np.clip((xy[order, 1] * grid / height).astype(np.int64), 0, grid - 1)
+    cell = cy * grid + cx
+    by_cell = np.argsort(cell, kind="stable")  # within a cell: by response
+    first = np.searchsorted(cell[by_cell], cell[by_cell], side="left")
+    rank = np.empty(len(order), np.int64)
+    rank[by_cell] = np.arange(len(order)) - first
+    return order[np.lexsort((np.arange(len(order)), rank))[:n]]
+
+
+def _detect(gray: np.ndarray, config: FeatureConfig, threshold: float):
+    """Keypoints and descriptors at one threshold: the strongest candidates, then spread."""
+    n = config.max_features
+    cand = max(n, int(n * CANDIDATES)) if config.grid > 1 else n
+    det = _detector(config.kind, threshold, cand)
+    h, w = gray.shape
+    if config.kind in ("sift", "rootsift", "orb"):
         kps, desc = det.detectAndCompute(gray, None)
-    else:  # no cap in the detector: keep the strongest n, then describe those
-        kps = sorted(det.detect(gray, None), key=lambda k: -k.response)[:n]
-        kps, desc = det.compute(gray, kps) if kps else ((), None)
-    return kps, desc
+        if desc is None or not kps:
+            return (), None
+        xy = np.array([k.pt for k in kps], np.float32)
+        keep = spread(xy, np.array([k.response for k in kps]), n, w, h, config.grid)
+        return [kps[i] for i in keep], desc[keep]
+    # BRISK and AKAZE detect without a cap: choose first, then describe only the chosen
+    kps = det.detect(gray, None)
+    if not kps:
+        return (), None
+    resp = np.array([k.response for k in kps])
+    top = np.argsort(-resp, kind="stable")[:cand]
+    xy = np.array([kps[i].pt for i in top], np.float32)
+    keep = top[spread(xy, resp[top], n, w, h, config.grid)]
+    kps, desc = det.compute(gray, [kps[i] for i in keep])
+    return (kps, desc) if kps else ((), None)
 
 
 def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image>") -> Features:
@@ -218,16 +260,13 @@ def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
         work = cv2.resize(gray, size, interpolation=interp)
-    enough = max(1, config.max_features // 4)
     kps, desc = (), None
     for threshold in THRESHOLDS[config.kind]:
-        kps, desc = _detect(work, config.kind, threshold, config.max_features)
-        if len(kps) >= enough:
+        kps, desc = _detect(work, config, threshold)
+        if len(kps) >= config.max_features:
             break
     if desc is None or len(kps) == 0:
         raise ImageError(describe(name, "no features found"))
-    kps = kps[: config.max_features]
-    desc = desc[: config.max_features]
     xy = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
     # keypoint centres are pixel-centre based: map back through the resize exactly
     xy = (xy + 0.5) / scale - 0.5
