@@ -80,7 +80,7 @@ def test_build_csr_matches_reference():
 def test_vote_matches_reference(kind, use_count):
     rng = np.random.default_rng(kind)
     n_words = 60
-    n_img = 20000  # more than one vote block
+    n_img = 20000
     words = rng.integers(0, n_words, 20000).astype(np.int32)
     images = np.sort(rng.integers(0, n_img, 20000)).astype(np.int32)
     counts = rng.integers(1, 5, 20000).astype(np.uint16)
@@ -89,9 +89,10 @@ def test_vote_matches_reference(kind, use_count):
     qw = rng.random(25).astype(np.float32) + 0.01
     gw = rng.random(25).astype(np.float32) + 0.1
     scale = (rng.random(n_img) + 0.1).astype(np.float32) / 10
-    acc = np.zeros(n_img, np.float32)
-    _kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
     want = _reference.vote(
         n_img, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind
     )
-    np.testing.assert_allclose(acc, want, rtol=2e-4, atol=2e-4)
+    for threads in (1, 2, 3):
+        acc = np.zeros((threads, n_img), np.float32)
+        _kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
+        np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)

@@ -370,48 +370,42 @@ def accumulate_norms(offsets, ids, counts, word_factor, use_count, norm1, norm2)
             norm2[j] += v * v
 
 
-#: Images per block in :func:`vote`: the block's accumulators and scales stay in cache.
-VOTE_BLOCK = 8192
-
-
 @nb.njit(cache=True, fastmath=True)
-def _vote_range(kind, acc, ids, counts, p0, p1, q, g, img_scale, use_count):
+def _vote_range(kind, row, ids, counts, p0, p1, q, g, img_scale, use_count):
+    # float32 throughout: mixing in the uint16 count would promote to float64 and halve the speed
     le = np.log(np.float32(np.finfo(np.float32).eps))
     for p in range(p0, p1):
         j = nb.uint32(ids[p])  # unsigned: no negative-index wraparound check
-        d = (g * counts[p] if use_count else g) * img_scale[j]
+        d = (g * np.float32(counts[p]) if use_count else g) * img_scale[j]
         if kind == L1:
-            acc[j] += min(q, d)
+            row[j] += min(q, d)
         elif kind in (L2, DOT):
-            acc[j] += q * d
+            row[j] += q * d
         elif kind == CHI2:
-            acc[j] += q * d / (q + d)
+            row[j] += q * d / (q + d)
         elif kind == KL:
-            acc[j] += q * (le - np.log(d))
+            row[j] += q * (le - np.log(d))
         else:
-            acc[j] += np.sqrt(q * d)
+            row[j] += np.sqrt(q * d)
 
 
 @nb.njit(cache=True, parallel=True)
 def vote(acc, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
-    """Accumulate the per-word score terms of a query into ``acc (N,)``.
+    """Accumulate the per-word score terms of a query into ``acc (T, N)``, one row per thread.
 
     For query word ``i`` the postings ``ids/counts[starts[i]:ends[i]]`` (image ids ascending) are
     visited; a posting of image ``j`` has database weight ``d = f(count) * gw[i] * img_scale[j]``
-    and adds ``term(qw[i], d)`` to ``acc[j]``. Work is split into blocks of :data:`VOTE_BLOCK`
-    images, one thread a block, so each block's accumulators stay in cache while every query word
-    is visited (frequent words touch nearly every image).
+    and adds ``term(qw[i], d)`` to ``acc[t, j]``. Every word's postings are cut into T equal
+    parts, thread t taking part t: the load is even, and since ids ascend, each thread works in
+    its own stretch of images (its accumulators stay in cache). The caller sums the rows.
     """
-    n = acc.shape[0]
-    n_blocks = (n + VOTE_BLOCK - 1) // VOTE_BLOCK
-    for blk in nb.prange(n_blocks):
-        b0 = blk * VOTE_BLOCK
-        b1 = min(n, b0 + VOTE_BLOCK)
+    n_threads = acc.shape[0]
+    for t in nb.prange(n_threads):
+        row = acc[t]
         for i in range(starts.shape[0]):
-            s, e = starts[i], ends[i]
-            if s == e:
-                continue
-            p0 = s + np.searchsorted(ids[s:e], b0)
-            p1 = s + np.searchsorted(ids[s:e], b1)
+            length = ends[i] - starts[i]
+            p0 = starts[i] + length * t // n_threads
+            p1 = starts[i] + length * (t + 1) // n_threads
             if p0 < p1:
-                _vote_range(kind, acc, ids, counts, p0, p1, qw[i], gw[i], img_scale, use_count)
+                _vote_range(kind, row, ids, counts, p0, p1, np.float32(qw[i]), np.float32(gw[i]),
+                            img_scale, use_count)

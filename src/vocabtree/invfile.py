@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from . import _kernels, scoring
@@ -201,7 +202,7 @@ class InvertedFile:
         q = scoring.query_weights(np.asarray(counts), self.g[words], self.weighting, score)
         keep = ~self.stop_mask(stop_words)[words] if stop_words else slice(None)
         vw, vq, vg = words[keep], q[keep], self.g[words][keep]
-        acc = np.zeros(self.n_slots, np.float32)
+        acc = np.zeros((numba.get_num_threads(), self.n_slots), np.float32)
         use_count = scoring.uses_count(self.weighting)
         img_scale = self.scale(score)
         for s in self.segments:
@@ -209,7 +210,7 @@ class InvertedFile:
                 acc, s.offsets[vw], s.offsets[vw + 1], vq, vg, s.ids, s.counts, img_scale,
                 use_count, scoring.SCORES[score],
             )
-        out = scoring.finish(acc, score, q).astype(np.float32)
+        out = scoring.finish(acc.sum(axis=0), score, q).astype(np.float32)
         out[~self.alive] = -np.inf
         return out
 
