@@ -1,6 +1,10 @@
 """Vocabulary benchmark: train a tree on synthetic SIFT-like descriptors, time quantisation.
 
     python benchmarks/quantize.py [--descriptors 1000000] [--branching 10] [--depth 6] [--json]
+        [--images DIR ...]
+
+With ``--images``, a second tree is trained on the real SIFT descriptors of those images and
+1,000 real descriptors (from the first image) are quantised through it.
 """
 
 from __future__ import annotations
@@ -12,7 +16,8 @@ import time
 
 import numpy as np
 
-from vocabtree import Vocabulary
+from vocabtree import Vocabulary, extract_many
+from vocabtree.features import list_images
 
 
 def sift_like(n: int, seed: int) -> np.ndarray:
@@ -23,28 +28,39 @@ def sift_like(n: int, seed: int) -> np.ndarray:
     return np.rint(x.clip(0, 255)).astype(np.float32)
 
 
+def time_quantize(voc: Vocabulary, q: np.ndarray, repeats: int = 100) -> float:
+    """Median milliseconds to quantise the rows of ``q``."""
+    voc.quantize(q)
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        voc.quantize(q)
+        ts.append(time.perf_counter() - t)
+    return round(statistics.median(ts) * 1e3, 3)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--descriptors", type=int, default=1_000_000)
     p.add_argument("--branching", type=int, default=10)
     p.add_argument("--depth", type=int, default=6)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--images", nargs="*", default=[], help="also time real SIFT descriptors")
     args = p.parse_args()
     x = sift_like(args.descriptors, 0)
     Vocabulary.train([x[:20000]], branching=args.branching, depth=2)  # compile the kernels first
     t = time.perf_counter()
     voc = Vocabulary.train([x], branching=args.branching, depth=args.depth, sample=len(x), seed=0)
     train_s = time.perf_counter() - t
-    q = sift_like(1000, 1)
-    voc.quantize(q)
-    ts = []
-    for _ in range(100):
-        t = time.perf_counter()
-        voc.quantize(q)
-        ts.append(time.perf_counter() - t)
     out = {"descriptors": len(x), "branching": voc.branching, "depth": voc.depth,
            "words": voc.n_words, "train_s": round(train_s, 2),
-           "quantize_1000_ms_median": round(statistics.median(ts) * 1e3, 3)}
+           "quantize_1000_ms_median": time_quantize(voc, sift_like(1000, 1))}
+    if args.images:
+        descs = [r.features.descriptors for _, r in extract_many(list_images(args.images))
+                 if not isinstance(r, Exception)]
+        real = Vocabulary.train(descs, branching=args.branching, depth=args.depth, seed=0)
+        out.update({"real_descriptors": int(sum(map(len, descs))), "real_words": real.n_words,
+                    "real_quantize_1000_ms_median": time_quantize(real, descs[0][:1000])})
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

@@ -154,3 +154,21 @@ def test_add_features_api(vocab, tmp_path):
     with Database.create(tmp_path / "db", vocab) as db:
         assert db.add_features(feats, ["x", "y", "z"]) == [0, 1, 2]
         assert db.query(feats[1], top=1)[0].path == "y"
+
+
+def test_reader_that_races_a_commit_maps_the_new_generation(vocab, image_dir, tmp_path):
+    from vocabtree import store
+
+    imgs = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    db = Database.create(tmp_path / "db", vocab)
+    db.add(imgs[:1])
+    stale = store.Store.open(tmp_path / "db")  # a reader that has read generation N ...
+    for p in imgs[1:]:
+        db.add([p])  # ... while the writer commits and merges segments away
+    db.add_features([extract(cv2.imencode(".png", textured(70 + i))[1].tobytes()) for i in range(3)],
+                    ["a", "b", "c"])
+    assert not all(stale.path(n).exists() for n in stale.generation["segments"])
+    reader = Database(stale, Vocabulary.load(tmp_path / "db" / "vocabulary.vtv"))
+    assert len(reader) == 11
+    reader.close()
+    db.close()

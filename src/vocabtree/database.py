@@ -123,6 +123,19 @@ class Database:
         return self.index.n_images
 
     def _load_index(self) -> None:
+        """Map the current generation's arrays; a reader racing a writer's commit retries."""
+        for attempt in range(3):
+            try:
+                return self._map_generation()
+            except FormatError:
+                if self._store.writable or attempt == 2:
+                    raise
+                latest = self._store.read_generation()
+                if latest == self._store.generation:
+                    raise  # really damaged, not superseded
+                self._store.generation = latest
+
+    def _map_generation(self) -> None:
         st = self._store
         gen = st.generation
         self._segment_names = list(gen["segments"])

@@ -66,7 +66,7 @@ class Store:
         self.conn = conn
         self.writable = writable
         self._lock_fd: int | None = None
-        self.generation = self._read_generation()
+        self.generation = self.read_generation()
 
     # ------------------------------------------------------------------ open / create
 
@@ -136,7 +136,7 @@ class Store:
             os.close(fd)
             raise FormatError(describe(self.root, "another process is writing this database")) from None
         self._lock_fd = fd
-        self.generation = self._read_generation()  # may have moved while we waited
+        self.generation = self.read_generation()  # may have moved while we waited
 
     def close(self) -> None:
         self.conn.close()
@@ -144,7 +144,8 @@ class Store:
             os.close(self._lock_fd)
             self._lock_fd = None
 
-    def _read_generation(self) -> dict:
+    def read_generation(self) -> dict:
+        """The generation the catalogue names now."""
         try:
             row = self.conn.execute("SELECT value FROM meta WHERE key='generation'").fetchone()
             gen = json.loads(row[0])
