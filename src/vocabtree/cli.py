@@ -78,6 +78,39 @@ def _parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="print a database's (or vocabulary's) figures as JSON")
     i.add_argument("db", metavar="DB")
 
+    e = sub.add_parser("evaluate", help="score retrieval on a standard dataset layout")
+    esub = e.add_subparsers(dest="layout", required=True, metavar="LAYOUT")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--feature", choices=FEATURE_KINDS, default="sift")
+    common.add_argument("--max-features", type=int, default=1000, metavar="N")
+    common.add_argument("--branching", type=int, default=10, metavar="B")
+    common.add_argument("--depth", type=int, default=None, metavar="L")
+    common.add_argument("--seed", type=int, default=0, metavar="S")
+    common.add_argument("--top", type=int, default=10, metavar="K",
+                        help="results listed per query in --json output (metrics use full rankings)")
+    common.add_argument("--score", choices=tuple(SCORES), default="l1")
+    common.add_argument("--score-levels", type=int, default=2, metavar="N")
+    common.add_argument("--workdir", metavar="DIR",
+                        help="keep the vocabulary and database here (default: a temporary directory)")
+    common.add_argument("--json", action="store_true", help="print one JSON object")
+    common.add_argument("--plot", metavar="OUT.png", help="plot PR curve / per-query AP (matplotlib)")
+    eu = esub.add_parser("ukbench", parents=[common], help="UKBench: N-S score, mAP, recall@1")
+    eu.add_argument("root", metavar="ROOT")
+    eu.add_argument("--distractors", action="append", default=[], metavar="DIR")
+    eh = esub.add_parser("holidays", parents=[common], help="INRIA Holidays: mAP")
+    eh.add_argument("root", metavar="ROOT")
+    eo = esub.add_parser("oxford", parents=[common], help="Oxford5k / Paris6k: mAP")
+    eo.add_argument("root", metavar="ROOT")
+    eo.add_argument("--gt", required=True, metavar="GTDIR")
+    ev = esub.add_parser("vpr", parents=[common],
+                         help="two traversals: recall@1/5/10, PR AUC, recall at 100%% precision")
+    ev.add_argument("--ref", required=True, metavar="DIR")
+    ev.add_argument("--query", required=True, metavar="DIR")
+    ev.add_argument("--gt", required=True, metavar="FILE.json")
+    eg = esub.add_parser("homography", parents=[common],
+                         help="Oxford-affine / HPatches sequence: rank of each image for img1")
+    eg.add_argument("seq", metavar="SEQDIR")
+
     d = sub.add_parser("demo", help="build, query and score a database of bundled photos")
     d.add_argument("--json", action="store_true", help="print the summary as JSON")
     d.add_argument("--feature", choices=FEATURE_KINDS, default="sift")
@@ -161,6 +194,42 @@ def _cmd_info(args) -> int:
         with Database.open(args.db) as db:
             info = db.info()
     print(json.dumps(info, indent=2))
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from . import evaluate as ev
+
+    layouts = {
+        "ukbench": lambda: ev.ukbench(args.root, args.distractors),
+        "holidays": lambda: ev.holidays(args.root),
+        "oxford": lambda: ev.oxford(args.root, args.gt),
+        "vpr": lambda: ev.vpr(args.ref, args.query, args.gt),
+        "homography": lambda: ev.homography(args.seq),
+    }
+    protocol = layouts[args.layout]()
+    settings = ev.Settings(feature=args.feature, max_features=args.max_features,
+                           branching=args.branching, depth=args.depth, seed=args.seed, top=args.top,
+                           score=args.score, score_levels=args.score_levels)
+    result = ev.run(protocol, settings, args.workdir, show_progress=args.progress)
+    if args.plot:
+        ev.plot(result, args.plot)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    keys = ["ns_score", "map", "recall@1", "recall@5", "recall@10", "pr_auc",
+            "recall@100%precision", "train_s", "add_ms", "feat_ms", "query_ms"]
+    print(f"{result['protocol']}: {result['database_images']} database images, "
+          f"{result['queries']} queries; {settings.feature}, branching {settings.branching}, "
+          f"depth {result['settings']['depth']}, {result['settings']['words']} words")
+    for k in keys:
+        if result.get(k) is not None:
+            v = result[k]
+            print(f"  {k:22s} {v:.4f}" if isinstance(v, float) else f"  {k:22s} {v}")
+    for name, rank in result.get("ranks", {}).items():
+        print(f"  rank of {name:14s} {rank}")
+    for reason in result["skipped"]:
+        print(f"skipped: {reason}", file=sys.stderr)
     return 0
 
 
