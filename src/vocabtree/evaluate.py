@@ -186,7 +186,7 @@ def vpr(ref: str | os.PathLike, query: str | os.PathLike, gt_file: str | os.Path
 
 def homography(seq: str | os.PathLike) -> Protocol:
     """Oxford-affine (``img1..imgN`` + ``H1toNp``) or HPatches (``1..N.ppm`` + ``H_1_N``) sequence:
-    database = all images, query = the first; relevant = the others."""
+    database = all images, query = the first; relevant = the others, ranked without the query."""
     seq = Path(seq)
     imgs = list_images([seq])
     first = [p for p in imgs if Path(p).stem in ("img1", "1")]
@@ -294,7 +294,8 @@ def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | Non
         out["recall@100%precision"] = pr["recall_at_100_precision"]
         out["pr_curve"] = {"precision": pr["precision"], "recall": pr["recall"]}
     if protocol.name == "homography":
-        ranking = rankings[0]
+        own = protocol.database.index(protocol.queries[0])
+        ranking = [i for i in rankings[0] if i != own]  # the query itself is in the database
         out["ranks"] = {Path(protocol.database[i]).name: ranking.index(i) + 1 if i in ranking else None
                         for i in sorted(protocol.relevant[0])}
     return out

@@ -1,0 +1,129 @@
+"""Metrics against hand-computed cases, dataset layouts on synthetic trees, evaluate end to end."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from vocabtree import FormatError
+from vocabtree import evaluate as ev
+
+
+def test_average_precision_hand_cases():
+    # hit at 1 (R .5, P 1), miss, hit at 3 (R 1, P 2/3): .5 + .5 * (1/2 + 2/3) / 2
+    assert ev.average_precision([1, 0, 2], {1, 2}) == pytest.approx(0.5 + 0.5 * (0.5 + 2 / 3) / 2)
+    # junk is skipped as if absent
+    assert ev.average_precision([1, 9, 0, 2], {1, 2}, junk={9}) == pytest.approx(0.79166667)
+    assert ev.average_precision([1], {1, 2}) == pytest.approx(0.5)
+    assert ev.average_precision([], {1}) == 0.0
+    assert ev.average_precision([3, 4], set()) == 0.0
+    assert ev.average_precision([2, 1], {1, 2}) == pytest.approx(1.0)
+
+
+def test_ns_score_and_recall():
+    rankings = [[0, 1, 2, 3, 9], [5, 8, 4, 0], []]
+    relevant = [{0, 1, 2, 3}, {4, 5, 6, 7}, {1}]
+    assert ev.ns_score(rankings, relevant) == pytest.approx((4 + 2 + 0) / 3)
+    assert ev.recall_at(rankings, relevant, 1) == pytest.approx(2 / 3)
+    assert ev.recall_at([[8, 9, 4]], [{4}], 2) == 0.0
+    assert ev.recall_at([], [], 5) == 0.0
+    assert ev.ns_score([], []) == 0.0
+
+
+def test_precision_recall_with_ties():
+    pr = ev.precision_recall([0.9, 0.8, 0.8, 0.3], [True, False, True, True])
+    assert pr["precision"] == pytest.approx([1.0, 2 / 3, 0.75])  # the two 0.8s are cut together
+    assert pr["recall"] == pytest.approx([0.25, 0.5, 0.75])
+    assert pr["recall_at_100_precision"] == pytest.approx(0.25)
+    assert pr["auc"] == pytest.approx(0.25 + 0.25 * (1 + 2 / 3) / 2 + 0.25 * (2 / 3 + 0.75) / 2)
+    empty = ev.precision_recall([], [])
+    assert empty["auc"] == 0.0 and empty["recall_at_100_precision"] == 0.0
+    assert ev.precision_recall([0.5], [False])["recall_at_100_precision"] == 0.0
+
+
+def touch(path):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"x")
+
+
+def test_ukbench_layout(tmp_path):
+    for i in range(8):
+        touch(tmp_path / "ukb" / f"ukbench{i:05d}.jpg")
+    touch(tmp_path / "ukb" / "notes.jpg")  # not a UKBench name: ignored
+    touch(tmp_path / "d" / "a.png")
+    p = ev.ukbench(tmp_path / "ukb", [tmp_path / "d"])
+    assert len(p.database) == 9 and len(p.queries) == 8
+    assert p.relevant[5] == {4, 5, 6, 7}
+    with pytest.raises(FormatError, match="no ukbenchNNNNN"):
+        ev.ukbench(tmp_path / "d")
+
+
+def test_holidays_layout(tmp_path):
+    for n in (100000, 100001, 100002, 100100, 100101):
+        touch(tmp_path / f"{n}.jpg")
+    p = ev.holidays(tmp_path)
+    assert [q.rsplit("/", 1)[1] for q in p.queries] == ["100000.jpg", "100100.jpg"]
+    assert p.relevant == [{1, 2}, {4}] and p.junk == [{0}, {3}]
+
+
+def test_oxford_layout(tmp_path):
+    for n in ("all_souls_1", "all_souls_2", "all_souls_3", "other"):
+        touch(tmp_path / "img" / f"{n}.jpg")
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    (gt / "all_souls_1_query.txt").write_text("oxc1_all_souls_1 10 20 300.5 400\n")
+    (gt / "all_souls_1_good.txt").write_text("all_souls_2\n")
+    (gt / "all_souls_1_ok.txt").write_text("all_souls_1\n")
+    (gt / "all_souls_1_junk.txt").write_text("all_souls_3\n")
+    p = ev.oxford(tmp_path / "img", gt)
+    assert p.queries[0].endswith("all_souls_1.jpg") and p.boxes == [(10, 20, 300.5, 400)]
+    assert p.relevant == [{0, 1}] and p.junk == [{2}]
+
+
+def test_vpr_and_homography_layouts(tmp_path):
+    for i in range(4):
+        touch(tmp_path / "ref" / f"{i:07d}.jpg")
+        touch(tmp_path / "query" / f"{i:07d}.jpg")
+    (tmp_path / "gt.json").write_text(json.dumps({"0": [0, 1], "2": [1, 2, 3], "3": [9]}))
+    p = ev.vpr(tmp_path / "ref", tmp_path / "query", tmp_path / "gt.json")
+    assert len(p.queries) == 3 and p.relevant == [{0, 1}, {1, 2, 3}, set()]
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(FormatError, match="bad.json: cannot read ground truth"):
+        ev.vpr(tmp_path / "ref", tmp_path / "query", tmp_path / "bad.json")
+    for n in ("img1.ppm", "img2.ppm", "img3.ppm"):
+        touch(tmp_path / "seq" / n)
+    h = ev.homography(tmp_path / "seq")
+    assert h.queries[0].endswith("img1.ppm") and h.relevant == [{1, 2}]
+
+
+def test_evaluate_homography_on_graf(shared_data, tmp_path):
+    from vocabtree.cli import main
+
+    seq = shared_data / "graf"
+    res = ev.run(ev.homography(seq), ev.Settings(depth=3), tmp_path / "work")
+    assert set(res["ranks"]) == {f"img{i}.ppm" for i in range(2, 7)}
+    assert res["ranks"]["img2.ppm"] == 1  # the smallest viewpoint change ranks first
+    assert main(["evaluate", "homography", str(seq), "--depth", "3", "--plot", str(tmp_path / "ap.png")]) == 0
+    assert (tmp_path / "ap.png").stat().st_size > 1000
+
+
+def test_evaluate_ukbench_reproduces_train_add_query(shared_data, tmp_path):
+    """`evaluate ukbench` gives exactly the N-S score of train / add / query --top 4."""
+    from test_cli import run
+
+    root = tmp_path / "ukb"
+    root.mkdir()
+    for src in sorted((shared_data / "ukbench56" / "images").glob("*.jpg"))[:16]:
+        (root / src.name).symlink_to(src)
+    dis = shared_data / "distractors" / "skimage"
+    opts = ["--depth", "3", "--seed", "2"]
+    out = json.loads(run("evaluate", "ukbench", root, "--distractors", dis, "--json", *opts).stdout)
+    run("train", root, dis, "-o", tmp_path / "v.vtv", *opts)
+    run("add", tmp_path / "db", root, dis, "--vocab", tmp_path / "v.vtv")
+    lines = run("query", tmp_path / "db", root, "--top", "4", "--json").stdout.splitlines()
+    group = [int(json.loads(x)["query"][-9:-4]) // 4 for x in lines]
+    hits = [sum(h["path"].endswith(".jpg") and "ukbench" in h["path"] and int(h["path"][-9:-4]) // 4 == g
+                for h in json.loads(x)["results"]) for x, g in zip(lines, group, strict=True)]
+    assert out["ns_score"] == pytest.approx(sum(hits) / len(hits), abs=1e-12)
+    assert out["queries"] == 16 and 0 < out["map"] <= 1
