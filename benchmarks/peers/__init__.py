@@ -1,0 +1,1 @@
+"""Peer systems measured side by side with vocabtree (optional; never runtime dependencies)."""
