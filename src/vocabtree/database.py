@@ -180,14 +180,15 @@ class Database:
             r[0]: r[1] for r in self._store.conn.execute("SELECT sha256, id FROM images")
         }
         pending: list[tuple[str, Extracted]] = []
-        results = extract_many(images, self.vocabulary.feature)
+        # already indexed content is recognised by its hash before any decoding
+        results = extract_many(images, self.vocabulary.feature, skip=known.__contains__)
         for src, res in progress(results, total=len(images), desc="adding", enabled=show_progress):
             name = "<bytes>" if isinstance(src, bytes) else os.fspath(src)
             if isinstance(res, ImageError):
                 log.warning("skipped %s", res)
                 report.skipped.append((name, str(res)))
                 continue
-            if res.sha256 in known:
+            if res.features is None or res.sha256 in known:
                 log.warning("%s: already indexed as image %s, skipped", name, known[res.sha256])
                 report.duplicates.append((name, known[res.sha256]))
                 continue

@@ -15,7 +15,7 @@ import io
 import os
 import warnings
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -289,27 +289,32 @@ def extract(source: str | os.PathLike | bytes, config: FeatureConfig | None = No
 
 @dataclass(frozen=True)
 class Extracted:
-    """One image's features with the sha256 of its file's bytes."""
+    """One image's features with the sha256 of its file's bytes (features None: skipped unread)."""
 
-    features: Features
+    features: Features | None
     sha256: str
 
 
-def _extract_hashed(source, config: FeatureConfig) -> Extracted:
+def _extract_hashed(source, config: FeatureConfig, skip: Callable[[str], bool] | None) -> Extracted:
     data = read_bytes(source)
+    sha = hashlib.sha256(data).hexdigest()
+    if skip is not None and skip(sha):
+        return Extracted(None, sha)
     name = "<bytes>" if isinstance(source, bytes | bytearray | memoryview) else source
     gray = decode(data, name, config.max_pixels)
-    return Extracted(extract_gray(gray, config, name), hashlib.sha256(data).hexdigest())
+    return Extracted(extract_gray(gray, config, name), sha)
 
 
 def extract_many(
     sources: Iterable[str | os.PathLike | bytes],
     config: FeatureConfig | None = None,
     workers: int | None = None,
+    skip: Callable[[str], bool] | None = None,
 ) -> Iterator[tuple[object, Extracted | ImageError]]:
     """Extract features of many images on all cores, yielding ``(source, result)`` in input order.
 
-    A result is an :class:`Extracted` or the :class:`ImageError` that image raised. OpenCV releases
+    A result is an :class:`Extracted` or the :class:`ImageError` that image raised. Images whose
+    sha256 satisfies ``skip`` are hashed but not decoded (``features`` is None). OpenCV releases
     the GIL, so threads use every core without worker processes (nothing to leave behind if the
     process is killed).
     """
@@ -319,7 +324,7 @@ def extract_many(
     with ThreadPoolExecutor(max_workers=workers) as pool:
         it = iter(sources)
         for src in it:
-            pending.append((src, pool.submit(_extract_hashed, src, config)))
+            pending.append((src, pool.submit(_extract_hashed, src, config, skip)))
             if len(pending) >= 2 * workers:
                 yield _result(*pending.popleft())
         while pending:
