@@ -104,3 +104,17 @@ def test_bad_vocabulary_files(tmp_path):
         Vocabulary.load(tmp_path / "junk.vtv")
     with pytest.raises(FormatError, match="missing.vtv: file not found"):
         Vocabulary.load(tmp_path / "missing.vtv")
+
+
+def test_training_streams_a_generator_and_refuses_mixed_input():
+    x = blobs()
+
+    def batches():
+        for a in range(0, len(x), 500):
+            yield x[a : a + 500]
+
+    streamed = Vocabulary.train(batches(), branching=4, depth=2, seed=1)
+    listed = Vocabulary.train([x[a : a + 500] for a in range(0, len(x), 500)], branching=4, depth=2, seed=1)
+    np.testing.assert_array_equal(streamed.centres, listed.centres)
+    with pytest.raises(ParameterError, match="not both"):
+        Vocabulary.train([x, "image.jpg"], branching=4, depth=2)

@@ -7,6 +7,7 @@ at each level (``b*L`` distance computations). ``L = 1`` is flat k-means.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import time
@@ -253,24 +254,42 @@ class Vocabulary:
 
 
 def _descriptor_stream(data: Iterable, config: FeatureConfig, show_progress: bool | None):
-    """Yield descriptor arrays from arrays as given or from images (bad images are skipped)."""
-    items = list(data) if not isinstance(data, np.ndarray) else [data]
-    arrays = [x for x in items if isinstance(x, np.ndarray)]
-    if len(arrays) == len(items):
-        yield from arrays
+    """Yield descriptor arrays, from arrays as given or from images (bad images are skipped).
+
+    ``data`` is consumed lazily (a generator of arrays or paths is never held in memory at once);
+    its first item decides whether it holds arrays or images.
+    """
+    if isinstance(data, np.ndarray):
+        yield data
         return
+    total = len(data) if hasattr(data, "__len__") else None
+    it = iter(data)
+    first = next(it, None)
+    if first is None:
+        return
+    items = itertools.chain([first], it)
+    arrays = isinstance(first, np.ndarray)
+
+    def checked():
+        for x in items:
+            if isinstance(x, np.ndarray) != arrays:
+                raise ParameterError("give either images or descriptor arrays, not both")
+            yield x
+
     if arrays:
-        raise ParameterError("give either images or descriptor arrays, not both")
-    skipped = 0
-    for _src, res in progress(extract_many(items, config), total=len(items), desc="features",
-                             enabled=show_progress):
+        yield from checked()
+        return
+    skipped = seen = 0
+    for _src, res in progress(extract_many(checked(), config), total=total, desc="features",
+                              enabled=show_progress):
+        seen += 1
         if isinstance(res, Error):
             skipped += 1
             log.warning("skipped %s", res)
             continue
         yield res.features.descriptors
     if skipped:
-        log.warning("%d of %d images skipped", skipped, len(items))
+        log.warning("%d of %d images skipped", skipped, seen)
 
 
 def _build_tree(x, branching, depth, rng, max_iter, tol, show_progress) -> dict[str, np.ndarray]:
