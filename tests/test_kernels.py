@@ -96,3 +96,22 @@ def test_vote_matches_reference(kind, use_count):
         acc = np.zeros((threads, n_img), np.float32)
         _kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
         np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)
+
+
+@pytest.mark.parametrize("binary", [False, True])
+def test_beam_descent_matches_reference(binary):
+    rng = np.random.default_rng(4)
+    if binary:
+        x = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    else:
+        x = rng.random((3000, 16), dtype=np.float32)
+    voc = Vocabulary.train([x], feature="orb" if binary else "sift", branching=4, depth=3, seed=0)
+    q = x[:150]
+    np.testing.assert_array_equal(voc.quantize(q, beam=1), voc.quantize(q))  # beam 1 is greedy
+    for beam in (2, 5):
+        want = _reference.descend_beam(q, voc.centres, voc.first_child, voc.n_children, voc.word_of, beam)
+        np.testing.assert_array_equal(voc.quantize(q, beam=beam), want)
+    # a beam as wide as the tree finds the nearest leaf centre exactly
+    leaves = np.nonzero(voc.word_of >= 0)[0]
+    exact = voc.word_of[leaves[np.argmin(_reference.distances(q, voc.centres[leaves]), axis=1)]]
+    np.testing.assert_array_equal(voc.quantize(q, beam=len(leaves)), exact)

@@ -77,6 +77,96 @@ def descend_hamming(x, centres, first_child, n_children, word_of):
     return out
 
 
+@nb.njit(cache=True)
+def _keep_best(cand, cd, nc, beam, front, fd):
+    """Move the ``beam`` nearest candidates (ties: lower node id) into ``front``; returns how many."""
+    nf = min(beam, nc)
+    for a in range(nf):
+        best = a
+        for b in range(a + 1, nc):
+            if cd[b] < cd[best] or (cd[b] == cd[best] and cand[b] < cand[best]):
+                best = b
+        cand[a], cand[best] = cand[best], cand[a]
+        cd[a], cd[best] = cd[best], cd[a]
+        front[a] = cand[a]
+        fd[a] = cd[a]
+    return nf
+
+
+@nb.njit(cache=True)
+def _nearest_in_front(front, fd, nf, word_of):
+    best = 0
+    for f in range(1, nf):
+        if fd[f] < fd[best] or (fd[f] == fd[best] and front[f] < front[best]):
+            best = f
+    return word_of[front[best]]
+
+
+@nb.njit(cache=True, parallel=True)
+def descend_beam_l2(x, centres, first_child, n_children, word_of, beam, max_children):
+    """Beam search down the tree: the ``beam`` nearest nodes of each level are expanded, and the
+    nearest leaf reached wins. ``beam=1`` is :func:`descend_l2`."""
+    out = np.empty(x.shape[0], dtype=np.int32)
+    for i in nb.prange(x.shape[0]):
+        front = np.zeros(beam, np.int64)
+        fd = np.zeros(beam, np.float32)
+        cand = np.empty(beam * max_children, np.int64)
+        cd = np.empty(beam * max_children, np.float32)
+        nf = 1
+        while True:
+            nc = 0
+            internal = False
+            for f in range(nf):
+                node = front[f]
+                if n_children[node] == 0:
+                    cand[nc] = node
+                    cd[nc] = fd[f]
+                    nc += 1
+                    continue
+                internal = True
+                for c in range(first_child[node], first_child[node] + n_children[node]):
+                    cand[nc] = c
+                    cd[nc] = _sqdist(x, i, centres, c)
+                    nc += 1
+            if not internal:
+                break
+            nf = _keep_best(cand, cd, nc, beam, front, fd)
+        out[i] = _nearest_in_front(front, fd, nf, word_of)
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def descend_beam_hamming(x, centres, first_child, n_children, word_of, beam, max_children):
+    """Binary-descriptor twin of :func:`descend_beam_l2`."""
+    out = np.empty(x.shape[0], dtype=np.int32)
+    for i in nb.prange(x.shape[0]):
+        front = np.zeros(beam, np.int64)
+        fd = np.zeros(beam, np.float32)
+        cand = np.empty(beam * max_children, np.int64)
+        cd = np.empty(beam * max_children, np.float32)
+        nf = 1
+        while True:
+            nc = 0
+            internal = False
+            for f in range(nf):
+                node = front[f]
+                if n_children[node] == 0:
+                    cand[nc] = node
+                    cd[nc] = fd[f]
+                    nc += 1
+                    continue
+                internal = True
+                for c in range(first_child[node], first_child[node] + n_children[node]):
+                    cand[nc] = c
+                    cd[nc] = _hamming(x, i, centres, c)
+                    nc += 1
+            if not internal:
+                break
+            nf = _keep_best(cand, cd, nc, beam, front, fd)
+        out[i] = _nearest_in_front(front, fd, nf, word_of)
+    return out
+
+
 # --------------------------------------------------------------------------- k-means
 
 

@@ -31,6 +31,25 @@ def descend(x, centres, first_child, n_children, word_of) -> np.ndarray:
             node[i] = kids[np.argmin(distances(x[i : i + 1], centres[kids])[0])]
 
 
+def descend_beam(x, centres, first_child, n_children, word_of, beam) -> np.ndarray:
+    """Reference of ``descend_beam_l2`` / ``_hamming``: expand the ``beam`` nearest nodes per level."""
+    out = np.empty(len(x), dtype=np.int32)
+    for i in range(len(x)):
+        front = [(0.0, 0)]
+        while any(n_children[n] > 0 for _, n in front):
+            cand = []
+            for d, n in front:
+                if n_children[n] == 0:
+                    cand.append((d, n))
+                    continue
+                kids = np.arange(first_child[n], first_child[n] + n_children[n])
+                dist = distances(x[i : i + 1], centres[kids])[0].astype(np.float32)
+                cand.extend(zip(dist.tolist(), kids.tolist(), strict=True))
+            front = sorted(cand)[:beam]
+        out[i] = word_of[min(front)[1]]
+    return out
+
+
 def kmeans_one(x: np.ndarray, k: int, max_iter: int, tol: float, u: np.ndarray):
     """Reference of one segment of ``kmeans_segments_l2`` / ``_hamming``: (centres, labels)."""
     binary = x.dtype == np.uint8

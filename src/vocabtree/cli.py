@@ -58,6 +58,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="default score of a new database (default l1)")
     a.add_argument("--score-levels", type=int, default=2, metavar="N",
                    help="tree levels scored in a new database, deepest first (default 2)")
+    a.add_argument("--beam", type=int, default=1, metavar="W",
+                   help="beam width of the tree descent in a new database (default 1: greedy)")
     a.add_argument("--batch-size", type=int, default=256, metavar="N",
                    help="images per atomic commit (default 256)")
 
@@ -90,6 +92,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="results listed per query in --json output (metrics use full rankings)")
     common.add_argument("--score", choices=tuple(SCORES), default="l1")
     common.add_argument("--score-levels", type=int, default=2, metavar="N")
+    common.add_argument("--beam", type=int, default=1, metavar="W", help="tree descent beam width")
     common.add_argument("--workdir", metavar="DIR",
                         help="keep the vocabulary and database here (default: a temporary directory)")
     common.add_argument("--json", action="store_true", help="print one JSON object")
@@ -146,7 +149,7 @@ def _cmd_add(args) -> int:
         if not args.vocab:
             raise Error(f"{args.db}: no such database; give --vocab VOCAB to create it")
         db = Database.create(args.db, args.vocab, weighting=args.weighting, score=args.score,
-                             score_levels=args.score_levels)
+                             score_levels=args.score_levels, beam=args.beam)
     t0 = time.perf_counter()
     with db:
         rep = db.add(paths, batch_size=args.batch_size, show_progress=args.progress)
@@ -210,7 +213,7 @@ def _cmd_evaluate(args) -> int:
     protocol = layouts[args.layout]()
     settings = ev.Settings(feature=args.feature, max_features=args.max_features,
                            branching=args.branching, depth=args.depth, seed=args.seed, top=args.top,
-                           score=args.score, score_levels=args.score_levels)
+                           score=args.score, score_levels=args.score_levels, beam=args.beam)
     result = ev.run(protocol, settings, args.workdir, show_progress=args.progress)
     if args.plot:
         ev.plot(result, args.plot)

@@ -51,6 +51,7 @@ class Database:
         self.weighting: str = st.header["weighting"]
         self.score: str = st.header["score"]
         self.score_levels: int = int(st.header.get("score_levels", 1))
+        self.beam: int = int(st.header.get("beam", 1))
         self._keypoint_files: dict[str, dict[str, np.ndarray]] = {}
         self._load_index()
 
@@ -65,15 +66,19 @@ class Database:
         weighting: str = "tf-idf",
         score: str = "l1",
         score_levels: int = 2,
+        beam: int = 1,
     ) -> Database:
         """Create an empty database at ``path`` (a new directory) with ``vocabulary``.
 
         ``score_levels``: how many of the tree's deepest levels are index terms (see
-        :meth:`Vocabulary.terms`); 1 scores leaves only.
+        :meth:`Vocabulary.terms`); 1 scores leaves only. ``beam``: width of the tree descent that
+        quantises database and query features alike (:meth:`Vocabulary.quantize`).
         """
         scoring.check(weighting, score)
         if not 1 <= score_levels <= 12:
             raise ParameterError(f"score_levels must be in 1..12 (got {score_levels})")
+        if not 1 <= beam <= 64:
+            raise ParameterError(f"beam must be in 1..64 (got {beam})")
         source = None
         if not isinstance(vocabulary, Vocabulary):
             source = Path(vocabulary)
@@ -82,6 +87,7 @@ class Database:
             "weighting": weighting,
             "score": score,
             "score_levels": score_levels,
+            "beam": beam,
             "feature": vocabulary.feature.to_dict(),
             "vocabulary": vocabulary_info(vocabulary),
             "created_at": store.now(),
@@ -215,7 +221,7 @@ class Database:
 
     def _commit_batch(self, batch: list[tuple[str, Extracted]]) -> list[int]:
         st, inv = self._store, self.index
-        words = [self.vocabulary.quantize(e.features.descriptors) for _, e in batch]
+        words = [self.vocabulary.quantize(e.features.descriptors, self.beam) for _, e in batch]
         bows = [self._bag(w) for w in words]
         try:
             ids = inv.add(bows)
@@ -319,7 +325,7 @@ class Database:
     ) -> list[Hit]:
         """The ``top`` most similar database images, best first."""
         feats = image if isinstance(image, Features) else extract(image, self.vocabulary.feature)
-        return self.query_words(self.vocabulary.quantize(feats.descriptors), top=top,
+        return self.query_words(self.vocabulary.quantize(feats.descriptors, self.beam), top=top,
                                 score=score, stop_words=stop_words)
 
     def query_words(
@@ -342,6 +348,7 @@ class Database:
             "images": self.index.n_images,
             "words": self.vocabulary.n_words,
             "score_levels": self.score_levels,
+            "beam": self.beam,
             "postings": self.index.n_postings,
             "segments": len(self.index.segments),
             "bytes_on_disk": self._store.bytes_on_disk(),

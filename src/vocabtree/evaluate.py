@@ -211,6 +211,7 @@ class Settings:
     top: int = 10
     score: str = "l1"
     score_levels: int = 2
+    beam: int = 1
 
 
 def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | None = None,
@@ -235,7 +236,7 @@ def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | Non
             raise Error(describe(db_path, "already exists; give an empty --workdir"))
         t0 = time.perf_counter()
         with Database.create(db_path, voc_path, score=settings.score,
-                             score_levels=settings.score_levels) as db:
+                             score_levels=settings.score_levels, beam=settings.beam) as db:
             report = db.add(protocol.database, show_progress=show_progress)
             add_ms = (time.perf_counter() - t0) / max(len(protocol.database), 1) * 1e3
             slot = {}

@@ -182,8 +182,15 @@ class Vocabulary:
 
     # ------------------------------------------------------------------ use
 
-    def quantize(self, descriptors: np.ndarray) -> np.ndarray:
-        """Word id (int32) of each descriptor row, by tree descent."""
+    def quantize(self, descriptors: np.ndarray, beam: int = 1) -> np.ndarray:
+        """Word id (int32) of each descriptor row, by tree descent.
+
+        ``beam=1`` is greedy descent (b comparisons a level). A wider beam expands the ``beam``
+        nearest nodes of every level and returns the nearest leaf reached: ``beam`` times the
+        work, fewer descent errors (on the corridor frames beam 3 lifted recall@1 by about 0.1).
+        """
+        if beam < 1:
+            raise ParameterError(f"beam must be >= 1 (got {beam})")
         d = np.asarray(descriptors)
         want = self.centres.dtype
         if d.ndim != 2 or d.shape[1] != self.centres.shape[1]:
@@ -196,15 +203,14 @@ class Vocabulary:
         if self.binary:
             if d.dtype != np.uint8:
                 raise ParameterError(f"binary vocabulary needs uint8 descriptors, got {d.dtype}")
-            fn = _kernels.descend_hamming
-        else:
-            if d.dtype == np.uint8:
-                raise ParameterError("float vocabulary given binary (uint8) descriptors")
-            fn = _kernels.descend_l2
-        return fn(
-            np.ascontiguousarray(d, dtype=want), self.centres, self.first_child,
-            self.n_children, self.word_of,
-        )
+        elif d.dtype == np.uint8:
+            raise ParameterError("float vocabulary given binary (uint8) descriptors")
+        args = (np.ascontiguousarray(d, dtype=want), self.centres, self.first_child,
+                self.n_children, self.word_of)
+        if beam == 1:
+            return (_kernels.descend_hamming if self.binary else _kernels.descend_l2)(*args)
+        fn = _kernels.descend_beam_hamming if self.binary else _kernels.descend_beam_l2
+        return fn(*args, beam, int(self.n_children.max()))
 
     @property
     def n_nodes(self) -> int:
