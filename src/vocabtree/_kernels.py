@@ -37,44 +37,34 @@ def _hamming(a, i, b, j):
 # --------------------------------------------------------------------------- tree descent
 
 
-@nb.njit(cache=True, parallel=True)
-def descend_l2(x, centres, first_child, n_children, word_of):
-    """Word id of each row of ``x`` by greedy descent of the tree (b comparisons per level)."""
-    out = np.empty(x.shape[0], dtype=np.int32)
-    for i in nb.prange(x.shape[0]):
-        node = 0
-        while n_children[node] > 0:
-            c0 = first_child[node]
-            best = c0
-            bd = _sqdist(x, i, centres, c0)
-            for c in range(c0 + 1, c0 + n_children[node]):
-                d = _sqdist(x, i, centres, c)
-                if d < bd:
-                    bd = d
-                    best = c
-            node = best
-        out[i] = word_of[node]
-    return out
+def _make_descend(dist):
+    """Greedy tree descent with the distance ``dist`` (one compiled kernel per metric)."""
+
+    @nb.njit(cache=True, parallel=True)
+    def descend(x, centres, first_child, n_children, word_of):
+        out = np.empty(x.shape[0], dtype=np.int32)
+        for i in nb.prange(x.shape[0]):
+            node = 0
+            while n_children[node] > 0:
+                c0 = first_child[node]
+                best = c0
+                bd = dist(x, i, centres, c0)
+                for c in range(c0 + 1, c0 + n_children[node]):
+                    d = dist(x, i, centres, c)
+                    if d < bd:
+                        bd = d
+                        best = c
+                node = best
+            out[i] = word_of[node]
+        return out
+
+    return descend
 
 
-@nb.njit(cache=True, parallel=True)
-def descend_hamming(x, centres, first_child, n_children, word_of):
-    """Binary-descriptor twin of :func:`descend_l2`."""
-    out = np.empty(x.shape[0], dtype=np.int32)
-    for i in nb.prange(x.shape[0]):
-        node = 0
-        while n_children[node] > 0:
-            c0 = first_child[node]
-            best = c0
-            bd = _hamming(x, i, centres, c0)
-            for c in range(c0 + 1, c0 + n_children[node]):
-                d = _hamming(x, i, centres, c)
-                if d < bd:
-                    bd = d
-                    best = c
-            node = best
-        out[i] = word_of[node]
-    return out
+#: Word id of each row of ``x`` by greedy descent of the tree (b comparisons per level).
+descend_l2 = _make_descend(_sqdist)
+#: Binary-descriptor (Hamming) twin of :data:`descend_l2`.
+descend_hamming = _make_descend(_hamming)
 
 
 @nb.njit(cache=True)
@@ -102,126 +92,126 @@ def _nearest_in_front(front, fd, nf, word_of):
     return word_of[front[best]]
 
 
-@nb.njit(cache=True, parallel=True)
-def descend_beam_l2(x, centres, first_child, n_children, word_of, beam, max_children):
-    """Beam search down the tree: the ``beam`` nearest nodes of each level are expanded, and the
-    nearest leaf reached wins. ``beam=1`` is :func:`descend_l2`."""
-    out = np.empty(x.shape[0], dtype=np.int32)
-    for i in nb.prange(x.shape[0]):
-        front = np.zeros(beam, np.int64)
-        fd = np.zeros(beam, np.float32)
-        cand = np.empty(beam * max_children, np.int64)
-        cd = np.empty(beam * max_children, np.float32)
-        nf = 1
-        while True:
-            nc = 0
-            internal = False
-            for f in range(nf):
-                node = front[f]
-                if n_children[node] == 0:
-                    cand[nc] = node
-                    cd[nc] = fd[f]
-                    nc += 1
-                    continue
-                internal = True
-                for c in range(first_child[node], first_child[node] + n_children[node]):
-                    cand[nc] = c
-                    cd[nc] = _sqdist(x, i, centres, c)
-                    nc += 1
-            if not internal:
-                break
-            nf = _keep_best(cand, cd, nc, beam, front, fd)
-        out[i] = _nearest_in_front(front, fd, nf, word_of)
-    return out
+def _make_descend_beam(dist):
+    """Beam-search tree descent with the distance ``dist``."""
+
+    @nb.njit(cache=True, parallel=True)
+    def descend_beam(x, centres, first_child, n_children, word_of, beam, max_children):
+        out = np.empty(x.shape[0], dtype=np.int32)
+        for i in nb.prange(x.shape[0]):
+            front = np.zeros(beam, np.int64)
+            fd = np.zeros(beam, np.float32)
+            cand = np.empty(beam * max_children, np.int64)
+            cd = np.empty(beam * max_children, np.float32)
+            nf = 1
+            while True:
+                nc = 0
+                internal = False
+                for f in range(nf):
+                    node = front[f]
+                    if n_children[node] == 0:
+                        cand[nc] = node
+                        cd[nc] = fd[f]
+                        nc += 1
+                        continue
+                    internal = True
+                    for c in range(first_child[node], first_child[node] + n_children[node]):
+                        cand[nc] = c
+                        cd[nc] = dist(x, i, centres, c)
+                        nc += 1
+                if not internal:
+                    break
+                nf = _keep_best(cand, cd, nc, beam, front, fd)
+            out[i] = _nearest_in_front(front, fd, nf, word_of)
+        return out
+
+    return descend_beam
 
 
-@nb.njit(cache=True, parallel=True)
-def descend_beam_hamming(x, centres, first_child, n_children, word_of, beam, max_children):
-    """Binary-descriptor twin of :func:`descend_beam_l2`."""
-    out = np.empty(x.shape[0], dtype=np.int32)
-    for i in nb.prange(x.shape[0]):
-        front = np.zeros(beam, np.int64)
-        fd = np.zeros(beam, np.float32)
-        cand = np.empty(beam * max_children, np.int64)
-        cd = np.empty(beam * max_children, np.float32)
-        nf = 1
-        while True:
-            nc = 0
-            internal = False
-            for f in range(nf):
-                node = front[f]
-                if n_children[node] == 0:
-                    cand[nc] = node
-                    cd[nc] = fd[f]
-                    nc += 1
-                    continue
-                internal = True
-                for c in range(first_child[node], first_child[node] + n_children[node]):
-                    cand[nc] = c
-                    cd[nc] = _hamming(x, i, centres, c)
-                    nc += 1
-            if not internal:
-                break
-            nf = _keep_best(cand, cd, nc, beam, front, fd)
-        out[i] = _nearest_in_front(front, fd, nf, word_of)
-    return out
+#: Beam search down the tree: the ``beam`` nearest nodes of each level are expanded and the
+#: nearest leaf reached wins; ``beam=1`` is :data:`descend_l2`.
+descend_beam_l2 = _make_descend_beam(_sqdist)
+#: Binary-descriptor (Hamming) twin of :data:`descend_beam_l2`.
+descend_beam_hamming = _make_descend_beam(_hamming)
 
 
 # --------------------------------------------------------------------------- k-means
 
 
 @nb.njit(cache=True)
-def _seed_l2(x, lo, hi, k, u, c):
-    """k-means++ seeding of rows lo..hi into ``c``; returns the number of distinct centres."""
-    n = hi - lo
-    dmin = np.empty(n, dtype=np.float64)
-    first = lo + min(int(u[0] * n), n - 1)
-    c[0] = x[first]
-    for i in range(n):
-        dmin[i] = _sqdist(x, lo + i, c, 0)
-    kc = 1
-    while kc < k:
-        total = dmin.sum()
-        if total <= 0.0:
-            break
-        r = u[kc] * total
-        acc = 0.0
-        pick = -1
+def _hamming2(a, i, b, j):
+    h = _hamming(a, i, b, j)
+    return h * h
+
+
+def _make_seed(dist2):
+    """k-means++ seeding with the squared distance ``dist2``."""
+
+    @nb.njit(cache=True)
+    def seed(x, lo, hi, k, u, c):
+        """Seed rows lo..hi into ``c``; returns the number of distinct centres chosen."""
+        n = hi - lo
+        dmin = np.empty(n, dtype=np.float64)
+        first = lo + min(int(u[0] * n), n - 1)
+        c[0] = x[first]
         for i in range(n):
-            acc += dmin[i]
-            if acc > r and dmin[i] > 0.0:
-                pick = i
+            dmin[i] = dist2(x, lo + i, c, 0)
+        kc = 1
+        while kc < k:
+            total = dmin.sum()
+            if total <= 0.0:
                 break
-        if pick < 0:  # rounding at the very end of the cumulative sum
-            for i in range(n - 1, -1, -1):
-                if dmin[i] > 0.0:
+            r = u[kc] * total
+            acc = 0.0
+            pick = -1
+            for i in range(n):
+                acc += dmin[i]
+                if acc > r and dmin[i] > 0.0:
                     pick = i
                     break
-        c[kc] = x[lo + pick]
-        for i in range(n):
-            d = _sqdist(x, lo + i, c, kc)
-            if d < dmin[i]:
-                dmin[i] = d
-        kc += 1
-    return kc
+            if pick < 0:  # rounding at the very end of the cumulative sum
+                for i in range(n - 1, -1, -1):
+                    if dmin[i] > 0.0:
+                        pick = i
+                        break
+            c[kc] = x[lo + pick]
+            for i in range(n):
+                d = dist2(x, lo + i, c, kc)
+                if d < dmin[i]:
+                    dmin[i] = d
+            kc += 1
+        return kc
+
+    return seed
 
 
-@nb.njit(cache=True)
-def _assign_l2(x, lo, hi, c, kc, labels, dist):
-    changed = 0
-    for i in range(lo, hi):
-        best = 0
-        bd = _sqdist(x, i, c, 0)
-        for j in range(1, kc):
-            d = _sqdist(x, i, c, j)
-            if d < bd:
-                bd = d
-                best = j
-        if labels[i] != best:
-            changed += 1
-            labels[i] = best
-        dist[i - lo] = bd
-    return changed
+def _make_assign(dist):
+    """Nearest-centre assignment with the distance ``dist``; returns how many labels changed."""
+
+    @nb.njit(cache=True)
+    def assign(x, lo, hi, c, kc, labels, dist_out):
+        changed = 0
+        for i in range(lo, hi):
+            best = 0
+            bd = dist(x, i, c, 0)
+            for j in range(1, kc):
+                d = dist(x, i, c, j)
+                if d < bd:
+                    bd = d
+                    best = j
+            if labels[i] != best:
+                changed += 1
+                labels[i] = best
+            dist_out[i - lo] = bd
+        return changed
+
+    return assign
+
+
+_seed_l2 = _make_seed(_sqdist)
+_seed_hamming = _make_seed(_hamming2)
+_assign_l2 = _make_assign(_sqdist)
+_assign_hamming = _make_assign(_hamming)
 
 
 @nb.njit(cache=True)
@@ -294,60 +284,6 @@ def _kmeans_l2_one(x, lo, hi, k, max_iter, tol, u, c, labels):
             break
     _assign_l2(x, lo, hi, c, kc, labels, dist)
     return kc
-
-
-@nb.njit(cache=True)
-def _seed_hamming(x, lo, hi, k, u, c):
-    n = hi - lo
-    dmin = np.empty(n, dtype=np.float64)
-    first = lo + min(int(u[0] * n), n - 1)
-    c[0] = x[first]
-    for i in range(n):
-        h = _hamming(x, lo + i, c, 0)
-        dmin[i] = h * h
-    kc = 1
-    while kc < k:
-        total = dmin.sum()
-        if total <= 0.0:
-            break
-        r = u[kc] * total
-        acc = 0.0
-        pick = -1
-        for i in range(n):
-            acc += dmin[i]
-            if acc > r and dmin[i] > 0.0:
-                pick = i
-                break
-        if pick < 0:
-            for i in range(n - 1, -1, -1):
-                if dmin[i] > 0.0:
-                    pick = i
-                    break
-        c[kc] = x[lo + pick]
-        for i in range(n):
-            h = _hamming(x, lo + i, c, kc)
-            if h * h < dmin[i]:
-                dmin[i] = h * h
-        kc += 1
-    return kc
-
-
-@nb.njit(cache=True)
-def _assign_hamming(x, lo, hi, c, kc, labels, dist):
-    changed = 0
-    for i in range(lo, hi):
-        best = 0
-        bd = _hamming(x, i, c, 0)
-        for j in range(1, kc):
-            d = _hamming(x, i, c, j)
-            if d < bd:
-                bd = d
-                best = j
-        if labels[i] != best:
-            changed += 1
-            labels[i] = best
-        dist[i - lo] = bd
-    return changed
 
 
 @nb.njit(cache=True)
