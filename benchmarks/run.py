@@ -35,21 +35,6 @@ METRICS = {"ukb56+d": ["ns_score", "map", "recall@1"],
 SETTINGS = {"ukb56+d": {"depth": 4}, "corridor": {}}
 
 
-def metrics_of(protocol: ev.Protocol, rankings, top1) -> dict:
-    out = {"map": statistics.mean(ev.average_precision(r, rel, j) for r, rel, j in zip(
-               rankings, protocol.relevant, protocol.junk or [set()] * len(rankings), strict=True)),
-           "recall@1": ev.recall_at(rankings, protocol.relevant, 1),
-           "recall@5": ev.recall_at(rankings, protocol.relevant, 5),
-           "recall@10": ev.recall_at(rankings, protocol.relevant, 10)}
-    if protocol.name == "ukbench":
-        out["ns_score"] = ev.ns_score(rankings, protocol.relevant)
-    if protocol.name == "vpr" and all(s is not None for s in top1):
-        correct = [bool(r) and r[0] in rel for r, rel in zip(rankings, protocol.relevant, strict=True)]
-        pr = ev.precision_recall(top1, correct)
-        out["pr_auc"], out["recall@100%precision"] = pr["auc"], pr["recall_at_100_precision"]
-    return out
-
-
 def run_vocabtree(name, protocol, seeds) -> dict:
     runs = [ev.run(protocol, ev.Settings(seed=s, **SETTINGS[name])) for s in seeds]
     row = {"protocol": name, "system": "vocabtree", "version": __version__,
@@ -73,7 +58,8 @@ def run_peer(module: str, name: str, protocol) -> dict:
         traceback.print_exc()
         return {"protocol": name, "system": module, "status": f"failed ({type(e).__name__}: {e})"}
     row = {"protocol": name, "system": peer.NAME, "settings": res["settings"]}
-    row.update(metrics_of(protocol, res["rankings"], res["top1"]))
+    m = ev.metrics(protocol, res["rankings"], res["top1"])
+    row.update({k: v for k, v in m.items() if k not in ("ap", "pr_curve")})
     row.update({k: res[k] for k in ("train_s", "add_ms", "query_ms", "feat_ms")})
     return row
 

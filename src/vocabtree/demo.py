@@ -38,8 +38,8 @@ def photo_dir() -> Path:
     return Path(list(spec.submodule_search_locations)[0]) / "data"
 
 
-def random_view(img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """The image through a random homography and lighting change; returns (view, H)."""
+def random_view(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The image through a random homography and a lighting change."""
     h, w = img.shape[:2]
     centre = np.array([[1, 0, -w / 2], [0, 1, -h / 2], [0, 0, 1]])
     angle = np.deg2rad(rng.uniform(-30, 30))
@@ -55,7 +55,7 @@ def random_view(img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, 
     f = view.astype(np.float32) / 255.0
     f = np.clip(rng.uniform(0.6, 1.3) * f ** rng.uniform(0.7, 1.4) + rng.uniform(-0.1, 0.1), 0, 1)
     f += rng.normal(0, 0.01, f.shape)
-    return (np.clip(f, 0, 1) * 255).astype(np.uint8), hmat
+    return (np.clip(f, 0, 1) * 255).astype(np.uint8)
 
 
 def run_demo(
@@ -80,7 +80,7 @@ def run_demo(
         cv2.imwrite(str(dst), img)
         db_paths.append(str(dst))
         for v in range(VIEWS_PER_PHOTO):
-            view, _ = random_view(img, rng)
+            view = random_view(img, rng)
             q = work / "queries" / f"{p.stem}_view{v}.jpg"
             cv2.imwrite(str(q), view, [cv2.IMWRITE_JPEG_QUALITY, 90])
             queries.append((str(q), str(dst)))

@@ -265,31 +265,42 @@ def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | Non
     finally:
         if tmp is not None:
             tmp.cleanup()
-    junk = protocol.junk or [set() for _ in protocol.queries]
-    aps = [average_precision(r, rel, j) for r, rel, j in zip(rankings, protocol.relevant, junk, strict=True)]
-    correct = [bool(r) and r[0] in rel for r, rel in zip(rankings, protocol.relevant, strict=True)]
     out = {
         "protocol": protocol.name,
         "settings": {**settings.__dict__, "depth": voc.depth, "words": voc.n_words},
         "database_images": len(protocol.database) - len(report.skipped),
         "queries": len(protocol.queries),
-        "map": float(np.mean(aps)) if aps else 0.0,
-        "recall@1": recall_at(rankings, protocol.relevant, 1),
-        "recall@5": recall_at(rankings, protocol.relevant, 5),
-        "recall@10": recall_at(rankings, protocol.relevant, 10),
+        **metrics(protocol, rankings, top1),
         "train_s": round(train_s, 3),
         "add_ms": round(add_ms, 2),
         "query_ms": round(float(np.median(qtimes)) * 1e3, 3) if qtimes else None,
         "feat_ms": round(float(np.median(ftimes)) * 1e3, 2) if ftimes else None,
         "skipped": [r for _, r in report.skipped] + failed,
-        "per_query": [
-            {"query": q, "ap": ap, "top": [protocol.database[i] for i in r[: settings.top]]}
-            for q, ap, r in zip(protocol.queries, aps, rankings, strict=True)
-        ],
+    }
+    out["per_query"] = [
+        {"query": q, "ap": ap, "top": [protocol.database[i] for i in r[: settings.top]]}
+        for q, ap, r in zip(protocol.queries, out.pop("ap"), rankings, strict=True)
+    ]
+    return out
+
+
+def metrics(protocol: Protocol, rankings: Sequence[Sequence[int]],
+            top1: Sequence[float | None]) -> dict:
+    """The protocol's figures from full rankings (database indices, best first) and the top-1
+    scores (``None`` for systems that give none: then no precision-recall figures)."""
+    junk = protocol.junk or [set() for _ in protocol.queries]
+    aps = [average_precision(r, rel, j) for r, rel, j in zip(rankings, protocol.relevant, junk, strict=True)]
+    out = {
+        "map": float(np.mean(aps)) if aps else 0.0,
+        "recall@1": recall_at(rankings, protocol.relevant, 1),
+        "recall@5": recall_at(rankings, protocol.relevant, 5),
+        "recall@10": recall_at(rankings, protocol.relevant, 10),
+        "ap": aps,
     }
     if protocol.name == "ukbench":
         out["ns_score"] = ns_score(rankings, protocol.relevant, 4)
-    if protocol.name == "vpr":
+    if protocol.name == "vpr" and all(s is not None for s in top1):
+        correct = [bool(r) and r[0] in rel for r, rel in zip(rankings, protocol.relevant, strict=True)]
         pr = precision_recall(top1, correct)
         out["pr_auc"] = pr["auc"]
         out["recall@100%precision"] = pr["recall_at_100_precision"]

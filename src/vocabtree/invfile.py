@@ -199,9 +199,10 @@ class InvertedFile:
         """
         scoring.check(self.weighting, score)
         words = np.asarray(words, dtype=np.int32)
-        q = scoring.query_weights(np.asarray(counts), self.g[words], self.weighting, score)
+        g = self.g[words]
+        q = scoring.query_weights(np.asarray(counts), g, self.weighting, score)
         keep = ~self.stop_mask(stop_words)[words] if stop_words else slice(None)
-        vw, vq, vg = words[keep], q[keep], self.g[words][keep]
+        vw, vq, vg = words[keep], q[keep], g[keep]
         acc = np.zeros((numba.get_num_threads(), self.n_slots), np.float32)
         use_count = scoring.uses_count(self.weighting)
         img_scale = self.scale(score)
