@@ -4,7 +4,8 @@
         [--images DIR ...]
 
 With ``--images``, a second tree is trained on the real SIFT descriptors of those images and
-1,000 real descriptors (from the first image) are quantised through it.
+1,000 real descriptors (from the first image) are quantised through it. Each figure is given for
+greedy descent (``Vocabulary.quantize``'s default) and for the beam a database uses by default.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import time
 import numpy as np
 
 from vocabtree import Vocabulary, extract_many
+from vocabtree.database import DEFAULT_BEAM
 from vocabtree.features import list_images
 
 
@@ -28,13 +30,13 @@ def sift_like(n: int, seed: int) -> np.ndarray:
     return np.rint(x.clip(0, 255)).astype(np.float32)
 
 
-def time_quantize(voc: Vocabulary, q: np.ndarray, repeats: int = 100) -> float:
-    """Median milliseconds to quantise the rows of ``q``."""
-    voc.quantize(q)
+def time_quantize(voc: Vocabulary, q: np.ndarray, beam: int = 1, repeats: int = 100) -> float:
+    """Median milliseconds to quantise the rows of ``q`` (``beam=1``: greedy descent)."""
+    voc.quantize(q, beam)
     ts = []
     for _ in range(repeats):
         t = time.perf_counter()
-        voc.quantize(q)
+        voc.quantize(q, beam)
         ts.append(time.perf_counter() - t)
     return round(statistics.median(ts) * 1e3, 3)
 
@@ -54,13 +56,17 @@ def main() -> None:
     train_s = time.perf_counter() - t
     out = {"descriptors": len(x), "branching": voc.branching, "depth": voc.depth,
            "words": voc.n_words, "train_s": round(train_s, 2),
-           "quantize_1000_ms_median": time_quantize(voc, sift_like(1000, 1))}
+           "quantize_1000_ms_median": time_quantize(voc, sift_like(1000, 1)),
+           f"quantize_1000_ms_median_beam{DEFAULT_BEAM}":
+               time_quantize(voc, sift_like(1000, 1), DEFAULT_BEAM)}
     if args.images:
         descs = [r.features.descriptors for _, r in extract_many(list_images(args.images))
                  if not isinstance(r, Exception)]
         real = Vocabulary.train(descs, branching=args.branching, depth=args.depth, seed=0)
         out.update({"real_descriptors": int(sum(map(len, descs))), "real_words": real.n_words,
-                    "real_quantize_1000_ms_median": time_quantize(real, descs[0][:1000])})
+                    "real_quantize_1000_ms_median": time_quantize(real, descs[0][:1000]),
+                    f"real_quantize_1000_ms_median_beam{DEFAULT_BEAM}":
+                        time_quantize(real, descs[0][:1000], DEFAULT_BEAM)})
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

@@ -24,6 +24,7 @@ sys.path.insert(0, str(HERE))
 
 from vocabtree import __version__  # noqa: E402
 from vocabtree import evaluate as ev  # noqa: E402
+from vocabtree.database import DEFAULT_BEAM  # noqa: E402
 
 PROTOCOLS = {
     "ukb56+d": lambda d: ev.ukbench(d / "ukbench56" / "images", [d / "distractors"]),
@@ -32,13 +33,12 @@ PROTOCOLS = {
 }
 METRICS = {"ukb56+d": ["ns_score", "map", "recall@1"],
            "corridor": ["recall@1", "recall@5", "recall@10", "pr_auc", "recall@100%precision"]}
-SETTINGS = {"ukb56+d": {"depth": 4}, "corridor": {}}
+SETTINGS = {"ukb56+d": {}, "corridor": {}}
 
 
-def run_vocabtree(name, protocol, seeds) -> dict:
-    runs = [ev.run(protocol, ev.Settings(seed=s, **SETTINGS[name])) for s in seeds]
-    row = {"protocol": name, "system": "vocabtree", "version": __version__,
-           "settings": {**runs[0]["settings"], "seed": list(seeds)}}
+def summarise(name: str, system: str, settings: dict, runs: list[dict], seeds) -> dict:
+    """One table row: the mean of each figure over the seeds, and the per-seed accuracy."""
+    row = {"protocol": name, "system": system, "settings": {**settings, "seed": list(seeds)}}
     for k in METRICS[name] + ["train_s", "add_ms", "query_ms", "feat_ms"]:
         vals = [r[k] for r in runs if r.get(k) is not None]
         if vals:
@@ -47,21 +47,29 @@ def run_vocabtree(name, protocol, seeds) -> dict:
     return row
 
 
-def run_peer(module: str, name: str, protocol) -> dict:
+def run_vocabtree(name, protocol, seeds) -> dict:
+    runs = [ev.run(protocol, ev.Settings(seed=s, **SETTINGS[name])) for s in seeds]
+    row = summarise(name, "vocabtree", runs[0]["settings"], runs, seeds)
+    row["version"] = __version__
+    return row
+
+
+def run_peer(module: str, name: str, protocol, seeds) -> dict:
+    """A peer over the same seeds as vocabtree (its k-means is seeded too)."""
     try:
         peer = __import__(f"peers.{module}", fromlist=["rank"])
-        res = peer.rank(protocol.database, protocol.queries)
+        results = [peer.rank(protocol.database, protocol.queries, seed=s) for s in seeds]
     except ImportError as e:
         return {"protocol": name, "system": module.replace("_vt", "").replace("_", "-"),
                 "status": f"missing ({e})"}
     except Exception as e:  # a peer's failure is reported in the table, not fatal to the suite
         traceback.print_exc()
         return {"protocol": name, "system": module, "status": f"failed ({type(e).__name__}: {e})"}
-    row = {"protocol": name, "system": peer.NAME, "settings": res["settings"]}
-    m = ev.metrics(protocol, res["rankings"], res["top1"])
-    row.update({k: v for k, v in m.items() if k not in ("ap", "pr_curve")})
-    row.update({k: res[k] for k in ("train_s", "add_ms", "query_ms", "feat_ms")})
-    return row
+    runs = []
+    for res in results:
+        m = ev.metrics(protocol, res["rankings"], res["top1"])
+        runs.append({**m, **{k: res[k] for k in ("train_s", "add_ms", "query_ms", "feat_ms")}})
+    return summarise(name, peer.NAME, results[0]["settings"], runs, seeds)
 
 
 def run_script(script: str, *args: str) -> dict:
@@ -104,17 +112,21 @@ def write_docs(rows: list[dict], out: Path, command: str, elapsed: float) -> Non
               "queries, N-S = mean of the query's group in the top 4. **corridor** (Milford 2013): "
               "database ref/, queries query/, recall@N against ground_truth.json; PR over the top-1 "
               "scores. add_ms is per database image, query_ms per query without feature extraction "
-              "(but with word assignment), feat_ms per image. vocabtree's figures are means over the "
-              "seeds listed. No system verifies geometrically here.", ""]
+              "(but with word assignment), feat_ms per image. Every system's figures are means over "
+              "the seeds listed (each seeds its k-means); per-seed figures are in the JSON. No "
+              "system verifies geometrically here.", ""]
     for r in rows:
         if r["protocol"] == "vocabulary":
             lines += ["## Vocabulary", "", "| figure | value |", "| --- | --- |",
                       f"| train 10×6 on {r['descriptors']:,} SIFT-like descriptors | {r['train_s']:.1f} s |",
-                      f"| quantise 1,000 descriptors (10×6) | {r['quantize_1000_ms_median']:.2f} ms |", ""]
+                      f"| quantise 1,000 descriptors (10×6), greedy | {r['quantize_1000_ms_median']:.2f} ms |",
+                      f"| quantise 1,000 descriptors (10×6), beam {DEFAULT_BEAM} (database default) | "
+                      f"{r[f'quantize_1000_ms_median_beam{DEFAULT_BEAM}']:.2f} ms |", ""]
             if "real_quantize_1000_ms_median" in r:
-                lines.insert(-1, f"| quantise 1,000 real SIFT descriptors (10×6 tree on "
-                                 f"{r['real_descriptors']:,} real ones) | "
-                                 f"{r['real_quantize_1000_ms_median']:.2f} ms |")
+                lines[-1:-1] = [f"| quantise 1,000 real SIFT descriptors (10×6 tree on "
+                                f"{r['real_descriptors']:,} real ones), greedy / beam {DEFAULT_BEAM} | "
+                                f"{r['real_quantize_1000_ms_median']:.2f} / "
+                                f"{r[f'real_quantize_1000_ms_median_beam{DEFAULT_BEAM}']:.2f} ms |"]
         if r["protocol"] == "scale":
             lines += ["## Inverted file at scale", "",
                       f"{r['images']:,} images × {r['words_per_image']:,} Zipf(1) words over "
@@ -146,7 +158,7 @@ def main() -> None:
         if not args.no_peers:
             for peer in ("opencv_bow", "pycolmap_vt"):
                 print(f"{name}: {peer}", file=sys.stderr)
-                rows.append(run_peer(peer, name, protocol))
+                rows.append(run_peer(peer, name, protocol, args.seeds))
     if not args.no_scale:
         print("vocabulary and scale benchmarks", file=sys.stderr)
         rows.append({"protocol": "vocabulary", **run_script(

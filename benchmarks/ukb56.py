@@ -3,7 +3,7 @@
 Database and vocabulary: the 56 UKBench images plus all distractors; every UKBench image is a query;
 N-S score = mean number of the query's group (file index // 4) in the top 4, the query included.
 
-    python benchmarks/ukb56.py [--data ../shared/data] [--seeds 0 1 2] [--depth 4] [-- extra add args]
+    python benchmarks/ukb56.py [--data ../shared/data] [--seeds 0 1 2] [--depth 6] [-- extra add args]
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--depth", default="4")
+    p.add_argument("--depth", default="6")
     p.add_argument("--feature", default="sift")
     args = p.parse_args()
     ukb = f"{args.data}/ukbench56/images"

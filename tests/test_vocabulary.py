@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vocabtree import FormatError, ParameterError, Vocabulary
-from vocabtree.vocabulary import Reservoir, auto_depth
+from vocabtree.vocabulary import DEFAULT_DEPTH, Reservoir
 
 
 def blobs(seed=0, n=4000, d=32):
@@ -68,12 +68,25 @@ def test_binary_vocabulary_uses_hamming():
         voc.quantize(x.astype(np.float32))
 
 
-def test_auto_depth_rule():
-    assert auto_depth(100_000, 10) == 4  # 10^4 words * 8 <= 100k, 10^5 * 8 is not
-    assert auto_depth(10_000_000, 10) == 6
-    assert auto_depth(50, 10) == 1
-    voc = Vocabulary.train([blobs(n=3000)], branching=4, seed=0)
-    assert voc.depth == auto_depth(3000, 4) == 4
+def test_default_depth_stops_at_single_descriptors():
+    x = blobs(n=300)
+    voc = Vocabulary.train([x], branching=4, seed=0)
+    assert voc.depth == DEFAULT_DEPTH
+    assert voc.n_words <= len(np.unique(x, axis=0))  # no leaf without a training descriptor
+    assert int(voc.level.max()) <= DEFAULT_DEPTH
+
+
+def test_terms_of_shallow_leaves_never_reach_the_root():
+    # leaves at many levels: terms over more levels than a leaf has ancestors stay valid nodes
+    voc = Vocabulary.train([blobs(n=300)], branching=4, depth=6, seed=0)
+    words = np.arange(voc.n_words)
+    for levels in range(1, 8):
+        t = voc.terms(words, levels)
+        assert t.min() >= 1 and t.max() < voc.n_nodes
+        lowest = max(1, voc.depth - levels + 1)
+        leaves = np.nonzero(voc.word_of >= 0)[0]
+        inner = t[len(leaves):]
+        assert np.all(voc.level[inner] >= lowest) and np.all(voc.word_of[inner] == -1)
 
 
 def test_identical_rows_make_one_leaf():

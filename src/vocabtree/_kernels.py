@@ -36,6 +36,9 @@ def _hamming(a, i, b, j):
 
 # --------------------------------------------------------------------------- tree descent
 
+#: Rows per parallel work item of the beam descent (its scratch arrays are allocated per item).
+_BLOCK = 64
+
 
 def _make_descend(dist):
     """Greedy tree descent with the distance ``dist`` (one compiled kernel per metric)."""
@@ -98,31 +101,36 @@ def _make_descend_beam(dist):
     @nb.njit(cache=True, parallel=True)
     def descend_beam(x, centres, first_child, n_children, word_of, beam, max_children):
         out = np.empty(x.shape[0], dtype=np.int32)
-        for i in nb.prange(x.shape[0]):
+        n_blocks = (x.shape[0] + _BLOCK - 1) // _BLOCK
+        for blk in nb.prange(n_blocks):
+            # scratch space once per block of rows, not per row
             front = np.zeros(beam, np.int64)
             fd = np.zeros(beam, np.float32)
             cand = np.empty(beam * max_children, np.int64)
             cd = np.empty(beam * max_children, np.float32)
-            nf = 1
-            while True:
-                nc = 0
-                internal = False
-                for f in range(nf):
-                    node = front[f]
-                    if n_children[node] == 0:
-                        cand[nc] = node
-                        cd[nc] = fd[f]
-                        nc += 1
-                        continue
-                    internal = True
-                    for c in range(first_child[node], first_child[node] + n_children[node]):
-                        cand[nc] = c
-                        cd[nc] = dist(x, i, centres, c)
-                        nc += 1
-                if not internal:
-                    break
-                nf = _keep_best(cand, cd, nc, beam, front, fd)
-            out[i] = _nearest_in_front(front, fd, nf, word_of)
+            for i in range(blk * _BLOCK, min(x.shape[0], (blk + 1) * _BLOCK)):
+                front[0] = 0
+                fd[0] = 0.0
+                nf = 1
+                while True:
+                    nc = 0
+                    internal = False
+                    for f in range(nf):
+                        node = front[f]
+                        if n_children[node] == 0:
+                            cand[nc] = node
+                            cd[nc] = fd[f]
+                            nc += 1
+                            continue
+                        internal = True
+                        for c in range(first_child[node], first_child[node] + n_children[node]):
+                            cand[nc] = c
+                            cd[nc] = dist(x, i, centres, c)
+                            nc += 1
+                    if not internal:
+                        break
+                    nf = _keep_best(cand, cd, nc, beam, front, fd)
+                out[i] = _nearest_in_front(front, fd, nf, word_of)
         return out
 
     return descend_beam

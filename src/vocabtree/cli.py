@@ -10,12 +10,12 @@ import sys
 import time
 
 from . import __version__
-from .database import Database
+from .database import DEFAULT_BEAM, DEFAULT_SCORE_LEVELS, Database
 from .errors import Error, ImageError
 from .features import FEATURE_KINDS, FeatureConfig, list_images
 from .scoring import SCORES, WEIGHTINGS
 from .store import is_database
-from .vocabulary import Vocabulary, vocabulary_info
+from .vocabulary import DEFAULT_DEPTH, Vocabulary, vocabulary_info
 
 log = logging.getLogger("vocabtree")
 
@@ -38,8 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("-o", "--output", required=True, metavar="VOCAB", help="vocabulary file to write")
     t.add_argument("--feature", choices=FEATURE_KINDS, default="sift")
     t.add_argument("--branching", type=int, default=10, metavar="B")
-    t.add_argument("--depth", type=int, default=None, metavar="L",
-                   help="tree depth (default: deepest <= 6 with >= 8 training descriptors a word)")
+    t.add_argument("--depth", type=int, default=DEFAULT_DEPTH, metavar="L",
+                   help=f"tree depth (default {DEFAULT_DEPTH}; nodes of one descriptor stay leaves)")
     t.add_argument("--max-features", type=int, default=1000, metavar="N",
                    help="features per image (default 1000)")
     t.add_argument("--sample", type=int, default=1_000_000, metavar="N",
@@ -56,10 +56,12 @@ def _parser() -> argparse.ArgumentParser:
                    help="word weighting of a new database (default tf-idf)")
     a.add_argument("--score", choices=tuple(SCORES), default="l1",
                    help="default score of a new database (default l1)")
-    a.add_argument("--score-levels", type=int, default=2, metavar="N",
-                   help="tree levels scored in a new database, deepest first (default 2)")
-    a.add_argument("--beam", type=int, default=1, metavar="W",
-                   help="beam width of the tree descent in a new database (default 1: greedy)")
+    a.add_argument("--score-levels", type=int, default=DEFAULT_SCORE_LEVELS, metavar="N",
+                   help="tree levels scored in a new database, deepest first "
+                        f"(default {DEFAULT_SCORE_LEVELS})")
+    a.add_argument("--beam", type=int, default=DEFAULT_BEAM, metavar="W",
+                   help=f"beam width of the tree descent in a new database (default {DEFAULT_BEAM}; "
+                        "1: greedy)")
     a.add_argument("--batch-size", type=int, default=256, metavar="N",
                    help="images per atomic commit (default 256)")
 
@@ -86,13 +88,14 @@ def _parser() -> argparse.ArgumentParser:
     common.add_argument("--feature", choices=FEATURE_KINDS, default="sift")
     common.add_argument("--max-features", type=int, default=1000, metavar="N")
     common.add_argument("--branching", type=int, default=10, metavar="B")
-    common.add_argument("--depth", type=int, default=None, metavar="L")
+    common.add_argument("--depth", type=int, default=DEFAULT_DEPTH, metavar="L")
     common.add_argument("--seed", type=int, default=0, metavar="S")
     common.add_argument("--top", type=int, default=10, metavar="K",
                         help="results listed per query in --json output (metrics use full rankings)")
     common.add_argument("--score", choices=tuple(SCORES), default="l1")
-    common.add_argument("--score-levels", type=int, default=2, metavar="N")
-    common.add_argument("--beam", type=int, default=1, metavar="W", help="tree descent beam width")
+    common.add_argument("--score-levels", type=int, default=DEFAULT_SCORE_LEVELS, metavar="N")
+    common.add_argument("--beam", type=int, default=DEFAULT_BEAM, metavar="W",
+                        help="tree descent beam width")
     common.add_argument("--workdir", metavar="DIR",
                         help="keep the vocabulary and database here (default: a temporary directory)")
     common.add_argument("--json", action="store_true", help="print one JSON object")

@@ -22,6 +22,11 @@ log = logging.getLogger(__name__)
 #: Bytes stored per feature for later geometric verification: x, y (float32), size and angle
 #: (float16), word id (int32).
 KEYPOINT_BYTES = 16
+#: Default index terms per feature: the leaf and its 3 ancestors (Nistér & Stewénius score every
+#: level; the coarser ones forgive descent errors). Measured in docs/tuning.md.
+DEFAULT_SCORE_LEVELS = 4
+#: Default beam width of the tree descent (3 nearest nodes expanded per level).
+DEFAULT_BEAM = 3
 
 
 @dataclass(frozen=True)
@@ -65,8 +70,8 @@ class Database:
         *,
         weighting: str = "tf-idf",
         score: str = "l1",
-        score_levels: int = 2,
-        beam: int = 1,
+        score_levels: int = DEFAULT_SCORE_LEVELS,
+        beam: int = DEFAULT_BEAM,
     ) -> Database:
         """Create an empty database at ``path`` (a new directory) with ``vocabulary``.
 

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .database import Database
+from .database import DEFAULT_BEAM, DEFAULT_SCORE_LEVELS, Database
 from .errors import Error, FormatError, describe
 from .features import FeatureConfig, extract, list_images
-from .vocabulary import Vocabulary
+from .vocabulary import DEFAULT_DEPTH, Vocabulary
 
 # --------------------------------------------------------------------------- metrics
 
@@ -206,12 +206,12 @@ class Settings:
     feature: str = "sift"
     max_features: int = 1000
     branching: int = 10
-    depth: int | None = None
+    depth: int = DEFAULT_DEPTH
     seed: int = 0
     top: int = 10
     score: str = "l1"
-    score_levels: int = 2
-    beam: int = 1
+    score_levels: int = DEFAULT_SCORE_LEVELS
+    beam: int = DEFAULT_BEAM
 
 
 def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | None = None,

@@ -25,18 +25,10 @@ from .progress import progress
 log = logging.getLogger(__name__)
 
 MAGIC = b"VTVOCAB\0"
-MAX_DEPTH = 6
-#: With no depth given, the tree is made as deep as possible (up to MAX_DEPTH) while keeping at
-#: least this many training descriptors per word on average: ``b**L <= n_sample / 8``.
-MIN_DESCRIPTORS_PER_WORD = 8
-
-
-def auto_depth(n_samples: int, branching: int, max_depth: int = MAX_DEPTH) -> int:
-    """Deepest ``L <= max_depth`` with ``branching**L <= n_samples / 8`` (at least 1)."""
-    depth = 1
-    while depth < max_depth and branching ** (depth + 1) * MIN_DESCRIPTORS_PER_WORD <= n_samples:
-        depth += 1
-    return depth
+#: Default tree depth: 10^6 words at branching 10, as in Nistér & Stewénius and DBoW2. Nodes
+#: stop splitting when they hold a single distinct descriptor, so a small training set simply
+#: gives a shallower tree.
+DEFAULT_DEPTH = 6
 
 
 class Reservoir:
@@ -123,7 +115,7 @@ class Vocabulary:
         *,
         feature: str | FeatureConfig = "sift",
         branching: int = 10,
-        depth: int | None = None,
+        depth: int = DEFAULT_DEPTH,
         sample: int = 1_000_000,
         max_iter: int = 25,
         tol: float = 1e-4,
@@ -134,12 +126,12 @@ class Vocabulary:
 
         ``data`` is streamed: at most ``sample`` descriptors are kept (a uniform random sample), so
         the image collection need not fit in memory. Unreadable images are logged and skipped.
-        ``depth=None`` picks :func:`auto_depth`. Same data and seed give the same tree, bit for bit.
+        Same data and seed give the same tree, bit for bit.
         """
         config = feature if isinstance(feature, FeatureConfig) else FeatureConfig(kind=feature)
         if branching < 2:
             raise ParameterError(f"branching must be >= 2 (got {branching})")
-        if depth is not None and not 1 <= depth <= 12:
+        if not 1 <= depth <= 12:
             raise ParameterError(f"depth must be in 1..12 (got {depth})")
         if sample < branching:
             raise ParameterError(f"sample must be >= branching (got {sample})")
@@ -156,12 +148,6 @@ class Vocabulary:
         expected = np.uint8 if config.binary else np.float32
         if x.dtype != expected:
             raise ParameterError(f"{config.kind} descriptors must be {np.dtype(expected)}, got {x.dtype}")
-        if depth is None:
-            depth = auto_depth(len(x), branching)
-            log.info(
-                "depth %d chosen for %d descriptors (b^L <= n/%d)",
-                depth, len(x), MIN_DESCRIPTORS_PER_WORD,
-            )
         t1 = time.perf_counter()
         arrays = _build_tree(x, branching, depth, rng, max_iter, tol, show_progress)
         n_words = int((arrays["word_of"] >= 0).sum())
@@ -229,8 +215,9 @@ class Vocabulary:
         lowest = max(1, self.depth - levels + 1)
         out = [node]
         for _ in range(levels - 1):
+            node = node[self.level[node] > lowest]  # the root (level 0) is never a term
             node = self.parent[node]
-            out.append(node[self.level[node] >= lowest])
+            out.append(node)
         return np.concatenate(out).astype(np.int32)
 
     # ------------------------------------------------------------------ files
