@@ -98,7 +98,45 @@ def test_ukb56_protocol_ns_score(shared_data, tmp_path):
         name = path.rsplit("/", 1)[-1]
         return int(name[7:12]) // 4 if name.startswith("ukbench") else None
 
-    hits = [sum(group(h["path"]) == group(r["query"]) for h in r["results"])
-            for r in map(json.loads, lines)]
-    assert len(hits) == 56
-    assert sum(hits) / 56 >= 3.88
+    def ns(lines):
+        hits = [sum(group(h["path"]) == group(r["query"]) for h in r["results"])
+                for r in map(json.loads, lines)]
+        assert len(hits) == 56
+        return sum(hits) / 56
+
+    plain = ns(lines)
+    assert plain >= 3.88
+    verified = run("query", tmp_path / "db", ukb, "--top", "4", "--json", "--verify")
+    assert ns(verified.stdout.splitlines()) >= plain  # verification never costs here
+
+
+def test_graf_verified_homographies(shared_data, tmp_path):
+    """graf img1-img6 + the distractors; img1 queries with --verify: img2-img4 are verified and
+    their homographies are within 3 px (mean corner error) of the ground truth."""
+    import numpy as np
+
+    from vocabtree.evaluate import corner_error
+
+    graf, dis = shared_data / "graf", shared_data / "distractors"
+    imgs = [graf / f"img{i}.ppm" for i in range(1, 7)]
+    run("train", *imgs, dis, "-o", tmp_path / "v.vtv")
+    run("add", tmp_path / "db", *imgs, dis, "--vocab", tmp_path / "v.vtv")
+    out = json.loads(run("query", tmp_path / "db", imgs[0], "--verify", "--json", "--top", "10").stdout)
+    by_name = {r["path"].rsplit("/", 1)[-1]: r for r in out["results"]}
+    assert out["results"][0]["path"] == str(imgs[0]) and out["results"][0]["verified"]
+    for k in (2, 3, 4):
+        r = by_name[f"img{k}.ppm"]
+        assert r["verified"] and r["model"]["type"] == "homography", r
+        truth = np.loadtxt(graf / f"H1to{k}p")
+        assert corner_error(np.array(r["model"]["matrix"]), truth, 800, 640) < 3.0
+    # verified results come first, each with at least as many inliers as the next
+    ver = [r["inliers"] for r in out["results"] if r["verified"]]
+    assert ver == sorted(ver, reverse=True)
+    assert all(not r["verified"] for r in out["results"][len(ver):])
+    assert not any(r["verified"] for r in out["results"] if "graf" not in r["path"])
+    png = tmp_path / "show.png"
+    run("show", tmp_path / "db", imgs[0], "--top", "3", "-o", png)
+    import cv2
+
+    drawn = cv2.imread(str(png))
+    assert drawn is not None and drawn.shape[0] >= 3 * 360

@@ -143,6 +143,84 @@ descend_beam_l2 = _make_descend_beam(_sqdist)
 descend_beam_hamming = _make_descend_beam(_hamming)
 
 
+# --------------------------------------------------------------------------- matching
+
+
+def _make_match(dist):
+    """Descriptor matching restricted to features that share a tree node (DBoW2's direct index)."""
+
+    @nb.njit(cache=True, nogil=True)
+    def match(qd, qorder, qnode, dd, dorder, dnode, ratio):
+        """``qorder``/``dorder`` sort each side by node (``qnode``/``dnode``, given in that order).
+
+        A pair (i, j) is kept when j is i's nearest feature of the same node, i is j's nearest,
+        and the nearest is closer than ``ratio`` times the second nearest (Lowe's test, within the
+        node). Returns query and database feature indices, by query node then query order.
+        """
+        nq, nd = len(qorder), len(dorder)
+        best_q = np.full(nd, -1, np.int64)  # per database feature: nearest query feature
+        best_qd = np.full(nd, np.inf, np.float32)
+        cand = np.full(nq, -1, np.int64)  # per query feature: its ratio-tested nearest
+        a = 0
+        b = 0
+        while a < nq and b < nd:
+            if qnode[a] < dnode[b]:
+                a += 1
+                continue
+            if qnode[a] > dnode[b]:
+                b += 1
+                continue
+            node = qnode[a]
+            a1 = a
+            while a1 < nq and qnode[a1] == node:
+                a1 += 1
+            b1 = b
+            while b1 < nd and dnode[b1] == node:
+                b1 += 1
+            for x in range(a, a1):
+                i = qorder[x]
+                d1 = np.float32(np.inf)
+                d2 = np.float32(np.inf)
+                j1 = -1
+                for y in range(b, b1):
+                    j = dorder[y]
+                    d = np.float32(dist(qd, i, dd, j))
+                    if d < d1 or (d == d1 and j < j1):
+                        d2 = d1
+                        d1 = d
+                        j1 = j
+                    elif d < d2:
+                        d2 = d
+                    if d < best_qd[y] or (d == best_qd[y] and i < best_q[y]):
+                        best_qd[y] = d
+                        best_q[y] = i
+                if j1 >= 0 and d1 < ratio * d2:
+                    cand[x] = j1
+            a, b = a1, b1
+        # mutual check: j's nearest query feature must be i
+        pos = np.empty(nd, np.int64)
+        for y in range(nd):
+            pos[dorder[y]] = y
+        n = 0
+        qi = np.empty(nq, np.int64)
+        di = np.empty(nq, np.int64)
+        for x in range(nq):
+            j = cand[x]
+            if j >= 0 and best_q[pos[j]] == qorder[x]:
+                qi[n] = qorder[x]
+                di[n] = j
+                n += 1
+        return qi[:n], di[:n]
+
+    return match
+
+
+#: Matches of float descriptors (squared distance: give ``ratio`` squared).
+match_l2 = _make_match(_sqdist)
+#: Matches of binary descriptors (Hamming distance).
+match_hamming = _make_match(_hamming)
+
+
 # --------------------------------------------------------------------------- k-means
 
 

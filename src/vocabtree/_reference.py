@@ -174,3 +174,32 @@ def dense_scores(db_bows, q_bow, n_words: int, weighting: str, score: str) -> np
     if score == "bhattacharyya":
         return np.sqrt(q * d).sum(axis=1)
     return (q * d).sum(axis=1)
+
+
+def match(qd, qnode, dd, dnode, ratio, binary):
+    """Definition of :func:`vocabtree._kernels.match_l2`/``match_hamming`` by dense distances.
+
+    ``ratio`` compares distances as the kernels do: squared distances for float rows, bit counts
+    for binary rows. Returns (query index, database index) pairs sorted by (query node, query id).
+    """
+    if binary:
+        bits = np.unpackbits(qd[:, None, :] ^ dd[None, :, :], axis=2)
+        dist = bits.sum(axis=2).astype(np.float32)
+    else:
+        dist = distances(qd.astype(np.float32), dd.astype(np.float32)).astype(np.float32)
+    same = qnode[:, None] == dnode[None, :]
+    dist = np.where(same, dist, np.inf)
+    pairs = []
+    for i in range(len(qd)):
+        row = dist[i]
+        if not np.isfinite(row).any():
+            continue
+        j = int(np.argmin(row))  # ties: lowest index
+        second = np.partition(row, 1)[1] if len(row) > 1 else np.inf
+        if not row[j] < ratio * second:
+            continue
+        col = dist[:, j]
+        if int(np.argmin(col)) == i:
+            pairs.append((int(qnode[i]), i, j))
+    pairs.sort()
+    return (np.array([p[1] for p in pairs], np.int64), np.array([p[2] for p in pairs], np.int64))

@@ -1,4 +1,4 @@
-"""The ``vocabtree`` command: train, add, query, remove, info, demo."""
+"""The ``vocabtree`` command: train, add, query, show, remove, info, evaluate, demo."""
 
 from __future__ import annotations
 
@@ -9,12 +9,15 @@ import os
 import sys
 import time
 
+import numpy as np
+
 from . import __version__
-from .database import DEFAULT_BEAM, DEFAULT_SCORE_LEVELS, Database
+from .database import DEFAULT_BEAM, DEFAULT_SCORE_LEVELS, DEFAULT_VERIFY_TOP, Database
 from .errors import Error, ImageError
-from .features import FEATURE_KINDS, FeatureConfig, list_images
+from .features import FEATURE_KINDS, FeatureConfig, extract, list_images
 from .scoring import SCORES, WEIGHTINGS
 from .store import is_database
+from .verify import VerifyConfig
 from .vocabulary import DEFAULT_DEPTH, Vocabulary, vocabulary_info
 
 log = logging.getLogger("vocabtree")
@@ -74,6 +77,15 @@ def _parser() -> argparse.ArgumentParser:
                    help="score (default: the database's)")
     q.add_argument("--stop-words", type=int, default=0, metavar="N",
                    help="ignore the N most frequent words (faster, approximate)")
+    _verify_options(q)
+
+    s = sub.add_parser("show", help="draw a query beside its top results with inlier matches")
+    s.add_argument("db", metavar="DB")
+    s.add_argument("query", metavar="QUERY")
+    s.add_argument("--top", type=int, default=5, metavar="K", help="results drawn (default 5)")
+    s.add_argument("-o", "--output", required=True, metavar="OUT.png")
+    s.add_argument("--verify-top", type=int, default=DEFAULT_VERIFY_TOP, metavar="N",
+                   help=f"candidates verified (default {DEFAULT_VERIFY_TOP})")
 
     r = sub.add_parser("remove", help="remove images from a database by id")
     r.add_argument("db", metavar="DB")
@@ -96,6 +108,9 @@ def _parser() -> argparse.ArgumentParser:
     common.add_argument("--score-levels", type=int, default=DEFAULT_SCORE_LEVELS, metavar="N")
     common.add_argument("--beam", type=int, default=DEFAULT_BEAM, metavar="W",
                         help="tree descent beam width")
+    common.add_argument("--verify", action="store_true",
+                        help="verify the top candidates geometrically and re-rank (see query)")
+    common.add_argument("--verify-top", type=int, default=DEFAULT_VERIFY_TOP, metavar="N")
     common.add_argument("--workdir", metavar="DIR",
                         help="keep the vocabulary and database here (default: a temporary directory)")
     common.add_argument("--json", action="store_true", help="print one JSON object")
@@ -123,6 +138,33 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0, metavar="S")
     d.add_argument("--keep", metavar="DIR", help="keep the demo's images and database in DIR")
     return p
+
+
+def _verify_options(p: argparse.ArgumentParser) -> None:
+    d = VerifyConfig()
+    p.add_argument("--verify", action="store_true",
+                   help="verify the top candidates geometrically (homography or fundamental "
+                        "matrix) and re-rank: verified first, by inliers")
+    p.add_argument("--verify-top", type=int, default=DEFAULT_VERIFY_TOP, metavar="N",
+                   help=f"candidates verified (default {DEFAULT_VERIFY_TOP})")
+    p.add_argument("--min-inliers", type=int, default=d.min_inliers, metavar="N",
+                   help=f"inliers of a verified homography (default {d.min_inliers})")
+    p.add_argument("--min-inliers-fundamental", type=int, default=d.min_inliers_fundamental,
+                   metavar="N", help="inliers of a verified fundamental matrix "
+                                     f"(default {d.min_inliers_fundamental})")
+
+
+def _hit_json(h, verify: bool) -> dict:
+    """A result as JSON; with verification also ``inliers``, ``verified`` and ``model`` (whose
+    matrix maps query pixels to the result's; null when no model was fitted or tried)."""
+    out = {"id": h.id, "path": h.path, "score": h.score}
+    if verify:
+        v = h.verification
+        out.update({"inliers": 0 if v is None else v.inliers,
+                    "verified": v is not None and v.verified,
+                    "model": None if v is None or v.model is None else
+                    {"type": v.model, "matrix": np.asarray(v.matrix).tolist()}})
+    return out
 
 
 def _cmd_train(args) -> int:
@@ -168,21 +210,29 @@ def _cmd_add(args) -> int:
 def _cmd_query(args) -> int:
     paths = list_images(args.images)
     status = 0
+    cfg = VerifyConfig(min_inliers=args.min_inliers,
+                       min_inliers_fundamental=args.min_inliers_fundamental)
     with Database.open(args.db) as db:
         for path in paths:
             try:
-                hits = db.query(path, top=args.top, score=args.score, stop_words=args.stop_words)
+                hits = db.query(path, top=args.top, score=args.score, stop_words=args.stop_words,
+                                verify=args.verify, verify_top=args.verify_top, verify_config=cfg)
             except ImageError as e:
                 print(f"vocabtree: error: {e}", file=sys.stderr)
                 status = 1
                 continue
             if args.json:
-                print(json.dumps({"query": path, "results": [
-                    {"id": h.id, "path": h.path, "score": h.score} for h in hits]}), flush=True)
+                results = [_hit_json(h, args.verify) for h in hits]
+                print(json.dumps({"query": path, "results": results}), flush=True)
             else:
                 print(path)
                 for rank, h in enumerate(hits, 1):
-                    print(f"  {rank:3d}  {h.score:8.4f}  {h.id:7d}  {h.path}")
+                    v = h.verification
+                    mark = "" if not args.verify else (
+                        "  (not verified)" if v is None else
+                        f"  {'verified' if v.verified else 'rejected'}: {v.inliers} inliers, "
+                        f"{v.model or 'no model'}")
+                    print(f"  {rank:3d}  {h.score:8.4f}  {h.id:7d}  {h.path}{mark}")
     return status
 
 
@@ -216,7 +266,8 @@ def _cmd_evaluate(args) -> int:
     protocol = layouts[args.layout]()
     settings = ev.Settings(feature=args.feature, max_features=args.max_features,
                            branching=args.branching, depth=args.depth, seed=args.seed, top=args.top,
-                           score=args.score, score_levels=args.score_levels, beam=args.beam)
+                           score=args.score, score_levels=args.score_levels, beam=args.beam,
+                           verify=args.verify, verify_top=args.verify_top)
     result = ev.run(protocol, settings, args.workdir, show_progress=args.progress)
     if args.plot:
         ev.plot(result, args.plot)
@@ -234,8 +285,22 @@ def _cmd_evaluate(args) -> int:
             print(f"  {k:22s} {v:.4f}" if isinstance(v, float) else f"  {k:22s} {v}")
     for name, rank in result.get("ranks", {}).items():
         print(f"  rank of {name:14s} {rank}")
+    for name, err in result.get("corner_error", {}).items():
+        shown = "not verified" if err is None else f"{err:.2f} px"
+        print(f"  corner error {name:10s} {shown}")
     for reason in result["skipped"]:
         print(f"skipped: {reason}", file=sys.stderr)
+    return 0
+
+
+def _cmd_show(args) -> int:
+    from .show import draw
+
+    with Database.open(args.db) as db:
+        feats = extract(args.query, db.vocabulary.feature)
+        hits = db.query(feats, top=args.top, verify=True, verify_top=max(args.verify_top, args.top))
+        draw(args.query, hits, args.output, feats.xy, [db.keypoints(h.id)["xy"] for h in hits])
+    print(f"{args.output}: {args.query} and its top {len(hits)} results")
     return 0
 
 

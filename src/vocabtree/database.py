@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -12,16 +13,20 @@ import numpy as np
 
 from . import scoring, store
 from .errors import Error, FormatError, ImageError, ParameterError, describe
-from .features import Extracted, Features, extract, extract_many
+from .features import Extracted, Features, extract, extract_many, work_scale
 from .invfile import InvertedFile, Segment, top_k
 from .progress import progress
+from .verify import Side, Verification, VerifyConfig, rerank, storable, verify_pair
 from .vocabulary import Vocabulary, vocabulary_info
 
 log = logging.getLogger(__name__)
 
-#: Bytes stored per feature for later geometric verification: x, y (float32), size and angle
-#: (float16), word id (int32).
+#: Bytes stored per feature besides its descriptor, for geometric verification: x, y (float32),
+#: size and angle (float16), word id (int32). The descriptor adds its own size as uint8 (SIFT and
+#: RootSIFT 128, ORB 32, BRISK 64, AKAZE 61).
 KEYPOINT_BYTES = 16
+#: Default number of top candidates that ``query(..., verify=True)`` verifies.
+DEFAULT_VERIFY_TOP = 20
 #: Default index terms per feature: the leaf and its 3 ancestors (Nistér & Stewénius score every
 #: level; the coarser ones forgive descent errors). Measured in docs/tuning.md.
 DEFAULT_SCORE_LEVELS = 4
@@ -31,11 +36,13 @@ DEFAULT_BEAM = 3
 
 @dataclass(frozen=True)
 class Hit:
-    """One query result: database image id, its path as given to ``add``, and its score."""
+    """One query result: database image id, its path as given to ``add``, its score, and with
+    ``verify=True`` the :class:`~vocabtree.verify.Verification` (None when not verified)."""
 
     id: int
     path: str
     score: float
+    verification: Verification | None = None
 
 
 @dataclass
@@ -242,6 +249,8 @@ class Database:
                 "size": np.concatenate([f.size for f in feats]).astype(np.float16),
                 "angle": np.concatenate([f.angle for f in feats]).astype(np.float16),
                 "words": np.concatenate(words).astype(np.int32),
+                "desc": np.concatenate([storable(f.descriptors, self.vocabulary.feature.kind)
+                                        for f in feats]),
             })
             state = st.write_arrays("state", inv.state_arrays())
             offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])[:-1]])
@@ -289,7 +298,8 @@ class Database:
     # ------------------------------------------------------------------ reading
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
-        """Stored ``xy``, ``size``, ``angle`` and ``words`` of an image's features."""
+        """Stored ``xy``, ``size``, ``angle``, ``words`` and ``desc`` (uint8) of an image's
+        features (``desc`` is missing in databases of format version 1)."""
         row = self._store.conn.execute(
             "SELECT keypoints, kp_offset, n_features FROM images WHERE id=?", (int(image_id),)
         ).fetchone()
@@ -327,11 +337,47 @@ class Database:
         top: int = 10,
         score: str | None = None,
         stop_words: int = 0,
+        verify: bool = False,
+        verify_top: int = DEFAULT_VERIFY_TOP,
+        verify_config: VerifyConfig | None = None,
     ) -> list[Hit]:
-        """The ``top`` most similar database images, best first."""
+        """The ``top`` most similar database images, best first.
+
+        With ``verify``, the ``verify_top`` best candidates are verified geometrically
+        (:mod:`vocabtree.verify`) and re-ranked: verified ones first, by inliers, then the rest in
+        score order. Each verified-or-tried hit carries its ``verification``.
+        """
         feats = image if isinstance(image, Features) else extract(image, self.vocabulary.feature)
-        return self.query_words(self.vocabulary.quantize(feats.descriptors, self.beam), top=top,
-                                score=score, stop_words=stop_words)
+        words = self.vocabulary.quantize(feats.descriptors, self.beam)
+        if not verify:
+            return self.query_words(words, top=top, score=score, stop_words=stop_words)
+        if verify_top < 1:
+            raise ParameterError(f"verify_top must be >= 1 (got {verify_top})")
+        cfg = verify_config or VerifyConfig()
+        hits = self.query_words(words, top=max(top, verify_top), score=score,
+                                stop_words=stop_words)
+        q = Side(feats.xy, storable(feats.descriptors, self.vocabulary.feature.kind),
+                 self.vocabulary.nodes_at(words, cfg.match_levels),
+                 work_scale(feats.width, feats.height, self.vocabulary.feature))
+        sides = [self.side(h.id, cfg) for h in hits[:verify_top]]  # SQLite: this thread only
+        with ThreadPoolExecutor(os.cpu_count() or 1) as pool:  # OpenCV and the kernel drop the GIL
+            done = pool.map(lambda d: verify_pair(q, d, cfg, self.vocabulary.binary), sides)
+            results = {h.id: v for h, v in zip(hits, done, strict=False)}  # hits may be longer
+        by_id = {h.id: h for h in hits}
+        order = rerank([h.id for h in hits], results)
+        return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[:top]]
+
+    def side(self, image_id: int, cfg: VerifyConfig | None = None) -> Side:
+        """The stored data verification needs of one database image (no image is read)."""
+        cfg = cfg or VerifyConfig()
+        kp = self.keypoints(image_id)
+        if "desc" not in kp:
+            raise Error(describe(self.path, "made by an older vocabtree without stored descriptors; "
+                                            "rebuild it to verify"))
+        w, h = self._store.conn.execute(
+            "SELECT width, height FROM images WHERE id=?", (int(image_id),)).fetchone()
+        return Side(kp["xy"], kp["desc"], self.vocabulary.nodes_at(kp["words"], cfg.match_levels),
+                    work_scale(w, h, self.vocabulary.feature))
 
     def query_words(
         self, words: np.ndarray, *, top: int = 10, score: str | None = None, stop_words: int = 0

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .database import DEFAULT_BEAM, DEFAULT_SCORE_LEVELS, Database
+from .database import DEFAULT_BEAM, DEFAULT_SCORE_LEVELS, DEFAULT_VERIFY_TOP, Database
 from .errors import Error, FormatError, describe
 from .features import FeatureConfig, extract, list_images
 from .vocabulary import DEFAULT_DEPTH, Vocabulary
@@ -102,6 +102,8 @@ class Protocol:
     relevant: list[set[int]]
     junk: list[set[int]] = field(default_factory=list)
     boxes: list[tuple[float, float, float, float] | None] = field(default_factory=list)
+    #: homography layout: true homography from the query to a database image, by database index
+    homographies: dict[int, np.ndarray] = field(default_factory=dict)
 
 
 _UKB = re.compile(r"ukbench(\d+)\.\w+$", re.IGNORECASE)
@@ -193,7 +195,16 @@ def homography(seq: str | os.PathLike) -> Protocol:
     if not first:
         raise FormatError(describe(seq, "no img1 / 1 image (Oxford-affine or HPatches layout)"))
     q = imgs.index(first[0])
-    return Protocol("homography", imgs, [imgs[q]], [set(range(len(imgs))) - {q}])
+    truth = {}
+    for i, p in enumerate(imgs):
+        stem = Path(p).stem
+        name = f"H1to{stem[3:]}p" if stem.startswith("img") else f"H_1_{stem}"
+        if i != q and (seq / name).is_file():
+            try:
+                truth[i] = np.loadtxt(seq / name).reshape(3, 3)
+            except ValueError:
+                raise FormatError(describe(seq / name, "not a 3x3 matrix of numbers")) from None
+    return Protocol("homography", imgs, [imgs[q]], [set(range(len(imgs))) - {q}], homographies=truth)
 
 
 # --------------------------------------------------------------------------- running
@@ -212,6 +223,15 @@ class Settings:
     score: str = "l1"
     score_levels: int = DEFAULT_SCORE_LEVELS
     beam: int = DEFAULT_BEAM
+    verify: bool = False
+    verify_top: int = DEFAULT_VERIFY_TOP
+
+
+def corner_error(estimated: np.ndarray, truth: np.ndarray, width: int, height: int) -> float:
+    """Mean distance (pixels) between the image corners mapped by two homographies."""
+    c = np.array([[0, 0, 1], [width, 0, 1], [width, height, 1], [0, height, 1]], float)
+    a, b = c @ np.asarray(estimated, float).T, c @ np.asarray(truth, float).T
+    return float(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1).mean())
 
 
 def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | None = None,
@@ -244,6 +264,7 @@ def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | Non
                 slot.setdefault(r["path"], r["id"])
             index_of = {slot[p]: i for i, p in enumerate(protocol.database) if p in slot}
             rankings, top1, qtimes, ftimes, failed = [], [], [], [], []
+            corners: dict[str, float | None] = {}
             for qi, q in enumerate(protocol.queries):
                 t = time.perf_counter()
                 try:
@@ -258,8 +279,18 @@ def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | Non
                 if box is not None:
                     feats = _crop(feats, box)
                 t = time.perf_counter()
-                hits = db.query(feats, top=len(protocol.database))
+                hits = db.query(feats, top=len(protocol.database), verify=settings.verify,
+                                verify_top=settings.verify_top)
                 qtimes.append(time.perf_counter() - t)
+                if settings.verify and protocol.homographies:
+                    for h in hits:
+                        i = index_of[h.id]
+                        if i in protocol.homographies:
+                            v = h.verification
+                            ok = v is not None and v.verified and v.model == "homography"
+                            corners[Path(protocol.database[i]).name] = corner_error(
+                                v.matrix, protocol.homographies[i], feats.width, feats.height
+                            ) if ok else None
                 rankings.append([index_of[h.id] for h in hits])
                 top1.append(hits[0].score if hits else -np.inf)
     finally:
@@ -277,6 +308,8 @@ def run(protocol: Protocol, settings: Settings, workdir: str | os.PathLike | Non
         "feat_ms": round(float(np.median(ftimes)) * 1e3, 2) if ftimes else None,
         "skipped": [r for _, r in report.skipped] + failed,
     }
+    if corners:
+        out["corner_error"] = dict(sorted(corners.items()))
     out["per_query"] = [
         {"query": q, "ap": ap, "top": [protocol.database[i] for i in r[: settings.top]]}
         for q, ap, r in zip(protocol.queries, out.pop("ap"), rankings, strict=True)

@@ -246,15 +246,21 @@ def _detect(gray: np.ndarray, config: FeatureConfig, threshold: float):
     return (kps, desc) if kps else ((), None)
 
 
+def work_scale(width: int, height: int, config: FeatureConfig) -> float:
+    """Factor from original pixels to the resolution features are detected at (longer side
+    brought into ``[min_side, max_side]``)."""
+    longer = max(width, height)
+    if longer > config.max_side:
+        return config.max_side / longer
+    if longer < config.min_side:
+        return config.min_side / longer
+    return 1.0
+
+
 def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image>") -> Features:
     """Features of an 8-bit gray image (raises :class:`ImageError` when none are found)."""
     h, w = gray.shape[:2]
-    longer = max(h, w)
-    scale = 1.0
-    if longer > config.max_side:
-        scale = config.max_side / longer
-    elif longer < config.min_side:
-        scale = config.min_side / longer
+    scale = work_scale(w, h, config)
     work = gray
     if scale != 1.0:
         size = (max(1, round(w * scale)), max(1, round(h * scale)))

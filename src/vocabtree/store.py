@@ -28,7 +28,7 @@ from . import container
 from .errors import FormatError, describe
 
 MAGIC = "vocabtree-database"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: keypoint files also hold the descriptors (verification)
 HEADER = "vocabtree.json"
 VOCABULARY = "vocabulary.vtv"
 CATALOG = "catalog.sqlite"

@@ -209,9 +209,7 @@ class Vocabulary:
         of the tree (its leaf, the leaf's parent, ...), so that near misses of the greedy descent
         still meet at a coarser node. ``levels=1`` scores leaves only.
         """
-        if self._leaf_node is None:
-            self._leaf_node = np.nonzero(self.word_of >= 0)[0].astype(np.int32)
-        node = self._leaf_node[np.asarray(words)]
+        node = self.nodes_at(words, 0)
         lowest = max(1, self.depth - levels + 1)
         out = [node]
         for _ in range(levels - 1):
@@ -219,6 +217,19 @@ class Vocabulary:
             node = self.parent[node]
             out.append(node)
         return np.concatenate(out).astype(np.int32)
+
+    def nodes_at(self, words: np.ndarray, levels_up: int) -> np.ndarray:
+        """Node of each leaf word at tree level ``max(1, depth - levels_up)`` (the leaf itself when
+        it is shallower): the direct index that verification matches features within."""
+        if self._leaf_node is None:
+            self._leaf_node = np.nonzero(self.word_of >= 0)[0].astype(np.int32)
+        node = self._leaf_node[np.asarray(words)]
+        target = max(1, self.depth - levels_up)
+        while True:
+            up = self.level[node] > target
+            if not up.any():
+                return node.astype(np.int32)
+            node = np.where(up, self.parent[node], node)
 
     # ------------------------------------------------------------------ files
 

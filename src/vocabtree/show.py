@@ -1,0 +1,73 @@
+"""``vocabtree show``: a query beside each of its top results, inlier correspondences drawn."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from .errors import Error, ImageError, describe
+from .features import decode, read_bytes, to_gray8
+
+#: Height in pixels of each drawn row; lines drawn per pair at most.
+ROW_HEIGHT = 360
+MAX_LINES = 150
+
+
+def _load(path: str, height: int) -> tuple[np.ndarray, float]:
+    """The image as BGR scaled to ``height``, and the scale; a gray panel when it is unreadable
+    (verification needs no image, so a moved database image must not stop the drawing)."""
+    try:
+        img = cv2.cvtColor(to_gray8(decode(read_bytes(path), path)), cv2.COLOR_GRAY2BGR)
+    except ImageError:
+        panel = np.full((height, height * 4 // 3, 3), 96, np.uint8)
+        cv2.putText(panel, "image not readable", (10, height // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.7,
+                    (255, 255, 255), 1, cv2.LINE_AA)
+        return panel, 0.0
+    s = height / img.shape[0]
+    return cv2.resize(img, (max(1, round(img.shape[1] * s)), height),
+                      interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR), s
+
+
+def _caption(img: np.ndarray, text: str, y: int = 22) -> None:
+    for colour, thick in (((0, 0, 0), 3), ((255, 255, 255), 1)):
+        cv2.putText(img, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, colour, thick, cv2.LINE_AA)
+
+
+def draw(query: str, hits: Sequence, out: str | os.PathLike, query_xy: np.ndarray | None = None,
+         result_xy: Sequence[np.ndarray | None] = ()) -> None:
+    """Write ``out`` (PNG): one row per hit, the query left, the result right, inlier matches as
+    lines (green: verified, red: rejected). ``query_xy`` / ``result_xy`` are the keypoints the
+    hits' inlier pairs index (the query's features and each result's stored keypoints)."""
+    if not hits:
+        raise Error(describe(query, "no results to draw"))
+    qimg, qs = _load(query, ROW_HEIGHT)
+    rows = []
+    for rank, h in enumerate(hits, 1):
+        rimg, rs = _load(h.path, ROW_HEIGHT)
+        row = np.concatenate([qimg, rimg], axis=1)
+        v = h.verification
+        if v is not None and len(v.pairs) and qs and rs and query_xy is not None:
+            rxy = result_xy[rank - 1]
+            colour = (0, 200, 0) if v.verified else (0, 0, 230)
+            step = max(1, len(v.pairs) // MAX_LINES)
+            for i, j in v.pairs[::step]:
+                a = tuple(int(round(c)) for c in (query_xy[i] + 0.5) * qs - 0.5)
+                b = (rxy[j] + 0.5) * rs - 0.5
+                b = (int(round(b[0])) + qimg.shape[1], int(round(b[1])))
+                cv2.line(row, a, b, colour, 1, cv2.LINE_AA)
+                cv2.circle(row, a, 2, colour, -1)
+                cv2.circle(row, b, 2, colour, -1)
+        label = f"#{rank}  id {h.id}  score {h.score:.3f}"
+        if v is not None:
+            label += (f"  {'verified' if v.verified else 'rejected'}: {v.inliers} inliers"
+                      + (f" ({v.model})" if v.model else ""))
+        _caption(row, label)
+        _caption(row[:, qimg.shape[1]:], os.path.basename(h.path), ROW_HEIGHT - 10)
+        rows.append(row)
+    width = max(r.shape[1] for r in rows)
+    canvas = np.concatenate([np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows])
+    if not cv2.imwrite(str(out), canvas):
+        raise Error(describe(out, "cannot write the image (extension or directory?)"))
