@@ -119,7 +119,8 @@ def write_docs(rows: list[dict], out: Path, command: str, elapsed: float) -> Non
         if r["protocol"] == "vocabulary":
             lines += ["## Vocabulary", "", "| figure | value |", "| --- | --- |",
                       f"| train 10×6 on {r['descriptors']:,} SIFT-like descriptors | {r['train_s']:.1f} s |",
-                      f"| quantise 1,000 descriptors (10×6), greedy | {r['quantize_1000_ms_median']:.2f} ms |",
+                      "| quantise 1,000 descriptors (10×6), greedy | "
+                      f"{r['quantize_1000_ms_median']:.2f} ms |",
                       f"| quantise 1,000 descriptors (10×6), beam {DEFAULT_BEAM} (database default) | "
                       f"{r[f'quantize_1000_ms_median_beam{DEFAULT_BEAM}']:.2f} ms |", ""]
             if "real_quantize_1000_ms_median" in r:

@@ -3,7 +3,9 @@
 Database and vocabulary: the 56 UKBench images plus all distractors; every UKBench image is a query;
 N-S score = mean number of the query's group (file index // 4) in the top 4, the query included.
 
-    python benchmarks/ukb56.py [--data ../shared/data] [--seeds 0 1 2] [--depth 6] [-- extra add args]
+    python benchmarks/ukb56.py [--data ../shared/data] [--seeds 0 1 2] [--depth 6] [--verify]
+
+With ``--verify`` each database is also queried with ``query --verify`` and both scores are given.
 """
 
 from __future__ import annotations
@@ -35,27 +37,39 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--depth", default="6")
     p.add_argument("--feature", default="sift")
+    p.add_argument("--verify", action="store_true", help="also score query --verify")
     args = p.parse_args()
     ukb = f"{args.data}/ukbench56/images"
     dis = f"{args.data}/distractors"
-    scores = []
+    runs = {"": [], "--verify": []} if args.verify else {"": []}
     for seed in args.seeds:
         with tempfile.TemporaryDirectory() as tmp:
             voc = f"{tmp}/v.vtv"
             vocabtree("train", ukb, dis, "-o", voc, "--depth", args.depth, "--seed", str(seed),
                       "--feature", args.feature)
             vocabtree("add", f"{tmp}/db", ukb, dis, "--vocab", voc)
-            lines = vocabtree("query", f"{tmp}/db", ukb, "--top", "4", "--json").splitlines()
-        total = 0
-        for line in lines:
-            r = json.loads(line)
-            g = group(r["query"])
-            total += sum(group(h["path"]) == g for h in r["results"])
-        scores.append(total / len(lines))
-        print(f"seed {seed}: N-S {scores[-1]:.4f} over {len(lines)} queries", file=sys.stderr)
-    print(json.dumps({"protocol": "ukb56+d", "feature": args.feature, "depth": args.depth,
-                      "seeds": args.seeds, "ns_scores": scores,
-                      "ns_score_mean": round(statistics.mean(scores), 4)}))
+            for flag, scores in runs.items():
+                lines = vocabtree("query", f"{tmp}/db", ukb, "--top", "4", "--json",
+                                  *([flag] if flag else [])).splitlines()
+                scores.append(ns_score(lines))
+                print(f"seed {seed} {flag or 'unverified'}: N-S {scores[-1]:.4f} over "
+                      f"{len(lines)} queries", file=sys.stderr)
+    out = {"protocol": "ukb56+d", "feature": args.feature, "depth": args.depth, "seeds": args.seeds,
+           "ns_scores": runs[""], "ns_score_mean": round(statistics.mean(runs[""]), 4)}
+    if args.verify:
+        out.update({"ns_scores_verified": runs["--verify"],
+                    "ns_score_verified_mean": round(statistics.mean(runs["--verify"]), 4)})
+    print(json.dumps(out))
+
+
+def ns_score(lines: list[str]) -> float:
+    """Mean number of the query's group among its results (``--top 4``)."""
+    total = 0
+    for line in lines:
+        r = json.loads(line)
+        g = group(r["query"])
+        total += sum(group(h["path"]) == g for h in r["results"])
+    return total / len(lines)
 
 
 if __name__ == "__main__":

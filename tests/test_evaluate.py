@@ -93,17 +93,25 @@ def test_vpr_and_homography_layouts(tmp_path):
         ev.vpr(tmp_path / "ref", tmp_path / "query", tmp_path / "bad.json")
     for n in ("img1.ppm", "img2.ppm", "img3.ppm"):
         touch(tmp_path / "seq" / n)
+    (tmp_path / "seq" / "H1to2p").write_text("1 0 5\n0 1 0\n0 0 1\n")
     h = ev.homography(tmp_path / "seq")
-    assert h.queries[0].endswith("img1.ppm") and h.relevant == [{1, 2}]
+    assert h.queries[0].endswith("img1.ppm") and h.relevant == [{1, 2}] and h.junk == [{0}]
+    assert list(h.homographies) == [1] and h.homographies[1][0, 2] == 5
+    (tmp_path / "seq" / "H1to3p").write_text("1 0 5\n0 1 x\n")
+    with pytest.raises(FormatError, match="H1to3p: not a 3x3 matrix"):
+        ev.homography(tmp_path / "seq")
 
 
 def test_evaluate_homography_on_graf(shared_data, tmp_path):
     from vocabtree.cli import main
 
     seq = shared_data / "graf"
-    res = ev.run(ev.homography(seq), ev.Settings(depth=3), tmp_path / "work")
+    res = ev.run(ev.homography(seq), ev.Settings(depth=3, verify=True), tmp_path / "work")
     assert set(res["ranks"]) == {f"img{i}.ppm" for i in range(2, 7)}
     assert res["ranks"]["img2.ppm"] == 1  # the smallest viewpoint change ranks first
+    assert res["recall@1"] == 1.0  # the query itself (in the database) is no miss
+    errors = res["corner_error"]
+    assert all(errors[f"img{i}.ppm"] < 3.0 for i in (2, 3, 4)), errors
     assert main(["evaluate", "homography", str(seq), "--depth", "3", "--plot", str(tmp_path / "ap.png")]) == 0
     assert (tmp_path / "ap.png").stat().st_size > 1000
 

@@ -4,6 +4,7 @@ from .database import AddReport, Database, Hit
 from .errors import Error, FormatError, ImageError, ParameterError
 from .features import FeatureConfig, Features, extract, extract_many
 from .invfile import InvertedFile
+from .verify import Verification, VerifyConfig
 from .vocabulary import Vocabulary
 
 __version__ = "0.1.0"
@@ -12,4 +13,5 @@ __all__ = [
     "Error", "FormatError", "ImageError", "ParameterError",
     "FeatureConfig", "Features", "extract", "extract_many",
     "Vocabulary", "Database", "Hit", "AddReport", "InvertedFile",
+    "Verification", "VerifyConfig",
 ]

@@ -204,7 +204,8 @@ def homography(seq: str | os.PathLike) -> Protocol:
                 truth[i] = np.loadtxt(seq / name).reshape(3, 3)
             except ValueError:
                 raise FormatError(describe(seq / name, "not a 3x3 matrix of numbers")) from None
-    return Protocol("homography", imgs, [imgs[q]], [set(range(len(imgs))) - {q}], homographies=truth)
+    return Protocol("homography", imgs, [imgs[q]], [set(range(len(imgs))) - {q}], junk=[{q}],
+                    homographies=truth)
 
 
 # --------------------------------------------------------------------------- running
@@ -323,11 +324,12 @@ def metrics(protocol: Protocol, rankings: Sequence[Sequence[int]],
     scores (``None`` for systems that give none: then no precision-recall figures)."""
     junk = protocol.junk or [set() for _ in protocol.queries]
     aps = [average_precision(r, rel, j) for r, rel, j in zip(rankings, protocol.relevant, junk, strict=True)]
+    clean = [[i for i in r if i not in j] for r, j in zip(rankings, junk, strict=True)]  # junk is no miss
     out = {
         "map": float(np.mean(aps)) if aps else 0.0,
-        "recall@1": recall_at(rankings, protocol.relevant, 1),
-        "recall@5": recall_at(rankings, protocol.relevant, 5),
-        "recall@10": recall_at(rankings, protocol.relevant, 10),
+        "recall@1": recall_at(clean, protocol.relevant, 1),
+        "recall@5": recall_at(clean, protocol.relevant, 5),
+        "recall@10": recall_at(clean, protocol.relevant, 10),
         "ap": aps,
     }
     if protocol.name == "ukbench":
@@ -339,8 +341,7 @@ def metrics(protocol: Protocol, rankings: Sequence[Sequence[int]],
         out["recall@100%precision"] = pr["recall_at_100_precision"]
         out["pr_curve"] = {"precision": pr["precision"], "recall": pr["recall"]}
     if protocol.name == "homography":
-        own = protocol.database.index(protocol.queries[0])
-        ranking = [i for i in rankings[0] if i != own]  # the query itself is in the database
+        ranking = clean[0]  # without the query itself, which is in the database
         out["ranks"] = {Path(protocol.database[i]).name: ranking.index(i) + 1 if i in ranking else None
                         for i in sorted(protocol.relevant[0])}
     return out

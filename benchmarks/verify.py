@@ -1,0 +1,91 @@
+"""Geometric verification benchmark: cost per query, and false verifications.
+
+    python benchmarks/verify.py [--data ../shared/data] [--seed 0] [--json]
+
+- **cost**: database = the 56 UKBench images + the distractors (1,000 SIFT features an image);
+  every UKBench image queries, features extracted beforehand. Reported: median ms of ``query``
+  without and with ``verify=True`` (top 20), and the median per-query difference: the
+  verification's own cost.
+- **false verifications** through the real CLI: database = the 56 UKBench images; each
+  distractor queries with ``query --verify --json``; every verified result is a false one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from vocabtree import Database, Vocabulary, extract_many
+from vocabtree.database import DEFAULT_VERIFY_TOP
+from vocabtree.features import list_images
+
+
+def vocabtree(*args: str) -> str:
+    out = subprocess.run([sys.executable, "-m", "vocabtree.cli", "--no-progress", *args],
+                         capture_output=True, text=True, check=True)
+    return out.stdout
+
+
+def cost(ukb: list[str], dis: list[str], seed: int, tmp: str) -> dict:
+    images = ukb + dis
+    Vocabulary.train(images, seed=seed, show_progress=False).save(f"{tmp}/v.vtv")
+    with Database.create(f"{tmp}/db", f"{tmp}/v.vtv") as db:
+        db.add(images, show_progress=False)
+        feats = {s: r.features for s, r in extract_many(ukb, db.vocabulary.feature)}
+        db.query(feats[ukb[0]], verify=True)  # compile the kernels first
+        plain, verified, diff = [], [], []
+        for q in ukb:
+            t = time.perf_counter()
+            db.query(feats[q], top=DEFAULT_VERIFY_TOP)
+            a = time.perf_counter() - t
+            t = time.perf_counter()
+            db.query(feats[q], top=DEFAULT_VERIFY_TOP, verify=True)
+            b = time.perf_counter() - t
+            plain.append(a)
+            verified.append(b)
+            diff.append(b - a)
+    n_feat = statistics.median(len(f) for f in feats.values())
+    return {"queries": len(ukb), "features_per_image_median": n_feat,
+            "verify_top": DEFAULT_VERIFY_TOP,
+            "query_ms_median": round(statistics.median(plain) * 1e3, 2),
+            "query_verify_ms_median": round(statistics.median(verified) * 1e3, 2),
+            "verify_ms_median": round(statistics.median(diff) * 1e3, 2)}
+
+
+def false_verifications(ukb: list[str], dis: list[str], seed: int, tmp: str) -> dict:
+    vocabtree("train", *ukb, "-o", f"{tmp}/u.vtv", "--seed", str(seed))
+    vocabtree("add", f"{tmp}/udb", *ukb, "--vocab", f"{tmp}/u.vtv")
+    lines = vocabtree("query", f"{tmp}/udb", *dis, "--verify", "--json",
+                      "--top", str(DEFAULT_VERIFY_TOP)).splitlines()
+    results = [json.loads(line) for line in lines]
+    false = [(r["query"], h["path"], h["inliers"]) for r in results for h in r["results"]
+             if h["verified"]]
+    tried = [h["inliers"] for r in results for h in r["results"] if h["model"] is not None]
+    return {"distractor_queries": len(results), "false_verified": len(false), "false": false,
+            "max_inliers_unverified": max((h["inliers"] for r in results for h in r["results"]
+                                           if not h["verified"]), default=0),
+            "models_fitted": len(tried)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+    ukb = list_images([args.data / "ukbench56" / "images"])
+    dis = list_images([args.data / "distractors"])
+    with tempfile.TemporaryDirectory() as tmp:
+        out = {"cost": cost(ukb, dis, args.seed, tmp),
+               "false_verification": false_verifications(ukb, dis, args.seed, tmp)}
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()
