@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from conftest import textured
 
-from vocabtree import Database, FormatError, Vocabulary
+from vocabtree import Database, Error, FormatError, ParameterError, Vocabulary
+from vocabtree.evaluate import corner_error
 from vocabtree.features import FeatureConfig, extract
 
 
@@ -172,3 +173,36 @@ def test_reader_that_races_a_commit_maps_the_new_generation(vocab, image_dir, tm
     assert len(reader) == 11
     reader.close()
     db.close()
+
+
+@pytest.mark.parametrize("kind", ["sift", "orb"])
+def test_verify_finds_the_rotated_view_and_its_similarity(kind, image_dir, tmp_path):
+    """Each scene's view b is scene a rotated by 12 degrees and scaled by 0.9: a homography."""
+    imgs = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    voc = Vocabulary.train(imgs, feature=kind, seed=0)
+    a_views = [p for p in imgs if p.endswith("_a.jpg")]
+    with Database.create(tmp_path / "db", voc) as db:
+        db.add(a_views)
+        m = np.vstack([cv2.getRotationMatrix2D((320, 240), 12, 0.9), [0, 0, 1]])
+        for s in range(4):
+            hits = db.query(str(image_dir / f"scene{s}_b.jpg"), top=4, verify=True, verify_top=4)
+            best = hits[0]
+            assert best.path.endswith(f"scene{s}_a.jpg")
+            v = best.verification
+            assert v.verified and v.model == "homography" and v.inliers >= 20
+            # the matrix maps query (b) pixels to the result (a): the inverse of the warp
+            assert corner_error(v.matrix, np.linalg.inv(m), 640, 480) < 1.5
+            assert not any(h.verification.verified for h in hits[1:])
+        with pytest.raises(ParameterError):
+            db.query(a_views[0], verify=True, verify_top=0)
+
+
+def test_verify_refuses_a_database_without_descriptors(vocab, image_dir, tmp_path):
+    with Database.create(tmp_path / "db", vocab) as db:
+        img = str(next(image_dir.glob("*.jpg")))
+        db.add([img])
+        stored = db.keypoints(db.images()[0]["id"])
+        assert stored["desc"].dtype == np.uint8 and len(stored["desc"]) == len(stored["xy"])
+        db.keypoints = lambda _id: {k: v for k, v in stored.items() if k != "desc"}  # format 1
+        with pytest.raises(Error, match="without stored descriptors; rebuild it to verify"):
+            db.query(img, verify=True)
