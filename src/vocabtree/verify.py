@@ -16,8 +16,9 @@
    cannot change the outcome: when the homography already explains ``planar_ratio`` of all
    tentative matches, or when there are fewer tentative matches than it would need to be verified.
 4. **Acceptance.** A candidate is *verified* when its chosen model has at least ``min_inliers``
-   inliers. A fundamental matrix fits any 8 correspondences and random ones far more easily than a
-   homography, so it must also explain ``min_inliers_fundamental`` of them.
+   inliers. A fundamental matrix fits random correspondences far more easily than a homography,
+   and more of them the more tentative matches there are, so it needs
+   ``min_inliers_fundamental`` inliers that are also ``min_share_fundamental`` of the matches.
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ class VerifyConfig:
     resolution; threshold_fundamental: of the fundamental matrix, distance to the epipolar line
     (tighter: a 1-D constraint catches random points far more easily). min_inliers: inliers for a
     verified homography;
-    min_inliers_fundamental: for a verified fundamental matrix. planar_ratio: share of the
+    min_inliers_fundamental: for a verified fundamental matrix, which must also explain
+    ``min_share_fundamental`` of the tentative matches. planar_ratio: share of the
     fundamental matrix's inliers a homography must explain to be the model. max_iters,
     confidence: USAC.
     """
@@ -52,8 +54,9 @@ class VerifyConfig:
     threshold_fundamental: float = 2.0
     min_inliers: int = 20
     min_inliers_fundamental: int = 30
+    min_share_fundamental: float = 0.2
     planar_ratio: float = 0.7
-    max_iters: int = 1000
+    max_iters: int = 500
     confidence: float = 0.999
 
     def __post_init__(self) -> None:
@@ -67,6 +70,8 @@ class VerifyConfig:
             raise ParameterError("thresholds must be > 0")
         if self.min_inliers < 4 or self.min_inliers_fundamental < 8:
             raise ParameterError("need min_inliers >= 4 and min_inliers_fundamental >= 8")
+        if not 0 <= self.min_share_fundamental <= 1:
+            raise ParameterError("min_share_fundamental must be in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -221,7 +226,10 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         m, e2 = _refine_homography(m, p, r, limits[kind])
         inl = e2 <= limits[kind]
     n = int(inl.sum())
-    need = cfg.min_inliers if kind == "homography" else cfg.min_inliers_fundamental
+    if kind == "homography":
+        verified = n >= cfg.min_inliers
+    else:
+        verified = n >= cfg.min_inliers_fundamental and n >= cfg.min_share_fundamental * len(qi)
     aq, ad = _affine(q.scale), _affine(d.scale)
     if kind == "homography":
         m = np.linalg.inv(ad) @ m @ aq
@@ -230,7 +238,7 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         m = ad.T @ m @ aq
         m = m / np.linalg.norm(m)
     err = float(np.sqrt(e2[inl]).mean()) if n else float("inf")
-    return Verification(n >= need, n, kind, m, err, len(qi), np.c_[qi[inl], di[inl]])
+    return Verification(verified, n, kind, m, err, len(qi), np.c_[qi[inl], di[inl]])
 
 
 def rerank(order: list[int], results: dict[int, Verification]) -> list[int]:
