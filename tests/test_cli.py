@@ -140,3 +140,7 @@ def test_graf_verified_homographies(shared_data, tmp_path):
 
     drawn = cv2.imread(str(png))
     assert drawn is not None and drawn.shape[0] >= 3 * 360
+    for bad in (tmp_path / "out.xyz", tmp_path / "no" / "dir.png"):
+        out = run("show", tmp_path / "db", imgs[0], "-o", bad, ok=False)
+        assert out.returncode == 1 and "cannot write the image" in out.stderr
+        assert "Traceback" not in out.stderr

@@ -69,5 +69,9 @@ def draw(query: str, hits: Sequence, out: str | os.PathLike, query_xy: np.ndarra
         rows.append(row)
     width = max(r.shape[1] for r in rows)
     canvas = np.concatenate([np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0))) for r in rows])
-    if not cv2.imwrite(str(out), canvas):
-        raise Error(describe(out, "cannot write the image (extension or directory?)"))
+    try:
+        written = cv2.imwrite(str(out), canvas)
+    except cv2.error:
+        written = False
+    if not written:
+        raise Error(describe(out, "cannot write the image (unknown extension or no such directory)"))
