@@ -49,14 +49,15 @@ def test_kmeans_leaves_input_untouched():
     np.testing.assert_array_equal(x, before)
 
 
-@pytest.mark.parametrize("binary", [False, True])
-def test_descend_matches_reference(binary):
+@pytest.mark.parametrize("width", [0, 32, 61])  # float; 8-byte words (ORB); bytes (AKAZE)
+def test_descend_matches_reference(width):
     rng = np.random.default_rng(2)
-    if binary:
-        x = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    if width:
+        x = rng.integers(0, 256, (3000, width), dtype=np.uint8)
     else:
         x = rng.random((3000, 16), dtype=np.float32)
-    voc = Vocabulary.train([x], feature="orb" if binary else "sift", branching=4, depth=3, seed=0)
+    kind = {0: "sift", 32: "orb", 61: "akaze"}[width]
+    voc = Vocabulary.train([x], feature=kind, branching=4, depth=3, seed=0)
     q = x[:200]
     got = voc.quantize(q)
     want = _reference.descend(q, voc.centres, voc.first_child, voc.n_children, voc.word_of)
@@ -98,14 +99,15 @@ def test_vote_matches_reference(kind, use_count):
         np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)
 
 
-@pytest.mark.parametrize("binary", [False, True])
-def test_beam_descent_matches_reference(binary):
+@pytest.mark.parametrize("width", [0, 32, 61])  # float; 8-byte words (ORB); bytes (AKAZE)
+def test_beam_descent_matches_reference(width):
     rng = np.random.default_rng(4)
-    if binary:
-        x = rng.integers(0, 256, (3000, 32), dtype=np.uint8)
+    if width:
+        x = rng.integers(0, 256, (3000, width), dtype=np.uint8)
     else:
         x = rng.random((3000, 16), dtype=np.float32)
-    voc = Vocabulary.train([x], feature="orb" if binary else "sift", branching=4, depth=3, seed=0)
+    kind = {0: "sift", 32: "orb", 61: "akaze"}[width]
+    voc = Vocabulary.train([x], feature=kind, branching=4, depth=3, seed=0)
     q = x[:150]
     np.testing.assert_array_equal(voc.quantize(q, beam=1), voc.quantize(q))  # beam 1 is greedy
     for beam in (2, 5):
@@ -115,3 +117,15 @@ def test_beam_descent_matches_reference(binary):
     leaves = np.nonzero(voc.word_of >= 0)[0]
     exact = voc.word_of[leaves[np.argmin(_reference.distances(q, voc.centres[leaves]), axis=1)]]
     np.testing.assert_array_equal(voc.quantize(q, beam=len(leaves)), exact)
+
+
+def test_hamming64_is_the_bit_count():
+    rng = np.random.default_rng(9)
+    a = rng.integers(0, 256, (50, 32), dtype=np.uint8)
+    b = rng.integers(0, 256, (50, 32), dtype=np.uint8)
+    b[0] = 255 - a[0]  # every bit differs, top bits included
+    a64, b64 = a.view(np.uint64), b.view(np.uint64)
+    for i in range(50):
+        want = int(np.unpackbits(a[i] ^ b[i]).sum())
+        assert _kernels._hamming64(a64, i, b64, i) == want
+    assert _kernels._hamming64(a64, 0, b64, 0) == 256

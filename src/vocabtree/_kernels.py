@@ -34,6 +34,27 @@ def _hamming(a, i, b, j):
     return s
 
 
+_M1 = np.uint64(0x5555555555555555)
+_M2 = np.uint64(0x3333333333333333)
+_M4 = np.uint64(0x0F0F0F0F0F0F0F0F)
+_H01 = np.uint64(0x0101010101010101)
+
+
+@nb.njit(cache=True)
+def _hamming64(a, i, b, j):
+    """Hamming distance of rows of uint64 words (binary descriptors viewed 8 bytes at a time):
+    a SWAR popcount, 8x fewer steps than the byte table. uint64 constants throughout (numba
+    promotes uint64 mixed with int64 to float)."""
+    s = 0
+    for t in range(a.shape[1]):
+        x = a[i, t] ^ b[j, t]
+        x = x - ((x >> np.uint64(1)) & _M1)
+        x = (x & _M2) + ((x >> np.uint64(2)) & _M2)
+        x = (x + (x >> np.uint64(4))) & _M4
+        s += int((x * _H01) >> np.uint64(56))
+    return s
+
+
 # --------------------------------------------------------------------------- tree descent
 
 #: Rows per parallel work item of the beam descent (its scratch arrays are allocated per item).
@@ -68,6 +89,8 @@ def _make_descend(dist):
 descend_l2 = _make_descend(_sqdist)
 #: Binary-descriptor (Hamming) twin of :data:`descend_l2`.
 descend_hamming = _make_descend(_hamming)
+#: :data:`descend_hamming` on descriptors viewed as uint64 words (width a multiple of 8 bytes).
+descend_hamming64 = _make_descend(_hamming64)
 
 
 @nb.njit(cache=True)
@@ -141,6 +164,8 @@ def _make_descend_beam(dist):
 descend_beam_l2 = _make_descend_beam(_sqdist)
 #: Binary-descriptor (Hamming) twin of :data:`descend_beam_l2`.
 descend_beam_hamming = _make_descend_beam(_hamming)
+#: :data:`descend_beam_hamming` on uint64 words.
+descend_beam_hamming64 = _make_descend_beam(_hamming64)
 
 
 # --------------------------------------------------------------------------- matching

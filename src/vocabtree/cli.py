@@ -1,4 +1,4 @@
-"""The ``vocabtree`` command: train, add, query, show, remove, info, evaluate, demo."""
+"""The ``vocabtree`` command: train, add, query, show, loops, remove, info, evaluate, demo."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from . import __version__
 from .database import DEFAULT_BEAM, DEFAULT_SCORE_LEVELS, DEFAULT_VERIFY_TOP, Database
 from .errors import Error, ImageError
 from .features import FEATURE_KINDS, FeatureConfig, extract, list_images
+from .loops import TRAIN_FRAMES, LoopConfig
 from .scoring import SCORES, WEIGHTINGS
 from .store import is_database
 from .verify import VerifyConfig
@@ -86,6 +87,34 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True, metavar="OUT.png")
     s.add_argument("--verify-top", type=int, default=DEFAULT_VERIFY_TOP, metavar="N",
                    help=f"candidates verified (default {DEFAULT_VERIFY_TOP})")
+
+    lp = sub.add_parser("loops", help="detect loop closures in an image sequence (online)")
+    lp.add_argument("source", metavar="SOURCE",
+                    help="directory of frames (sorted by name), @listfile, or video file")
+    lp.add_argument("--vocab", metavar="VOCAB",
+                    help=f"vocabulary (default: trained on the first {TRAIN_FRAMES} frames)")
+    lp.add_argument("--feature", choices=FEATURE_KINDS, default="sift",
+                    help="features when no --vocab is given (default sift)")
+    lp.add_argument("--train-frames", type=int, default=TRAIN_FRAMES, metavar="N")
+    lp.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th frame")
+    d = LoopConfig()
+    lp.add_argument("--exclude-recent", type=int, default=d.exclude_recent, metavar="N",
+                    help=f"latest frames never matched (default {d.exclude_recent})")
+    lp.add_argument("--sequence", type=int, default=d.sequence, metavar="L",
+                    help=f"frames of sequence evidence; 1 = single-frame decisions (default {d.sequence})")
+    lp.add_argument("--velocities", default=",".join(map(str, d.velocities)), metavar="V,V,...",
+                    help="speed ratios of revisit to first visit searched (default 1.0)")
+    lp.add_argument("--min-score", type=float, default=d.min_score, metavar="S",
+                    help=f"least sequence score, in z units (default {d.min_score})")
+    lp.add_argument("--min-ratio", type=float, default=d.min_ratio, metavar="R",
+                    help=f"least normalised score with --sequence 1 (default {d.min_ratio})")
+    lp.add_argument("--consistency", type=int, default=d.consistency, metavar="K",
+                    help=f"frames in a row whose matches must agree (default {d.consistency})")
+    lp.add_argument("--min-inliers", type=int, default=d.verify.min_inliers, metavar="N",
+                    help=f"inliers of the geometric check (default {d.verify.min_inliers})")
+    lp.add_argument("--seed", type=int, default=0, metavar="S")
+    lp.add_argument("--json", action="store_true", help="one JSON line per loop, then a summary")
+    lp.add_argument("--plot", metavar="OUT.png", help="similarity matrix with loops (matplotlib)")
 
     r = sub.add_parser("remove", help="remove images from a database by id")
     r.add_argument("db", metavar="DB")
@@ -301,6 +330,55 @@ def _cmd_show(args) -> int:
         hits = db.query(feats, top=args.top, verify=True, verify_top=max(args.verify_top, args.top))
         draw(args.query, hits, args.output, feats.xy, [db.keypoints(h.id)["xy"] for h in hits])
     print(f"{args.output}: {args.query} and its top {len(hits)} results")
+    return 0
+
+
+def _cmd_loops(args) -> int:
+    from .loops import detect, plot_loops
+
+    try:
+        velocities = tuple(float(v) for v in args.velocities.split(","))
+    except ValueError:
+        raise Error(f"--velocities: not a comma-separated list of numbers: {args.velocities!r}") from None
+    verify = VerifyConfig(min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers,
+                          min_share_fundamental=0.0)
+    cfg = LoopConfig(exclude_recent=args.exclude_recent, sequence=args.sequence,
+                     velocities=velocities, min_score=args.min_score, min_ratio=args.min_ratio,
+                     consistency=args.consistency, verify=verify)
+    voc = Vocabulary.load(args.vocab) if args.vocab else None
+    names, results, loops = [], [], []
+    t0 = time.perf_counter()
+    for name, r in detect(args.source, voc, cfg, feature=args.feature, every=args.every,
+                          train_frames=args.train_frames, keep_scores=bool(args.plot),
+                          seed=args.seed):
+        if r.frame < 0:
+            print(f"vocabtree: warning: {r.reason}", file=sys.stderr)
+            continue
+        names.append(name)
+        results.append(r)
+        if r.loop is None:
+            continue
+        lo = r.loop
+        loops.append(lo)
+        if args.json:
+            print(json.dumps({"frame": lo.frame, "match": lo.match, "score": round(lo.score, 4),
+                              "inliers": lo.verification.inliers, "path": name,
+                              "match_path": names[lo.match]}), flush=True)
+        else:
+            print(f"loop: frame {lo.frame} -> {lo.match}  score {lo.score:.2f}  "
+                  f"{lo.verification.inliers} inliers ({lo.verification.model})  "
+                  f"{name} -> {names[lo.match]}", flush=True)
+    ms = [r.ms for r in results]
+    summary = {"frames": len(results), "loops": len(loops),
+               "ms_per_frame_median": round(float(np.median(ms)), 2) if ms else None,
+               "seconds": round(time.perf_counter() - t0, 2)}
+    if args.plot:
+        plot_loops(results, args.plot)
+    if args.json:
+        print(json.dumps({"summary": summary}))
+    else:
+        print(f"{summary['frames']} frames, {summary['loops']} loops, "
+              f"{summary['ms_per_frame_median']} ms a frame (median, features included)")
     return 0
 
 

@@ -79,9 +79,15 @@ class InvertedFile:
         alive: np.ndarray | None = None,
         df: np.ndarray | None = None,
         norms: tuple[np.ndarray, np.ndarray] | None = None,
+        idf: np.ndarray | None = None,
     ) -> None:
         scoring.check(weighting, "l1")
+        #: idf given once (as DBoW2 takes it from its training images) instead of recomputed from
+        #: the indexed images: then adding an image changes no other image's norms.
+        self.fixed_idf = None if idf is None else np.asarray(idf, np.float64)
         self.n_words = int(n_words)
+        if self.fixed_idf is not None and self.fixed_idf.shape != (self.n_words,):
+            raise ParameterError(f"idf has shape {self.fixed_idf.shape}, not ({self.n_words},)")
         self.weighting = weighting
         self.segments = list(segments or [])
         self.n_features = np.zeros(0, np.uint32) if n_features is None else n_features
@@ -114,9 +120,16 @@ class InvertedFile:
             "norm1": self.norm1, "norm2": self.norm2,
         }
 
+    def _current_idf(self) -> np.ndarray:
+        return self.fixed_idf if self.fixed_idf is not None else scoring.idf(self.df, self.n_images)
+
     def refresh(self) -> None:
-        """Recompute idf and every image's weight norms (after adds and removes)."""
-        g = scoring.word_factor(self.weighting, scoring.idf(self.df, self.n_images))
+        """Recompute idf and every image's weight norms (after adds and removes). With a fixed
+        idf the norms never change: :meth:`add` computed the new images', nothing is read."""
+        if self.fixed_idf is not None and hasattr(self, "norm1") and len(self.norm1) == self.n_slots:
+            self._set_weights(self.norm1, self.norm2)
+            return
+        g = scoring.word_factor(self.weighting, self._current_idf())
         norm1 = np.zeros(self.n_slots, np.float64)
         norm2 = np.zeros(self.n_slots, np.float64)
         use_count = scoring.uses_count(self.weighting)
@@ -125,7 +138,7 @@ class InvertedFile:
         self._set_weights(norm1.astype(np.float32), norm2.astype(np.float32))
 
     def _set_weights(self, norm1: np.ndarray, norm2: np.ndarray) -> None:
-        self.idf = scoring.idf(self.df, self.n_images)
+        self.idf = self._current_idf()
         self.g = scoring.word_factor(self.weighting, self.idf)
         self.norm1, self.norm2 = norm1, norm2
         self._scale: dict[str, np.ndarray] = {}
@@ -155,6 +168,11 @@ class InvertedFile:
         for w, _ in bows:
             df[w] += 1
         self.df = df.astype(np.int32)
+        if self.fixed_idf is not None:  # the new images' norms, the others' do not change
+            use_count = scoring.uses_count(self.weighting)
+            vals = [self.g[w] * (c if use_count else 1) for w, c in bows]
+            self.norm1 = np.concatenate([self.norm1, [v.sum() for v in vals]]).astype(np.float32)
+            self.norm2 = np.concatenate([self.norm2, [(v * v).sum() for v in vals]]).astype(np.float32)
         return np.arange(first, first + len(bows), dtype=np.int64)
 
     def remove(self, ids: np.ndarray, bows: list[tuple[np.ndarray, np.ndarray]]) -> None:

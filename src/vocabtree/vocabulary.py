@@ -191,11 +191,17 @@ class Vocabulary:
                 raise ParameterError(f"binary vocabulary needs uint8 descriptors, got {d.dtype}")
         elif d.dtype == np.uint8:
             raise ParameterError("float vocabulary given binary (uint8) descriptors")
-        args = (np.ascontiguousarray(d, dtype=want), self.centres, self.first_child,
-                self.n_children, self.word_of)
+        x, c = np.ascontiguousarray(d, dtype=want), self.centres
+        wide = self.binary and x.shape[1] % 8 == 0 and c.flags.c_contiguous
+        if wide:  # 8 bytes at a time (ORB, BRISK)
+            x, c = x.view(np.uint64), c.view(np.uint64)
+        args = (x, c, self.first_child, self.n_children, self.word_of)
         if beam == 1:
-            return (_kernels.descend_hamming if self.binary else _kernels.descend_l2)(*args)
-        fn = _kernels.descend_beam_hamming if self.binary else _kernels.descend_beam_l2
+            fn = (_kernels.descend_hamming64 if wide else _kernels.descend_hamming) if self.binary \
+                else _kernels.descend_l2
+            return fn(*args)
+        fn = (_kernels.descend_beam_hamming64 if wide else _kernels.descend_beam_hamming) \
+            if self.binary else _kernels.descend_beam_l2
         return fn(*args, beam, int(self.n_children.max()))
 
     @property

@@ -1,0 +1,81 @@
+"""Loop-closure benchmark on the corridor sequence: precision-recall, and time per frame.
+
+    python benchmarks/loops.py [--data ../shared/data] [--json]
+
+The sequence is corridor/ref frames 0-110 followed by corridor/query frames 0-110 (222 frames). A
+loop at query frame k is correct when its match is a ref frame in k's ground-truth list; any
+other loop (within the first traversal, or to an earlier query frame) is wrong. Recall = correct
+loops / 111 query frames.
+
+- **defaults**: the real CLI, ``vocabtree loops @list --json`` (SIFT, vocabulary trained on the
+  first 100 frames);
+- **sweep**: the same detector through the API on the same features, as ``min_score`` varies;
+- **ORB timing**: ``vocabtree loops`` with ``--feature orb``, median ms a frame (features,
+  quantisation, query, checks, add: everything but decoding).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from vocabtree import Vocabulary
+from vocabtree.features import FeatureConfig, extract_gray, list_images
+from vocabtree.loops import TRAIN_FRAMES, LoopConfig, LoopDetector, frames, sample_idf
+
+
+def vocabtree(*args: str) -> list[dict]:
+    out = subprocess.run([sys.executable, "-m", "vocabtree.cli", "--no-progress", *args],
+                         capture_output=True, text=True, check=True)
+    return [json.loads(line) for line in out.stdout.splitlines()]
+
+
+def score(loops: list[tuple[int, int]], n_ref: int, n_query: int, gt: dict[int, set[int]]) -> dict:
+    correct = sum(f >= n_ref and m < n_ref and m in gt.get(f - n_ref, set()) for f, m in loops)
+    return {"loops": len(loops), "correct": correct,
+            "precision": round(correct / len(loops), 4) if loops else None,
+            "recall": round(correct / n_query, 4)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args()
+    c = args.data / "corridor"
+    refs, queries = list_images([c / "ref"]), list_images([c / "query"])
+    gt = {int(k): set(v) for k, v in json.loads((c / "ground_truth.json").read_text()).items()}
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        lst = Path(tmp) / "sequence.txt"
+        lst.write_text("\n".join(refs + queries) + "\n")
+        rows = vocabtree("loops", f"@{lst}", "--json")
+        loops = [(r["frame"], r["match"]) for r in rows if "frame" in r]
+        out["defaults"] = {**score(loops, len(refs), len(queries), gt), **rows[-1]["summary"]}
+        rows = vocabtree("loops", f"@{lst}", "--json", "--feature", "orb")
+        out["orb"] = {**score([(r["frame"], r["match"]) for r in rows if "frame" in r],
+                              len(refs), len(queries), gt), **rows[-1]["summary"]}
+        # the sweep: features once, the detector once per threshold
+        cfg = FeatureConfig()
+        feats = [extract_gray(g, cfg, n) for n, g in frames(f"@{lst}")]
+        voc = Vocabulary.train([f.descriptors for f in feats[:TRAIN_FRAMES]], feature=cfg, seed=0,
+                               show_progress=False)
+        idf = sample_idf(voc, feats[:TRAIN_FRAMES])
+        sweep = []
+        for t in (1.0, 1.2, 1.4, 1.5, 1.6, 1.7, 1.8, 2.0, 2.2, 2.5):
+            det = LoopDetector(voc, dataclasses.replace(LoopConfig(), min_score=t), idf=idf)
+            found = [(r.loop.frame, r.loop.match) for r in map(det.process, feats) if r.loop]
+            sweep.append({"min_score": t, **score(found, len(refs), len(queries), gt)})
+        out["sweep"] = sweep
+        out["sift_features_per_frame_median"] = statistics.median(len(f) for f in feats)
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

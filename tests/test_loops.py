@@ -1,0 +1,145 @@
+"""Loop-closure detection: the detector on a synthetic route, the CLI on the corridor sequence."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from conftest import textured
+
+from vocabtree import Vocabulary
+from vocabtree.errors import ParameterError
+from vocabtree.features import FeatureConfig, extract_gray
+from vocabtree.invfile import InvertedFile
+from vocabtree.loops import LoopConfig, LoopDetector, frames, sample_idf
+from vocabtree.scoring import idf as idf_of
+
+N = 50  # frames per traversal
+
+
+def run(*args, ok=True):
+    out = subprocess.run([sys.executable, "-m", "vocabtree.cli", *map(str, args)],
+                         capture_output=True, text=True, timeout=600)
+    if ok:
+        assert out.returncode == 0, out.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def route(tmp_path_factory):
+    """Two traversals of one long textured wall: frames are 320x240 crops 40 px apart; the
+    second traversal is brighter and noisier. Written as JPEGs a_00..a_49, b_00..b_49."""
+    d = tmp_path_factory.mktemp("route")
+    wall = cv2.cvtColor(textured(7, (240, 320 + 40 * N)), cv2.COLOR_BGR2GRAY)
+    rng = np.random.default_rng(0)
+    for k in range(N):
+        crop = wall[:, 40 * k: 40 * k + 320]
+        cv2.imwrite(str(d / f"a_{k:02d}.jpg"), crop)
+        second = np.clip(crop * 1.15 + 12 + rng.normal(0, 4, crop.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(d / f"b_{k:02d}.jpg"), second)
+    return d
+
+
+def test_detector_finds_the_second_traversal(route):
+    cfg = FeatureConfig(kind="orb")
+    feats = [extract_gray(g, cfg, n) for n, g in frames(str(route))]
+    assert len(feats) == 2 * N
+    voc = Vocabulary.train([f.descriptors for f in feats[:N]], feature=cfg, seed=0)
+    # frames closer than 40 never match: the second traversal can only meet the first
+    det = LoopDetector(voc, LoopConfig(exclude_recent=40, sequence=10),
+                       idf=sample_idf(voc, feats[:N]))
+    results = [det.process(f) for f in feats[: 2 * N - 9]]  # second traversal up to frame 40
+    loops = [r.loop for r in results if r.loop]
+    assert all(lo.frame >= N for lo in loops)  # the first traversal never revisits
+    assert len(loops) >= N // 3
+    assert all(abs(lo.match - (lo.frame - N)) <= 1 for lo in loops)
+    assert all(lo.verification.verified for lo in loops)
+    assert {r.reason for r in results[:40]} <= {"first frame", "no frame old enough"}
+
+
+def test_fixed_idf_gives_the_scores_of_the_final_idf():
+    rng = np.random.default_rng(1)
+    bows = []
+    for _ in range(30):
+        w = np.unique(rng.integers(0, 200, 60)).astype(np.int32)
+        bows.append((w, rng.integers(1, 4, len(w)).astype(np.int64)))
+    dynamic = InvertedFile(200)
+    dynamic.add(bows)
+    dynamic.refresh()
+    fixed = InvertedFile(200, idf=idf_of(dynamic.df, 30))
+    for b in bows:  # one at a time: no image's norms are recomputed
+        fixed.add([b])
+        fixed.refresh()
+    for score in ("l1", "l2"):
+        np.testing.assert_allclose(fixed.scores(*bows[3], score=score),
+                                   dynamic.scores(*bows[3], score=score), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ParameterError):
+        InvertedFile(200, idf=np.ones(5))
+
+
+def test_bad_configs():
+    for kw in ({"exclude_recent": 0}, {"sequence": 0}, {"velocities": ()}, {"velocities": (0.0,)}):
+        with pytest.raises(ParameterError):
+            LoopConfig(**kw)
+
+
+def test_cli_on_a_video_and_a_plot(route, tmp_path):
+    video = tmp_path / "route.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 240))
+    for p in sorted(route.glob("*.jpg")):
+        writer.write(cv2.imread(str(p)))
+    writer.release()
+    out = run("loops", video, "--feature", "orb", "--exclude-recent", "40", "--sequence", "10",
+              "--train-frames", str(N), "--json", "--plot", tmp_path / "sim.png")
+    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    summary = rows[-1]["summary"]
+    assert summary["frames"] == 2 * N and summary["loops"] == len(rows) - 1 >= N // 3
+    for r in rows[:-1]:
+        assert set(r) == {"frame", "match", "score", "inliers", "path", "match_path"}
+        assert r["path"] == f"{video}#{r['frame']}" and r["match_path"] == f"{video}#{r['match']}"
+        if r["frame"] - N <= 40:  # closer than 40 frames to the second traversal's start
+            assert abs(r["match"] - (r["frame"] - N)) <= 1
+    assert (tmp_path / "sim.png").stat().st_size > 1000
+    # every other frame: half the frames
+    out = run("loops", video, "--feature", "orb", "--every", "2", "--exclude-recent", "20",
+              "--sequence", "5", "--train-frames", "25", "--json")
+    assert json.loads(out.stdout.splitlines()[-1])["summary"]["frames"] == N
+
+
+def test_cli_errors_are_one_line(route, tmp_path):
+    for args, message in (
+        (["loops", tmp_path / "missing.avi"], "file not found"),
+        (["loops", tmp_path / "nothing.txt"], "not a directory, @listfile or video file"),
+        (["loops", route, "--velocities", "1,x"], "--velocities"),
+    ):
+        out = run(*args, ok=False)
+        assert out.returncode != 0 and message in out.stderr and "Traceback" not in out.stderr
+    # a broken frame is skipped with a warning, the rest is processed
+    lst = tmp_path / "frames.txt"
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"\xff\xd8 not a jpeg")
+    paths = sorted(str(p) for p in route.glob("a_*.jpg"))
+    lst.write_text("\n".join([paths[0], str(broken), *paths[1:]]) + "\n")
+    out = run("loops", f"@{lst}", "--feature", "orb", "--train-frames", "10", "--json")
+    assert "broken.jpg" in out.stderr
+    assert json.loads(out.stdout.splitlines()[-1])["summary"]["frames"] == N
+
+
+def test_corridor_sequence_precision_and_recall(shared_data, tmp_path):
+    """The issue's protocol: ref 0-110 then query 0-110; default settings (SIFT)."""
+    c = shared_data / "corridor"
+    refs, queries = sorted((c / "ref").glob("*.jpg")), sorted((c / "query").glob("*.jpg"))
+    gt = {int(k): set(v) for k, v in json.loads((c / "ground_truth.json").read_text()).items()}
+    lst = tmp_path / "sequence.txt"
+    lst.write_text("\n".join(map(str, refs + queries)) + "\n")
+    rows = [json.loads(line) for line in run("loops", f"@{lst}", "--json").stdout.splitlines()]
+    loops = rows[:-1]
+    n = len(refs)
+    correct = [r for r in loops
+               if r["frame"] >= n and r["match"] < n and r["match"] in gt[r["frame"] - n]]
+    assert loops and len(correct) == len(loops)  # precision 1.00
+    assert len(correct) / len(queries) >= 0.35
