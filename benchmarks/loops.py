@@ -63,7 +63,10 @@ def main() -> None:
                               len(refs), len(queries), gt), **rows[-1]["summary"]}
         # the sweep: features once, the detector once per threshold
         cfg = FeatureConfig()
-        feats = [extract_gray(g, cfg, n) for n, g in frames(f"@{lst}")]
+        feats, start = [], None
+        for n, g in frames(f"@{lst}"):  # as `vocabtree loops` does: each frame starts its
+            feats.append(extract_gray(g, cfg, n, start=start))  # detector where the last settled
+            start = feats[-1].threshold
         voc = Vocabulary.train([f.descriptors for f in feats[:TRAIN_FRAMES]], feature=cfg, seed=0,
                                show_progress=False)
         idf = sample_idf(voc, feats[:TRAIN_FRAMES])

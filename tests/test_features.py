@@ -130,3 +130,20 @@ def test_list_images(tmp_path):
     got = list_images([str(tmp_path), "@" + str(lst)])
     assert got == [str(tmp_path / "a.PNG"), str(tmp_path / "b.jpg"), str(tmp_path / "sub" / "c.webp"),
                    "one.jpg", "two.png"]
+
+
+@pytest.mark.parametrize("kind", ["sift", "orb"])
+def test_threshold_ladder_and_its_start(kind):
+    from vocabtree.features import THRESHOLDS, extract_gray
+
+    flat = cv2.GaussianBlur(cv2.cvtColor(textured(3), cv2.COLOR_BGR2GRAY), (9, 9), 4)
+    cfg = FeatureConfig(kind=kind, max_features=2000)  # more than a blurred image gives
+    f = extract_gray(flat, cfg)
+    assert f.threshold == THRESHOLDS[kind][-1]  # the ladder went all the way down
+    again = extract_gray(flat, cfg, start=f.threshold)  # one pass at the floor: the same result
+    np.testing.assert_array_equal(again.xy, f.xy)
+    few = FeatureConfig(kind=kind, max_features=300)  # the first threshold finds that many
+    rich = extract_gray(cv2.cvtColor(textured(4), cv2.COLOR_BGR2GRAY), few)
+    assert rich.threshold == THRESHOLDS[kind][0]
+    low = extract_gray(cv2.cvtColor(textured(4), cv2.COLOR_BGR2GRAY), few, start=THRESHOLDS[kind][1])
+    assert low.threshold == THRESHOLDS[kind][1] and len(low) == len(rich)

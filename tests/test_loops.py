@@ -15,7 +15,7 @@ from vocabtree import Vocabulary
 from vocabtree.errors import ParameterError
 from vocabtree.features import FeatureConfig, extract_gray
 from vocabtree.invfile import InvertedFile
-from vocabtree.loops import LoopConfig, LoopDetector, frames, sample_idf
+from vocabtree.loops import LoopConfig, LoopDetector, frames, frames_for, sample_idf
 from vocabtree.scoring import idf as idf_of
 
 N = 50  # frames per traversal
@@ -104,10 +104,15 @@ def test_cli_on_a_video_and_a_plot(route, tmp_path):
         if r["frame"] - N <= 40:  # closer than 40 frames to the second traversal's start
             assert abs(r["match"] - (r["frame"] - N)) <= 1
     assert (tmp_path / "sim.png").stat().st_size > 1000
-    # every other frame: half the frames
-    out = run("loops", video, "--feature", "orb", "--every", "2", "--exclude-recent", "20",
+    # every other frame: half the frames; 4 s at 10 frames a second = 20 of those frames
+    out = run("loops", video, "--feature", "orb", "--every", "2", "--exclude-recent", "4s",
               "--sequence", "5", "--train-frames", "25", "--json")
     assert json.loads(out.stdout.splitlines()[-1])["summary"]["frames"] == N
+    assert frames_for("4s", str(video), every=2) == 20 and frames_for("7", str(video)) == 7
+    with pytest.raises(ParameterError, match="needs a video"):
+        frames_for("4s", str(route))
+    with pytest.raises(ParameterError, match="not a number"):
+        frames_for("four", str(video))
 
 
 def test_cli_errors_are_one_line(route, tmp_path):

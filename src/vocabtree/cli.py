@@ -98,8 +98,9 @@ def _parser() -> argparse.ArgumentParser:
     lp.add_argument("--train-frames", type=int, default=TRAIN_FRAMES, metavar="N")
     lp.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th frame")
     d = LoopConfig()
-    lp.add_argument("--exclude-recent", type=int, default=d.exclude_recent, metavar="N",
-                    help=f"latest frames never matched (default {d.exclude_recent})")
+    lp.add_argument("--exclude-recent", default=str(d.exclude_recent), metavar="N|Ts",
+                    help=f"latest frames never matched, in frames or (videos) seconds such as 4s "
+                         f"(default {d.exclude_recent} frames)")
     lp.add_argument("--sequence", type=int, default=d.sequence, metavar="L",
                     help=f"frames of sequence evidence; 1 = single-frame decisions (default {d.sequence})")
     lp.add_argument("--velocities", default=",".join(map(str, d.velocities)), metavar="V,V,...",
@@ -334,7 +335,7 @@ def _cmd_show(args) -> int:
 
 
 def _cmd_loops(args) -> int:
-    from .loops import detect, plot_loops
+    from .loops import detect, frames_for, plot_loops
 
     try:
         velocities = tuple(float(v) for v in args.velocities.split(","))
@@ -342,7 +343,8 @@ def _cmd_loops(args) -> int:
         raise Error(f"--velocities: not a comma-separated list of numbers: {args.velocities!r}") from None
     verify = VerifyConfig(min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers,
                           min_share_fundamental=0.0)
-    cfg = LoopConfig(exclude_recent=args.exclude_recent, sequence=args.sequence,
+    cfg = LoopConfig(exclude_recent=frames_for(args.exclude_recent, args.source, args.every),
+                     sequence=args.sequence,
                      velocities=velocities, min_score=args.min_score, min_ratio=args.min_ratio,
                      consistency=args.consistency, verify=verify)
     voc = Vocabulary.load(args.vocab) if args.vocab else None

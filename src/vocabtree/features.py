@@ -94,7 +94,8 @@ class Features:
 
     xy (n, 2) float32 pixel coordinates in the original image; size (n,) and angle (n,) float32
     (diameter in original pixels, degrees); descriptors (n, 128) float32 or (n, B) uint8;
-    width, height of the original image.
+    width, height of the original image; threshold: the detector threshold they were found at
+    (see :data:`THRESHOLDS`).
     """
 
     xy: np.ndarray
@@ -103,6 +104,7 @@ class Features:
     descriptors: np.ndarray
     width: int
     height: int
+    threshold: float | None = None
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -222,7 +224,12 @@ def spread(xy: np.ndarray, response: np.ndarray, n: int, width: int, height: int
 
 
 def _detect(gray: np.ndarray, config: FeatureConfig, threshold: float):
-    """Keypoints and descriptors at one threshold: the strongest candidates, then spread."""
+    """Keypoints chosen at one threshold (the strongest candidates, then spread) and the detector.
+
+    SIFT and ORB describe while they detect (one pyramid), so their descriptors come along;
+    BRISK and AKAZE, which detect without a cap, return ``None`` for them: only the chosen
+    keypoints are described, once, after the threshold is settled.
+    """
     n = config.max_features
     cand = max(n, int(n * CANDIDATES)) if config.grid > 1 else n
     det = _detector(config.kind, threshold, cand)
@@ -230,20 +237,18 @@ def _detect(gray: np.ndarray, config: FeatureConfig, threshold: float):
     if config.kind in ("sift", "rootsift", "orb"):
         kps, desc = det.detectAndCompute(gray, None)
         if desc is None or not kps:
-            return (), None
+            return det, (), None
         xy = np.array([k.pt for k in kps], np.float32)
         keep = spread(xy, np.array([k.response for k in kps]), n, w, h, config.grid)
-        return [kps[i] for i in keep], desc[keep]
-    # BRISK and AKAZE detect without a cap: choose first, then describe only the chosen
+        return det, [kps[i] for i in keep], desc[keep]
     kps = det.detect(gray, None)
     if not kps:
-        return (), None
+        return det, (), None
     resp = np.array([k.response for k in kps])
     top = np.argsort(-resp, kind="stable")[:cand]
     xy = np.array([kps[i].pt for i in top], np.float32)
     keep = top[spread(xy, resp[top], n, w, h, config.grid)]
-    kps, desc = det.compute(gray, [kps[i] for i in keep])
-    return (kps, desc) if kps else ((), None)
+    return det, [kps[i] for i in keep], None
 
 
 def work_scale(width: int, height: int, config: FeatureConfig) -> float:
@@ -257,8 +262,14 @@ def work_scale(width: int, height: int, config: FeatureConfig) -> float:
     return 1.0
 
 
-def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image>") -> Features:
-    """Features of an 8-bit gray image (raises :class:`ImageError` when none are found)."""
+def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image>",
+                 start: float | None = None) -> Features:
+    """Features of an 8-bit gray image (raises :class:`ImageError` when none are found).
+
+    The detector threshold is lowered along :data:`THRESHOLDS` until ``max_features`` are found.
+    ``start`` begins the ladder at that threshold instead of the first: a sequence's frames
+    resemble each other, so the threshold the previous frame settled on saves failed passes.
+    """
     h, w = gray.shape[:2]
     scale = work_scale(w, h, config)
     work = gray
@@ -267,10 +278,15 @@ def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image
         interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
         work = cv2.resize(gray, size, interpolation=interp)
     kps, desc = (), None
-    for threshold in THRESHOLDS[config.kind]:
-        kps, desc = _detect(work, config, threshold)
+    ladder = THRESHOLDS[config.kind]
+    if start is not None:
+        ladder = tuple(t for t in ladder if t <= start) or ladder[-1:]
+    for threshold in ladder:
+        det, kps, desc = _detect(work, config, threshold)
         if len(kps) >= config.max_features:
             break
+    if desc is None and kps:
+        kps, desc = det.compute(work, kps)  # may drop keypoints it cannot describe (borders)
     if desc is None or len(kps) == 0:
         raise ImageError(describe(name, "no features found"))
     xy = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
@@ -282,7 +298,7 @@ def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image
         d = desc.astype(np.float32)
         desc = np.sqrt(d / (np.abs(d).sum(axis=1, keepdims=True) + 1e-7))
     desc = np.ascontiguousarray(desc, dtype=np.uint8 if config.binary else np.float32)
-    return Features(xy, size, angle, desc, int(w), int(h))
+    return Features(xy, size, angle, desc, int(w), int(h), threshold)
 
 
 def extract(source: str | os.PathLike | bytes, config: FeatureConfig | None = None) -> Features:

@@ -13,6 +13,8 @@ far except the ``exclude_recent`` latest, then is added to an in-memory inverted
    candidate must reach ``min_score``. A single-frame decision (``sequence=1``) is the DBoW2
    normalised score instead: the best score over the score against the previous frame, at least
    ``min_ratio``.
+   Candidates that qualify are grouped into *islands* of frames at most ``island_gap`` apart
+   (DBoW2); the island with the largest summed score wins, and its best frame is the match.
 3. **Temporal consistency** (DBoW2). The matches of the last ``consistency`` frames must advance
    together: each within ``island_gap`` frames of its predecessor's match plus one.
 4. **Geometric verification** (:mod:`vocabtree.verify`) of ``frame`` against ``match``, which
@@ -161,6 +163,20 @@ class LoopDetector:
             best = np.maximum(best, np.where(ok, total / cfg.sequence, -np.inf))
         return best
 
+    def _island(self, values: np.ndarray, need: float) -> tuple[int | None, float | None]:
+        """DBoW2's islands: the candidates reaching ``need`` are grouped into runs of frames at
+        most ``island_gap`` apart; the run with the largest sum wins, and its best frame is the
+        match. Returns (match, its value), or (None, best value) when no candidate qualifies."""
+        ok = np.nonzero(values >= need)[0]
+        if not len(ok):
+            best = float(values.max()) if len(values) and np.isfinite(values.max()) else None
+            return None, best
+        breaks = np.nonzero(np.diff(ok) > self.config.island_gap + 1)[0] + 1
+        runs = np.split(ok, breaks)
+        run = max(runs, key=lambda r: (float(values[r].sum()), -int(r[0])))
+        match = int(run[np.argmax(values[run])])
+        return match, float(values[match])
+
     def _consistent(self, match: int) -> bool:
         chain = [*self._matches, match]
         if len(chain) < self.config.consistency or any(m is None for m in chain):
@@ -189,18 +205,16 @@ class LoopDetector:
             match = None
             if n_old < max(2, cfg.sequence):
                 reason = "no frame old enough"
-            elif cfg.sequence > 1:
-                seq = self._sequence_scores(n_old)
-                match = int(np.argmax(seq))
-                value = float(seq[match])
-                if not value >= cfg.min_score:
-                    reason, match = "sequence score below min_score", None
             else:
-                prev = float(scores[i - 1])
-                match = int(np.argmax(old))
-                value = float(old[match] / prev) if prev > 0 else 0.0
-                if not value >= cfg.min_ratio:
-                    reason, match = "score ratio below min_ratio", None
+                if cfg.sequence > 1:
+                    values, need, what = self._sequence_scores(n_old), cfg.min_score, "sequence score"
+                else:  # DBoW2's normalised score: against the previous frame's
+                    prev = float(scores[i - 1])
+                    values = old / prev if prev > 0 else np.zeros(n_old)
+                    need, what = cfg.min_ratio, "score ratio"
+                match, value = self._island(values, need)
+                if match is None:
+                    reason = f"{what} below {'min_score' if cfg.sequence > 1 else 'min_ratio'}"
             if match is not None:
                 if not self._consistent(match):
                     reason = "not temporally consistent"
@@ -242,6 +256,28 @@ def frames(source: str, every: int = 1) -> Iterator[tuple[str, np.ndarray | Imag
             yield name, e
 
 
+def frames_for(window: str, source: str, every: int = 1) -> int:
+    """A window given as frames (``"40"``) or seconds (``"4s"``, videos only: their frame rate
+    turns it into frames of the sequence taken every ``every``)."""
+    text = window.strip().lower()
+    try:
+        if not text.endswith("s"):
+            return int(text)
+        seconds = float(text[:-1])
+    except ValueError:
+        raise ParameterError(f"not a number of frames or seconds: {window!r}") from None
+    path = Path(source)
+    fps = 0.0
+    if path.suffix.lower() in VIDEO_SUFFIXES and path.is_file():
+        cap = cv2.VideoCapture(str(path))
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
+        cap.release()
+    if fps <= 0:
+        raise ParameterError(f"{source}: a window in seconds needs a video with a frame rate; "
+                             "give it in frames")
+    return max(1, int(np.ceil(seconds * fps / every)))
+
+
 def _video(path: Path, every: int) -> Iterator[tuple[str, np.ndarray]]:
     if not path.is_file():
         raise ImageError(describe(path, "file not found"))
@@ -281,15 +317,18 @@ def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig
     stream = frames(source, every)
     warm: list[tuple[str, Features | ImageError, float]] = []
 
+    last = {"threshold": None}  # a frame's detector starts where the previous one settled
+
     def extracted(item):
         name, gray = item
         if isinstance(gray, ImageError):
             return name, gray, 0.0
         t = time.perf_counter()
         try:
-            f = extract_gray(gray, cfg_feature, name)
+            f = extract_gray(gray, cfg_feature, name, start=last["threshold"])
         except ImageError as e:
             return name, e, 0.0
+        last["threshold"] = f.threshold
         return name, f, (time.perf_counter() - t) * 1e3
 
     for item in stream:
