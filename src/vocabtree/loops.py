@@ -64,9 +64,11 @@ class LoopConfig:
     exclude_recent: the latest frames never match (a corridor still looks alike 40 frames on).
     sequence: frames of sequence evidence (1: single-frame decisions with ``min_ratio``).
     velocities: speed ratios of the revisit to the first visit that paths may follow.
-    min_score: least mean z-score along the best path. consistency: frames in a row whose
-    matches must advance together, each within ``island_gap`` frames of the last plus one.
-    verify: the geometric check of the accepted pair.
+    min_score: least mean z-score along the best path. min_ratio: with ``sequence=1``, least
+    score against a candidate over the score against the previous frame (DBoW2). island_gap:
+    most frames between members of an island, and between consecutive matches. consistency:
+    frames in a row whose matches must advance together, each within ``island_gap`` frames of
+    the last plus one. verify: the geometric check of the accepted pair.
     """
 
     exclude_recent: int = 40
