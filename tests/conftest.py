@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -18,6 +20,15 @@ def shared_data() -> Path:
     if not (DATA / "ukbench56" / "images").is_dir():
         pytest.skip(f"evaluation data not found at {DATA}")
     return DATA
+
+
+def run(*args, ok=True) -> subprocess.CompletedProcess:
+    """The real ``vocabtree`` command with ``args``; asserts success unless ``ok=False``."""
+    out = subprocess.run([sys.executable, "-m", "vocabtree.cli", *map(str, args)],
+                         capture_output=True, text=True, timeout=600)
+    if ok:
+        assert out.returncode == 0, out.stderr
+    return out
 
 
 def textured(seed: int = 0, size: tuple[int, int] = (480, 640)) -> np.ndarray:

@@ -3,18 +3,9 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
-
-
-def run(*args, ok=True):
-    out = subprocess.run([sys.executable, "-m", "vocabtree.cli", *map(str, args)],
-                         capture_output=True, text=True, timeout=600)
-    if ok:
-        assert out.returncode == 0, out.stderr
-    return out
+from conftest import run
 
 
 @pytest.fixture(scope="module")

@@ -49,15 +49,21 @@ def test_kmeans_leaves_input_untouched():
     np.testing.assert_array_equal(x, before)
 
 
-@pytest.mark.parametrize("width", [0, 32, 61])  # float; 8-byte words (ORB); bytes (AKAZE)
-def test_descend_matches_reference(width):
-    rng = np.random.default_rng(2)
+def _random_tree(width: int, seed: int):
+    """3,000 random descriptors (width 0: float) and a 4x3 tree trained on them."""
+    rng = np.random.default_rng(seed)
     if width:
         x = rng.integers(0, 256, (3000, width), dtype=np.uint8)
     else:
         x = rng.random((3000, 16), dtype=np.float32)
     kind = {0: "sift", 32: "orb", 61: "akaze"}[width]
     voc = Vocabulary.train([x], feature=kind, branching=4, depth=3, seed=0)
+    return x, voc
+
+
+@pytest.mark.parametrize("width", [0, 32, 61])  # float; 8-byte words (ORB); bytes (AKAZE)
+def test_descend_matches_reference(width):
+    x, voc = _random_tree(width, 2)
     q = x[:200]
     got = voc.quantize(q)
     want = _reference.descend(q, voc.centres, voc.first_child, voc.n_children, voc.word_of)
@@ -101,13 +107,7 @@ def test_vote_matches_reference(kind, use_count):
 
 @pytest.mark.parametrize("width", [0, 32, 61])  # float; 8-byte words (ORB); bytes (AKAZE)
 def test_beam_descent_matches_reference(width):
-    rng = np.random.default_rng(4)
-    if width:
-        x = rng.integers(0, 256, (3000, width), dtype=np.uint8)
-    else:
-        x = rng.random((3000, 16), dtype=np.float32)
-    kind = {0: "sift", 32: "orb", 61: "akaze"}[width]
-    voc = Vocabulary.train([x], feature=kind, branching=4, depth=3, seed=0)
+    x, voc = _random_tree(width, 4)
     q = x[:150]
     np.testing.assert_array_equal(voc.quantize(q, beam=1), voc.quantize(q))  # beam 1 is greedy
     for beam in (2, 5):

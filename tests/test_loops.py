@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import cv2
 import numpy as np
 import pytest
-from conftest import textured
+from conftest import run, textured
 
 from vocabtree import Vocabulary
 from vocabtree.errors import ParameterError
@@ -19,14 +17,6 @@ from vocabtree.loops import LoopConfig, LoopDetector, frames, frames_for, sample
 from vocabtree.scoring import idf as idf_of
 
 N = 50  # frames per traversal
-
-
-def run(*args, ok=True):
-    out = subprocess.run([sys.executable, "-m", "vocabtree.cli", *map(str, args)],
-                         capture_output=True, text=True, timeout=600)
-    if ok:
-        assert out.returncode == 0, out.stderr
-    return out
 
 
 @pytest.fixture(scope="module")

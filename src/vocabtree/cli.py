@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -15,7 +16,7 @@ from . import __version__
 from .database import DEFAULT_BEAM, DEFAULT_SCORE_LEVELS, DEFAULT_VERIFY_TOP, Database
 from .errors import Error, ImageError
 from .features import FEATURE_KINDS, FeatureConfig, extract, list_images
-from .loops import TRAIN_FRAMES, LoopConfig
+from .loops import LOOP_VERIFY, TRAIN_FRAMES, LoopConfig
 from .scoring import SCORES, WEIGHTINGS
 from .store import is_database
 from .verify import VerifyConfig
@@ -341,8 +342,8 @@ def _cmd_loops(args) -> int:
         velocities = tuple(float(v) for v in args.velocities.split(","))
     except ValueError:
         raise Error(f"--velocities: not a comma-separated list of numbers: {args.velocities!r}") from None
-    verify = VerifyConfig(min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers,
-                          min_share_fundamental=0.0)
+    verify = dataclasses.replace(LOOP_VERIFY, min_inliers=args.min_inliers,
+                                 min_inliers_fundamental=args.min_inliers)
     cfg = LoopConfig(exclude_recent=frames_for(args.exclude_recent, args.source, args.every),
                      sequence=args.sequence,
                      velocities=velocities, min_score=args.min_score, min_ratio=args.min_ratio,
