@@ -26,8 +26,11 @@ import tempfile
 from pathlib import Path
 
 from vocabtree import Vocabulary
-from vocabtree.features import FeatureConfig, extract_gray, list_images
-from vocabtree.loops import TRAIN_FRAMES, LoopConfig, LoopDetector, frames, sample_idf
+from vocabtree.config import FeatureConfig, LoopConfig, default
+from vocabtree.features import extract_gray, frames, list_images
+from vocabtree.loops import LoopDetector, sample_idf
+
+TRAIN_FRAMES = default(LoopConfig, "train_frames")
 
 
 def vocabtree(*args: str) -> list[dict]:
@@ -64,10 +67,10 @@ def main() -> None:
         # the sweep: features once, the detector once per threshold
         cfg = FeatureConfig()
         feats, start = [], None
-        for n, g in frames(f"@{lst}"):  # as `vocabtree loops` does: each frame starts its
+        for n, g in frames(f"@{lst}", 1):  # as `vocabtree loops` does: each frame starts its
             feats.append(extract_gray(g, cfg, n, start=start))  # detector where the last settled
             start = feats[-1].threshold
-        voc = Vocabulary.train([f.descriptors for f in feats[:TRAIN_FRAMES]], feature=cfg, seed=0,
+        voc = Vocabulary.train([f.descriptors for f in feats[:TRAIN_FRAMES]], feature=cfg,
                                show_progress=False)
         idf = sample_idf(voc, feats[:TRAIN_FRAMES])
         sweep = []

@@ -18,8 +18,10 @@ import time
 import numpy as np
 
 from vocabtree import Vocabulary, extract_many
-from vocabtree.database import DEFAULT_BEAM
+from vocabtree.config import IndexConfig, default
 from vocabtree.features import list_images
+
+DEFAULT_BEAM = default(IndexConfig, "beam")
 
 
 def sift_like(n: int, seed: int) -> np.ndarray:

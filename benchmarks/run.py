@@ -23,8 +23,10 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from vocabtree import __version__  # noqa: E402
-from vocabtree import evaluate as ev  # noqa: E402
-from vocabtree.database import DEFAULT_BEAM  # noqa: E402
+from vocabtree import eval as ev  # noqa: E402
+from vocabtree.config import IndexConfig, TreeConfig, default  # noqa: E402
+
+DEFAULT_BEAM = default(IndexConfig, "beam")
 
 PROTOCOLS = {
     "ukb56+d": lambda d: ev.ukbench(d / "ukbench56" / "images", [d / "distractors"]),
@@ -33,7 +35,6 @@ PROTOCOLS = {
 }
 METRICS = {"ukb56+d": ["ns_score", "map", "recall@1"],
            "corridor": ["recall@1", "recall@5", "recall@10", "pr_auc", "recall@100%precision"]}
-SETTINGS = {"ukb56+d": {}, "corridor": {}}
 
 
 def summarise(name: str, system: str, settings: dict, runs: list[dict], seeds) -> dict:
@@ -48,7 +49,7 @@ def summarise(name: str, system: str, settings: dict, runs: list[dict], seeds) -
 
 
 def run_vocabtree(name, protocol, seeds) -> dict:
-    runs = [ev.run(protocol, ev.Settings(seed=s, **SETTINGS[name])) for s in seeds]
+    runs = [ev.run(protocol, ev.Settings(tree=TreeConfig(seed=s))) for s in seeds]
     row = summarise(name, "vocabtree", runs[0]["settings"], runs, seeds)
     row["version"] = __version__
     return row

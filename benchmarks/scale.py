@@ -21,9 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from vocabtree import container, scoring
-from vocabtree.invfile import InvertedFile, Segment, top_k
-from vocabtree.store import ARRAY_MAGIC
+from vocabtree.index import InvertedFile, Segment, bag_of_words, top_k
+from vocabtree.index.scores import SCORES
+from vocabtree.storage import container
+from vocabtree.storage.store import ARRAY_MAGIC
 
 
 def zipf_words(rng: np.random.Generator, cdf: np.ndarray, perm: np.ndarray, n: int) -> np.ndarray:
@@ -38,7 +39,7 @@ def build(args, rng, cdf, perm) -> tuple[InvertedFile, float]:
     for start in range(0, args.images, batch):
         n = min(batch, args.images - start)
         draws = zipf_words(rng, cdf, perm, n * args.words_per_image).reshape(n, -1)
-        inv.add([scoring.bag_of_words(row) for row in draws])
+        inv.add([bag_of_words(row) for row in draws])
         print(f"  built {start + n}/{args.images} images", file=sys.stderr)
     inv.maybe_compact(force=True)
     inv.refresh()
@@ -100,7 +101,7 @@ def main() -> None:
         inv = reopen(args.vocabulary, segs, state)
         open_s = time.perf_counter() - t
 
-        queries = [scoring.bag_of_words(zipf_words(rng, cdf, perm, args.words_per_image))
+        queries = [bag_of_words(zipf_words(rng, cdf, perm, args.words_per_image))
                    for _ in range(args.queries)]
         exact = time_queries(lambda q: top_k(inv.scores(*q), 10), queries)
         stopped = time_queries(lambda q: top_k(inv.scores(*q, stop_words=stop), 10), queries)
@@ -120,7 +121,7 @@ def main() -> None:
 
         def scipy_query(q):
             w, c = q
-            qv = sp.csr_matrix((scoring.query_weights(c, inv.g[w], "tf-idf", "dot"),
+            qv = sp.csr_matrix((SCORES["dot"].query_weights(c, inv.g[w], True),
                                 w, [0, len(w)]), shape=(1, args.vocabulary))
             return top_k((qv @ mat).toarray()[0], 10)
 

@@ -22,8 +22,10 @@ import time
 from pathlib import Path
 
 from vocabtree import Database, Vocabulary, extract_many
-from vocabtree.database import DEFAULT_VERIFY_TOP
+from vocabtree.config import QueryConfig, default
 from vocabtree.features import list_images
+
+DEFAULT_VERIFY_TOP = default(QueryConfig, "verify_top")
 
 
 def vocabtree(*args: str) -> str:

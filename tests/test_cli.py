@@ -106,7 +106,7 @@ def test_graf_verified_homographies(shared_data, tmp_path):
     their homographies are within 3 px (mean corner error) of the ground truth."""
     import numpy as np
 
-    from vocabtree.evaluate import corner_error
+    from vocabtree.eval import corner_error
 
     graf, dis = shared_data / "graf", shared_data / "distractors"
     imgs = [graf / f"img{i}.ppm" for i in range(1, 7)]

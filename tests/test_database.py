@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 from conftest import textured
 
-from vocabtree import Database, Error, FormatError, ParameterError, Vocabulary
-from vocabtree.evaluate import corner_error
-from vocabtree.features import FeatureConfig, extract
+from vocabtree import Busy, Database, Error, FormatError, ParameterError, Vocabulary
+from vocabtree.config import FeatureConfig
+from vocabtree.eval import corner_error
+from vocabtree.features import extract
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def test_add_query_remove_reopen(vocab, image_dir, tmp_path):
         info = again.info()
         assert info["images"] == 7 and info["postings"] > 0 and info["bytes_on_disk"] > 0
         kp = again.keypoints(1)
-        assert len(kp["xy"]) == len(kp["words"]) == again.images()[0]["n_features"]
+        assert len(kp["xy"]) == len(kp["words"]) == again.list()[0]["n_features"]
 
 
 def test_duplicates_and_bad_files_are_skipped(vocab, image_dir, tmp_path):
@@ -68,16 +69,26 @@ def test_duplicates_and_bad_files_are_skipped(vocab, image_dir, tmp_path):
         assert len(db) == 3
 
 
+def _idf_by_definition(db):
+    """ln(N / N_t) over the images in ``db``, from their stored words (floor 1e-3, unseen: ln N)."""
+    df = np.zeros(db.vocabulary.n_nodes)
+    rows = db.list()
+    for r in rows:
+        df[np.unique(db.vocabulary.terms(db.keypoints(r["id"])["words"], db.config.score_levels))] += 1
+    return np.maximum(np.log(len(rows) / np.maximum(df, 1)), 1e-3)
+
+
 def test_idf_follows_adds_and_removes(vocab, image_dir, tmp_path):
     imgs = sorted(str(p) for p in image_dir.glob("*.jpg"))
     with Database.create(tmp_path / "db", vocab) as db:
         db.add(imgs[:1])
         assert db.query(imgs[0], top=1)[0].score == pytest.approx(1.0, abs=1e-4)  # N = 1 works
+        np.testing.assert_allclose(db.idf(), 1e-3)  # every term is in the one image, or unseen
         db.add(imgs[1:])
-        before = db.index.idf.copy()
+        np.testing.assert_allclose(db.idf(), _idf_by_definition(db), rtol=1e-6)
         db.remove([3, 4])
-        assert not np.array_equal(before, db.index.idf)
-        assert db.index.n_images == 6
+        assert len(db) == 6
+        np.testing.assert_allclose(db.idf(), _idf_by_definition(db), rtol=1e-6)
 
 
 def test_open_errors(vocab, tmp_path):
@@ -108,7 +119,7 @@ def test_truncated_array_file_is_reported(vocab, image_dir, tmp_path):
 
 
 def test_second_writer_is_refused(vocab, tmp_path):
-    with Database.create(tmp_path / "db", vocab), pytest.raises(FormatError, match="another process"):
+    with Database.create(tmp_path / "db", vocab), pytest.raises(Busy, match="another process"):
         Database.open(tmp_path / "db", writable=True)
 
 
@@ -136,14 +147,14 @@ def test_sigkill_during_add_leaves_a_consistent_database(vocab, tmp_path):
     assert committed >= 2
     with Database.open(db) as d:
         n = len(d)
-        assert n < 24 and n == len(d.images())
+        assert n < 24 and n == len(d.list())
         assert d.query(str(src / "00.png"), top=1)[0].path == str(src / "00.png")
     # re-running the same add finishes the job
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     with Database.open(db) as d:
         assert len(d) == 24
-        assert sorted(r["path"] for r in d.images()) == sorted(str(p) for p in src.glob("*.png"))
+        assert sorted(r["path"] for r in d.list()) == sorted(str(p) for p in src.glob("*.png"))
         for name in ("05.png", "23.png"):
             assert d.query(str(src / name), top=1)[0].path == str(src / name)
     leftovers = [p.name for p in (db / "data").iterdir() if p.suffix == ".part"]
@@ -157,22 +168,24 @@ def test_add_features_api(vocab, tmp_path):
         assert db.query(feats[1], top=1)[0].path == "y"
 
 
-def test_reader_that_races_a_commit_maps_the_new_generation(vocab, image_dir, tmp_path):
-    from vocabtree import store
-
+def test_refresh_picks_up_another_writers_commits(vocab, image_dir, tmp_path):
     imgs = sorted(str(p) for p in image_dir.glob("*.jpg"))
     db = Database.create(tmp_path / "db", vocab)
     db.add(imgs[:1])
-    stale = store.Store.open(tmp_path / "db")  # a reader that has read generation N ...
+    reader = Database.open(tmp_path / "db")  # maps generation N ...
     for p in imgs[1:]:
         db.add([p])  # ... while the writer commits and merges segments away
     db.add_features([extract(cv2.imencode(".png", textured(70 + i))[1].tobytes()) for i in range(3)],
                     ["a", "b", "c"])
-    assert not all(stale.path(n).exists() for n in stale.generation["segments"])
-    reader = Database(stale, Vocabulary.load(tmp_path / "db" / "vocabulary.vtv"))
-    assert len(reader) == 11
+    assert len(reader) == 1 and reader.query(imgs[0], top=1)[0].path == imgs[0]  # its snapshot
+    assert reader.refresh() is True and reader.refresh() is False
+    assert len(reader) == 11 and reader.query(imgs[5], top=1)[0].path == imgs[5]
+    assert [r["path"] for r in reader.list(offset=8, limit=2)] == ["a", "b"]
     reader.close()
     db.close()
+    with pytest.raises(Error, match="closed"):
+        reader.query(imgs[0])
+    assert repr(reader) == "Database(closed)"
 
 
 @pytest.mark.parametrize("kind", ["sift", "orb"])
@@ -201,7 +214,7 @@ def test_verify_refuses_a_database_without_descriptors(vocab, image_dir, tmp_pat
     with Database.create(tmp_path / "db", vocab) as db:
         img = str(next(image_dir.glob("*.jpg")))
         db.add([img])
-        stored = db.keypoints(db.images()[0]["id"])
+        stored = db.keypoints(db.list()[0]["id"])
         assert stored["desc"].dtype == np.uint8 and len(stored["desc"]) == len(stored["xy"])
         db.keypoints = lambda _id: {k: v for k, v in stored.items() if k != "desc"}  # format 1
         with pytest.raises(Error, match="without stored descriptors; rebuild it to verify"):

@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import run
 
 from vocabtree import FormatError
-from vocabtree import evaluate as ev
+from vocabtree import eval as ev
+from vocabtree.config import QueryConfig, TreeConfig
 
 
 def test_average_precision_hand_cases():
@@ -106,7 +108,8 @@ def test_evaluate_homography_on_graf(shared_data, tmp_path):
     from vocabtree.cli import main
 
     seq = shared_data / "graf"
-    res = ev.run(ev.homography(seq), ev.Settings(depth=3, verify=True), tmp_path / "work")
+    settings = ev.Settings(tree=TreeConfig(depth=3), query=QueryConfig(verify=True))
+    res = ev.run(ev.homography(seq), settings, tmp_path / "work")
     assert set(res["ranks"]) == {f"img{i}.ppm" for i in range(2, 7)}
     assert res["ranks"]["img2.ppm"] == 1  # the smallest viewpoint change ranks first
     assert res["recall@1"] == 1.0  # the query itself (in the database) is no miss
@@ -118,8 +121,6 @@ def test_evaluate_homography_on_graf(shared_data, tmp_path):
 
 def test_evaluate_ukbench_reproduces_train_add_query(shared_data, tmp_path):
     """`evaluate ukbench` gives exactly the N-S score of train / add / query --top 4."""
-    from test_cli import run
-
     root = tmp_path / "ukb"
     root.mkdir()
     for src in sorted((shared_data / "ukbench56" / "images").glob("*.jpg"))[:16]:

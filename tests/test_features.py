@@ -11,7 +11,7 @@ import pytest
 from conftest import textured
 
 from vocabtree import FeatureConfig, ImageError, extract
-from vocabtree.features import decode, extract_gray, extract_many, list_images
+from vocabtree.features import decode, extract_gray, extract_many, extractor, list_images
 
 
 def encode(img, ext, params=()):
@@ -134,16 +134,16 @@ def test_list_images(tmp_path):
 
 @pytest.mark.parametrize("kind", ["sift", "orb"])
 def test_threshold_ladder_and_its_start(kind):
-    from vocabtree.features import THRESHOLDS, extract_gray
+    ladder = extractor(kind).thresholds
 
     flat = cv2.GaussianBlur(cv2.cvtColor(textured(3), cv2.COLOR_BGR2GRAY), (9, 9), 4)
     cfg = FeatureConfig(kind=kind, max_features=2000)  # more than a blurred image gives
     f = extract_gray(flat, cfg)
-    assert f.threshold == THRESHOLDS[kind][-1]  # the ladder went all the way down
+    assert f.threshold == ladder[-1]  # the ladder went all the way down
     again = extract_gray(flat, cfg, start=f.threshold)  # one pass at the floor: the same result
     np.testing.assert_array_equal(again.xy, f.xy)
     few = FeatureConfig(kind=kind, max_features=300)  # the first threshold finds that many
     rich = extract_gray(cv2.cvtColor(textured(4), cv2.COLOR_BGR2GRAY), few)
-    assert rich.threshold == THRESHOLDS[kind][0]
-    low = extract_gray(cv2.cvtColor(textured(4), cv2.COLOR_BGR2GRAY), few, start=THRESHOLDS[kind][1])
-    assert low.threshold == THRESHOLDS[kind][1] and len(low) == len(rich)
+    assert rich.threshold == ladder[0]
+    low = extract_gray(cv2.cvtColor(textured(4), cv2.COLOR_BGR2GRAY), few, start=ladder[1])
+    assert low.threshold == ladder[1] and len(low) == len(rich)

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import reference
 
-from vocabtree import Vocabulary, _kernels, _reference
-from vocabtree.kmeans import kmeans, kmeans_segments
+from vocabtree import Vocabulary, kernels
+from vocabtree.vocab import kmeans, kmeans_segments
 
 
 @pytest.mark.parametrize("binary", [False, True])
@@ -21,7 +22,7 @@ def test_kmeans_segments_match_reference(binary):
     c, kc, labels = kmeans_segments(x, lo, hi, 8, rng=np.random.default_rng(5), max_iter=15)
     u = np.random.default_rng(5).random((4, 8))
     for s in range(4):
-        rc, rl = _reference.kmeans_one(x[lo[s] : hi[s]], 8, 15, 1e-4, u[s])
+        rc, rl = reference.kmeans_one(x[lo[s] : hi[s]], 8, 15, 1e-4, u[s])
         assert kc[s] == len(rc)
         np.testing.assert_array_equal(labels[lo[s] : hi[s]], rl)
         np.testing.assert_allclose(c[s, : kc[s]], rc, rtol=1e-5, atol=1e-5)
@@ -66,7 +67,7 @@ def test_descend_matches_reference(width):
     x, voc = _random_tree(width, 2)
     q = x[:200]
     got = voc.quantize(q)
-    want = _reference.descend(q, voc.centres, voc.first_child, voc.n_children, voc.word_of)
+    want = reference.descend(q, voc.centres, voc.first_child, voc.n_children, voc.word_of)
     np.testing.assert_array_equal(got, want)
     assert got.min() >= 0 and got.max() < voc.n_words
 
@@ -76,8 +77,8 @@ def test_build_csr_matches_reference():
     words = rng.integers(0, 50, 1000).astype(np.int32)
     images = np.sort(rng.integers(0, 30, 1000)).astype(np.int32)
     counts = rng.integers(1, 9, 1000).astype(np.uint16)
-    got = _kernels.build_csr(words, images, counts, 50)
-    want = _reference.build_csr(words, images, counts, 50)
+    got = kernels.build_csr(words, images, counts, 50)
+    want = reference.build_csr(words, images, counts, 50)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(g, w)
 
@@ -91,17 +92,17 @@ def test_vote_matches_reference(kind, use_count):
     words = rng.integers(0, n_words, 20000).astype(np.int32)
     images = np.sort(rng.integers(0, n_img, 20000)).astype(np.int32)
     counts = rng.integers(1, 5, 20000).astype(np.uint16)
-    offsets, ids, cnt = _kernels.build_csr(words, images, counts, n_words)
+    offsets, ids, cnt = kernels.build_csr(words, images, counts, n_words)
     qwords = rng.choice(n_words, 25, replace=False)
     qw = rng.random(25).astype(np.float32) + 0.01
     gw = rng.random(25).astype(np.float32) + 0.1
     scale = (rng.random(n_img) + 0.1).astype(np.float32) / 10
-    want = _reference.vote(
+    want = reference.vote(
         n_img, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind
     )
     for threads in (1, 2, 3):
         acc = np.zeros((threads, n_img), np.float32)
-        _kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
+        kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
         np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)
 
 
@@ -111,11 +112,11 @@ def test_beam_descent_matches_reference(width):
     q = x[:150]
     np.testing.assert_array_equal(voc.quantize(q, beam=1), voc.quantize(q))  # beam 1 is greedy
     for beam in (2, 5):
-        want = _reference.descend_beam(q, voc.centres, voc.first_child, voc.n_children, voc.word_of, beam)
+        want = reference.descend_beam(q, voc.centres, voc.first_child, voc.n_children, voc.word_of, beam)
         np.testing.assert_array_equal(voc.quantize(q, beam=beam), want)
     # a beam as wide as the tree finds the nearest leaf centre exactly
     leaves = np.nonzero(voc.word_of >= 0)[0]
-    exact = voc.word_of[leaves[np.argmin(_reference.distances(q, voc.centres[leaves]), axis=1)]]
+    exact = voc.word_of[leaves[np.argmin(reference.distances(q, voc.centres[leaves]), axis=1)]]
     np.testing.assert_array_equal(voc.quantize(q, beam=len(leaves)), exact)
 
 
@@ -127,5 +128,5 @@ def test_hamming64_is_the_bit_count():
     a64, b64 = a.view(np.uint64), b.view(np.uint64)
     for i in range(50):
         want = int(np.unpackbits(a[i] ^ b[i]).sum())
-        assert _kernels._hamming64(a64, i, b64, i) == want
-    assert _kernels._hamming64(a64, 0, b64, 0) == 256
+        assert kernels._hamming64(a64, i, b64, i) == want
+    assert kernels._hamming64(a64, 0, b64, 0) == 256

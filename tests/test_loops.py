@@ -10,11 +10,12 @@ import pytest
 from conftest import run, textured
 
 from vocabtree import Vocabulary
+from vocabtree.config import FeatureConfig, LoopConfig
 from vocabtree.errors import ParameterError
-from vocabtree.features import FeatureConfig, extract_gray
-from vocabtree.invfile import InvertedFile
-from vocabtree.loops import LoopConfig, LoopDetector, frames, frames_for, sample_idf
-from vocabtree.scoring import idf as idf_of
+from vocabtree.features import extract_gray, frames, frames_for
+from vocabtree.index import InvertedFile
+from vocabtree.index import idf as idf_of
+from vocabtree.loops import LoopDetector, sample_idf
 
 N = 50  # frames per traversal
 
@@ -36,7 +37,7 @@ def route(tmp_path_factory):
 
 def test_detector_finds_the_second_traversal(route):
     cfg = FeatureConfig(kind="orb")
-    feats = [extract_gray(g, cfg, n) for n, g in frames(str(route))]
+    feats = [extract_gray(g, cfg, n) for n, g in frames(str(route), 1)]
     assert len(feats) == 2 * N
     voc = Vocabulary.train([f.descriptors for f in feats[:N]], feature=cfg, seed=0)
     # frames closer than 40 never match: the second traversal can only meet the first
@@ -98,11 +99,11 @@ def test_cli_on_a_video_and_a_plot(route, tmp_path):
     out = run("loops", video, "--feature", "orb", "--every", "2", "--exclude-recent", "4s",
               "--sequence", "5", "--train-frames", "25", "--json")
     assert json.loads(out.stdout.splitlines()[-1])["summary"]["frames"] == N
-    assert frames_for("4s", str(video), every=2) == 20 and frames_for("7", str(video)) == 7
+    assert frames_for("4s", str(video), every=2) == 20 and frames_for("7", str(video), 1) == 7
     with pytest.raises(ParameterError, match="needs a video"):
-        frames_for("4s", str(route))
+        frames_for("4s", str(route), 1)
     with pytest.raises(ParameterError, match="not a number"):
-        frames_for("four", str(video))
+        frames_for("four", str(video), 1)
 
 
 def test_cli_errors_are_one_line(route, tmp_path):

@@ -4,21 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import reference
 
-from vocabtree import InvertedFile, _reference, scoring
-from vocabtree.invfile import top_k
+from vocabtree.config import SCORES, WEIGHTINGS
+from vocabtree.index import InvertedFile, bag_of_words, idf, top_k
 
 
 def random_bows(rng, n, n_words):
     bows = []
     for _ in range(n):
         words = rng.zipf(1.3, int(rng.integers(5, 60))) % n_words
-        bows.append(scoring.bag_of_words(words))
+        bows.append(bag_of_words(words))
     return bows
 
 
-@pytest.mark.parametrize("score", list(scoring.SCORES))
-@pytest.mark.parametrize("weighting", scoring.WEIGHTINGS)
+@pytest.mark.parametrize("score", list(SCORES))
+@pytest.mark.parametrize("weighting", WEIGHTINGS)
 def test_vote_equals_dense_reference(score, weighting):
     rng = np.random.default_rng(7)
     n_words = 200
@@ -31,11 +32,11 @@ def test_vote_equals_dense_reference(score, weighting):
     atol = 1e-3 if score == "l2" else 1e-4
     for q in random_bows(rng, 5, n_words) + [bows[3]]:
         got = inv.scores(*q, score=score)
-        want = _reference.dense_scores(bows, q, n_words, weighting, score)
+        want = reference.dense_scores(bows, q, n_words, weighting, score)
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=atol)
 
 
-@pytest.mark.parametrize("score", list(scoring.SCORES))
+@pytest.mark.parametrize("score", list(SCORES))
 def test_remove_and_compact_keep_scores_exact(score):
     rng = np.random.default_rng(8)
     n_words = 150
@@ -47,7 +48,7 @@ def test_remove_and_compact_keep_scores_exact(score):
     inv.refresh()
     live = [i for i in range(20) if i not in gone]
     q = random_bows(rng, 1, n_words)[0]
-    want = _reference.dense_scores([bows[i] for i in live], q, n_words, "tf-idf", score)
+    want = reference.dense_scores([bows[i] for i in live], q, n_words, "tf-idf", score)
     got = inv.scores(*q, score=score)
     assert np.all(np.isneginf(got[gone]))
     atol = 1e-3 if score == "l2" else 1e-4
@@ -61,20 +62,20 @@ def test_remove_and_compact_keep_scores_exact(score):
 def test_idf_guards():
     # one image indexed: every idf would be ln(1/1) = 0; the floor keeps scores meaningful
     inv = InvertedFile(10)
-    inv.add([scoring.bag_of_words(np.array([1, 2, 3]))])
+    inv.add([bag_of_words(np.array([1, 2, 3]))])
     inv.refresh()
     assert np.all(inv.idf > 0)
-    s = inv.scores(*scoring.bag_of_words(np.array([1, 2, 3])))
+    s = inv.scores(*bag_of_words(np.array([1, 2, 3])))
     assert s[0] == pytest.approx(1.0, abs=1e-5)
-    assert scoring.idf(np.array([0, 1, 4]), 4).tolist() == pytest.approx([np.log(4), np.log(4), 1e-3])
+    assert idf(np.array([0, 1, 4]), 4).tolist() == pytest.approx([np.log(4), np.log(4), 1e-3])
 
 
 def test_stop_words_drop_frequent_words():
-    bows = [scoring.bag_of_words(np.array([0, 1, i + 2])) for i in range(5)]
+    bows = [bag_of_words(np.array([0, 1, i + 2])) for i in range(5)]
     inv = InvertedFile(10)
     inv.add(bows)
     inv.refresh()
-    q = scoring.bag_of_words(np.array([0, 1, 4]))
+    q = bag_of_words(np.array([0, 1, 4]))
     full = inv.scores(*q)
     stopped = inv.scores(*q, stop_words=2)  # words 0 and 1 are in every image
     assert stopped[2] > 0 and np.count_nonzero(stopped > 0) == 1

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import reference
 
-from vocabtree import _kernels, _reference
+from vocabtree import kernels
 from vocabtree.errors import ParameterError
-from vocabtree.evaluate import corner_error
-from vocabtree.verify import Side, Verification, VerifyConfig, rerank, storable, verify_pair
+from vocabtree.eval import corner_error
+from vocabtree.features import extractor
+from vocabtree.verify import Side, Verification, VerifyConfig, rerank, verify_pair
 
 
 @pytest.mark.parametrize("binary", [False, True])
@@ -28,9 +30,9 @@ def test_match_kernel_matches_reference(binary):
         dn[:40] = qn[:40]
         ratio = 0.8 if binary else 0.64
         qo, do = np.argsort(qn, kind="stable"), np.argsort(dn, kind="stable")
-        fn = _kernels.match_hamming if binary else _kernels.match_l2
+        fn = kernels.match_hamming if binary else kernels.match_l2
         qi, di = fn(qd, qo, qn[qo], dd, do, dn[do], np.float32(ratio))
-        ri, rj = _reference.match(qd, qn, dd, dn, ratio, binary)
+        ri, rj = reference.match(qd, qn, dd, dn, ratio, binary)
         np.testing.assert_array_equal(qi, ri)
         np.testing.assert_array_equal(di, rj)
         if trial == 0:
@@ -40,10 +42,10 @@ def test_match_kernel_matches_reference(binary):
 def test_match_kernel_empty_and_disjoint_nodes():
     d = np.zeros((3, 4), np.float32)
     order = np.arange(3)
-    qi, di = _kernels.match_l2(d, order, np.array([0, 0, 0], np.int32), d, order,
+    qi, di = kernels.match_l2(d, order, np.array([0, 0, 0], np.int32), d, order,
                                np.array([1, 1, 1], np.int32), np.float32(0.8))
     assert len(qi) == len(di) == 0
-    qi, _ = _kernels.match_l2(d[:0], order[:0], np.zeros(0, np.int32), d, order,
+    qi, _ = kernels.match_l2(d[:0], order[:0], np.zeros(0, np.int32), d, order,
                               np.zeros(3, np.int32), np.float32(0.8))
     assert len(qi) == 0
 
@@ -63,8 +65,8 @@ def _pair(rng, xy_q, xy_d, n_out, q_scale=1.0, d_scale=1.0, size=(640, 480)):
     q_xy = np.concatenate([xy_q, rng.random((n_out, 2)) * [w, h]]).astype(np.float32)
     d_xy = np.concatenate([xy_d, rng.random((n_out, 2)) * [w, h]]).astype(np.float32)
     nodes = np.zeros(n + n_out, np.int32)  # one node: matching is by descriptor alone
-    return (Side(q_xy, storable(q_desc, "sift"), nodes, q_scale),
-            Side(d_xy, storable(d_desc, "sift"), nodes, d_scale))
+    return (Side(q_xy, extractor("sift").storable(q_desc), nodes, q_scale),
+            Side(d_xy, extractor("sift").storable(d_desc), nodes, d_scale))
 
 
 def _apply(h, xy):
@@ -150,12 +152,12 @@ def test_rerank_verified_first_by_inliers_then_error_then_score_order():
 
 def test_storable_descriptors():
     sift = np.array([[0.0, 3.0, 255.0, 17.0]], np.float32)
-    np.testing.assert_array_equal(storable(sift, "sift"), [[0, 3, 255, 17]])
+    np.testing.assert_array_equal(extractor("sift").storable(sift), [[0, 3, 255, 17]])
     root = np.array([[0.0, 0.5, 1.0]], np.float32)
-    np.testing.assert_array_equal(storable(root, "rootsift"), [[0, 128, 255]])
+    np.testing.assert_array_equal(extractor("rootsift").storable(root), [[0, 128, 255]])
     orb = np.array([[1, 2, 250]], np.uint8)
-    assert storable(orb, "orb").dtype == np.uint8
-    np.testing.assert_array_equal(storable(orb, "orb"), orb)
+    assert extractor("orb").storable(orb).dtype == np.uint8
+    np.testing.assert_array_equal(extractor("orb").storable(orb), orb)
 
 
 @pytest.mark.parametrize("kw", [{"ratio": 0}, {"ratio": 1.5}, {"threshold": 0}, {"min_inliers": 3},

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from vocabtree import FormatError, ParameterError, Vocabulary
-from vocabtree.vocabulary import DEFAULT_DEPTH, Reservoir
+from vocabtree.config import TreeConfig, default
+from vocabtree.vocab.train import Reservoir
 
 
 def blobs(seed=0, n=4000, d=32):
@@ -71,9 +72,9 @@ def test_binary_vocabulary_uses_hamming():
 def test_default_depth_stops_at_single_descriptors():
     x = blobs(n=300)
     voc = Vocabulary.train([x], branching=4, seed=0)
-    assert voc.depth == DEFAULT_DEPTH
+    assert voc.depth == default(TreeConfig, "depth")
     assert voc.n_words <= len(np.unique(x, axis=0))  # no leaf without a training descriptor
-    assert int(voc.level.max()) <= DEFAULT_DEPTH
+    assert int(voc.level.max()) <= default(TreeConfig, "depth")
 
 
 def test_terms_of_shallow_leaves_never_reach_the_root():

@@ -1,18 +1,26 @@
 """vocabtree: visual place recognition and image retrieval with a vocabulary tree."""
 
+from .config import (
+    AddConfig,
+    FeatureConfig,
+    IndexConfig,
+    LoopConfig,
+    QueryConfig,
+    TreeConfig,
+    VerifyConfig,
+)
 from .database import AddReport, Database, Hit
-from .errors import Error, FormatError, ImageError, ParameterError
-from .features import FeatureConfig, Features, extract, extract_many
-from .invfile import InvertedFile
-from .loops import Loop, LoopConfig, LoopDetector
-from .verify import Verification, VerifyConfig
-from .vocabulary import Vocabulary
+from .errors import Busy, Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly
+from .features import Features, extract, extract_many, list_images
+from .loops import Loop, LoopDetector
+from .verify import Verification
+from .vocab import Vocabulary
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Error", "FormatError", "ImageError", "ParameterError",
-    "FeatureConfig", "Features", "extract", "extract_many",
-    "Vocabulary", "Database", "Hit", "AddReport", "InvertedFile",
-    "Verification", "VerifyConfig", "LoopDetector", "LoopConfig", "Loop",
+    "AddConfig", "FeatureConfig", "IndexConfig", "LoopConfig", "QueryConfig", "TreeConfig", "VerifyConfig",
+    "Error", "FormatError", "ImageError", "ParameterError", "NotFound", "Busy", "ReadOnly",
+    "Features", "extract", "extract_many", "list_images",
+    "Vocabulary", "Database", "Hit", "AddReport", "Verification", "LoopDetector", "Loop",
 ]

@@ -17,10 +17,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .config import FeatureConfig, TreeConfig
 from .database import Database
 from .errors import Error
-from .features import FeatureConfig
-from .vocabulary import Vocabulary
+from .vocab import Vocabulary
 
 PHOTOS = (
     "astronaut.png", "camera.png", "chelsea.png", "coffee.png", "coins.png", "brick.png",
@@ -58,18 +58,13 @@ def random_view(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return (np.clip(f, 0, 1) * 255).astype(np.uint8)
 
 
-def run_demo(
-    feature: str = "sift", seed: int = 0, as_json: bool = False, keep: str | None = None,
-    show_progress: bool | None = None,
-) -> int:
-    """Build, query and score the demo database; print a ranked table; returns an exit status."""
+def make_views(work: Path, seed: int) -> tuple[list[str], list[tuple[str, str]]]:
+    """Write the photos to ``work/database`` and two random views of each to ``work/queries``;
+    returns the database paths and the (query, expected database image) pairs."""
     src = photo_dir()
     photos = [src / p for p in PHOTOS if (src / p).is_file()]
     if len(photos) < 4:
         raise Error(f"{src}: scikit-image's bundled photos not found")
-    work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="vocabtree-demo-"))
-    if keep and (work / "demo.vtdb").exists():
-        shutil.rmtree(work / "demo.vtdb")
     (work / "database").mkdir(parents=True, exist_ok=True)
     (work / "queries").mkdir(exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -80,13 +75,24 @@ def run_demo(
         cv2.imwrite(str(dst), img)
         db_paths.append(str(dst))
         for v in range(VIEWS_PER_PHOTO):
-            view = random_view(img, rng)
             q = work / "queries" / f"{p.stem}_view{v}.jpg"
-            cv2.imwrite(str(q), view, [cv2.IMWRITE_JPEG_QUALITY, 90])
+            cv2.imwrite(str(q), random_view(img, rng), [cv2.IMWRITE_JPEG_QUALITY, 90])
             queries.append((str(q), str(dst)))
+    return db_paths, queries
+
+
+def run_demo(
+    feature: str = "sift", seed: int = 0, as_json: bool = False, keep: str | None = None,
+    show_progress: bool | None = None,
+) -> int:
+    """Build, query and score the demo database; print a ranked table; returns an exit status."""
+    work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="vocabtree-demo-"))
+    if keep and (work / "demo.vtdb").exists():
+        shutil.rmtree(work / "demo.vtdb")
     try:
+        db_paths, queries = make_views(work, seed)
         t0 = time.perf_counter()
-        voc = Vocabulary.train(db_paths, feature=FeatureConfig(kind=feature), seed=seed,
+        voc = Vocabulary.train(db_paths, TreeConfig(seed=seed), feature=FeatureConfig(kind=feature),
                                show_progress=show_progress)
         train_s = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -105,10 +111,10 @@ def run_demo(
     finally:
         if not keep:
             shutil.rmtree(work, ignore_errors=True)
-    top1 = float(np.mean([r["rank"] == 1 for r in rows]))
     summary = {
         "database_images": len(db_paths), "queries": len(rows), "feature": feature,
-        "words": voc.n_words, "depth": voc.depth, "top1_accuracy": round(top1, 4),
+        "words": voc.n_words, "depth": voc.depth,
+        "top1_accuracy": round(float(np.mean([r["rank"] == 1 for r in rows])), 4),
         "mean_rank": round(float(np.mean([r["rank"] or len(db_paths) for r in rows])), 3),
         "train_s": round(train_s, 2), "add_ms_per_image": round(add_ms, 1),
         "query_ms_median": round(float(np.median(times)) * 1e3, 1),
@@ -116,17 +122,22 @@ def run_demo(
     if as_json:
         print(json.dumps({**summary, "results": rows}))
     else:
-        print(f"vocabtree demo: {len(db_paths)} photos from scikit-image, {len(rows)} queries "
-              f"(each a random viewpoint + lighting change of one photo)\n")
-        print(f"{'query':32s} {'expected':24s} {'top result':24s} {'score':>6s} {'rank':>4s}")
-        for r in rows:
-            mark = "ok" if r["rank"] == 1 else "MISS"
-            print(f"{r['query']:32s} {r['truth']:24s} {r['top1'] or '-':24s} {r['score']:6.3f} "
-                  f"{r['rank'] or '-':>4}  {mark}")
-        print(f"\ntop-1 accuracy {top1:.1%}, mean rank of the right photo {summary['mean_rank']}")
-        print(f"vocabulary: {voc.n_words} words ({feature}, branching {voc.branching}, depth "
-              f"{voc.depth}) trained in {train_s:.1f} s; add {add_ms:.0f} ms/image; "
-              f"query {summary['query_ms_median']:.0f} ms/image (median, features included)")
-        if keep:
-            print(f"images and database kept in {work}")
+        _print_table(rows, summary, voc, work if keep else None)
     return 0
+
+
+def _print_table(rows: list[dict], summary: dict, voc: Vocabulary, kept: Path | None) -> None:
+    print(f"vocabtree demo: {summary['database_images']} photos from scikit-image, {len(rows)} queries "
+          f"(each a random viewpoint + lighting change of one photo)\n")
+    print(f"{'query':32s} {'expected':24s} {'top result':24s} {'score':>6s} {'rank':>4s}")
+    for r in rows:
+        mark = "ok" if r["rank"] == 1 else "MISS"
+        print(f"{r['query']:32s} {r['truth']:24s} {r['top1'] or '-':24s} {r['score']:6.3f} "
+              f"{r['rank'] or '-':>4}  {mark}")
+    print(f"\ntop-1 accuracy {summary['top1_accuracy']:.1%}, mean rank of the right photo "
+          f"{summary['mean_rank']}")
+    print(f"vocabulary: {voc.n_words} words ({summary['feature']}, branching {voc.branching}, depth "
+          f"{voc.depth}) trained in {summary['train_s']:.1f} s; add {summary['add_ms_per_image']:.0f} "
+          f"ms/image; query {summary['query_ms_median']:.0f} ms/image (median, features included)")
+    if kept is not None:
+        print(f"images and database kept in {kept}")

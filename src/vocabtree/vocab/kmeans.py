@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _kernels
-from .errors import ParameterError
+from .. import kernels
+from ..errors import ParameterError
 
 
 def kmeans_segments(
@@ -46,9 +46,9 @@ def kmeans_segments(
         raise ParameterError("every k-means segment must be a non-empty range of rows")
     uniforms = rng.random((len(lo), k))
     if x.dtype == np.uint8:
-        return _kernels.kmeans_segments_hamming(np.ascontiguousarray(x), lo, hi, k, max_iter, uniforms)
+        return kernels.kmeans_segments_hamming(np.ascontiguousarray(x), lo, hi, k, max_iter, uniforms)
     x = np.ascontiguousarray(x, dtype=np.float32)
-    return _kernels.kmeans_segments_l2(x, lo, hi, k, max_iter, float(tol), uniforms)
+    return kernels.kmeans_segments_l2(x, lo, hi, k, max_iter, float(tol), uniforms)
 
 
 def kmeans(

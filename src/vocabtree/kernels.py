@@ -1,6 +1,6 @@
 """Hot loops compiled with numba.
 
-Each kernel has a pure-NumPy twin in :mod:`vocabtree._reference` that defines what it computes;
+Each kernel has a pure-NumPy twin in ``tests/reference.py`` that defines what it computes;
 the tests compare the two on random data. Float descriptors use squared Euclidean distance,
 binary descriptors (``uint8`` rows) Hamming distance. Ties always go to the lowest index.
 """

@@ -1,4 +1,5 @@
-"""``vocabtree show``: a query beside each of its top results, inlier correspondences drawn."""
+"""Every picture vocabtree draws: query results with their inlier matches (``show``), the loop
+matrix of a sequence, evaluation plots. matplotlib is needed for the plots only."""
 
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ def _caption(img: np.ndarray, text: str, y: int = 22) -> None:
         cv2.putText(img, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, colour, thick, cv2.LINE_AA)
 
 
-def draw(query: str, hits: Sequence, out: str | os.PathLike, query_xy: np.ndarray | None = None,
+def draw_results(query: str, hits: Sequence, out: str | os.PathLike, query_xy: np.ndarray | None = None,
          result_xy: Sequence[np.ndarray | None] = ()) -> None:
     """Write ``out`` (PNG): one row per hit, the query left, the result right, inlier matches as
     lines (green: verified, red: rejected). ``query_xy`` / ``result_xy`` are the keypoints the
@@ -75,3 +76,63 @@ def draw(query: str, hits: Sequence, out: str | os.PathLike, query_xy: np.ndarra
         written = False
     if not written:
         raise Error(describe(out, "cannot write the image (unknown extension or no such directory)"))
+
+
+def _pyplot():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise Error("--plot needs matplotlib: pip install 'vocabtree[plot]'") from None
+    return plt
+
+
+def _save(fig, out: str | os.PathLike) -> None:
+    plt = _pyplot()
+    try:
+        fig.savefig(out)
+    except (OSError, ValueError) as e:
+        raise Error(describe(out, f"cannot write ({getattr(e, 'strerror', None) or e})")) from None
+    finally:
+        plt.close(fig)
+
+
+def plot_loops(results: Sequence, out: str | os.PathLike) -> None:
+    """The frames' similarity matrix (each row: a frame's scores against the frames it could
+    match), with accepted loops marked, as a PNG (results kept with ``keep_scores``)."""
+    plt = _pyplot()
+    n = len(results)
+    sim = np.full((n, n), np.nan, np.float32)
+    for r in results:
+        if r.scores is not None:
+            sim[r.frame, : len(r.scores)] = np.where(np.isfinite(r.scores), r.scores, np.nan)
+    fig, ax = plt.subplots(figsize=(6.5, 6), dpi=110)
+    ax.imshow(sim, cmap="viridis", interpolation="nearest", origin="upper")
+    loops = [r.loop for r in results if r.loop is not None]
+    if loops:
+        ax.scatter([lo.match for lo in loops], [lo.frame for lo in loops], s=14, c="red",
+                   marker="x", label=f"{len(loops)} accepted loops")
+        ax.legend(loc="lower left")
+    ax.set(xlabel="earlier frame", ylabel="frame", title="bag-of-words similarity")
+    fig.tight_layout()
+    _save(fig, out)
+
+
+def plot_evaluation(result: dict, out: str | os.PathLike) -> None:
+    """Precision-recall curve (vpr) or per-query AP (other protocols) of an evaluation, as a PNG."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
+    if "pr_curve" in result:
+        ax.plot(result["pr_curve"]["recall"], result["pr_curve"]["precision"], marker=".")
+        ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02),
+               title=f"{result['protocol']}: top-1 precision-recall (AUC {result['pr_auc']:.3f})")
+    else:
+        aps = [q["ap"] for q in result["per_query"]]
+        ax.bar(range(len(aps)), aps, width=1.0)
+        ax.set(xlabel="query", ylabel="average precision", ylim=(0, 1.02),
+               title=f"{result['protocol']}: per-query AP (mAP {result['map']:.3f})")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, out)

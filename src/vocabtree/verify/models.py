@@ -28,65 +28,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from . import _kernels
-from .errors import ParameterError
+from ..config import VerifyConfig
+from .matches import Side, tentative_matches
 
 
-@dataclass(frozen=True)
-class VerifyConfig:
-    """Settings of :func:`verify_pair` (defaults measured in docs/verification.md).
-
-    ratio: Lowe's ratio test, nearest against second nearest in the node. match_levels: the
-    direct index groups features by their node this many levels above the leaves.
-    threshold: inlier threshold of the homography, transfer error in pixels at detection
-    resolution; threshold_fundamental: of the fundamental matrix, distance to the epipolar line
-    (tighter: a 1-D constraint catches random points far more easily). min_inliers: inliers for a
-    verified homography;
-    min_inliers_fundamental: for a verified fundamental matrix, which must also explain
-    ``min_share_fundamental`` of the tentative matches. planar_ratio: share of the
-    fundamental matrix's inliers a homography must explain to be the model. max_iters,
-    confidence: USAC.
-    """
-
-    ratio: float = 0.9
-    match_levels: int = 4
-    threshold: float = 4.0
-    threshold_fundamental: float = 2.0
-    min_inliers: int = 20
-    min_inliers_fundamental: int = 30
-    min_share_fundamental: float = 0.2
-    planar_ratio: float = 0.7
-    max_iters: int = 500
-    confidence: float = 0.999
-
-    def __post_init__(self) -> None:
-        if not 0 < self.planar_ratio <= 1:
-            raise ParameterError(f"planar_ratio must be in (0, 1] (got {self.planar_ratio})")
-        if not 0 < self.ratio <= 1:
-            raise ParameterError(f"ratio must be in (0, 1] (got {self.ratio})")
-        if self.match_levels < 0:
-            raise ParameterError(f"match_levels must be >= 0 (got {self.match_levels})")
-        if self.threshold <= 0 or self.threshold_fundamental <= 0:
-            raise ParameterError("thresholds must be > 0")
-        if self.min_inliers < 4 or self.min_inliers_fundamental < 8:
-            raise ParameterError("need min_inliers >= 4 and min_inliers_fundamental >= 8")
-        if not 0 <= self.min_share_fundamental <= 1:
-            raise ParameterError("min_share_fundamental must be in [0, 1]")
-
-
-@dataclass(frozen=True)
-class Side:
-    """What verification needs of one image: keypoints (original pixels), descriptors (uint8, see
-    :func:`storable`), the node of each feature in the direct index, and the factor to detection
-    resolution."""
-
-    xy: np.ndarray
-    descriptors: np.ndarray
-    nodes: np.ndarray
-    scale: float
-
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class Verification:
     """The outcome for one candidate. ``matrix`` maps query pixels (original resolution) to the
     candidate's; ``pairs`` are (query feature, candidate feature) index pairs of the inliers."""
@@ -99,31 +45,9 @@ class Verification:
     matches: int
     pairs: np.ndarray
 
-
-def storable(descriptors: np.ndarray, kind: str) -> np.ndarray:
-    """Descriptors as stored for verification, uint8: binary ones as they are, SIFT exactly (its
-    values are integers in 0..255), RootSIFT (values in 0..1) scaled by 255 and rounded."""
-    d = np.asarray(descriptors)
-    if d.dtype == np.uint8:
-        return np.ascontiguousarray(d)
-    if kind == "rootsift":
-        d = d * 255.0
-    return np.ascontiguousarray(np.clip(np.rint(d), 0, 255).astype(np.uint8))
-
-
-def tentative_matches(q: Side, d: Side, ratio: float, binary: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (query, candidate) of mutual nearest neighbours within shared nodes (``binary``:
-    Hamming distance, else Euclidean)."""
-    qo = np.argsort(q.nodes, kind="stable")
-    do = np.argsort(d.nodes, kind="stable")
-    if binary:
-        fn, r = _kernels.match_hamming, ratio
-        qd, dd = q.descriptors, d.descriptors
-    else:
-        fn, r = _kernels.match_l2, ratio * ratio
-        qd = np.ascontiguousarray(q.descriptors, dtype=np.float32)
-        dd = np.ascontiguousarray(d.descriptors, dtype=np.float32)
-    return fn(qd, qo, q.nodes[qo], dd, do, d.nodes[do], np.float32(r))
+    def __repr__(self) -> str:
+        state = "verified" if self.verified else "rejected"
+        return f"Verification({state}, {self.model}, {self.inliers} of {self.matches} matches)"
 
 
 def _to_work(xy: np.ndarray, s: float) -> np.ndarray:
@@ -239,11 +163,3 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         m = m / np.linalg.norm(m)
     err = float(np.sqrt(e2[inl]).mean()) if n else float("inf")
     return Verification(verified, n, kind, m, err, len(qi), np.c_[qi[inl], di[inl]])
-
-
-def rerank(order: list[int], results: dict[int, Verification]) -> list[int]:
-    """Verified candidates first (most inliers, then smallest error), then the rest in ``order``."""
-    verified = [i for i in order if i in results and results[i].verified]
-    verified.sort(key=lambda i: (-results[i].inliers, results[i].error))
-    chosen = set(verified)
-    return verified + [i for i in order if i not in chosen]

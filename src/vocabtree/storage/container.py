@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import FormatError, describe
+from ..errors import FormatError, ParameterError, describe
 
 VERSION = 1
 _ALIGN = 64
@@ -29,13 +29,14 @@ def _pad(n: int) -> int:
 
 def write(path: str | os.PathLike, magic: bytes, arrays: dict[str, np.ndarray], meta: dict) -> int:
     """Write ``arrays`` and ``meta`` to ``path`` atomically; returns the file size in bytes."""
-    assert len(magic) == 8
+    if len(magic) != 8:
+        raise ParameterError(f"container magic must be 8 bytes (got {magic!r})")
     table: dict[str, dict[str, Any]] = {}
     specs = []
     for name, arr in arrays.items():
         a = np.ascontiguousarray(arr)
         if a.dtype.byteorder == ">" or a.dtype.hasobject:
-            raise ValueError(f"array {name!r}: unsupported dtype {a.dtype}")
+            raise ParameterError(f"array {name!r}: unsupported dtype {a.dtype}")
         specs.append((name, a))
     # offsets depend on the header length, which depends on the offsets: fix the header size first
     def header_for(base: int) -> bytes:

@@ -1,4 +1,4 @@
-"""Pure-NumPy definitions of the numba kernels in :mod:`vocabtree._kernels`.
+"""Pure-NumPy definitions of the numba kernels in :mod:`vocabtree.kernels`.
 
 They are slow and simple on purpose: the tests run both on random data and compare.
 """
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._kernels import BHATTACHARYYA, CHI2, KL, L1
+from vocabtree.kernels import BHATTACHARYYA, CHI2, KL, L1
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
 
@@ -177,7 +177,7 @@ def dense_scores(db_bows, q_bow, n_words: int, weighting: str, score: str) -> np
 
 
 def match(qd, qnode, dd, dnode, ratio, binary):
-    """Definition of :func:`vocabtree._kernels.match_l2`/``match_hamming`` by dense distances.
+    """Definition of :func:`vocabtree.kernels.match_l2`/``match_hamming`` by dense distances.
 
     ``ratio`` compares distances as the kernels do: squared distances for float rows, bit counts
     for binary rows. Returns (query index, database index) pairs sorted by (query node, query id).

@@ -1,67 +1,24 @@
-"""The inverted file: for each visual word, the images it occurs in and how often.
+"""The inverted file: postings segments, per-image state, document frequencies; votes queries.
 
-Postings live in immutable CSR segments (``offsets (V+1) int64``, ``ids (P,) int32``,
-``counts (P,) uint16``: 6 bytes a posting); adding images appends a segment, and segments are merged
-(dropping removed images) when there are more than :data:`MAX_SEGMENTS`. Per-image state (number
-of features, alive flag, weight norms) and the document frequency of every word are kept in flat
-arrays, so idf and the normalisation follow every add and remove.
+Per-image state (number of features, alive flag, weight norms) and the document frequency of
+every term are kept in flat arrays, so idf and the normalisation follow every add and remove
+(local idf), unless the idf is fixed at construction (as DBoW2 and the loop detector use it).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numba
 import numpy as np
 
-from . import _kernels, scoring
-from .errors import ParameterError
+from .. import kernels
+from ..config import IndexConfig
+from ..errors import ParameterError
+from . import weights
+from .postings import Segment
+from .scores import SCORES
 
+#: Segments are merged into one when there are more than this many.
 MAX_SEGMENTS = 8
-
-
-@dataclass(frozen=True)
-class Segment:
-    """One CSR block of postings: word w's postings are ``ids/counts[offsets[w]:offsets[w+1]]``."""
-
-    offsets: np.ndarray
-    ids: np.ndarray
-    counts: np.ndarray
-
-    @property
-    def n_postings(self) -> int:
-        return int(len(self.ids))
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {"offsets": self.offsets, "ids": self.ids, "counts": self.counts}
-
-    @classmethod
-    def build(cls, bows: list[tuple[np.ndarray, np.ndarray]], first_id: int, n_words: int) -> Segment:
-        """Segment of images ``first_id, first_id + 1, ...`` with bags ``(words, counts)``."""
-        if bows:
-            words = np.concatenate([w for w, _ in bows]).astype(np.int32, copy=False)
-            counts = np.concatenate([c for _, c in bows]).astype(np.uint16, copy=False)
-            lens = np.array([len(w) for w, _ in bows])
-            images = np.repeat(np.arange(first_id, first_id + len(bows), dtype=np.int32), lens)
-        else:
-            words = images = np.empty(0, dtype=np.int32)
-            counts = np.empty(0, dtype=np.uint16)
-        return cls(*_kernels.build_csr(words, images, counts, n_words))
-
-    @classmethod
-    def merge(cls, segments: list[Segment], alive: np.ndarray, n_words: int) -> Segment:
-        """One segment holding the postings of live images from ``segments``, in order."""
-        words, ids, counts = [], [], []
-        for s in segments:
-            w = np.repeat(np.arange(n_words, dtype=np.int32), np.diff(s.offsets))
-            keep = alive[s.ids]
-            words.append(w[keep])
-            ids.append(np.asarray(s.ids)[keep])
-            counts.append(np.asarray(s.counts)[keep])
-        cat = [np.concatenate(a) for a in (words, ids, counts)]
-        # a stable sort by word keeps each word's postings in segment (= image id) order
-        order = np.argsort(cat[0], kind="stable")
-        return cls(*_kernels.build_csr(cat[0][order], cat[1][order], cat[2][order], n_words))
 
 
 class InvertedFile:
@@ -81,7 +38,7 @@ class InvertedFile:
         norms: tuple[np.ndarray, np.ndarray] | None = None,
         idf: np.ndarray | None = None,
     ) -> None:
-        scoring.check(weighting, "l1")
+        IndexConfig(weighting=weighting)  # validates the name
         #: idf given once (as DBoW2 takes it from its training images) instead of recomputed from
         #: the indexed images: then adding an image changes no other image's norms.
         self.fixed_idf = None if idf is None else np.asarray(idf, np.float64)
@@ -123,7 +80,7 @@ class InvertedFile:
         }
 
     def _current_idf(self) -> np.ndarray:
-        return self.fixed_idf if self.fixed_idf is not None else scoring.idf(self.df, self.n_images)
+        return self.fixed_idf if self.fixed_idf is not None else weights.idf(self.df, self.n_images)
 
     def refresh(self) -> None:
         """Recompute idf and every image's weight norms (after adds and removes). With a fixed
@@ -131,26 +88,25 @@ class InvertedFile:
         if self.fixed_idf is not None and self.norm1 is not None and len(self.norm1) == self.n_slots:
             self._set_weights(self.norm1, self.norm2)
             return
-        g = scoring.word_factor(self.weighting, self._current_idf())
+        g = weights.word_factor(self.weighting, self._current_idf())
         norm1 = np.zeros(self.n_slots, np.float64)
         norm2 = np.zeros(self.n_slots, np.float64)
-        use_count = scoring.uses_count(self.weighting)
+        use_count = weights.uses_count(self.weighting)
         for s in self.segments:
-            _kernels.accumulate_norms(s.offsets, s.ids, s.counts, g, use_count, norm1, norm2)
+            kernels.accumulate_norms(s.offsets, s.ids, s.counts, g, use_count, norm1, norm2)
         self._set_weights(norm1.astype(np.float32), norm2.astype(np.float32))
 
     def _set_weights(self, norm1: np.ndarray, norm2: np.ndarray) -> None:
         self.idf = self._current_idf()
-        self.g = scoring.word_factor(self.weighting, self.idf)
+        self.g = weights.word_factor(self.weighting, self.idf)
         self.norm1, self.norm2 = norm1, norm2
         self._scale: dict[str, np.ndarray] = {}
         self._stop = {}
 
     def scale(self, score: str) -> np.ndarray:
         if score not in self._scale:
-            self._scale[score] = scoring.image_scale(
-                self.norm1, self.norm2, self.n_features, self.weighting, score
-            )
+            self._scale[score] = SCORES[score].image_scale(
+                self.norm1, self.norm2, self.n_features, weights.uses_count(self.weighting))
         return self._scale[score]
 
     # ------------------------------------------------------------------ changes
@@ -171,7 +127,7 @@ class InvertedFile:
             df[w] += 1
         self.df = df.astype(np.int32)
         if self.fixed_idf is not None:  # the new images' norms, the others' do not change
-            use_count = scoring.uses_count(self.weighting)
+            use_count = weights.uses_count(self.weighting)
             vals = [self.g[w] * (c if use_count else 1) for w, c in bows]
             self.norm1 = np.concatenate([self.norm1, [v.sum() for v in vals]]).astype(np.float32)
             self.norm2 = np.concatenate([self.norm2, [(v * v).sum() for v in vals]]).astype(np.float32)
@@ -209,30 +165,30 @@ class InvertedFile:
             self._stop[n_stop] = mask
         return self._stop[n_stop]
 
-    def scores(
-        self, words: np.ndarray, counts: np.ndarray, score: str = "l1", stop_words: int = 0
-    ) -> np.ndarray:
-        """Similarity of a query bag to every slot (float32, ``-inf`` for dead slots).
+    def scores(self, words: np.ndarray, counts: np.ndarray, score: str = "l1", stop_words: int = 0,
+               max_id: int | None = None) -> np.ndarray:
+        """Similarity of a query bag to every slot (float32, ``-inf`` for dead slots and, given
+        ``max_id``, for the slots after it).
 
         Only the postings of the query's words are read. ``stop_words`` ignores that many of the
         most frequent words (faster, no longer exact).
         """
-        scoring.check(self.weighting, score)
+        sc = SCORES[score]
         words = np.asarray(words, dtype=np.int32)
         g = self.g[words]
-        q = scoring.query_weights(np.asarray(counts), g, self.weighting, score)
+        counting = weights.uses_count(self.weighting)
+        q = sc.query_weights(np.asarray(counts), g, counting)
         keep = ~self.stop_mask(stop_words)[words] if stop_words else slice(None)
         vw, vq, vg = words[keep], q[keep], g[keep]
         acc = np.zeros((numba.get_num_threads(), self.n_slots), np.float32)
-        use_count = scoring.uses_count(self.weighting)
         img_scale = self.scale(score)
         for s in self.segments:
-            _kernels.vote(
-                acc, s.offsets[vw], s.offsets[vw + 1], vq, vg, s.ids, s.counts, img_scale,
-                use_count, scoring.SCORES[score],
-            )
-        out = scoring.finish(acc.sum(axis=0), score, q).astype(np.float32)
+            kernels.vote(acc, s.offsets[vw], s.offsets[vw + 1], vq, vg, s.ids, s.counts, img_scale,
+                          counting, sc.kernel)
+        out = sc.finish(acc.sum(axis=0), q).astype(np.float32)
         out[~self.alive] = -np.inf
+        if max_id is not None:
+            out[max(int(max_id) + 1, 0):] = -np.inf
         return out
 
 

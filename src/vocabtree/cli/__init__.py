@@ -1,0 +1,5 @@
+"""The ``vocabtree`` command line."""
+
+from .main import main
+
+__all__ = ["main"]

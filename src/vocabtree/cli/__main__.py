@@ -1,0 +1,7 @@
+"""``python -m vocabtree.cli``."""
+
+import sys
+
+from .main import main
+
+sys.exit(main())

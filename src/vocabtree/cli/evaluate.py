@@ -1,0 +1,98 @@
+"""``vocabtree evaluate LAYOUT``: retrieval scored on a standard dataset layout."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from .. import eval as ev
+from ..config import SCORES, FeatureConfig, IndexConfig, QueryConfig, TreeConfig
+from ..viz import plot_evaluation
+from .options import feature_options, option, tree_options
+from .render import warning
+
+#: Figures printed, in order, when present.
+KEYS = ("ns_score", "map", "recall@1", "recall@5", "recall@10", "pr_auc", "recall@100%precision",
+        "train_s", "add_ms", "feat_ms", "query_ms")
+
+
+def register(sub) -> None:
+    e = sub.add_parser("evaluate", help="score retrieval on a standard dataset layout")
+    esub = e.add_subparsers(dest="layout", required=True, metavar="LAYOUT")
+    common = argparse.ArgumentParser(add_help=False)
+    feature_options(common)
+    tree_options(common)
+    option(common, "--top", QueryConfig, "top", "results listed per query in --json output (metrics use "
+           "full rankings)", metavar="K")
+    option(common, "--score", IndexConfig, "score", "score of the database", choices=SCORES)
+    option(common, "--score-levels", IndexConfig, "score_levels", "tree levels scored, deepest first",
+           metavar="N")
+    option(common, "--beam", IndexConfig, "beam", "tree descent beam width", metavar="W")
+    common.add_argument("--verify", action="store_true",
+                        help="verify the top candidates geometrically and re-rank (see query)")
+    option(common, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
+    common.add_argument("--workdir", metavar="DIR",
+                        help="keep the vocabulary and database here (default: a temporary directory)")
+    common.add_argument("--json", action="store_true", help="print one JSON object")
+    common.add_argument("--plot", metavar="OUT.png", help="plot PR curve / per-query AP (matplotlib)")
+    eu = esub.add_parser("ukbench", parents=[common], help="UKBench: N-S score, mAP, recall@1")
+    eu.add_argument("root", metavar="ROOT", help="folder of ukbenchNNNNN.jpg images")
+    eu.add_argument("--distractors", action="append", default=[], metavar="DIR",
+                    help="images added to the database only (repeatable)")
+    eh = esub.add_parser("holidays", parents=[common], help="INRIA Holidays: mAP")
+    eh.add_argument("root", metavar="ROOT", help="folder of NNNNNN.jpg images")
+    eo = esub.add_parser("oxford", parents=[common], help="Oxford5k / Paris6k: mAP")
+    eo.add_argument("root", metavar="ROOT", help="folder of the images")
+    eo.add_argument("--gt", required=True, metavar="GTDIR", help="folder of NAME_query/good/ok/junk.txt")
+    ev_ = esub.add_parser("vpr", parents=[common],
+                          help="two traversals: recall@1/5/10, PR AUC, recall at 100%% precision")
+    ev_.add_argument("--ref", required=True, metavar="DIR", help="reference traversal (the database)")
+    ev_.add_argument("--query", required=True, metavar="DIR", help="query traversal")
+    ev_.add_argument("--gt", required=True, metavar="FILE.json",
+                     help='JSON {"query stem": [matching ref stems, ...]} (integer file stems)')
+    eg = esub.add_parser("homography", parents=[common],
+                         help="Oxford-affine / HPatches sequence: rank of each image for img1")
+    eg.add_argument("seq", metavar="SEQDIR", help="folder of img1..imgN and H1toNp (or 1..N.ppm, H_1_N)")
+    e.set_defaults(run=run)
+
+
+def _protocol(args: argparse.Namespace) -> ev.Protocol:
+    if args.layout == "ukbench":
+        return ev.ukbench(args.root, args.distractors)
+    if args.layout == "holidays":
+        return ev.holidays(args.root)
+    if args.layout == "oxford":
+        return ev.oxford(args.root, args.gt)
+    if args.layout == "vpr":
+        return ev.vpr(args.ref, args.query, args.gt)
+    return ev.homography(args.seq)
+
+
+def run(args: argparse.Namespace) -> int:
+    protocol = _protocol(args)
+    settings = ev.Settings(
+        feature=FeatureConfig(kind=args.feature, max_features=args.max_features),
+        tree=TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed),
+        index=IndexConfig(score=args.score, score_levels=args.score_levels, beam=args.beam),
+        query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top))
+    result = ev.run(protocol, settings, args.workdir, show_progress=args.progress)
+    if args.plot:
+        plot_evaluation(result, args.plot)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    s = result["settings"]
+    print(f"{result['protocol']}: {result['database_images']} database images, "
+          f"{result['queries']} queries; {s['feature']}, branching {s['branching']}, "
+          f"depth {s['depth']}, {s['words']} words")
+    for k in KEYS:
+        if result.get(k) is not None:
+            v = result[k]
+            print(f"  {k:22s} {v:.4f}" if isinstance(v, float) else f"  {k:22s} {v}")
+    for name, rank in result.get("ranks", {}).items():
+        print(f"  rank of {name:14s} {rank}")
+    for name, err in result.get("corner_error", {}).items():
+        print(f"  corner error {name:10s} {'not verified' if err is None else f'{err:.2f} px'}")
+    for reason in result["skipped"]:
+        warning(f"skipped: {reason}")
+    return 0

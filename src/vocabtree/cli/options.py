@@ -1,0 +1,54 @@
+"""Command-line options built from :mod:`vocabtree.config`: each default is read from its config
+class, so the CLI never types one again, and every help text states it."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..config import FEATURE_KINDS, FeatureConfig, QueryConfig, TreeConfig, VerifyConfig, default
+
+
+def shown(value: object) -> str:
+    """A default as help texts show it."""
+    if isinstance(value, tuple):
+        return ",".join(map(str, value))
+    return "none" if value is None else str(value)
+
+
+def option(p: argparse.ArgumentParser, flag: str, cls: type, name: str, help: str, **kw) -> None:
+    """``flag`` whose default is field ``name`` of config class ``cls``, its help ending in it."""
+    value = kw.pop("default", default(cls, name))
+    if "type" not in kw and "choices" not in kw and isinstance(value, int | float) \
+            and not isinstance(value, bool):
+        kw["type"] = type(value)
+    p.add_argument(flag, default=value, help=f"{help} (default {shown(value)})", dest=kw.pop("dest", None)
+                   or flag.lstrip("-").replace("-", "_"), **kw)
+
+
+def feature_options(p: argparse.ArgumentParser, what: str = "features extracted") -> None:
+    option(p, "--feature", FeatureConfig, "kind", what, choices=FEATURE_KINDS)
+    option(p, "--max-features", FeatureConfig, "max_features", "features kept per image, strongest and "
+           "spread over the image", metavar="N")
+
+
+def tree_options(p: argparse.ArgumentParser) -> None:
+    option(p, "--branching", TreeConfig, "branching", "children per tree node", metavar="B")
+    option(p, "--depth", TreeConfig, "depth", "tree depth; nodes of one distinct descriptor stay leaves",
+           metavar="L")
+    option(p, "--seed", TreeConfig, "seed", "random seed of the k-means; same images and seed, same tree",
+           metavar="S")
+
+
+def verify_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--verify", action="store_true",
+                   help="verify the top candidates geometrically (homography or fundamental "
+                        "matrix) and re-rank: verified first, by inliers")
+    option(p, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
+    option(p, "--min-inliers", VerifyConfig, "min_inliers", "inliers of a verified homography", metavar="N")
+    option(p, "--min-inliers-fundamental", VerifyConfig, "min_inliers_fundamental",
+           "inliers of a verified fundamental matrix", metavar="N")
+
+
+def verify_config(args: argparse.Namespace) -> VerifyConfig:
+    """The verification settings that :func:`verify_options` parsed."""
+    return VerifyConfig(min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers_fundamental)

@@ -1,0 +1,255 @@
+"""Every setting of vocabtree, each default written once, validated once at construction.
+
+The command line, evaluation, database headers and (later) the HTTP schemas are built from these
+frozen dataclasses; code below the :class:`~vocabtree.Database` façade trusts them. A change is a
+new object (``dataclasses.replace(config, top=5)``), which validates again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from .errors import ParameterError
+
+#: Descriptor kinds (see :mod:`vocabtree.features.extractors`), float ones first.
+FEATURE_KINDS = ("sift", "rootsift", "orb", "brisk", "akaze")
+#: Word weightings and similarity scores (see :mod:`vocabtree.index.weights`, ``.scores``).
+WEIGHTINGS = ("tf-idf", "tf", "idf", "binary")
+SCORES = ("l1", "l2", "chi2", "kl", "bhattacharyya", "dot")
+
+C = TypeVar("C")
+
+
+def _need(ok: bool, message: str) -> None:
+    if not ok:
+        raise ParameterError(message)
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    _need(value in choices, f"unknown {name} {value!r} (choose from {choices})")
+
+
+def default(cls: type, name: str) -> Any:
+    """The default of field ``name`` of config class ``cls`` (what the CLI shows and uses)."""
+    f = cls.__dataclass_fields__[name]
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
+def from_dict(cls: type[C], d: dict) -> C:
+    """A config from a dict, ignoring keys it does not know (headers of other versions)."""
+    return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+
+def updated(config: C | None, cls: type[C], changes: dict) -> C:
+    """``config`` (or the defaults of ``cls``) with the non-None ``changes`` applied."""
+    base = config if config is not None else cls()
+    changes = {k: v for k, v in changes.items() if v is not None}
+    unknown = set(changes) - set(cls.__dataclass_fields__)
+    _need(not unknown, f"unknown {cls.__name__} setting(s): {', '.join(sorted(unknown))}")
+    return dataclasses.replace(base, **changes) if changes else base
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """How features are extracted; stored with every vocabulary so databases extract alike.
+
+    kind: one of :data:`FEATURE_KINDS`. max_features: cap per image (strongest kept).
+    max_side: larger images are shrunk to this longer side. min_side: smaller images are enlarged
+    to this longer side (tiny robot frames). max_pixels: images with more pixels are refused
+    unread (decompression bombs). grid: keypoints are spread over a grid x grid partition of the
+    image (as ORB-SLAM spreads its features); 0 or 1 keeps the strongest.
+    """
+
+    kind: str = "sift"
+    max_features: int = 1000
+    max_side: int = 1024
+    min_side: int = 640
+    max_pixels: int = 100_000_000
+    grid: int = 4
+
+    def __post_init__(self) -> None:
+        _choice("feature", self.kind, FEATURE_KINDS)
+        _need(self.max_features >= 1 and 1 <= self.min_side <= self.max_side,
+              "need max_features >= 1 and 1 <= min_side <= max_side "
+              f"(got {self.max_features}, {self.min_side}, {self.max_side})")
+        _need(self.max_pixels >= 1 and self.grid >= 0, "need max_pixels >= 1 and grid >= 0")
+
+    @property
+    def binary(self) -> bool:
+        """True for binary descriptors (Hamming distance)."""
+        return self.kind in ("orb", "brisk", "akaze")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class TreeConfig:
+    """Training of a vocabulary tree (hierarchical k-means).
+
+    branching: children per node. depth: levels (10^6 words at 10 x 6, as in Nistér & Stewénius
+    and DBoW2; a node holding one distinct descriptor stays a leaf, so small training sets give
+    shallower trees). sample: descriptors kept for training, a uniform reservoir sample of the
+    stream. max_iter, tol: Lloyd iterations per node are capped, and stop early when no centre
+    moves by more than ``tol`` of the node's spread. seed: same data and seed, same tree.
+    """
+
+    branching: int = 10
+    depth: int = 6
+    sample: int = 1_000_000
+    max_iter: int = 25
+    tol: float = 1e-4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _need(self.branching >= 2, f"branching must be >= 2 (got {self.branching})")
+        _need(1 <= self.depth <= 12, f"depth must be in 1..12 (got {self.depth})")
+        _need(self.sample >= self.branching, f"sample must be >= branching (got {self.sample})")
+        _need(self.max_iter >= 1 and self.tol >= 0, "need max_iter >= 1 and tol >= 0")
+
+
+@dataclass(frozen=True)
+class IndexConfig:
+    """How a database indexes images; fixed when the database is created (its header).
+
+    weighting: word weights (:data:`WEIGHTINGS`). score: the default similarity
+    (:data:`SCORES`). score_levels: index terms per feature, the leaf and its ancestors up to this
+    many levels (Nistér & Stewénius score every level; the coarser terms forgive descent errors;
+    docs/tuning.md). beam: width of the tree descent quantising database and query features
+    (1: greedy; 3 expands the 3 nearest nodes of every level).
+    """
+
+    weighting: str = "tf-idf"
+    score: str = "l1"
+    score_levels: int = 4
+    beam: int = 3
+
+    def __post_init__(self) -> None:
+        _choice("weighting", self.weighting, WEIGHTINGS)
+        _choice("score", self.score, SCORES)
+        _need(1 <= self.score_levels <= 12, f"score_levels must be in 1..12 (got {self.score_levels})")
+        _need(1 <= self.beam <= 64, f"beam must be in 1..64 (got {self.beam})")
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Geometric verification (defaults measured in docs/verification.md).
+
+    ratio: Lowe's ratio test, nearest against second nearest in the node. match_levels: the
+    direct index groups features by their node this many levels above the leaves.
+    threshold: inlier threshold of the homography, transfer error in pixels at detection
+    resolution; threshold_fundamental: of the fundamental matrix, distance to the epipolar line
+    (tighter: a 1-D constraint catches random points far more easily). min_inliers: inliers of a
+    verified homography; min_inliers_fundamental: of a verified fundamental matrix, which must
+    also explain ``min_share_fundamental`` of the tentative matches. planar_ratio: share of the
+    fundamental matrix's inliers a homography must explain to be the model. max_iters,
+    confidence: USAC.
+    """
+
+    ratio: float = 0.9
+    match_levels: int = 4
+    threshold: float = 4.0
+    threshold_fundamental: float = 2.0
+    min_inliers: int = 20
+    min_inliers_fundamental: int = 30
+    min_share_fundamental: float = 0.2
+    planar_ratio: float = 0.7
+    max_iters: int = 500
+    confidence: float = 0.999
+
+    def __post_init__(self) -> None:
+        _need(0 < self.planar_ratio <= 1, f"planar_ratio must be in (0, 1] (got {self.planar_ratio})")
+        _need(0 < self.ratio <= 1, f"ratio must be in (0, 1] (got {self.ratio})")
+        _need(self.match_levels >= 0, f"match_levels must be >= 0 (got {self.match_levels})")
+        _need(self.threshold > 0 and self.threshold_fundamental > 0, "thresholds must be > 0")
+        _need(self.min_inliers >= 4 and self.min_inliers_fundamental >= 8,
+              "need min_inliers >= 4 and min_inliers_fundamental >= 8")
+        _need(0 <= self.min_share_fundamental <= 1, "min_share_fundamental must be in [0, 1]")
+        _need(self.max_iters >= 1 and 0 < self.confidence < 1, "need max_iters >= 1, 0 < confidence < 1")
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """One query.
+
+    top: results returned. score: similarity (None: the database's). stop_words: ignore that
+    many of the most frequent terms (faster, no longer exact). min_score: results scoring less
+    are dropped (None: keep all). max_id: only images with ids up to this one are candidates
+    (DBoW2's ``max_id``; None: all). verify: verify the ``verify_top`` best candidates
+    geometrically and re-rank, verified first. verify_config: how.
+    """
+
+    top: int = 10
+    score: str | None = None
+    stop_words: int = 0
+    min_score: float | None = None
+    max_id: int | None = None
+    verify: bool = False
+    verify_top: int = 20
+    verify_config: VerifyConfig = field(default_factory=VerifyConfig)
+
+    def __post_init__(self) -> None:
+        _need(self.top >= 1, f"top must be >= 1 (got {self.top})")
+        if self.score is not None:
+            _choice("score", self.score, SCORES)
+        _need(self.stop_words >= 0, f"stop_words must be >= 0 (got {self.stop_words})")
+        _need(self.verify_top >= 1, f"verify_top must be >= 1 (got {self.verify_top})")
+
+
+@dataclass(frozen=True)
+class AddConfig:
+    """Adding images. batch_size: images per atomic commit (a killed add keeps its finished
+    batches). workers: threads that extract features and verify (None: one per core)."""
+
+    batch_size: int = 256
+    workers: int | None = None
+
+    def __post_init__(self) -> None:
+        _need(self.batch_size >= 1, f"batch_size must be >= 1 (got {self.batch_size})")
+        _need(self.workers is None or self.workers >= 1, f"workers must be >= 1 (got {self.workers})")
+
+
+#: Verification of a loop candidate. The sequence evidence has already picked the place, so the
+#: geometry only has to agree: at least 12 inliers of either model, with no share of the matches
+#: required. On the 160x120 corridor frames true revisits give fundamental matrices of 11-25
+#: inliers, short of what a retrieval query needs to be verified (docs/loops.md).
+LOOP_VERIFY = VerifyConfig(min_inliers=12, min_inliers_fundamental=12, min_share_fundamental=0.0)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop-closure decisions; the defaults are measured on the corridor sequence (docs/loops.md).
+
+    exclude_recent: the latest frames never match (a corridor still looks alike 40 frames on).
+    sequence: frames of sequence evidence (1: single-frame decisions with ``min_ratio``).
+    velocities: speed ratios of the revisit to the first visit that paths may follow.
+    min_score: least mean z-score along the best path. min_ratio: with ``sequence=1``, least
+    score against a candidate over the score against the previous frame (DBoW2). island_gap:
+    most frames between members of an island, and between consecutive matches. consistency:
+    frames in a row whose matches must advance together, each within ``island_gap`` frames of
+    the last plus one. train_frames: frames read ahead to train a vocabulary (when none is given)
+    and to fix the idf weights. every: only every such frame of the source is used (a video's
+    frame rate thinned). verify: the geometric check of the accepted pair.
+    """
+
+    exclude_recent: int = 40
+    sequence: int = 20
+    velocities: tuple[float, ...] = (1.0,)
+    min_score: float = 1.6
+    min_ratio: float = 0.5
+    consistency: int = 3
+    island_gap: int = 3
+    train_frames: int = 100
+    every: int = 1
+    verify: VerifyConfig = field(default_factory=lambda: LOOP_VERIFY)
+
+    def __post_init__(self) -> None:
+        _need(self.exclude_recent >= 1, f"exclude_recent must be >= 1 (got {self.exclude_recent})")
+        _need(self.sequence >= 1 and self.consistency >= 1 and self.island_gap >= 0,
+              "need sequence >= 1, consistency >= 1 and island_gap >= 0")
+        _need(bool(self.velocities) and all(v > 0 for v in self.velocities),
+              f"velocities must be positive (got {self.velocities})")
+        _need(self.train_frames >= 1, f"train_frames must be >= 1 (got {self.train_frames})")
+        _need(self.every >= 1, f"every must be >= 1 (got {self.every})")

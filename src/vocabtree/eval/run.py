@@ -1,0 +1,147 @@
+"""Running a protocol the way a user runs the tool: a vocabulary is trained on the database images
+(:meth:`Vocabulary.train`, the defaults of ``vocabtree train``), a database is built
+(:meth:`Database.add`) and each query is answered by :meth:`Database.query`."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..config import FeatureConfig, IndexConfig, QueryConfig, TreeConfig
+from ..database import Database
+from ..errors import Error, describe
+from ..features import Features, extract
+from ..vocab import Vocabulary
+from .datasets import Protocol
+from .metrics import corner_error, metrics
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The settings of a run: the same objects ``train``, ``add`` and ``query`` are built from.
+    ``query.top`` is how many results each query lists in the output (metrics use full rankings)."""
+
+    feature: FeatureConfig = field(default_factory=FeatureConfig)
+    tree: TreeConfig = field(default_factory=TreeConfig)
+    index: IndexConfig = field(default_factory=IndexConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
+
+    def summary(self) -> dict:
+        """The flat, JSON-ready form that results report."""
+        return {"feature": self.feature.kind, "max_features": self.feature.max_features,
+                "branching": self.tree.branching, "depth": self.tree.depth, "seed": self.tree.seed,
+                "top": self.query.top, "score": self.index.score, "score_levels": self.index.score_levels,
+                "beam": self.index.beam, "verify": self.query.verify, "verify_top": self.query.verify_top}
+
+
+@dataclass
+class _Answers:
+    rankings: list = field(default_factory=list)
+    top1: list = field(default_factory=list)
+    query_s: list = field(default_factory=list)
+    feature_s: list = field(default_factory=list)
+    failed: list = field(default_factory=list)
+    corners: dict = field(default_factory=dict)
+
+
+def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.PathLike | None = None,
+        show_progress: bool | None = None, vocabulary: Vocabulary | None = None) -> dict:
+    """Train (unless ``vocabulary`` is given), index and query ``protocol``; returns metrics,
+    rankings and timings."""
+    settings = settings or Settings()
+    tmp = None
+    if workdir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="vocabtree-eval-")
+        workdir = tmp.name
+    work = Path(workdir)
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        t0 = time.perf_counter()
+        voc = vocabulary or Vocabulary.train(protocol.database, settings.tree, feature=settings.feature,
+                                             show_progress=show_progress)
+        train_s = time.perf_counter() - t0
+        db_path = work / "database.vtdb"
+        if db_path.exists():
+            raise Error(describe(db_path, "already exists; give an empty --workdir"))
+        voc.save(work / "vocabulary.vtv")
+        t0 = time.perf_counter()
+        with Database.create(db_path, work / "vocabulary.vtv", settings.index) as db:
+            report = db.add(protocol.database, show_progress=show_progress)
+            add_ms = (time.perf_counter() - t0) / max(len(protocol.database), 1) * 1e3
+            answers = _answer(db, protocol, settings)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    out = {
+        "protocol": protocol.name,
+        "settings": {**settings.summary(), "depth": voc.depth, "words": voc.n_words},
+        "database_images": len(protocol.database) - len(report.skipped),
+        "queries": len(protocol.queries),
+        **metrics(protocol, answers.rankings, answers.top1),
+        "train_s": round(train_s, 3),
+        "add_ms": round(add_ms, 2),
+        "query_ms": round(float(np.median(answers.query_s)) * 1e3, 3) if answers.query_s else None,
+        "feat_ms": round(float(np.median(answers.feature_s)) * 1e3, 2) if answers.feature_s else None,
+        "skipped": [r for _, r in report.skipped] + answers.failed,
+    }
+    if answers.corners:
+        out["corner_error"] = dict(sorted(answers.corners.items()))
+    out["per_query"] = [
+        {"query": q, "ap": ap, "top": [protocol.database[i] for i in r[: settings.query.top]]}
+        for q, ap, r in zip(protocol.queries, out.pop("ap"), answers.rankings, strict=True)
+    ]
+    return out
+
+
+def _answer(db: Database, protocol: Protocol, settings: Settings) -> _Answers:
+    """Every query's full ranking (database indices), top-1 score, timings and, for homography
+    sequences with verification, the corner error of each verified homography."""
+    slot: dict[str, int] = {}
+    for r in db.list():
+        slot.setdefault(r["path"], r["id"])
+    index_of = {slot[p]: i for i, p in enumerate(protocol.database) if p in slot}
+    query = QueryConfig(top=max(len(protocol.database), 1), verify=settings.query.verify,
+                        verify_top=settings.query.verify_top, verify_config=settings.query.verify_config)
+    a = _Answers()
+    for qi, q in enumerate(protocol.queries):
+        t = time.perf_counter()
+        try:
+            feats = extract(q, settings.feature)
+            a.feature_s.append(time.perf_counter() - t)
+            box = protocol.boxes[qi] if protocol.boxes else None
+            if box is not None:
+                feats = _crop(feats, box)
+        except Error as e:
+            a.failed.append(str(e))
+            a.rankings.append([])
+            a.top1.append(-np.inf)
+            continue
+        t = time.perf_counter()
+        hits = db.query(feats, query)
+        a.query_s.append(time.perf_counter() - t)
+        if settings.query.verify and protocol.homographies:
+            for h in hits:
+                i = index_of[h.id]
+                if i in protocol.homographies:
+                    v = h.verification
+                    ok = v is not None and v.verified and v.model == "homography"
+                    a.corners[Path(protocol.database[i]).name] = corner_error(
+                        v.matrix, protocol.homographies[i], feats.width, feats.height) if ok else None
+        a.rankings.append([index_of[h.id] for h in hits])
+        a.top1.append(hits[0].score if hits else -np.inf)
+    return a
+
+
+def _crop(feats: Features, box: tuple[float, float, float, float]) -> Features:
+    """Only the features inside an (x0, y0, x1, y1) query box."""
+    x0, y0, x1, y1 = box
+    keep = ((feats.xy[:, 0] >= x0) & (feats.xy[:, 0] <= x1) & (feats.xy[:, 1] >= y0)
+            & (feats.xy[:, 1] <= y1))
+    if not keep.any():
+        raise Error(f"query box {box} holds no features")
+    return feats.subset(keep)

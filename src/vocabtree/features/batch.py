@@ -1,0 +1,68 @@
+"""Features of many images on all cores, in input order, with each file's sha256."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import cv2
+
+from ..config import FeatureConfig
+from ..errors import ImageError, describe
+from .decode import decode, read_bytes, source_name
+from .extractors import Features, extract_gray
+
+
+@dataclass(frozen=True)
+class Extracted:
+    """One image's features with the sha256 of its file's bytes (features None: skipped unread)."""
+
+    features: Features | None
+    sha256: str
+
+
+def _extract_hashed(source, config: FeatureConfig, skip: Callable[[str], bool] | None) -> Extracted:
+    data = read_bytes(source)
+    sha = hashlib.sha256(data).hexdigest()
+    if skip is not None and skip(sha):
+        return Extracted(None, sha)
+    name = source_name(source)
+    return Extracted(extract_gray(decode(data, name, config.max_pixels), config, name), sha)
+
+
+def extract_many(
+    sources: Iterable[str | os.PathLike | bytes],
+    config: FeatureConfig | None = None,
+    workers: int | None = None,
+    skip: Callable[[str], bool] | None = None,
+) -> Iterator[tuple[object, Extracted | ImageError]]:
+    """Extract features of many images on all cores, yielding ``(source, result)`` in input order.
+
+    A result is an :class:`Extracted` or the :class:`ImageError` that image raised. Images whose
+    sha256 satisfies ``skip`` are hashed but not decoded (``features`` is None). OpenCV releases
+    the GIL, so threads use every core without worker processes (nothing to leave behind if the
+    process is killed, no fork-after-OpenCV hang).
+    """
+    config = config or FeatureConfig()
+    workers = workers or os.cpu_count() or 1
+    pending: deque = deque()
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for src in sources:
+            pending.append((src, pool.submit(_extract_hashed, src, config, skip)))
+            if len(pending) >= 2 * workers:
+                yield _result(*pending.popleft())
+        while pending:
+            yield _result(*pending.popleft())
+
+
+def _result(src, future) -> tuple[object, Extracted | ImageError]:
+    try:
+        return src, future.result()
+    except ImageError as e:
+        return src, e
+    except cv2.error as e:
+        return src, ImageError(describe(src, f"OpenCV failed: {str(e).strip().splitlines()[-1]}"))

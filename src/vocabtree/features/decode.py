@@ -1,0 +1,118 @@
+"""Image bytes to 8-bit gray: a header-only size check (Pillow) before OpenCV decodes.
+
+Paths or bytes in; JPEG, PNG, PPM/PGM, BMP, TIFF, WebP; 8 or 16 bit; gray, RGB or RGBA. Every
+failure is an :class:`~vocabtree.ImageError` naming the file and the reason.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import warnings
+
+import cv2
+import numpy as np
+from PIL import Image
+
+from ..config import FeatureConfig, default
+from ..errors import ImageError, describe
+
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # we report bad files ourselves
+
+IMAGE_EXTENSIONS = frozenset(
+    {".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".pbm", ".pnm", ".bmp", ".tif", ".tiff", ".webp"}
+)
+
+
+def source_name(source: object) -> object:
+    """What error messages call an image given as a path or as bytes."""
+    return "<bytes>" if isinstance(source, bytes | bytearray | memoryview) else source
+
+
+def read_bytes(source: str | os.PathLike | bytes) -> bytes:
+    """The bytes of an image given as a path or as bytes (raises :class:`ImageError`)."""
+    if isinstance(source, bytes | bytearray | memoryview):
+        return bytes(source)
+    try:
+        with open(source, "rb") as f:
+            return f.read()
+    except FileNotFoundError:
+        raise ImageError(describe(source, "file not found")) from None
+    except IsADirectoryError:
+        raise ImageError(describe(source, "is a directory")) from None
+    except OSError as e:
+        raise ImageError(describe(source, f"cannot read ({e.strerror or e})")) from None
+
+
+def _signature(data: bytes) -> str | None:
+    """The image format that the first bytes announce, if any."""
+    if data[:2] == b"\xff\xd8":
+        return "JPEG"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "PNG"
+    if data[:4] in (b"II*\0", b"MM\0*"):
+        return "TIFF"
+    if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+        return "WebP"
+    if data[:2] == b"BM":
+        return "BMP"
+    if data[:1] == b"P" and data[1:2] in b"123456" and len(data) > 2 and data[2:3].isspace():
+        return "PNM"
+    return None
+
+
+def _looks_truncated(data: bytes) -> bool:
+    if data[:2] == b"\xff\xd8":  # JPEG must end with an EOI marker (small trailers allowed)
+        return b"\xff\xd9" not in data[-4096:]
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return b"IEND" not in data[-64:]
+    return False
+
+
+def decode(data: bytes, name: object = "<bytes>", max_pixels: int | None = None) -> np.ndarray:
+    """Decode image bytes to an 8-bit gray array; ``name`` is used in error messages.
+
+    Images of more than ``max_pixels`` (default: :class:`FeatureConfig`'s) are refused unread."""
+    if max_pixels is None:
+        max_pixels = default(FeatureConfig, "max_pixels")
+    if len(data) == 0:
+        raise ImageError(describe(name, "empty file (0 bytes)"))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with Image.open(io.BytesIO(data)) as im:
+                w, h = im.size
+    except Image.DecompressionBombError:
+        raise ImageError(describe(name, f"image too large (over {max_pixels} pixels)")) from None
+    except Exception:  # Pillow raises many types for unknown or broken headers
+        kind = _signature(data)
+        reason = f"truncated or damaged {kind} file" if kind else "not an image (unrecognised format)"
+        raise ImageError(describe(name, reason)) from None
+    if w * h > max_pixels:
+        raise ImageError(
+            describe(name, f"image too large ({w}x{h} = {w * h} pixels > {max_pixels})")
+        )
+    if _looks_truncated(data):
+        raise ImageError(describe(name, "truncated image file"))
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise ImageError(describe(name, "cannot decode (corrupt or truncated image)"))
+    return to_gray8(img)
+
+
+def to_gray8(img: np.ndarray) -> np.ndarray:
+    """Any decoded array (gray/BGR/BGRA, 8/16-bit or float) to contiguous 8-bit gray."""
+    if img.ndim == 3:
+        if img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        elif img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY)
+        else:
+            img = img[:, :, 0]
+    if img.dtype != np.uint8:
+        f = img.astype(np.float32)
+        lo, hi = float(f.min()), float(f.max())
+        img = ((f - lo) * (255.0 / (hi - lo)) if hi > lo else np.zeros_like(f)).astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+

@@ -1,0 +1,252 @@
+"""Local features (OpenCV): one :class:`Extractor` per descriptor kind, in a registry.
+
+Gray images are resized so that the longer side lies in ``[min_side, max_side]`` before
+extraction; keypoints are reported in the original image's pixels. When a detector finds fewer
+than ``max_features``, its threshold is lowered step by step down to a floor (each extractor's
+``thresholds``), as ORB-SLAM does with FAST on weakly textured images; the kept keypoints are
+spread over a grid of the image (:func:`spread`).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..config import FeatureConfig
+from ..errors import ImageError, describe
+from .decode import decode, read_bytes, source_name
+
+#: With a grid, the ``CANDIDATES * max_features`` strongest keypoints are spread over the grid.
+CANDIDATES = 1.5
+
+
+class Extractor:
+    """One descriptor kind: its OpenCV detector, threshold ladder and descriptor storage.
+
+    ``thresholds`` are tried in order until ``max_features`` are found; the last is the floor.
+    ``describes_on_detect``: the detector describes while it detects (one pyramid) and takes a
+    feature cap; the others detect uncapped and describe only the chosen keypoints.
+    """
+
+    name = ""
+    binary = False
+    thresholds: tuple[float, ...] = ()
+    describes_on_detect = False
+
+    def detector(self, threshold: float, n: int):
+        """An OpenCV Feature2D at ``threshold`` keeping at most ``n`` features (where it can)."""
+        raise NotImplementedError
+
+    def finish(self, descriptors: np.ndarray) -> np.ndarray:
+        """OpenCV's descriptors as vocabtree uses them: float32 rows, or uint8 for binary kinds."""
+        return np.ascontiguousarray(descriptors, dtype=np.uint8 if self.binary else np.float32)
+
+    def storable(self, descriptors: np.ndarray) -> np.ndarray:
+        """Descriptors as a database stores them for verification (uint8): binary ones and SIFT
+        exactly (SIFT's values are integers in 0..255)."""
+        d = np.asarray(descriptors)
+        if d.dtype == np.uint8:
+            return np.ascontiguousarray(d)
+        return np.ascontiguousarray(np.clip(np.rint(d), 0, 255).astype(np.uint8))
+
+
+class Sift(Extractor):
+    """SIFT (Lowe 2004). The contrast threshold starts at half OpenCV's default (0.04): on ukb56+d
+    the weaker features of feature-poor images raised the N-S score from 3.80 to 3.93."""
+
+    name = "sift"
+    thresholds = (0.02, 0.01, 0.005)
+    describes_on_detect = True
+
+    def detector(self, threshold: float, n: int):
+        return cv2.SIFT_create(nfeatures=n, contrastThreshold=threshold)
+
+
+class RootSift(Sift):
+    """RootSIFT (Arandjelović & Zisserman 2012): the square root of the L1-normalised SIFT."""
+
+    name = "rootsift"
+
+    def finish(self, descriptors: np.ndarray) -> np.ndarray:
+        d = descriptors.astype(np.float32)
+        return np.ascontiguousarray(np.sqrt(d / (np.abs(d).sum(axis=1, keepdims=True) + 1e-7)))
+
+    def storable(self, descriptors: np.ndarray) -> np.ndarray:
+        """Values in 0..1, stored scaled by 255 and rounded."""
+        return super().storable(np.asarray(descriptors) * 255.0)
+
+
+class Orb(Extractor):
+    """ORB (Rublee et al. 2011), 32 bytes; the threshold is FAST's."""
+
+    name = "orb"
+    binary = True
+    thresholds = (20, 10, 5)
+    describes_on_detect = True
+
+    def detector(self, threshold: float, n: int):
+        return cv2.ORB_create(nfeatures=n, fastThreshold=int(threshold))
+
+
+class Brisk(Extractor):
+    """BRISK (Leutenegger et al. 2011), 64 bytes; the threshold is AGAST's."""
+
+    name = "brisk"
+    binary = True
+    thresholds = (30, 15, 8, 4)
+
+    def detector(self, threshold: float, n: int):
+        return cv2.BRISK_create(thresh=int(threshold))
+
+
+class Akaze(Extractor):
+    """AKAZE (Alcantarilla et al. 2013), 61 bytes; the threshold is the detector response's."""
+
+    name = "akaze"
+    binary = True
+    thresholds = (1e-3, 5e-4, 2.5e-4, 1e-4)
+
+    def detector(self, threshold: float, n: int):
+        return cv2.AKAZE_create(threshold=threshold)
+
+
+#: The registry: descriptor kind -> its extractor.
+EXTRACTORS: dict[str, Extractor] = {e.name: e for e in (Sift(), RootSift(), Orb(), Brisk(), Akaze())}
+
+
+def extractor(kind: str) -> Extractor:
+    """The extractor of a descriptor kind (kinds are validated by :class:`FeatureConfig`)."""
+    return EXTRACTORS[kind]
+
+
+@dataclass(frozen=True, repr=False)
+class Features:
+    """Local features of one image.
+
+    xy (n, 2) float32 pixel coordinates in the original image; size (n,) and angle (n,) float32
+    (diameter in original pixels, degrees); descriptors (n, 128) float32 or (n, B) uint8;
+    width, height of the original image; threshold: the detector threshold they were found at.
+    """
+
+    xy: np.ndarray
+    size: np.ndarray
+    angle: np.ndarray
+    descriptors: np.ndarray
+    width: int
+    height: int
+    threshold: float | None = None
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+    def __repr__(self) -> str:
+        d = self.descriptors
+        return (f"Features({len(self)} of {d.shape[1] if d.ndim == 2 else '?'}x{d.dtype}, "
+                f"image {self.width}x{self.height})")
+
+    def subset(self, keep: np.ndarray) -> Features:
+        """The features selected by a boolean mask or index array."""
+        return Features(self.xy[keep], self.size[keep], self.angle[keep], self.descriptors[keep],
+                        self.width, self.height, self.threshold)
+
+
+def spread(xy: np.ndarray, response: np.ndarray, n: int, width: int, height: int, grid: int) -> np.ndarray:
+    """Indices of ``n`` keypoints spread over a ``grid`` x ``grid`` partition of the image.
+
+    Round robin over the cells: the strongest keypoint of every cell, then the second strongest of
+    every cell, and so on (ties between cells by response), so that textured corners do not take the
+    whole budget. ``grid <= 1`` keeps the ``n`` strongest.
+    """
+    order = np.argsort(-response, kind="stable")
+    if grid <= 1 or len(order) <= n:
+        return order[:n]
+    cx = np.clip((xy[order, 0] * grid / width).astype(np.int64), 0, grid - 1)
+    cy = np.clip((xy[order, 1] * grid / height).astype(np.int64), 0, grid - 1)
+    cell = cy * grid + cx
+    by_cell = np.argsort(cell, kind="stable")  # within a cell: by response
+    first = np.searchsorted(cell[by_cell], cell[by_cell], side="left")
+    rank = np.empty(len(order), np.int64)
+    rank[by_cell] = np.arange(len(order)) - first
+    return order[np.lexsort((np.arange(len(order)), rank))[:n]]
+
+
+def _detect(gray: np.ndarray, config: FeatureConfig, ex: Extractor, threshold: float):
+    """Keypoints chosen at one threshold (the strongest candidates, then spread), the detector,
+    and the descriptors when the detector made them on the way (else None)."""
+    n = config.max_features
+    cand = max(n, int(n * CANDIDATES)) if config.grid > 1 else n
+    det = ex.detector(threshold, cand)
+    h, w = gray.shape
+    if ex.describes_on_detect:
+        kps, desc = det.detectAndCompute(gray, None)
+        if desc is None or not kps:
+            return det, (), None
+        xy = np.array([k.pt for k in kps], np.float32)
+        keep = spread(xy, np.array([k.response for k in kps]), n, w, h, config.grid)
+        return det, [kps[i] for i in keep], desc[keep]
+    kps = det.detect(gray, None)
+    if not kps:
+        return det, (), None
+    resp = np.array([k.response for k in kps])
+    top = np.argsort(-resp, kind="stable")[:cand]
+    xy = np.array([kps[i].pt for i in top], np.float32)
+    keep = top[spread(xy, resp[top], n, w, h, config.grid)]
+    return det, [kps[i] for i in keep], None
+
+
+def work_scale(width: int, height: int, config: FeatureConfig) -> float:
+    """Factor from original pixels to the resolution features are detected at (longer side
+    brought into ``[min_side, max_side]``)."""
+    longer = max(width, height)
+    if longer > config.max_side:
+        return config.max_side / longer
+    if longer < config.min_side:
+        return config.min_side / longer
+    return 1.0
+
+
+def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image>",
+                 start: float | None = None) -> Features:
+    """Features of an 8-bit gray image (raises :class:`ImageError` when none are found).
+
+    The detector threshold is lowered along the extractor's ``thresholds`` until
+    ``max_features`` are found. ``start`` begins the ladder at that threshold instead of the
+    first: a sequence's frames resemble each other, so the threshold the previous frame settled
+    on saves failed passes.
+    """
+    ex = extractor(config.kind)
+    h, w = gray.shape[:2]
+    scale = work_scale(w, h, config)
+    work = gray
+    if scale != 1.0:
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
+        work = cv2.resize(gray, size, interpolation=interp)
+    kps, desc = (), None
+    ladder = ex.thresholds
+    if start is not None:
+        ladder = tuple(t for t in ladder if t <= start) or ladder[-1:]
+    for threshold in ladder:
+        det, kps, desc = _detect(work, config, ex, threshold)
+        if len(kps) >= config.max_features:
+            break
+    if desc is None and kps:
+        kps, desc = det.compute(work, kps)  # may drop keypoints it cannot describe (borders)
+    if desc is None or len(kps) == 0:
+        raise ImageError(describe(name, "no features found"))
+    xy = np.array([k.pt for k in kps], dtype=np.float32).reshape(-1, 2)
+    # keypoint centres are pixel-centre based: map back through the resize exactly
+    xy = (xy + 0.5) / scale - 0.5
+    size = np.array([k.size for k in kps], dtype=np.float32) / scale
+    angle = np.array([k.angle for k in kps], dtype=np.float32)
+    return Features(xy, size, angle, ex.finish(desc), int(w), int(h), threshold)
+
+
+def extract(source: str | os.PathLike | bytes, config: FeatureConfig | None = None) -> Features:
+    """Features of one image given as a path or as encoded bytes."""
+    config = config or FeatureConfig()
+    name = source_name(source)
+    return extract_gray(decode(read_bytes(source), name, config.max_pixels), config, name)

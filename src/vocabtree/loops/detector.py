@@ -1,0 +1,148 @@
+"""Loop-closure detection on an image sequence: "has the robot been here before?"
+
+:class:`LoopDetector` processes frames in order, online, as a client of an in-memory
+:class:`~vocabtree.Database`: each frame queries the frames seen so far with the candidate filter
+``max_id`` (the ``exclude_recent`` latest frames never match), then is added. A loop
+``frame -> match`` is accepted in four stages:
+
+1. **Similarity.** The frame's bag-of-words scores against every old frame are z-scored (mean and
+   spread over the old frames), so that a frame that resembles everything, as corridor frames
+   do, gains nothing.
+2. **Candidates.** Sequence evidence (SeqSLAM): the score of a candidate ``j`` is the mean z-score
+   along the path of the last ``sequence`` frames that ends at ``j`` (:mod:`.sequence`); it must
+   reach ``min_score``. A single-frame decision (``sequence=1``) is DBoW2's normalised score
+   instead: the score over the score against the previous frame, at least ``min_ratio``.
+   Qualifying candidates are grouped into islands (DBoW2); the best island's best frame is the match.
+3. **Temporal consistency** (DBoW2). The matches of the last ``consistency`` frames must advance
+   together: each within ``island_gap`` frames of its predecessor's match plus one.
+4. **Geometric verification** of ``frame`` against ``match``, which must yield a verified model.
+
+FAB-MAP (later) replaces the first two stages.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import IndexConfig, LoopConfig
+from ..database import Database
+from ..features import Features
+from ..verify import Verification
+from ..vocab import Vocabulary
+from .sequence import best_island, sequence_scores
+
+
+@dataclass(frozen=True, repr=False)
+class Loop:
+    """An accepted loop: ``frame`` (0-based, in processing order) closes on earlier ``match``."""
+
+    frame: int
+    match: int
+    score: float
+    verification: Verification
+
+    def __repr__(self) -> str:
+        return (f"Loop({self.frame} -> {self.match}, score {self.score:.3f}, "
+                f"{self.verification.inliers} inliers)")
+
+
+@dataclass(repr=False)
+class FrameResult:
+    """One processed frame: its loop (or None), why a candidate was turned down, the candidate's
+    decision score, the time it took, and (when kept) its scores against the candidate frames
+    (``-inf`` for frames too recent to match)."""
+
+    frame: int
+    loop: Loop | None
+    reason: str
+    score: float | None
+    ms: float
+    scores: np.ndarray | None = None
+
+    def __repr__(self) -> str:
+        return f"FrameResult({self.frame}, {self.reason!r}, loop={self.loop!r})"
+
+
+class LoopDetector:
+    """Online loop-closure detection over a trained :class:`Vocabulary`."""
+
+    def __init__(self, vocabulary: Vocabulary, config: LoopConfig | None = None, *,
+                 index: IndexConfig | None = None, keep_scores: bool = False,
+                 idf: np.ndarray | None = None) -> None:
+        """``index``: weighting, score, score levels and beam of the frames' database (tf-idf
+        weighting is what the similarity stage assumes). ``idf`` (one weight per tree node, see
+        :func:`~vocabtree.loops.sample_idf`) fixes the word weights, as DBoW2 does with its
+        training images: each frame then costs the same however many came before. Without it
+        idf follows the frames seen, and every frame re-reads all postings."""
+        self.vocabulary = vocabulary
+        self.config = config or LoopConfig()
+        self.keep_scores = keep_scores
+        self.db = Database.memory(vocabulary, index, idf=idf)
+        self._z: deque[np.ndarray] = deque(maxlen=self.config.sequence)  # newest first
+        self._matches: deque[int | None] = deque(maxlen=self.config.consistency)
+
+    def __len__(self) -> int:
+        return len(self.db)
+
+    def process(self, features: Features) -> FrameResult:
+        """Query with one frame, decide, then add it; returns the frame's result."""
+        t0 = time.perf_counter()
+        i = len(self.db)
+        words = self.vocabulary.quantize(features.descriptors, self.db.config.beam)
+        loop, reason, value, kept = None, "first frame", None, None
+        if i >= 1:
+            scores = self._similarity(words, i)
+            kept = scores.copy() if self.keep_scores else None
+            match, value, reason = self._candidate(scores, i)
+            if match is not None:
+                if not self._consistent(match):
+                    reason = "not temporally consistent"
+                else:
+                    v = self.db.verify(features, words, [match], self.config.verify)[match]
+                    if v.verified:
+                        loop, reason = Loop(i, match, value, v), "accepted"
+                    else:
+                        reason = f"geometry rejected ({v.inliers} inliers)"
+            self._matches.append(match)
+        self.db.add_features([features], [str(i)], words=[words])
+        return FrameResult(i, loop, reason, value, (time.perf_counter() - t0) * 1e3, kept)
+
+    def _similarity(self, words: np.ndarray, i: int) -> np.ndarray:
+        """Stage 1: scores against the candidate frames (the previous frame too with
+        ``sequence=1``, whose ratio needs it); the old frames' z-scores join the history."""
+        n_old = i - self.config.exclude_recent
+        scores = self.db.scores(words, max_id=i - 1 if self.config.sequence == 1 else n_old - 1)
+        old = scores[: max(n_old, 0)].astype(np.float64)
+        spread = old.std() if len(old) >= 2 else 0.0
+        self._z.appendleft((old - old.mean()) / spread if spread > 0 else np.zeros(len(old)))
+        return scores
+
+    def _candidate(self, scores: np.ndarray, i: int) -> tuple[int | None, float | None, str]:
+        """Stage 2: the match, its decision value, and the reason when there is none."""
+        cfg = self.config
+        n_old = i - cfg.exclude_recent
+        if n_old < max(2, cfg.sequence):
+            return None, None, "no frame old enough"
+        if cfg.sequence > 1:
+            values = sequence_scores(self._z, n_old, cfg.sequence, cfg.velocities)
+            need, what = cfg.min_score, "sequence score below min_score"
+        else:  # DBoW2's normalised score: against the previous frame's
+            prev = float(scores[i - 1])
+            old = scores[:n_old].astype(np.float64)
+            values = old / prev if prev > 0 else np.zeros(n_old)
+            need, what = cfg.min_ratio, "score ratio below min_ratio"
+        match, value = best_island(values, need, cfg.island_gap)
+        return match, value, "" if match is not None else what
+
+    def _consistent(self, match: int) -> bool:
+        """Stage 3: the last ``consistency`` matches advance together."""
+        chain = [*self._matches, match]
+        if len(chain) < self.config.consistency or any(m is None for m in chain):
+            return False
+        gap = self.config.island_gap
+        return all(abs(b - (a + 1)) <= gap for a, b in itertools.pairwise(chain))

@@ -1,0 +1,226 @@
+"""On-disk layout of a database directory (see docs/formats.md), generations and the writer lock.
+
+::
+
+    DB/vocabtree.json      header: magic, format version, parameters (written once)
+    DB/vocabulary.vtv      the vocabulary (array container, memory-mapped)
+    DB/catalog.sqlite      images table + the name of the current generation
+    DB/data/*.vta          immutable array files: postings segments, state, keypoints
+
+A change writes new array files, then one SQLite transaction inserts/deletes catalogue rows and
+points ``meta.generation`` at the new file set. A crash before that commit leaves the previous
+generation intact (the unreferenced new files are deleted on the next write); a crash after it
+leaves the new one. Only one writer at a time: writers hold an exclusive lock on ``DB/lock``.
+A :meth:`Store.memory` store keeps the same structure in memory (loop detection).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import Busy, FormatError, describe
+from . import container
+from .catalog import Catalog, ImageRow
+
+MAGIC = "vocabtree-database"
+FORMAT_VERSION = 2  # 2: keypoint files also hold the descriptors (verification)
+HEADER = "vocabtree.json"
+VOCABULARY = "vocabulary.vtv"
+CATALOG = "catalog.sqlite"
+DATA = "data"
+ARRAY_MAGIC = b"VTARRAY\0"
+
+
+def is_database(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a directory with a database header."""
+    return (Path(path) / HEADER).is_file()
+
+
+class DiskArrays:
+    """Array files in a folder (memory-mapped on read, written atomically)."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+
+    def path(self, name: str) -> Path:
+        return self.folder / name
+
+    def read(self, name: str) -> dict[str, np.ndarray]:
+        return container.read(self.path(name), ARRAY_MAGIC)[1]
+
+    def write(self, name: str, arrays: dict[str, np.ndarray]) -> None:
+        container.write(self.path(name), ARRAY_MAGIC, arrays, {})
+
+    def delete(self, name: str) -> None:
+        self.path(name).unlink(missing_ok=True)
+
+    def names(self) -> list[str]:
+        return [p.name for p in self.folder.iterdir()]
+
+
+class MemoryArrays:
+    """The same interface over a dict (an in-memory database)."""
+
+    def __init__(self) -> None:
+        self._files: dict[str, dict[str, np.ndarray]] = {}
+
+    def path(self, name: str) -> str:
+        return f"<memory>/{name}"
+
+    def read(self, name: str) -> dict[str, np.ndarray]:
+        try:
+            return self._files[name]
+        except KeyError:
+            raise FormatError(describe(self.path(name), "file not found")) from None
+
+    def write(self, name: str, arrays: dict[str, np.ndarray]) -> None:
+        self._files[name] = dict(arrays)
+
+    def delete(self, name: str) -> None:
+        self._files.pop(name, None)
+
+    def names(self) -> list[str]:
+        return list(self._files)
+
+
+class Store:
+    """Header, catalogue and array files of one database; ``generation`` names the current files."""
+
+    def __init__(self, root: Path | None, header: dict, catalog: Catalog,
+                 files: DiskArrays | MemoryArrays, writable: bool) -> None:
+        self.root = root
+        self.header = header
+        self.catalog = catalog
+        self.files = files
+        self.writable = writable
+        self._lock_fd: int | None = None
+        self.generation = catalog.generation()
+
+    # ------------------------------------------------------------------ open / create
+
+    @classmethod
+    def create(cls, root: str | os.PathLike, header: dict,
+               write_vocabulary: Callable[[Path], None]) -> Store:
+        """Make a new database directory atomically (built under a temporary name, renamed)."""
+        root = Path(root)
+        if root.exists():
+            raise FormatError(describe(root, "already exists"))
+        tmp = root.with_name(f".{root.name}.creating-{os.getpid()}")
+        (tmp / DATA).mkdir(parents=True)
+        write_vocabulary(tmp / VOCABULARY)
+        Catalog.create(tmp / CATALOG).close()
+        full = {"magic": MAGIC, "format_version": FORMAT_VERSION, **header}
+        (tmp / HEADER).write_text(json.dumps(full, indent=2) + "\n")
+        os.replace(tmp, root)
+        return cls.open(root, writable=True)
+
+    @classmethod
+    def memory(cls, header: dict) -> Store:
+        """An in-memory store: nothing is written to disk, nothing outlives the process."""
+        full = {"magic": MAGIC, "format_version": FORMAT_VERSION, **header}
+        return cls(None, full, Catalog.create(":memory:"), MemoryArrays(), writable=True)
+
+    @classmethod
+    def open(cls, root: str | os.PathLike, writable: bool = False) -> Store:
+        """Open an existing database directory (raises :class:`FormatError` naming the file)."""
+        root = Path(root)
+        header = read_header(root)
+        store = cls(root, header, Catalog.open(root / CATALOG, writable), DiskArrays(root / DATA), writable)
+        if writable:
+            store._lock()
+            store.collect_garbage()
+        return store
+
+    def _lock(self) -> None:
+        fd = os.open(self.root / "lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            self.catalog.close()
+            raise Busy(describe(self.root, "another process is writing this database")) from None
+        self._lock_fd = fd
+        self.generation = self.catalog.generation()  # may have moved while we waited
+
+    def close(self) -> None:
+        self.catalog.close()
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    @property
+    def where(self) -> Path | str:
+        """The directory, or ``"<memory>"``."""
+        return self.root if self.root is not None else "<memory>"
+
+    # ------------------------------------------------------------------ array files
+
+    def write_arrays(self, kind: str, arrays: dict[str, np.ndarray]) -> str:
+        """Write a new array file for the next generation; returns its name."""
+        name = f"{kind}-{self.generation['number'] + 1:06d}-{os.urandom(4).hex()}.vta"
+        self.files.write(name, arrays)
+        return name
+
+    def referenced(self) -> set[str]:
+        names = set(self.generation["segments"])
+        if self.generation.get("state"):
+            names.add(self.generation["state"])
+        return names | self.catalog.keypoint_files()
+
+    def collect_garbage(self) -> None:
+        """Delete array files no generation refers to (left by an interrupted write)."""
+        keep = self.referenced()
+        for name in self.files.names():
+            if name not in keep:
+                self.files.delete(name)
+
+    # ------------------------------------------------------------------ commit
+
+    def commit(self, segments: list[str], state: str, insert: list[ImageRow] = (),
+               delete: list[int] = ()) -> None:
+        """Make a new generation visible in one transaction, then drop unreferenced files."""
+        old = self.referenced()
+        gen = {"number": self.generation["number"] + 1, "segments": segments, "state": state}
+        self.catalog.commit(gen, insert, delete)
+        self.generation = gen
+        for name in old - self.referenced():
+            self.files.delete(name)
+
+    def bytes_on_disk(self) -> int:
+        if self.root is None:
+            return 0
+        return sum(p.stat().st_size for p in self.root.rglob("*") if p.is_file())
+
+
+def read_header(root: Path) -> dict:
+    """A database directory's header, checked (raises :class:`FormatError` naming the file)."""
+    if not root.exists():
+        raise FormatError(describe(root, "no such database"))
+    if not root.is_dir():
+        raise FormatError(describe(root, "not a database (not a directory)"))
+    hp = root / HEADER
+    try:
+        header = json.loads(hp.read_text())
+    except FileNotFoundError:
+        raise FormatError(describe(root, f"not a vocabtree database (no {HEADER})")) from None
+    except (OSError, ValueError):
+        raise FormatError(describe(hp, "damaged database header")) from None
+    if not isinstance(header, dict) or header.get("magic") != MAGIC:
+        raise FormatError(describe(hp, "not a vocabtree database header"))
+    version = header.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise FormatError(describe(hp, f"database format {version} is newer than this vocabtree "
+                                       f"(reads up to {FORMAT_VERSION}): upgrade vocabtree"))
+    return header
+
+
+def now() -> str:
+    """UTC timestamp for ``added_at``."""
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())

@@ -1,0 +1,175 @@
+"""The house rules, checked on the source: defaults written once (the CLI's equal config.py's), no
+private names imported across modules, no function over 60 lines outside the numba kernels, and
+imports that only point down the layers."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+from vocabtree import config
+from vocabtree.cli.main import parser
+from vocabtree.config import (
+    AddConfig,
+    FeatureConfig,
+    IndexConfig,
+    LoopConfig,
+    QueryConfig,
+    TreeConfig,
+    VerifyConfig,
+    default,
+)
+from vocabtree.index import SCORES
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "vocabtree"
+#: Layers, lowest first: a module may import from its own layer's lower entries and from below.
+LAYERS = [
+    {"errors"},
+    {"config"},
+    {"kernels", "progress"},
+    {"features", "storage", "index"},
+    {"vocab", "verify"},
+    {"database"},
+    {"viz"},
+    {"loops", "eval", "demo"},
+    {"cli"},
+]
+RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
+#: Within a layer, which room may use which (features before vocab and verify; vocab uses storage).
+SAME_LAYER_OK = {("vocab", "features"), ("vocab", "storage"), ("verify", "features")}
+
+
+def modules():
+    for path in sorted(SRC.rglob("*.py")):
+        yield path, ast.parse(path.read_text())
+
+
+def room(path: Path) -> str:
+    rel = path.relative_to(SRC)
+    return rel.parts[0].removesuffix(".py")
+
+
+def imported_rooms(path: Path, tree: ast.AST):
+    """(line, room) of every import of another vocabtree room by ``path``."""
+    depth = len(path.relative_to(SRC).parts) - 1  # 0 for top-level modules
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            up = node.level - 1  # levels above the module's own package
+            if up < depth:
+                continue  # inside the module's own subpackage
+            if node.module:
+                yield node.lineno, node.module.split(".")[0]
+            else:
+                for alias in node.names:
+                    yield node.lineno, alias.name
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("vocabtree."):
+            yield node.lineno, node.module.split(".")[1]
+
+
+def test_every_room_has_a_layer():
+    assert {room(p) for p, _ in modules()} - {"__init__", "__main__"} <= set(RANK)
+
+
+def test_imports_point_down():
+    wrong = []
+    for path, tree in modules():
+        me = room(path)
+        if me in ("__init__", "__main__"):
+            continue
+        for line, other in imported_rooms(path, tree):
+            if other == "__version__" or other == me:
+                continue
+            ok = RANK[other] < RANK[me] or (me, other) in SAME_LAYER_OK
+            if not ok:
+                wrong.append(f"{path.relative_to(SRC)}:{line} imports {other}")
+    assert wrong == []
+
+
+def test_no_private_name_is_imported_from_another_module():
+    found = [f"{p.relative_to(SRC)}:{n.lineno} {a.name}" for p, tree in modules() for n in ast.walk(tree)
+             if isinstance(n, ast.ImportFrom) for a in n.names
+             if a.name.startswith("_") and not a.name.endswith("__")]
+    assert found == []
+
+
+def test_no_function_over_60_lines_outside_the_kernels():
+    long = [f"{p.relative_to(SRC)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+            for p, tree in modules() if p.name != "kernels.py" for n in ast.walk(tree)
+            if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef) and n.end_lineno - n.lineno >= 60]
+    assert long == []
+
+
+# every CLI option that has a config field: (argv, dest, class, field)
+CLI_DEFAULTS = [
+    (["train", "x", "-o", "v"], "feature", FeatureConfig, "kind"),
+    (["train", "x", "-o", "v"], "max_features", FeatureConfig, "max_features"),
+    (["train", "x", "-o", "v"], "branching", TreeConfig, "branching"),
+    (["train", "x", "-o", "v"], "depth", TreeConfig, "depth"),
+    (["train", "x", "-o", "v"], "seed", TreeConfig, "seed"),
+    (["train", "x", "-o", "v"], "sample", TreeConfig, "sample"),
+    (["train", "x", "-o", "v"], "max_iter", TreeConfig, "max_iter"),
+    (["add", "db", "x"], "weighting", IndexConfig, "weighting"),
+    (["add", "db", "x"], "score", IndexConfig, "score"),
+    (["add", "db", "x"], "score_levels", IndexConfig, "score_levels"),
+    (["add", "db", "x"], "beam", IndexConfig, "beam"),
+    (["add", "db", "x"], "batch_size", AddConfig, "batch_size"),
+    (["query", "db", "x"], "top", QueryConfig, "top"),
+    (["query", "db", "x"], "score", QueryConfig, "score"),
+    (["query", "db", "x"], "stop_words", QueryConfig, "stop_words"),
+    (["query", "db", "x"], "verify_top", QueryConfig, "verify_top"),
+    (["query", "db", "x"], "min_inliers", VerifyConfig, "min_inliers"),
+    (["query", "db", "x"], "min_inliers_fundamental", VerifyConfig, "min_inliers_fundamental"),
+    (["show", "db", "x", "-o", "o.png"], "verify_top", QueryConfig, "verify_top"),
+    (["loops", "s"], "feature", FeatureConfig, "kind"),
+    (["loops", "s"], "train_frames", LoopConfig, "train_frames"),
+    (["loops", "s"], "every", LoopConfig, "every"),
+    (["loops", "s"], "sequence", LoopConfig, "sequence"),
+    (["loops", "s"], "min_score", LoopConfig, "min_score"),
+    (["loops", "s"], "min_ratio", LoopConfig, "min_ratio"),
+    (["loops", "s"], "consistency", LoopConfig, "consistency"),
+    (["loops", "s"], "seed", TreeConfig, "seed"),
+    (["evaluate", "vpr", "--ref", "r", "--query", "q", "--gt", "g"], "depth", TreeConfig, "depth"),
+    (["evaluate", "vpr", "--ref", "r", "--query", "q", "--gt", "g"], "score", IndexConfig, "score"),
+    (["evaluate", "vpr", "--ref", "r", "--query", "q", "--gt", "g"], "score_levels", IndexConfig,
+     "score_levels"),
+    (["evaluate", "vpr", "--ref", "r", "--query", "q", "--gt", "g"], "beam", IndexConfig, "beam"),
+    (["evaluate", "vpr", "--ref", "r", "--query", "q", "--gt", "g"], "verify_top", QueryConfig, "verify_top"),
+    (["demo"], "seed", TreeConfig, "seed"),
+]
+
+
+@pytest.mark.parametrize(("argv", "dest", "cls", "name"), CLI_DEFAULTS)
+def test_cli_defaults_are_the_config_defaults(argv, dest, cls, name):
+    args = parser().parse_args(argv)
+    assert getattr(args, dest) == default(cls, name)
+
+
+def test_loop_cli_defaults_that_are_not_plain_values():
+    args = parser().parse_args(["loops", "s"])
+    d = LoopConfig()
+    assert int(args.exclude_recent) == d.exclude_recent
+    assert tuple(float(v) for v in args.velocities.split(",")) == d.velocities
+    assert args.min_inliers == d.verify.min_inliers
+
+
+def test_every_help_states_the_default():
+    p = parser()
+    sub = next(a for a in p._actions if a.dest == "command")  # argparse keeps subparsers here
+    missing = []
+    for name, sp in sub.choices.items():
+        subs = [a for a in sp._actions if a.dest == "layout"]
+        parsers = list(subs[0].choices.values()) if subs else [sp]
+        for q in parsers:
+            for a in q._actions:
+                shows = a.default in (None, False, []) or "default" in (a.help or "")
+                if a.option_strings and a.dest != "help" and not shows:
+                    missing.append(f"{name} {a.option_strings[0]}")
+    assert missing == []
+
+
+def test_names_of_scores_and_weightings_agree():
+    assert tuple(SCORES) == config.SCORES
+    with pytest.raises(config.ParameterError, match="unknown weighting"):
+        IndexConfig(weighting="bm25")
