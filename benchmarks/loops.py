@@ -67,8 +67,8 @@ def main() -> None:
         # the sweep: features once, the detector once per threshold
         cfg = FeatureConfig()
         feats, start = [], None
-        for n, g in frames(f"@{lst}", 1):  # as `vocabtree loops` does: each frame starts its
-            feats.append(extract_gray(g, cfg, n, start=start))  # detector where the last settled
+        for fr in frames(f"@{lst}", 1):  # as `vocabtree loops` does: each frame starts its
+            feats.append(extract_gray(fr.image, cfg, fr.name, start=start))  # detector where the last settled
             start = feats[-1].threshold
         voc = Vocabulary.train([f.descriptors for f in feats[:TRAIN_FRAMES]], feature=cfg,
                                show_progress=False)

@@ -57,3 +57,48 @@ def image_dir(tmp_path_factory) -> Path:
         view = cv2.warpAffine(img, m, (640, 480), borderMode=cv2.BORDER_REFLECT)
         cv2.imwrite(str(d / f"scene{s}_b.jpg"), cv2.convertScaleAbs(view, alpha=1.1, beta=10))
     return d
+
+
+ROUTE_FRAMES = 50  # frames per traversal of the synthetic route
+
+
+@pytest.fixture(scope="session")
+def route(tmp_path_factory):
+    """Two traversals of one long textured wall: frames are 320x240 crops 40 px apart; the
+    second traversal is brighter and noisier. Written as JPEGs a_00..a_49, b_00..b_49."""
+    d = tmp_path_factory.mktemp("route")
+    wall = cv2.cvtColor(textured(7, (240, 320 + 40 * ROUTE_FRAMES)), cv2.COLOR_BGR2GRAY)
+    rng = np.random.default_rng(0)
+    for k in range(ROUTE_FRAMES):
+        crop = wall[:, 40 * k: 40 * k + 320]
+        cv2.imwrite(str(d / f"a_{k:02d}.jpg"), crop)
+        second = np.clip(crop * 1.15 + 12 + rng.normal(0, 4, crop.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(d / f"b_{k:02d}.jpg"), second)
+    return d
+
+
+@pytest.fixture(scope="session")
+def vocab(image_dir, tmp_path_factory) -> Path:
+    """A small SIFT vocabulary (8 x 3) of the synthetic images, saved to a file. Its databases
+    extract 400 features at 400 px (a quarter of the default work: these tests are about
+    behaviour, the figures are measured at the defaults elsewhere)."""
+    from vocabtree import FeatureConfig, TreeConfig, Vocabulary
+
+    voc = Vocabulary.train(sorted(image_dir.glob("*.jpg")), TreeConfig(branching=8, depth=3),
+                           feature=FeatureConfig(max_features=400, max_side=400, min_side=400))
+    path = tmp_path_factory.mktemp("voc") / "v.vtv"
+    voc.save(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def ukb56d(shared_data, tmp_path_factory) -> dict:
+    """The ukb56+d protocol built once through the real CLI: a depth-4 vocabulary (seed 0) of the
+    56 UKBench images and the 37 distractors, and a database of them. Tests that change the
+    database work on a copy."""
+    tmp = tmp_path_factory.mktemp("ukb56d")
+    ukb, dis = shared_data / "ukbench56" / "images", shared_data / "distractors"
+    run("train", ukb, dis, "-o", tmp / "v.vtv", "--depth", "4", "--seed", "0")
+    run("add", tmp / "db", ukb, dis, "--vocab", tmp / "v.vtv")
+    return {"vocab": tmp / "v.vtv", "db": tmp / "db", "ukb": ukb, "distractors": dis,
+            "images": sorted(ukb.glob("*.jpg"))}

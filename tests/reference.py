@@ -20,7 +20,7 @@ def distances(x: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def descend(x, centres, first_child, n_children, word_of) -> np.ndarray:
-    """Reference of ``descend_l2`` / ``descend_hamming``."""
+    """Reference of ``kernels.descend``."""
     node = np.zeros(len(x), dtype=np.int64)
     while True:
         active = np.nonzero(n_children[node] > 0)[0]
@@ -32,7 +32,7 @@ def descend(x, centres, first_child, n_children, word_of) -> np.ndarray:
 
 
 def descend_beam(x, centres, first_child, n_children, word_of, beam) -> np.ndarray:
-    """Reference of ``descend_beam_l2`` / ``_hamming``: expand the ``beam`` nearest nodes per level."""
+    """Reference of ``kernels.descend_beam``: expand the ``beam`` nearest nodes per level."""
     out = np.empty(len(x), dtype=np.int32)
     for i in range(len(x)):
         front = [(0.0, 0)]
@@ -177,7 +177,7 @@ def dense_scores(db_bows, q_bow, n_words: int, weighting: str, score: str) -> np
 
 
 def match(qd, qnode, dd, dnode, ratio, binary):
-    """Definition of :func:`vocabtree.kernels.match_l2`/``match_hamming`` by dense distances.
+    """Definition of :func:`vocabtree.kernels.match` by dense distances.
 
     ``ratio`` compares distances as the kernels do: squared distances for float rows, bit counts
     for binary rows. Returns (query index, database index) pairs sorted by (query node, query id).

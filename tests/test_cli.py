@@ -3,22 +3,18 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from conftest import run
 
 
-@pytest.fixture(scope="module")
-def ukb(shared_data, tmp_path_factory):
-    """First 5 UKBench objects (20 photos) + the skimage distractors: vocabulary and database."""
-    tmp = tmp_path_factory.mktemp("cli")
-    imgs = sorted((shared_data / "ukbench56" / "images").glob("*.jpg"))[:20]
-    lst = tmp / "list.txt"
-    lst.write_text("\n".join(map(str, imgs)) + "\n")
-    distract = shared_data / "distractors" / "skimage"
-    run("train", f"@{lst}", distract, "-o", tmp / "v.vtv", "--depth", "3", "--seed", "1")
-    run("add", tmp / "db", f"@{lst}", distract, "--vocab", tmp / "v.vtv")
-    return tmp, imgs
+@pytest.fixture
+def ukb(ukb56d, tmp_path):
+    """A copy of the session's ukb56+d database (tests here change it), its vocabulary, images."""
+    shutil.copytree(ukb56d["db"], tmp_path / "db")
+    shutil.copy(ukb56d["vocab"], tmp_path / "v.vtv")
+    return tmp_path, ukb56d["images"]
 
 
 def test_query_json_contract(ukb):
@@ -40,7 +36,8 @@ def test_info_remove_and_duplicates(ukb, tmp_path):
     tmp, imgs = ukb
     info = json.loads(run("info", tmp / "db").stdout)
     n = info["images"]
-    assert n >= 30 and info["words"] > 0 and info["postings"] > 0 and info["vocabulary"]["depth"] == 3
+    assert n == 93 and info["postings"] > 0 and info["vocabulary"]["depth"] == 4
+    assert info["words"] == info["vocabulary"]["words"] > 1000
     again = run("add", tmp / "db", imgs[0])
     assert "1 already indexed" in again.stdout
     run("remove", tmp / "db", "0")
@@ -78,12 +75,9 @@ def test_errors_are_one_line(args, message):
     assert message in out.stderr and "Traceback" not in out.stderr
 
 
-def test_ukb56_protocol_ns_score(shared_data, tmp_path):
+def test_ukb56_protocol_ns_score(ukb56d):
     """ukb56+d through train/add/query --top 4 (one seed): the N-S score stays above 3.88."""
-    ukb, dis = shared_data / "ukbench56" / "images", shared_data / "distractors"
-    run("train", ukb, dis, "-o", tmp_path / "v.vtv", "--depth", "4", "--seed", "0")
-    run("add", tmp_path / "db", ukb, dis, "--vocab", tmp_path / "v.vtv")
-    lines = run("query", tmp_path / "db", ukb, "--top", "4", "--json").stdout.splitlines()
+    lines = run("query", ukb56d["db"], ukb56d["ukb"], "--top", "4", "--json").stdout.splitlines()
 
     def group(path):
         name = path.rsplit("/", 1)[-1]
@@ -97,7 +91,7 @@ def test_ukb56_protocol_ns_score(shared_data, tmp_path):
 
     plain = ns(lines)
     assert plain >= 3.88
-    verified = run("query", tmp_path / "db", ukb, "--top", "4", "--json", "--verify")
+    verified = run("query", ukb56d["db"], ukb56d["ukb"], "--top", "4", "--json", "--verify")
     assert ns(verified.stdout.splitlines()) >= plain  # verification never costs here
 
 
@@ -108,7 +102,7 @@ def test_graf_verified_homographies(shared_data, tmp_path):
 
     from vocabtree.eval import corner_error
 
-    graf, dis = shared_data / "graf", shared_data / "distractors"
+    graf, dis = shared_data / "graf", shared_data / "distractors" / "skimage"
     imgs = [graf / f"img{i}.ppm" for i in range(1, 7)]
     run("train", *imgs, dis, "-o", tmp_path / "v.vtv")
     run("add", tmp_path / "db", *imgs, dis, "--vocab", tmp_path / "v.vtv")

@@ -16,18 +16,8 @@ import pytest
 from conftest import textured
 
 from vocabtree import Busy, Database, Error, FormatError, ParameterError, Vocabulary
-from vocabtree.config import FeatureConfig
 from vocabtree.eval import corner_error
 from vocabtree.features import extract
-
-
-@pytest.fixture(scope="module")
-def vocab(image_dir, tmp_path_factory):
-    voc = Vocabulary.train(sorted(image_dir.glob("*.jpg")), feature=FeatureConfig(max_features=500),
-                           branching=8, depth=3, seed=0)
-    path = tmp_path_factory.mktemp("voc") / "v.vtv"
-    voc.save(path)
-    return path
 
 
 def test_add_query_remove_reopen(vocab, image_dir, tmp_path):

@@ -119,20 +119,21 @@ def test_evaluate_homography_on_graf(shared_data, tmp_path):
     assert (tmp_path / "ap.png").stat().st_size > 1000
 
 
-def test_evaluate_ukbench_reproduces_train_add_query(shared_data, tmp_path):
-    """`evaluate ukbench` gives exactly the N-S score of train / add / query --top 4."""
+def test_evaluate_ukbench_reproduces_train_add_query(ukb56d, tmp_path):
+    """`evaluate ukbench --vocab V` gives exactly the N-S score of add / query --top 4 with V
+    (16 UKBench photos and the skimage distractors)."""
     root = tmp_path / "ukb"
     root.mkdir()
-    for src in sorted((shared_data / "ukbench56" / "images").glob("*.jpg"))[:16]:
+    for src in ukb56d["images"][:16]:
         (root / src.name).symlink_to(src)
-    dis = shared_data / "distractors" / "skimage"
-    opts = ["--depth", "3", "--seed", "2"]
-    out = json.loads(run("evaluate", "ukbench", root, "--distractors", dis, "--json", *opts).stdout)
-    run("train", root, dis, "-o", tmp_path / "v.vtv", *opts)
-    run("add", tmp_path / "db", root, dis, "--vocab", tmp_path / "v.vtv")
+    dis = ukb56d["distractors"] / "skimage"
+    out = json.loads(run("evaluate", "ukbench", root, "--distractors", dis, "--vocab", ukb56d["vocab"],
+                         "--json").stdout)
+    run("add", tmp_path / "db", root, dis, "--vocab", ukb56d["vocab"])
     lines = run("query", tmp_path / "db", root, "--top", "4", "--json").stdout.splitlines()
     group = [int(json.loads(x)["query"][-9:-4]) // 4 for x in lines]
     hits = [sum(h["path"].endswith(".jpg") and "ukbench" in h["path"] and int(h["path"][-9:-4]) // 4 == g
                 for h in json.loads(x)["results"]) for x, g in zip(lines, group, strict=True)]
     assert out["ns_score"] == pytest.approx(sum(hits) / len(hits), abs=1e-12)
-    assert out["queries"] == 16 and 0 < out["map"] <= 1
+    assert out["queries"] == 16 and out["database_images"] == 31 and 0.9 < out["map"] <= 1
+    assert out["settings"]["depth"] == 4 and out["train_s"] < 1.0  # the vocabulary was reused

@@ -110,10 +110,6 @@ CLI_DEFAULTS = [
     (["train", "x", "-o", "v"], "seed", TreeConfig, "seed"),
     (["train", "x", "-o", "v"], "sample", TreeConfig, "sample"),
     (["train", "x", "-o", "v"], "max_iter", TreeConfig, "max_iter"),
-    (["add", "db", "x"], "weighting", IndexConfig, "weighting"),
-    (["add", "db", "x"], "score", IndexConfig, "score"),
-    (["add", "db", "x"], "score_levels", IndexConfig, "score_levels"),
-    (["add", "db", "x"], "beam", IndexConfig, "beam"),
     (["add", "db", "x"], "batch_size", AddConfig, "batch_size"),
     (["query", "db", "x"], "top", QueryConfig, "top"),
     (["query", "db", "x"], "score", QueryConfig, "score"),
@@ -144,6 +140,17 @@ CLI_DEFAULTS = [
 def test_cli_defaults_are_the_config_defaults(argv, dest, cls, name):
     args = parser().parse_args(argv)
     assert getattr(args, dest) == default(cls, name)
+
+
+def test_add_settings_fixed_at_creation_default_to_none_and_say_the_config_default(capsys):
+    """A database keeps its own settings: `add` passes only what was given (none: IndexConfig's)."""
+    args = parser().parse_args(["add", "db", "x"])
+    assert [args.weighting, args.score, args.score_levels, args.beam] == [None] * 4
+    with pytest.raises(SystemExit):
+        parser().parse_args(["add", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for name in ("weighting", "score", "score_levels", "beam"):
+        assert f"(default {default(IndexConfig, name)})" in text
 
 
 def test_loop_cli_defaults_that_are_not_plain_values():

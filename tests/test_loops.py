@@ -7,7 +7,8 @@ import json
 import cv2
 import numpy as np
 import pytest
-from conftest import run, textured
+from conftest import ROUTE_FRAMES as N
+from conftest import run
 
 from vocabtree import Vocabulary
 from vocabtree.config import FeatureConfig, LoopConfig
@@ -17,27 +18,10 @@ from vocabtree.index import InvertedFile
 from vocabtree.index import idf as idf_of
 from vocabtree.loops import LoopDetector, sample_idf
 
-N = 50  # frames per traversal
-
-
-@pytest.fixture(scope="module")
-def route(tmp_path_factory):
-    """Two traversals of one long textured wall: frames are 320x240 crops 40 px apart; the
-    second traversal is brighter and noisier. Written as JPEGs a_00..a_49, b_00..b_49."""
-    d = tmp_path_factory.mktemp("route")
-    wall = cv2.cvtColor(textured(7, (240, 320 + 40 * N)), cv2.COLOR_BGR2GRAY)
-    rng = np.random.default_rng(0)
-    for k in range(N):
-        crop = wall[:, 40 * k: 40 * k + 320]
-        cv2.imwrite(str(d / f"a_{k:02d}.jpg"), crop)
-        second = np.clip(crop * 1.15 + 12 + rng.normal(0, 4, crop.shape), 0, 255).astype(np.uint8)
-        cv2.imwrite(str(d / f"b_{k:02d}.jpg"), second)
-    return d
-
 
 def test_detector_finds_the_second_traversal(route):
     cfg = FeatureConfig(kind="orb")
-    feats = [extract_gray(g, cfg, n) for n, g in frames(str(route), 1)]
+    feats = [extract_gray(fr.image, cfg, fr.name) for fr in frames(str(route), 1)]
     assert len(feats) == 2 * N
     voc = Vocabulary.train([f.descriptors for f in feats[:N]], feature=cfg, seed=0)
     # frames closer than 40 never match: the second traversal can only meet the first
@@ -90,11 +74,17 @@ def test_cli_on_a_video_and_a_plot(route, tmp_path):
     summary = rows[-1]["summary"]
     assert summary["frames"] == 2 * N and summary["loops"] == len(rows) - 1 >= N // 3
     for r in rows[:-1]:
-        assert set(r) == {"frame", "match", "score", "inliers", "path", "match_path"}
+        assert set(r) == {"frame", "match", "score", "inliers", "path", "match_path", "time_s",
+                          "match_time_s"}
+        assert r["time_s"] == pytest.approx(r["frame"] / 10)  # 10 frames a second
+        assert r["match_time_s"] == pytest.approx(r["match"] / 10)
         assert r["path"] == f"{video}#{r['frame']}" and r["match_path"] == f"{video}#{r['match']}"
         if r["frame"] - N <= 40:  # closer than 40 frames to the second traversal's start
             assert abs(r["match"] - (r["frame"] - N)) <= 1
-    assert (tmp_path / "sim.png").stat().st_size > 1000
+    drawn = cv2.imread(str(tmp_path / "sim.png"))
+    assert drawn.shape[:2] == (660, 792)  # 7.2 x 6 inches at 110 dpi: the matrix and its colour bar
+    red = (drawn[:, :, 2] > 200) & (drawn[:, :, 1] < 80) & (drawn[:, :, 0] < 80)
+    assert red.sum() > 20  # the accepted loops are marked
     # every other frame: half the frames; 4 s at 10 frames a second = 20 of those frames
     out = run("loops", video, "--feature", "orb", "--every", "2", "--exclude-recent", "4s",
               "--sequence", "5", "--train-frames", "25", "--json")

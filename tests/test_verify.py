@@ -30,7 +30,7 @@ def test_match_kernel_matches_reference(binary):
         dn[:40] = qn[:40]
         ratio = 0.8 if binary else 0.64
         qo, do = np.argsort(qn, kind="stable"), np.argsort(dn, kind="stable")
-        fn = kernels.match_hamming if binary else kernels.match_l2
+        fn = kernels.match
         qi, di = fn(qd, qo, qn[qo], dd, do, dn[do], np.float32(ratio))
         ri, rj = reference.match(qd, qn, dd, dn, ratio, binary)
         np.testing.assert_array_equal(qi, ri)
@@ -42,10 +42,10 @@ def test_match_kernel_matches_reference(binary):
 def test_match_kernel_empty_and_disjoint_nodes():
     d = np.zeros((3, 4), np.float32)
     order = np.arange(3)
-    qi, di = kernels.match_l2(d, order, np.array([0, 0, 0], np.int32), d, order,
+    qi, di = kernels.match(d, order, np.array([0, 0, 0], np.int32), d, order,
                                np.array([1, 1, 1], np.int32), np.float32(0.8))
     assert len(qi) == len(di) == 0
-    qi, _ = kernels.match_l2(d[:0], order[:0], np.zeros(0, np.int32), d, order,
+    qi, _ = kernels.match(d[:0], order[:0], np.zeros(0, np.int32), d, order,
                               np.zeros(3, np.int32), np.float32(0.8))
     assert len(qi) == 0
 

@@ -114,9 +114,9 @@ def test_bad_vocabulary_files(tmp_path):
     with pytest.raises(FormatError, match="short.vtv: file is truncated"):
         Vocabulary.load(tmp_path / "short.vtv")
     (tmp_path / "junk.vtv").write_bytes(b"hello world, not a vocabulary")
-    with pytest.raises(FormatError, match="junk.vtv: not a VTVOCAB"):
+    with pytest.raises(FormatError, match="junk.vtv: not a vocabtree file"):
         Vocabulary.load(tmp_path / "junk.vtv")
-    with pytest.raises(FormatError, match="missing.vtv: file not found"):
+    with pytest.raises(FormatError, match="missing.vtv: no such vocabulary"):
         Vocabulary.load(tmp_path / "missing.vtv")
 
 
@@ -132,3 +132,24 @@ def test_training_streams_a_generator_and_refuses_mixed_input():
     np.testing.assert_array_equal(streamed.centres, listed.centres)
     with pytest.raises(ParameterError, match="not both"):
         Vocabulary.train([x, "image.jpg"], branching=4, depth=2)
+
+
+@pytest.mark.parametrize("centres", ["float16", "uint8"])
+def test_compact_centres_descend_as_their_reference(centres, tmp_path):
+    """Rounded centres: the kernels (float queries against float16-widened or byte centres) give
+    the reference descent's words, before and after a round trip through the file."""
+    import reference
+
+    x = np.clip(blobs(n=400) * 40 + 100, 0, 255).astype(np.float32)  # SIFT-like value range
+    voc = Vocabulary.train([x], TreeConfig(branching=4, depth=3, centres=centres))
+    voc.save(tmp_path / "v.vtv")
+    again = Vocabulary.load(tmp_path / "v.vtv")
+    assert again.info()["centres"] == centres and again.digest == voc.digest
+    want = reference.descend(x, voc.centres.astype(np.float32), voc.first_child, voc.n_children, voc.word_of)
+    np.testing.assert_array_equal(voc.quantize(x), want)
+    np.testing.assert_array_equal(again.quantize(x), want)
+    exact = (tmp_path / "v.vtv").stat().st_size
+    Vocabulary.train([x], TreeConfig(branching=4, depth=3)).save(tmp_path / "e.vtv")
+    assert exact < (tmp_path / "e.vtv").stat().st_size
+    with pytest.raises(ParameterError, match="need SIFT"):
+        Vocabulary.train([x], TreeConfig(depth=2, centres="uint8"), feature="rootsift")

@@ -18,6 +18,8 @@ FEATURE_KINDS = ("sift", "rootsift", "orb", "brisk", "akaze")
 #: Word weightings and similarity scores (see :mod:`vocabtree.index.weights`, ``.scores``).
 WEIGHTINGS = ("tf-idf", "tf", "idf", "binary")
 SCORES = ("l1", "l2", "chi2", "kl", "bhattacharyya", "dot")
+#: How a vocabulary keeps float centres (see :class:`TreeConfig`).
+CENTRES = ("exact", "float16", "uint8")
 
 C = TypeVar("C")
 
@@ -94,6 +96,9 @@ class TreeConfig:
     shallower trees). sample: descriptors kept for training, a uniform reservoir sample of the
     stream. max_iter, tol: Lloyd iterations per node are capped, and stop early when no centre
     moves by more than ``tol`` of the node's spread. seed: same data and seed, same tree.
+    centres: how float centres are kept, "exact" (float32), "float16" (half the room) or "uint8"
+    (a quarter; SIFT only, its values being integers 0..255); docs/tuning.md measures what the
+    rounding costs.
     """
 
     branching: int = 10
@@ -102,12 +107,14 @@ class TreeConfig:
     max_iter: int = 25
     tol: float = 1e-4
     seed: int = 0
+    centres: str = "exact"
 
     def __post_init__(self) -> None:
         _need(self.branching >= 2, f"branching must be >= 2 (got {self.branching})")
         _need(1 <= self.depth <= 12, f"depth must be in 1..12 (got {self.depth})")
         _need(self.sample >= self.branching, f"sample must be >= branching (got {self.sample})")
         _need(self.max_iter >= 1 and self.tol >= 0, "need max_iter >= 1 and tol >= 0")
+        _choice("centres", self.centres, CENTRES)
 
 
 @dataclass(frozen=True)
@@ -201,14 +208,17 @@ class QueryConfig:
 @dataclass(frozen=True)
 class AddConfig:
     """Adding images. batch_size: images per atomic commit (a killed add keeps its finished
-    batches). workers: threads that extract features and verify (None: one per core)."""
+    batches). workers: threads that extract features (None: one per core). wait: seconds a writer
+    waits for another writer's lock before giving up (0: give up at once)."""
 
     batch_size: int = 256
     workers: int | None = None
+    wait: float = 0.0
 
     def __post_init__(self) -> None:
         _need(self.batch_size >= 1, f"batch_size must be >= 1 (got {self.batch_size})")
         _need(self.workers is None or self.workers >= 1, f"workers must be >= 1 (got {self.workers})")
+        _need(self.wait >= 0, f"wait must be >= 0 seconds (got {self.wait})")
 
 
 #: Verification of a loop candidate. The sequence evidence has already picked the place, so the

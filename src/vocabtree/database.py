@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, from_dict, updated
+from .config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, default, from_dict, updated
 from .errors import Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly, describe
 from .features import Extracted, Features, extract, extract_many, extractor, work_scale
 from .index import InvertedFile, Segment, bag_of_words, top_k
 from .progress import progress
 from .storage import ImageRow, Store
-from .storage.store import VOCABULARY, now
+from .storage.store import VOCABULARY, Exists, kind_of, now
 from .verify import Side, Verification, rerank, verify_pair
 from .vocab import Vocabulary
 
@@ -48,13 +48,19 @@ class Hit:
         return f"Hit({self.id}, {self.path!r}, {self.score:.4f}{v})"
 
 
-@dataclass
+@dataclass(repr=False)
 class AddReport:
     """What :meth:`Database.add` did: new ids, and the inputs it skipped with the reason."""
 
     ids: list[int] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
     duplicates: list[tuple[str, int | str]] = field(default_factory=list)
+    #: (path, old id, new id) of paths whose file changed: the old entry was replaced
+    updated: list[tuple[str, int, int]] = field(default_factory=list)
+
+    def __repr__(self) -> str:
+        return (f"AddReport({len(self.ids)} added, {len(self.updated)} updated, "
+                f"{len(self.duplicates)} duplicates, {len(self.skipped)} skipped)")
 
 
 class Database:
@@ -106,14 +112,49 @@ class Database:
         return cls(Store.memory(_header(vocabulary, config)), vocabulary, idf)
 
     @classmethod
-    def open(cls, path: str | os.PathLike, writable: bool = False) -> Database:
-        """Open an existing database; ``writable`` takes the writer lock."""
-        st = Store.open(path, writable=writable)
+    def open(cls, path: str | os.PathLike, writable: bool = False, wait: float | None = None) -> Database:
+        """Open an existing database; ``writable`` takes the writer lock, waiting up to ``wait``
+        seconds (default :class:`AddConfig`'s) for another writer to finish."""
+        wait = default(AddConfig, "wait") if wait is None else wait
+        st = Store.open(path, writable=writable, wait=wait)
         try:
             return cls(st, Vocabulary.load(st.root / VOCABULARY))
         except Error:
             st.close()
             raise
+
+    @classmethod
+    def open_or_create(cls, path: str | os.PathLike, vocabulary: Vocabulary | str | os.PathLike | None,
+                       config: IndexConfig | None = None, wait: float | None = None) -> Database:
+        """Open ``path`` for writing, or create it with ``vocabulary`` and ``config`` when it does
+        not exist. Two processes creating the same database at once: one creates it, the other
+        opens it as a second writer would (waiting ``wait`` seconds for the lock)."""
+        if kind_of(path) == "missing":
+            if vocabulary is None:
+                raise ParameterError(f"{path}: no such database; give a vocabulary to create it")
+            try:
+                return cls.create(path, vocabulary, config)
+            except Exists:
+                pass  # another process created it first
+        return cls.open(path, writable=True, wait=wait)
+
+    def differences(self, vocabulary: Vocabulary | str | os.PathLike | None = None,
+                    **settings) -> list[tuple[str, object, object]]:
+        """``(setting, this database's value, given value)`` for each given :class:`IndexConfig`
+        setting (and ``vocabulary``, compared by content hash) that differs from what this
+        database was created with; None values are not compared."""
+        out = [(k, getattr(self.config, k), v) for k, v in settings.items()
+               if v is not None and v != getattr(self.config, k)]
+        if vocabulary is not None:
+            other = vocabulary if isinstance(vocabulary, Vocabulary) else Vocabulary.load(vocabulary)
+            if other.digest != self.vocabulary_digest:
+                out.append(("vocabulary", self.vocabulary_digest, other.digest))
+        return out
+
+    @property
+    def vocabulary_digest(self) -> str:
+        """The content hash of this database's vocabulary (as recorded at creation)."""
+        return self._st.header.get("vocabulary", {}).get("sha256") or self.vocabulary.digest
 
     def close(self) -> None:
         """Release files, lock and threads; any later call raises :class:`vocabtree.Error`."""
@@ -216,7 +257,8 @@ class Database:
 
         Work is committed every ``batch_size`` images (:class:`AddConfig`); if the process dies,
         completed batches stay and re-running the same call skips what is already indexed (same
-        sha256).
+        sha256). A path indexed before whose file has changed is replaced (old id removed, new id
+        given, in the same commit) and reported in ``updated``.
         """
         config = updated(config, AddConfig, changes)
         st = self._writable()
@@ -227,7 +269,7 @@ class Database:
         # already indexed content is recognised by its hash before any decoding
         results = extract_many(images, self.vocabulary.feature, config.workers, skip=known.__contains__)
         for src, res in progress(results, total=len(images), desc="adding", enabled=show_progress):
-            name = "<bytes>" if isinstance(src, bytes) else os.fspath(src)
+            name = "<bytes>" if isinstance(src, bytes | bytearray | memoryview) else os.fspath(src)
             if isinstance(res, ImageError):
                 report.skipped.append((name, str(res)))
             elif res.features is None or res.sha256 in known:
@@ -236,11 +278,20 @@ class Database:
                 known[res.sha256] = f"(this batch: {name})"
                 pending.append((name, res))
             if len(pending) >= config.batch_size:
-                report.ids += self._commit_batch(pending)
+                self._commit_replacing(pending, report)
                 pending = []
         if pending:
-            report.ids += self._commit_batch(pending)
+            self._commit_replacing(pending, report)
         return report
+
+    def _commit_replacing(self, batch: list[tuple[str, Extracted]], report: AddReport) -> None:
+        """Commit a batch of new content; entries of the same paths are replaced in the commit."""
+        old = self._st.catalog.ids_of_paths([n for n, _ in batch if n != "<bytes>"])
+        replace = sorted({i for ids in old.values() for i in ids})
+        ids = self._commit_batch(batch, replace=replace)
+        report.ids += ids
+        for (name, _), new in zip(batch, ids, strict=True):
+            report.updated += [(name, o, new) for o in old.get(name, [])]
 
     def add_features(self, features: Sequence[Features], paths: Sequence[str],
                      sha256: Sequence[str] | None = None,
@@ -254,13 +305,16 @@ class Database:
         batch = [(p, Extracted(f, h)) for p, f, h in zip(paths, features, hashes, strict=True)]
         return self._commit_batch(batch, words)
 
-    def _commit_batch(self, batch: list[tuple[str, Extracted]],
-                      words: Sequence[np.ndarray] | None = None) -> list[int]:
+    def _commit_batch(self, batch: list[tuple[str, Extracted]], words: Sequence[np.ndarray] | None = None,
+                      replace: Sequence[int] = ()) -> list[int]:
         st, inv, voc = self._st, self.index, self.vocabulary
         feats = [e.features for _, e in batch]
         if words is None:
             words = [voc.quantize(f.descriptors, self.config.beam) for f in feats]
+        old_bows = [self._bag(self.keypoints(i)["words"]) for i in replace]
         try:
+            if replace:
+                inv.remove(np.asarray(replace), old_bows)
             ids = inv.add([self._bag(w) for w in words])
             compacted = inv.maybe_compact()
             inv.refresh()
@@ -268,21 +322,15 @@ class Database:
                 names = [st.write_arrays("seg", inv.segments[0].arrays())]
             else:
                 names = self._segment_names + [st.write_arrays("seg", inv.segments[-1].arrays())]
-            ex = extractor(voc.feature.kind)
-            kp_name = st.write_arrays("kp", {
-                "xy": np.concatenate([f.xy for f in feats]).astype(np.float32),
-                "size": np.concatenate([f.size for f in feats]).astype(np.float16),
-                "angle": np.concatenate([f.angle for f in feats]).astype(np.float16),
-                "words": np.concatenate(words).astype(np.int32),
-                "desc": np.concatenate([ex.storable(f.descriptors) for f in feats]),
-            })
+            kp_name = st.write_arrays("kp", _keypoint_arrays(feats, words, voc.feature.kind))
             state = st.write_arrays("state", inv.state_arrays())
             offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])[:-1]])
             added = now()
             rows = [ImageRow(int(i), p, e.features.width, e.features.height, len(e.features), e.sha256,
                              added, kp_name, int(o))
                     for i, (p, e), o in zip(ids, batch, offsets, strict=True)]
-            st.commit(names, state, insert=rows)
+            st.commit(names, state, insert=rows, delete=list(replace),
+                      cwd=os.getcwd() if st.root is not None else None)
         except BaseException:
             self._load_index()  # back to what is on disk
             raise
@@ -338,6 +386,24 @@ class Database:
         n, off = row.n_features, row.kp_offset
         return {k: v[off: off + n] for k, v in cache[row.keypoints].items()}
 
+    def ids_of(self, paths: Iterable[str]) -> dict[str, list[int]]:
+        """The ids of the images added under each path (a path added once has one)."""
+        return self._st.catalog.ids_of_paths(paths)
+
+    def locate(self, image_id: int, image_root: str | os.PathLike | None = None) -> Path:
+        """Where an image's file should be now: its path as given to ``add``, resolved against
+        ``image_root`` when given (also by file name), else against the directory ``add`` ran in."""
+        row = self._row(image_id)
+        path = Path(row.path)
+        if image_root is not None:
+            root = Path(image_root)
+            candidates = [root / path.name] if path.is_absolute() else [root / path, root / path.name]
+            return next((c for c in candidates if c.exists()), candidates[0])
+        if path.is_absolute():
+            return path
+        cwd = self._st.catalog.origins([row.id]).get(row.id)
+        return Path(cwd) / path if cwd else path
+
     def paths(self, ids: Sequence[int]) -> dict[int, str]:
         """Path (as given to add) of each id."""
         return {r.id: r.path for r in self._st.catalog.rows(ids)}
@@ -372,8 +438,10 @@ class Database:
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
         """Like :meth:`query` (without verification), for a query already quantised to word ids."""
         config = updated(config, QueryConfig, changes)
-        scores = self.scores(words, score=config.score, stop_words=config.stop_words,
-                             max_id=config.max_id)
+        self._alive()
+        # an image that shares no term with the query is no match, whatever its score
+        scores = self.index.scores(*self._bag(words), config.score or self.config.score,
+                                   config.stop_words, config.max_id, unmatched=-np.inf)
         best = top_k(scores, config.top)
         if config.min_score is not None:
             best = best[scores[best] >= config.min_score]
@@ -439,6 +507,18 @@ class Database:
                            **({"sha256": st.header["vocabulary"]["sha256"]}
                               if "sha256" in st.header.get("vocabulary", {}) else {})},
         }
+
+
+def _keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], kind: str) -> dict:
+    """What a batch stores per feature for verification (see docs/formats.md)."""
+    ex = extractor(kind)
+    return {
+        "xy": np.concatenate([f.xy for f in feats]).astype(np.float32),
+        "size": np.concatenate([f.size for f in feats]).astype(np.float16),
+        "angle": np.concatenate([f.angle for f in feats]).astype(np.float16),
+        "words": np.concatenate(words).astype(np.int32),
+        "desc": np.concatenate([ex.storable(f.descriptors) for f in feats]),
+    }
 
 
 def _header(vocabulary: Vocabulary, config: IndexConfig) -> dict:

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
+from numba import types
+from numba.extending import overload
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int32)
 
@@ -55,42 +57,47 @@ def _hamming64(a, i, b, j):
     return s
 
 
+def dist(a, i, b, j):
+    """Distance of rows ``a[i]`` and ``b[j]`` inside compiled kernels, chosen by dtype when numba
+    compiles the caller: Hamming for uint8 rows, Hamming of uint64 words (binary descriptors
+    viewed 8 bytes at a time), squared Euclidean otherwise. One module-level kernel per algorithm
+    can so be cached on disk (numba does not reload closures made by a factory)."""
+    raise NotImplementedError("dist is defined inside compiled kernels only")
+
+
+@overload(dist, jit_options={"fastmath": True})
+def _dist_for(a, i, b, j):
+    if a.dtype == types.uint64:
+        return lambda a, i, b, j: _hamming64(a, i, b, j)
+    if a.dtype == types.uint8:
+        return lambda a, i, b, j: _hamming(a, i, b, j)
+    return lambda a, i, b, j: _sqdist(a, i, b, j)
+
+
 # --------------------------------------------------------------------------- tree descent
 
 #: Rows per parallel work item of the beam descent (its scratch arrays are allocated per item).
 _BLOCK = 64
 
 
-def _make_descend(dist):
-    """Greedy tree descent with the distance ``dist`` (one compiled kernel per metric)."""
-
-    @nb.njit(cache=True, parallel=True)
-    def descend(x, centres, first_child, n_children, word_of):
-        out = np.empty(x.shape[0], dtype=np.int32)
-        for i in nb.prange(x.shape[0]):
-            node = 0
-            while n_children[node] > 0:
-                c0 = first_child[node]
-                best = c0
-                bd = dist(x, i, centres, c0)
-                for c in range(c0 + 1, c0 + n_children[node]):
-                    d = dist(x, i, centres, c)
-                    if d < bd:
-                        bd = d
-                        best = c
-                node = best
-            out[i] = word_of[node]
-        return out
-
-    return descend
-
-
-#: Word id of each row of ``x`` by greedy descent of the tree (b comparisons per level).
-descend_l2 = _make_descend(_sqdist)
-#: Binary-descriptor (Hamming) twin of :data:`descend_l2`.
-descend_hamming = _make_descend(_hamming)
-#: :data:`descend_hamming` on descriptors viewed as uint64 words (width a multiple of 8 bytes).
-descend_hamming64 = _make_descend(_hamming64)
+@nb.njit(cache=True, parallel=True)
+def descend(x, centres, first_child, n_children, word_of):
+    """Word id of each row of ``x`` by greedy descent of the tree (b comparisons per level)."""
+    out = np.empty(x.shape[0], dtype=np.int32)
+    for i in nb.prange(x.shape[0]):
+        node = 0
+        while n_children[node] > 0:
+            c0 = first_child[node]
+            best = c0
+            bd = dist(x, i, centres, c0)
+            for c in range(c0 + 1, c0 + n_children[node]):
+                d = dist(x, i, centres, c)
+                if d < bd:
+                    bd = d
+                    best = c
+            node = best
+        out[i] = word_of[node]
+    return out
 
 
 @nb.njit(cache=True)
@@ -118,211 +125,186 @@ def _nearest_in_front(front, fd, nf, word_of):
     return word_of[front[best]]
 
 
-def _make_descend_beam(dist):
-    """Beam-search tree descent with the distance ``dist``."""
-
-    @nb.njit(cache=True, parallel=True)
-    def descend_beam(x, centres, first_child, n_children, word_of, beam, max_children):
-        out = np.empty(x.shape[0], dtype=np.int32)
-        n_blocks = (x.shape[0] + _BLOCK - 1) // _BLOCK
-        for blk in nb.prange(n_blocks):
-            # scratch space once per block of rows, not per row
-            front = np.zeros(beam, np.int64)
-            fd = np.zeros(beam, np.float32)
-            cand = np.empty(beam * max_children, np.int64)
-            cd = np.empty(beam * max_children, np.float32)
-            for i in range(blk * _BLOCK, min(x.shape[0], (blk + 1) * _BLOCK)):
-                front[0] = 0
-                fd[0] = 0.0
-                nf = 1
-                while True:
-                    nc = 0
-                    internal = False
-                    for f in range(nf):
-                        node = front[f]
-                        if n_children[node] == 0:
-                            cand[nc] = node
-                            cd[nc] = fd[f]
-                            nc += 1
-                            continue
-                        internal = True
-                        for c in range(first_child[node], first_child[node] + n_children[node]):
-                            cand[nc] = c
-                            cd[nc] = dist(x, i, centres, c)
-                            nc += 1
-                    if not internal:
-                        break
-                    nf = _keep_best(cand, cd, nc, beam, front, fd)
-                out[i] = _nearest_in_front(front, fd, nf, word_of)
-        return out
-
-    return descend_beam
-
-
-#: Beam search down the tree: the ``beam`` nearest nodes of each level are expanded and the
-#: nearest leaf reached wins; ``beam=1`` is :data:`descend_l2`.
-descend_beam_l2 = _make_descend_beam(_sqdist)
-#: Binary-descriptor (Hamming) twin of :data:`descend_beam_l2`.
-descend_beam_hamming = _make_descend_beam(_hamming)
-#: :data:`descend_beam_hamming` on uint64 words.
-descend_beam_hamming64 = _make_descend_beam(_hamming64)
+@nb.njit(cache=True, parallel=True)
+def descend_beam(x, centres, first_child, n_children, word_of, beam, max_children):
+    """Beam search down the tree: the ``beam`` nearest nodes of each level are expanded and the
+    nearest leaf reached wins; ``beam=1`` is :func:`descend`."""
+    out = np.empty(x.shape[0], dtype=np.int32)
+    n_blocks = (x.shape[0] + _BLOCK - 1) // _BLOCK
+    for blk in nb.prange(n_blocks):
+        # scratch space once per block of rows, not per row
+        front = np.zeros(beam, np.int64)
+        fd = np.zeros(beam, np.float32)
+        cand = np.empty(beam * max_children, np.int64)
+        cd = np.empty(beam * max_children, np.float32)
+        for i in range(blk * _BLOCK, min(x.shape[0], (blk + 1) * _BLOCK)):
+            front[0] = 0
+            fd[0] = 0.0
+            nf = 1
+            while True:
+                nc = 0
+                internal = False
+                for f in range(nf):
+                    node = front[f]
+                    if n_children[node] == 0:
+                        cand[nc] = node
+                        cd[nc] = fd[f]
+                        nc += 1
+                        continue
+                    internal = True
+                    for c in range(first_child[node], first_child[node] + n_children[node]):
+                        cand[nc] = c
+                        cd[nc] = dist(x, i, centres, c)
+                        nc += 1
+                if not internal:
+                    break
+                nf = _keep_best(cand, cd, nc, beam, front, fd)
+            out[i] = _nearest_in_front(front, fd, nf, word_of)
+    return out
 
 
 # --------------------------------------------------------------------------- matching
 
 
-def _make_match(dist):
-    """Descriptor matching restricted to features that share a tree node (DBoW2's direct index)."""
+@nb.njit(cache=True, nogil=True)
+def match(qd, qorder, qnode, dd, dorder, dnode, ratio):
+    """Descriptor matching restricted to features that share a tree node (DBoW2's direct index),
+    by squared distance for float rows (give ``ratio`` squared), Hamming for uint8 rows.
 
-    @nb.njit(cache=True, nogil=True)
-    def match(qd, qorder, qnode, dd, dorder, dnode, ratio):
-        """``qorder``/``dorder`` sort each side by node (``qnode``/``dnode``, given in that order).
+    ``qorder``/``dorder`` sort each side by node (``qnode``/``dnode``, given in that order).
 
-        A pair (i, j) is kept when j is i's nearest feature of the same node, i is j's nearest,
-        and the nearest is closer than ``ratio`` times the second nearest (Lowe's test, within the
-        node). Returns query and database feature indices, by query node then query order.
-        """
-        nq, nd = len(qorder), len(dorder)
-        best_q = np.full(nd, -1, np.int64)  # per database feature: nearest query feature
-        best_qd = np.full(nd, np.inf, np.float32)
-        cand = np.full(nq, -1, np.int64)  # per query feature: its ratio-tested nearest
-        a = 0
-        b = 0
-        while a < nq and b < nd:
-            if qnode[a] < dnode[b]:
-                a += 1
-                continue
-            if qnode[a] > dnode[b]:
-                b += 1
-                continue
-            node = qnode[a]
-            a1 = a
-            while a1 < nq and qnode[a1] == node:
-                a1 += 1
-            b1 = b
-            while b1 < nd and dnode[b1] == node:
-                b1 += 1
-            for x in range(a, a1):
-                i = qorder[x]
-                d1 = np.float32(np.inf)
-                d2 = np.float32(np.inf)
-                j1 = -1
-                for y in range(b, b1):
-                    j = dorder[y]
-                    d = np.float32(dist(qd, i, dd, j))
-                    if d < d1 or (d == d1 and j < j1):
-                        d2 = d1
-                        d1 = d
-                        j1 = j
-                    elif d < d2:
-                        d2 = d
-                    if d < best_qd[y] or (d == best_qd[y] and i < best_q[y]):
-                        best_qd[y] = d
-                        best_q[y] = i
-                if j1 >= 0 and d1 < ratio * d2:
-                    cand[x] = j1
-            a, b = a1, b1
-        # mutual check: j's nearest query feature must be i
-        pos = np.empty(nd, np.int64)
-        for y in range(nd):
-            pos[dorder[y]] = y
-        n = 0
-        qi = np.empty(nq, np.int64)
-        di = np.empty(nq, np.int64)
-        for x in range(nq):
-            j = cand[x]
-            if j >= 0 and best_q[pos[j]] == qorder[x]:
-                qi[n] = qorder[x]
-                di[n] = j
-                n += 1
-        return qi[:n], di[:n]
-
-    return match
-
-
-#: Matches of float descriptors (squared distance: give ``ratio`` squared).
-match_l2 = _make_match(_sqdist)
-#: Matches of binary descriptors (Hamming distance).
-match_hamming = _make_match(_hamming)
+    A pair (i, j) is kept when j is i's nearest feature of the same node, i is j's nearest,
+    and the nearest is closer than ``ratio`` times the second nearest (Lowe's test, within the
+    node). Returns query and database feature indices, by query node then query order.
+    """
+    nq, nd = len(qorder), len(dorder)
+    best_q = np.full(nd, -1, np.int64)  # per database feature: nearest query feature
+    best_qd = np.full(nd, np.inf, np.float32)
+    cand = np.full(nq, -1, np.int64)  # per query feature: its ratio-tested nearest
+    a = 0
+    b = 0
+    while a < nq and b < nd:
+        if qnode[a] < dnode[b]:
+            a += 1
+            continue
+        if qnode[a] > dnode[b]:
+            b += 1
+            continue
+        node = qnode[a]
+        a1 = a
+        while a1 < nq and qnode[a1] == node:
+            a1 += 1
+        b1 = b
+        while b1 < nd and dnode[b1] == node:
+            b1 += 1
+        for x in range(a, a1):
+            i = qorder[x]
+            d1 = np.float32(np.inf)
+            d2 = np.float32(np.inf)
+            j1 = -1
+            for y in range(b, b1):
+                j = dorder[y]
+                d = np.float32(dist(qd, i, dd, j))
+                if d < d1 or (d == d1 and j < j1):
+                    d2 = d1
+                    d1 = d
+                    j1 = j
+                elif d < d2:
+                    d2 = d
+                if d < best_qd[y] or (d == best_qd[y] and i < best_q[y]):
+                    best_qd[y] = d
+                    best_q[y] = i
+            if j1 >= 0 and d1 < ratio * d2:
+                cand[x] = j1
+        a, b = a1, b1
+    # mutual check: j's nearest query feature must be i
+    pos = np.empty(nd, np.int64)
+    for y in range(nd):
+        pos[dorder[y]] = y
+    n = 0
+    qi = np.empty(nq, np.int64)
+    di = np.empty(nq, np.int64)
+    for x in range(nq):
+        j = cand[x]
+        if j >= 0 and best_q[pos[j]] == qorder[x]:
+            qi[n] = qorder[x]
+            di[n] = j
+            n += 1
+    return qi[:n], di[:n]
 
 
 # --------------------------------------------------------------------------- k-means
 
 
+def dist2(a, i, b, j):
+    """The squared distance k-means++ seeds with (see :func:`dist`): squared Euclidean for float
+    rows, the square of the Hamming distance for uint8 rows."""
+    raise NotImplementedError("dist2 is defined inside compiled kernels only")
+
+
+@overload(dist2, jit_options={"fastmath": True})
+def _dist2_for(a, i, b, j):
+    if a.dtype == types.uint8:
+        def hamming2(a, i, b, j):
+            h = _hamming(a, i, b, j)
+            return h * h
+        return hamming2
+    return lambda a, i, b, j: _sqdist(a, i, b, j)
+
+
 @nb.njit(cache=True)
-def _hamming2(a, i, b, j):
-    h = _hamming(a, i, b, j)
-    return h * h
-
-
-def _make_seed(dist2):
-    """k-means++ seeding with the squared distance ``dist2``."""
-
-    @nb.njit(cache=True)
-    def seed(x, lo, hi, k, u, c):
-        """Seed rows lo..hi into ``c``; returns the number of distinct centres chosen."""
-        n = hi - lo
-        dmin = np.empty(n, dtype=np.float64)
-        first = lo + min(int(u[0] * n), n - 1)
-        c[0] = x[first]
+def _seed(x, lo, hi, k, u, c):
+    """Seed rows lo..hi into ``c``; returns the number of distinct centres chosen."""
+    n = hi - lo
+    dmin = np.empty(n, dtype=np.float64)
+    first = lo + min(int(u[0] * n), n - 1)
+    c[0] = x[first]
+    for i in range(n):
+        dmin[i] = dist2(x, lo + i, c, 0)
+    kc = 1
+    while kc < k:
+        total = dmin.sum()
+        if total <= 0.0:
+            break
+        r = u[kc] * total
+        acc = 0.0
+        pick = -1
         for i in range(n):
-            dmin[i] = dist2(x, lo + i, c, 0)
-        kc = 1
-        while kc < k:
-            total = dmin.sum()
-            if total <= 0.0:
+            acc += dmin[i]
+            if acc > r and dmin[i] > 0.0:
+                pick = i
                 break
-            r = u[kc] * total
-            acc = 0.0
-            pick = -1
-            for i in range(n):
-                acc += dmin[i]
-                if acc > r and dmin[i] > 0.0:
+        if pick < 0:  # rounding at the very end of the cumulative sum
+            for i in range(n - 1, -1, -1):
+                if dmin[i] > 0.0:
                     pick = i
                     break
-            if pick < 0:  # rounding at the very end of the cumulative sum
-                for i in range(n - 1, -1, -1):
-                    if dmin[i] > 0.0:
-                        pick = i
-                        break
-            c[kc] = x[lo + pick]
-            for i in range(n):
-                d = dist2(x, lo + i, c, kc)
-                if d < dmin[i]:
-                    dmin[i] = d
-            kc += 1
-        return kc
-
-    return seed
+        c[kc] = x[lo + pick]
+        for i in range(n):
+            d = dist2(x, lo + i, c, kc)
+            if d < dmin[i]:
+                dmin[i] = d
+        kc += 1
+    return kc
 
 
-def _make_assign(dist):
-    """Nearest-centre assignment with the distance ``dist``; returns how many labels changed."""
-
-    @nb.njit(cache=True)
-    def assign(x, lo, hi, c, kc, labels, dist_out):
-        changed = 0
-        for i in range(lo, hi):
-            best = 0
-            bd = dist(x, i, c, 0)
-            for j in range(1, kc):
-                d = dist(x, i, c, j)
-                if d < bd:
-                    bd = d
-                    best = j
-            if labels[i] != best:
-                changed += 1
-                labels[i] = best
-            dist_out[i - lo] = bd
-        return changed
-
-    return assign
-
-
-_seed_l2 = _make_seed(_sqdist)
-_seed_hamming = _make_seed(_hamming2)
-_assign_l2 = _make_assign(_sqdist)
-_assign_hamming = _make_assign(_hamming)
+@nb.njit(cache=True)
+def _assign(x, lo, hi, c, kc, labels, dist_out):
+    """Nearest-centre assignment of rows lo..hi; returns how many labels changed."""
+    changed = 0
+    for i in range(lo, hi):
+        best = 0
+        bd = dist(x, i, c, 0)
+        for j in range(1, kc):
+            d = dist(x, i, c, j)
+            if d < bd:
+                bd = d
+                best = j
+        if labels[i] != best:
+            changed += 1
+            labels[i] = best
+        dist_out[i - lo] = bd
+    return changed
 
 
 @nb.njit(cache=True)
@@ -348,7 +330,7 @@ def _repair_empty(x, lo, hi, kc, labels, dist, counts, c):
 
 @nb.njit(cache=True)
 def _kmeans_l2_one(x, lo, hi, k, max_iter, tol, u, c, labels):
-    kc = _seed_l2(x, lo, hi, k, u, c)
+    kc = _seed(x, lo, hi, k, u, c)
     d = x.shape[1]
     dist = np.empty(hi - lo, dtype=np.float32)
     # tolerance is relative to the segment's mean squared distance to its mean
@@ -368,7 +350,7 @@ def _kmeans_l2_one(x, lo, hi, k, max_iter, tol, u, c, labels):
     sums = np.zeros((kc, d), dtype=np.float64)
     counts = np.zeros(kc, dtype=np.int64)
     for _ in range(max_iter):
-        changed = _assign_l2(x, lo, hi, c, kc, labels, dist)
+        changed = _assign(x, lo, hi, c, kc, labels, dist)
         if changed == 0:
             return kc
         counts[:] = 0
@@ -393,14 +375,14 @@ def _kmeans_l2_one(x, lo, hi, k, max_iter, tol, u, c, labels):
             shift = max(shift, move)
         if shift <= limit:
             break
-    _assign_l2(x, lo, hi, c, kc, labels, dist)
+    _assign(x, lo, hi, c, kc, labels, dist)
     return kc
 
 
 @nb.njit(cache=True)
 def _kmeans_hamming_one(x, lo, hi, k, max_iter, u, c, labels):
     """k-majority: Hamming assignment, centre bit = majority of its members' bits (tie -> 0)."""
-    kc = _seed_hamming(x, lo, hi, k, u, c)
+    kc = _seed(x, lo, hi, k, u, c)
     nbytes = x.shape[1]
     dist = np.empty(hi - lo, dtype=np.float32)
     for i in range(lo, hi):
@@ -408,7 +390,7 @@ def _kmeans_hamming_one(x, lo, hi, k, max_iter, u, c, labels):
     bits = np.zeros((kc, nbytes * 8), dtype=np.int64)
     counts = np.zeros(kc, dtype=np.int64)
     for _ in range(max_iter):
-        changed = _assign_hamming(x, lo, hi, c, kc, labels, dist)
+        changed = _assign(x, lo, hi, c, kc, labels, dist)
         if changed == 0:
             return kc
         counts[:] = 0
@@ -437,7 +419,7 @@ def _kmeans_hamming_one(x, lo, hi, k, max_iter, u, c, labels):
                     c[j, b] = v
         if not moved:
             break
-    _assign_hamming(x, lo, hi, c, kc, labels, dist)
+    _assign(x, lo, hi, c, kc, labels, dist)
     return kc
 
 
@@ -528,7 +510,7 @@ def _vote_range(kind, row, ids, counts, p0, p1, q, g, img_scale, use_count):
 
 @nb.njit(cache=True, parallel=True)
 def vote(acc, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
-    """Accumulate the per-word score terms of a query into ``acc (T, N)``, one row per thread.
+    """Accumulate the per-word score terms of a query into ``acc (T, N)``, one row per part.
 
     For query word ``i`` the postings ``ids/counts[starts[i]:ends[i]]`` (image ids ascending) are
     visited; a posting of image ``j`` has database weight ``d = f(count) * gw[i] * img_scale[j]``

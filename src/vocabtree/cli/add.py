@@ -5,46 +5,71 @@ from __future__ import annotations
 import argparse
 import time
 
-from ..config import SCORES, WEIGHTINGS, AddConfig, IndexConfig
+from ..config import SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
 from ..database import Database
-from ..errors import Error
+from ..errors import Error, ParameterError
 from ..features import list_images
-from ..storage import is_database
-from .options import option
-from .render import warning
+from ..storage.store import kind_of
+from .options import option, shown
+from .render import plural
+
+#: Settings fixed when a database is created: (option, IndexConfig field, help).
+FIXED = (("--weighting", "weighting", "word weighting"), ("--score", "score", "default score"),
+         ("--score-levels", "score_levels", "tree levels scored, deepest first"),
+         ("--beam", "beam", "beam width of the tree descent; 1: greedy"))
 
 
-def register(sub) -> None:
-    p = sub.add_parser("add", help="add images to a database (created when missing)")
-    p.add_argument("db", metavar="DB", help="database directory")
+def register(sub, common) -> None:
+    p = sub.add_parser("add", parents=[common], help="add images to a database (created when missing)")
+    p.add_argument("db", metavar="DB", help="database directory (created when missing)")
     p.add_argument("images", nargs="+", metavar="IMAGES", help="images to add")
-    p.add_argument("--vocab", metavar="VOCAB", help="vocabulary file (required to create DB)")
-    option(p, "--weighting", IndexConfig, "weighting", "word weighting of a new database", choices=WEIGHTINGS)
-    option(p, "--score", IndexConfig, "score", "default score of a new database", choices=SCORES)
-    option(p, "--score-levels", IndexConfig, "score_levels",
-           "tree levels scored in a new database, deepest first", metavar="N")
-    option(p, "--beam", IndexConfig, "beam", "beam width of the tree descent in a new database; 1: greedy",
-           metavar="W")
+    p.add_argument("--vocab", metavar="VOCAB",
+                   help="vocabulary file: required to create DB; an existing DB accepts only its own")
+    for flag, name, what in FIXED:
+        kw = {"choices": WEIGHTINGS if name == "weighting" else SCORES} if name in ("weighting", "score") \
+            else {"type": int, "metavar": "N"}
+        p.add_argument(flag, default=None, help=f"{what} of a new database (default "
+                       f"{shown(default(IndexConfig, name))}); fixed at creation, so an existing "
+                       "database refuses a different value", **kw)
     option(p, "--batch-size", AddConfig, "batch_size", "images per atomic commit", metavar="N")
+    option(p, "--wait", AddConfig, "wait", "seconds to wait for another process writing DB; 0: fail "
+           "at once", metavar="SECONDS")
     p.set_defaults(run=run)
 
 
+def _check_fixed(db: Database, args: argparse.Namespace) -> None:
+    """Refuse options that differ from what the database was created with (exit status 2)."""
+    given = {name: getattr(args, name) for _, name, _ in FIXED}
+    for name, have, want in db.differences(args.vocab, **given):
+        if name == "vocabulary":
+            raise ParameterError(f"{args.db}: --vocab {args.vocab} is not this database's vocabulary "
+                                 f"(sha256 {have[:12]}…, fixed at creation)")
+        raise ParameterError(f"{args.db}: --{name.replace('_', '-')} {want} differs from the database's "
+                             f"{have}, which is fixed at creation")
+
+
 def run(args: argparse.Namespace) -> int:
+    out = args.out
     paths = list_images(args.images)
-    if is_database(args.db):
-        db = Database.open(args.db, writable=True)
-    else:
-        if not args.vocab:
-            raise Error(f"{args.db}: no such database; give --vocab VOCAB to create it")
-        db = Database.create(args.db, args.vocab, IndexConfig(
-            weighting=args.weighting, score=args.score, score_levels=args.score_levels, beam=args.beam))
+    if not paths:
+        raise Error(f"{' '.join(args.images)}: no image files found")
+    if kind_of(args.db) == "missing" and not args.vocab:
+        raise Error(f"{args.db}: no such database; give --vocab VOCAB to create it")
+    given = {name: getattr(args, name) for _, name, _ in FIXED if getattr(args, name) is not None}
+    db = Database.open_or_create(args.db, args.vocab, IndexConfig(**given), wait=args.wait)
     t0 = time.perf_counter()
     with db:
+        _check_fixed(db, args)
         rep = db.add(paths, AddConfig(batch_size=args.batch_size), show_progress=args.progress)
         total = len(db)
     dt = time.perf_counter() - t0
-    print(f"{args.db}: added {len(rep.ids)} images in {dt:.1f} s "
-          f"({len(rep.duplicates)} already indexed, {len(rep.skipped)} skipped); {total} in all")
+    updated = f", {len(rep.updated)} updated" if rep.updated else ""
+    out.info(f"{args.db}: added {plural(len(rep.ids), 'image')} in {dt:.1f} s{updated} "
+             f"({len(rep.duplicates)} already indexed, {len(rep.skipped)} skipped); {total} in all")
+    for name, old, new in rep.updated:
+        out.info(f"updated: {name} (changed on disk): id {old} replaced by {new}")
+    if rep.duplicates:
+        out.detail("\n".join(f"already indexed: {name} (image {i})" for name, i in rep.duplicates))
     for _name, reason in rep.skipped:
-        warning(f"skipped: {reason}")
-    return 1 if rep.skipped else 0
+        out.warning(f"skipped: {reason}")
+    return 1 if rep.skipped or not (rep.ids or rep.duplicates) else 0

@@ -9,8 +9,8 @@ from ..demo import run_demo
 from .options import option
 
 
-def register(sub) -> None:
-    p = sub.add_parser("demo", help="build, query and score a database of bundled photos")
+def register(sub, common) -> None:
+    p = sub.add_parser("demo", parents=[common], help="build, query and score a database of bundled photos")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     option(p, "--feature", FeatureConfig, "kind", "features extracted", choices=FEATURE_KINDS)
     option(p, "--seed", TreeConfig, "seed", "seed of the views and the vocabulary", metavar="S")

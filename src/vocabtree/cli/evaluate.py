@@ -8,18 +8,42 @@ import json
 from .. import eval as ev
 from ..config import SCORES, FeatureConfig, IndexConfig, QueryConfig, TreeConfig
 from ..viz import plot_evaluation
-from .options import feature_options, option, tree_options
-from .render import warning
+from ..vocab import Vocabulary
+from .options import PICTURES, check_output, feature_options, option, tree_options
 
 #: Figures printed, in order, when present.
 KEYS = ("ns_score", "map", "recall@1", "recall@5", "recall@10", "pr_auc", "recall@100%precision",
         "train_s", "add_ms", "feat_ms", "query_ms")
 
 
-def register(sub) -> None:
-    e = sub.add_parser("evaluate", help="score retrieval on a standard dataset layout")
-    esub = e.add_subparsers(dest="layout", required=True, metavar="LAYOUT")
-    common = argparse.ArgumentParser(add_help=False)
+def register(sub, common) -> None:
+    e = sub.add_parser("evaluate", parents=[common], help="score retrieval on a standard dataset layout")
+    esub = e.add_subparsers(dest="layout", required=True, metavar="LAYOUT", help="the dataset's layout")
+    shared = argparse.ArgumentParser(add_help=False)
+    _shared_options(shared)
+    layouts = [shared, common]
+    eu = esub.add_parser("ukbench", parents=layouts, help="UKBench: N-S score, mAP, recall@1")
+    eu.add_argument("root", metavar="ROOT", help="folder of ukbenchNNNNN.jpg images")
+    eu.add_argument("--distractors", action="append", default=[], metavar="DIR",
+                    help="images added to the database only (repeatable)")
+    eh = esub.add_parser("holidays", parents=layouts, help="INRIA Holidays: mAP")
+    eh.add_argument("root", metavar="ROOT", help="folder of NNNNNN.jpg images")
+    eo = esub.add_parser("oxford", parents=layouts, help="Oxford5k / Paris6k: mAP")
+    eo.add_argument("root", metavar="ROOT", help="folder of the images")
+    eo.add_argument("--gt", required=True, metavar="GTDIR", help="folder of NAME_query/good/ok/junk.txt")
+    ev_ = esub.add_parser("vpr", parents=layouts,
+                          help="two traversals: recall@1/5/10, PR AUC, recall at 100%% precision")
+    ev_.add_argument("--ref", required=True, metavar="DIR", help="reference traversal (the database)")
+    ev_.add_argument("--query", required=True, metavar="DIR", help="query traversal")
+    ev_.add_argument("--gt", required=True, metavar="FILE.json",
+                     help='JSON {"query stem": [matching ref stems, ...]} (integer file stems)')
+    eg = esub.add_parser("homography", parents=layouts,
+                         help="Oxford-affine / HPatches sequence: rank of each image for img1")
+    eg.add_argument("seq", metavar="SEQDIR", help="folder of img1..imgN and H1toNp (or 1..N.ppm, H_1_N)")
+    e.set_defaults(run=run)
+
+
+def _shared_options(common: argparse.ArgumentParser) -> None:
     feature_options(common)
     tree_options(common)
     option(common, "--top", QueryConfig, "top", "results listed per query in --json output (metrics use "
@@ -34,26 +58,12 @@ def register(sub) -> None:
     common.add_argument("--workdir", metavar="DIR",
                         help="keep the vocabulary and database here (default: a temporary directory)")
     common.add_argument("--json", action="store_true", help="print one JSON object")
-    common.add_argument("--plot", metavar="OUT.png", help="plot PR curve / per-query AP (matplotlib)")
-    eu = esub.add_parser("ukbench", parents=[common], help="UKBench: N-S score, mAP, recall@1")
-    eu.add_argument("root", metavar="ROOT", help="folder of ukbenchNNNNN.jpg images")
-    eu.add_argument("--distractors", action="append", default=[], metavar="DIR",
-                    help="images added to the database only (repeatable)")
-    eh = esub.add_parser("holidays", parents=[common], help="INRIA Holidays: mAP")
-    eh.add_argument("root", metavar="ROOT", help="folder of NNNNNN.jpg images")
-    eo = esub.add_parser("oxford", parents=[common], help="Oxford5k / Paris6k: mAP")
-    eo.add_argument("root", metavar="ROOT", help="folder of the images")
-    eo.add_argument("--gt", required=True, metavar="GTDIR", help="folder of NAME_query/good/ok/junk.txt")
-    ev_ = esub.add_parser("vpr", parents=[common],
-                          help="two traversals: recall@1/5/10, PR AUC, recall at 100%% precision")
-    ev_.add_argument("--ref", required=True, metavar="DIR", help="reference traversal (the database)")
-    ev_.add_argument("--query", required=True, metavar="DIR", help="query traversal")
-    ev_.add_argument("--gt", required=True, metavar="FILE.json",
-                     help='JSON {"query stem": [matching ref stems, ...]} (integer file stems)')
-    eg = esub.add_parser("homography", parents=[common],
-                         help="Oxford-affine / HPatches sequence: rank of each image for img1")
-    eg.add_argument("seq", metavar="SEQDIR", help="folder of img1..imgN and H1toNp (or 1..N.ppm, H_1_N)")
-    e.set_defaults(run=run)
+    common.add_argument("--plot", metavar="OUT.png",
+                        help="plot: PR curve (vpr), rank and corner error per image (homography), "
+                             "per-query AP (others); matplotlib")
+    common.add_argument("--vocab", metavar="VOCAB",
+                        help="use this vocabulary instead of training one on the database images "
+                             "(--feature, --max-features and the tree options then come from it)")
 
 
 def _protocol(args: argparse.Namespace) -> ev.Protocol:
@@ -69,15 +79,24 @@ def _protocol(args: argparse.Namespace) -> ev.Protocol:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plot:
+        check_output(args.plot, "plot", PICTURES)
+    vocabulary = Vocabulary.load(args.vocab) if args.vocab else None
     protocol = _protocol(args)
     settings = ev.Settings(
-        feature=FeatureConfig(kind=args.feature, max_features=args.max_features),
-        tree=TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed),
+        feature=vocabulary.feature if vocabulary else FeatureConfig(kind=args.feature,
+                                                                     max_features=args.max_features),
+        tree=TreeConfig(branching=vocabulary.branching, depth=vocabulary.depth,
+                        seed=vocabulary.meta.get("seed", args.seed)) if vocabulary else
+        TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed),
         index=IndexConfig(score=args.score, score_levels=args.score_levels, beam=args.beam),
         query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top))
-    result = ev.run(protocol, settings, args.workdir, show_progress=args.progress)
+    result = ev.run(protocol, settings, args.workdir, show_progress=args.progress, vocabulary=vocabulary)
     if args.plot:
         plot_evaluation(result, args.plot)
+        args.out.wrote(args.plot, "evaluation plot")
+    for reason in result["skipped"]:
+        args.out.warning(f"skipped: {reason}")
     if args.json:
         print(json.dumps(result))
         return 0
@@ -93,6 +112,4 @@ def run(args: argparse.Namespace) -> int:
         print(f"  rank of {name:14s} {rank}")
     for name, err in result.get("corner_error", {}).items():
         print(f"  corner error {name:10s} {'not verified' if err is None else f'{err:.2f} px'}")
-    for reason in result["skipped"]:
-        warning(f"skipped: {reason}")
     return 0

@@ -4,22 +4,24 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 
 from ..config import FEATURE_KINDS, FeatureConfig, LoopConfig, TreeConfig, default
-from ..errors import Error
+from ..errors import Error, FormatError, describe
 from ..features import frames_for
-from ..loops import detect
+from ..loops import FrameResult, detect
 from ..viz import plot_loops
 from ..vocab import Vocabulary
-from .options import option, shown
-from .render import json_line, warning
+from .options import PICTURES, check_output, option, shown
+from .render import json_line, plural
 
 
-def register(sub) -> None:
-    p = sub.add_parser("loops", help="detect loop closures in an image sequence (online)")
+def register(sub, common) -> None:
+    p = sub.add_parser("loops", parents=[common], help="detect loop closures in an image sequence (online)")
     p.add_argument("source", metavar="SOURCE",
                    help="directory of frames (sorted by name), @listfile, or video file")
     train_frames = default(LoopConfig, "train_frames")
@@ -41,11 +43,16 @@ def register(sub) -> None:
     option(p, "--min-ratio", LoopConfig, "min_ratio", "least normalised score with --sequence 1", metavar="R")
     option(p, "--consistency", LoopConfig, "consistency", "frames in a row whose matches must agree",
            metavar="K")
-    p.add_argument("--min-inliers", type=int, default=default(LoopConfig, "verify").min_inliers, metavar="N",
-                   help="inliers of the geometric check, either model "
-                        f"(default {default(LoopConfig, 'verify').min_inliers})")
+    verify = default(LoopConfig, "verify")
+    p.add_argument("--min-inliers", type=int, default=verify.min_inliers, metavar="N",
+                   help=f"inliers of the geometric check, either model (default {verify.min_inliers})")
     option(p, "--seed", TreeConfig, "seed", "seed of the vocabulary trained without --vocab", metavar="S")
     p.add_argument("--json", action="store_true", help="one JSON line per loop, then a summary")
+    p.add_argument("--all-frames", action="store_true",
+                   help="with --json, also one line per frame without a loop ({frame, reason})")
+    p.add_argument("--gt", metavar="FILE.json",
+                   help='true loops, JSON {"frame": [earlier frames of the same place], ...} (frames '
+                        "as 0-based positions in SOURCE): prints precision and recall, draws them in --plot")
     p.add_argument("--plot", metavar="OUT.png", help="similarity matrix with loops (matplotlib)")
     p.set_defaults(run=run)
 
@@ -63,38 +70,76 @@ def _config(args: argparse.Namespace) -> LoopConfig:
                       train_frames=args.train_frames, every=args.every, verify=verify)
 
 
+def read_truth(path: str) -> dict[int, set[int]]:
+    """Ground-truth loops: frame -> the earlier frames that show the same place."""
+    try:
+        raw = json.loads(Path(path).read_text())
+        return {int(k): {int(j) for j in v} for k, v in raw.items()}
+    except (OSError, ValueError, TypeError, AttributeError) as e:
+        raise FormatError(describe(path, f"cannot read loop ground truth ({e})")) from None
+
+
+def accuracy(loops: list, truth: dict[int, set[int]]) -> dict:
+    """Precision of the accepted loops and recall over the frames that have a true loop."""
+    correct = {lo.frame for lo in loops if lo.match in truth.get(lo.frame, ())}
+    wanted = {f for f, js in truth.items() if js}
+    return {"precision": round(sum(lo.match in truth.get(lo.frame, ()) for lo in loops) / len(loops), 4)
+            if loops else None,
+            "recall": round(len(correct & wanted) / len(wanted), 4) if wanted else None,
+            "true_loop_frames": len(wanted)}
+
+
+def _loop_line(args, r: FrameResult, name: str, names: dict, times: dict) -> None:
+    lo = r.loop
+    if args.json:
+        row = {"frame": lo.frame, "match": lo.match, "score": round(lo.score, 4),
+               "inliers": lo.verification.inliers, "path": name, "match_path": names[lo.match]}
+        if r.time_s is not None:
+            row.update(time_s=r.time_s, match_time_s=times.get(lo.match))
+        json_line(row)
+    else:
+        print(f"loop: frame {lo.frame} -> {lo.match}  score {lo.score:.2f}  "
+              f"{lo.verification.inliers} inliers ({lo.verification.model})  "
+              f"{name} -> {names[lo.match]}", flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.plot:
+        check_output(args.plot, "plot", PICTURES)
+    truth = read_truth(args.gt) if args.gt else None
     cfg = _config(args)
     voc = Vocabulary.load(args.vocab) if args.vocab else None
-    names, results, loops = [], [], []
+    names, times, results, loops, skipped = {}, {}, [], [], 0
     t0 = time.perf_counter()
-    for name, r in detect(args.source, voc, cfg, feature=args.feature,
+    for name, r in detect(args.source, voc, cfg, feature=FeatureConfig(kind=args.feature),
                           keep_scores=bool(args.plot), tree=TreeConfig(seed=args.seed)):
-        if r.frame < 0:
-            warning(r.reason)
+        names[r.frame], times[r.frame] = name, r.time_s
+        if r.skipped:
+            skipped += 1
+            args.out.warning(f"frame {r.frame} {r.reason}")
             continue
-        names.append(name)
         results.append(r)
-        if r.loop is None:
-            continue
-        lo = r.loop
-        loops.append(lo)
-        if args.json:
-            json_line({"frame": lo.frame, "match": lo.match, "score": round(lo.score, 4),
-                       "inliers": lo.verification.inliers, "path": name, "match_path": names[lo.match]})
-        else:
-            print(f"loop: frame {lo.frame} -> {lo.match}  score {lo.score:.2f}  "
-                  f"{lo.verification.inliers} inliers ({lo.verification.model})  "
-                  f"{name} -> {names[lo.match]}", flush=True)
+        if r.loop is not None:
+            loops.append(r.loop)
+            _loop_line(args, r, name, names, times)
+        elif args.json and args.all_frames:
+            json_line({"frame": r.frame, "reason": r.reason, "path": name})
     ms = [r.ms for r in results]
-    summary = {"frames": len(results), "loops": len(loops),
+    summary = {"frames": len(results), "loops": len(loops), "skipped": skipped,
                "ms_per_frame_median": round(float(np.median(ms)), 2) if ms else None,
                "seconds": round(time.perf_counter() - t0, 2)}
+    if truth is not None:
+        summary.update(accuracy(loops, truth))
     if args.plot:
-        plot_loops(results, args.plot)
+        plot_loops(results, args.plot, truth)
     if args.json:
         json_line({"summary": summary})
     else:
-        print(f"{summary['frames']} frames, {summary['loops']} loops, "
+        print(f"{summary['frames']} frames ({skipped} skipped), {plural(len(loops), 'loop')}, "
               f"{summary['ms_per_frame_median']} ms a frame (median, features included)")
+        if truth is not None:
+            print(f"against {args.gt}: precision {summary['precision']}, recall {summary['recall']} "
+                  f"({summary['true_loop_frames']} frames with a true loop)")
+    if args.plot:
+        args.out.wrote(args.plot, "similarity matrix")
     return 0

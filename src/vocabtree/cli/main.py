@@ -5,21 +5,41 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from .. import __version__
 from ..errors import Error
-from . import add, demo, evaluate, info, loops, query, remove, show, train
-from .render import error
+from . import add, demo, evaluate, info, listing, loops, query, remove, show, train
+from .render import Output, error
 
 #: Subcommands, in the order ``--help`` lists them.
-COMMANDS = (train, add, query, show, loops, remove, info, evaluate, demo)
+COMMANDS = (train, add, query, show, loops, listing, remove, info, evaluate, demo)
 #: Exit status of each error code (others: 1). Parameter errors are usage errors, as argparse's.
 EXIT_STATUS = {"parameter": 2}
+#: Exit status when the reader of our output went away (``| head``): 128 + SIGPIPE, silently.
+BROKEN_PIPE = 141
+
+
+class _Lowercase(logging.Formatter):
+    """``vocabtree: warning: ...``, the prefix of every other message too."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        record.levelname = record.levelname.lower()
+        return super().format(record)
+
+
+def _verbosity(p: argparse.ArgumentParser, default: object) -> None:
+    p.add_argument("-q", "--quiet", action="store_true", default=default,
+                   help="print only results and errors (default: off)")
+    p.add_argument("-v", "--verbose", action="store_true", default=default,
+                   help="also print details: log lines, each duplicate (default: off)")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=default,
+                   help="show progress bars (default: when stderr is a terminal)")
 
 
 def parser() -> argparse.ArgumentParser:
-    """The whole command line."""
+    """The whole command line; ``-q``, ``-v`` and ``--progress`` go before or after the command."""
     p = argparse.ArgumentParser(
         prog="vocabtree",
         description="Image retrieval and place recognition with a vocabulary tree.",
@@ -27,22 +47,31 @@ def parser() -> argparse.ArgumentParser:
                "(one path per line).",
     )
     p.add_argument("--version", action="version", version=f"vocabtree {__version__}")
-    p.add_argument("-v", "--verbose", action="store_true", help="log progress details")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="show progress bars (default: when stderr is a terminal)")
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _verbosity(p, None)
+    common = argparse.ArgumentParser(add_help=False)
+    _verbosity(common, argparse.SUPPRESS)  # given after the command, they win; absent, they keep
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", help="what to do")
     for command in COMMANDS:
-        command.register(sub)
+        command.register(sub, common)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``vocabtree`` console script; returns the exit status."""
     args = parser().parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="vocabtree: %(levelname)s: %(message)s", stream=sys.stderr)
+    args.out = Output(quiet=bool(args.quiet), verbose=bool(args.verbose),
+                      json=bool(getattr(args, "json", False)))
+    if args.quiet:
+        args.progress = False
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_Lowercase("vocabtree: %(levelname)s: %(message)s"))
+    level = logging.ERROR if args.quiet else logging.INFO if args.verbose else logging.WARNING
+    logging.basicConfig(level=level, handlers=[handler])
     try:
         return args.run(args)
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return BROKEN_PIPE
     except Error as e:
         error(e)
         return EXIT_STATUS.get(e.code, 1)

@@ -4,8 +4,14 @@ class, so the CLI never types one again, and every help text states it."""
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 from ..config import FEATURE_KINDS, FeatureConfig, QueryConfig, TreeConfig, VerifyConfig, default
+from ..errors import Error, describe
+
+#: Picture formats the commands write.
+PICTURES = (".png", ".jpg", ".jpeg")
 
 
 def shown(value: object) -> str:
@@ -52,3 +58,21 @@ def verify_options(p: argparse.ArgumentParser) -> None:
 def verify_config(args: argparse.Namespace) -> VerifyConfig:
     """The verification settings that :func:`verify_options` parsed."""
     return VerifyConfig(min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers_fundamental)
+
+
+def check_output(path: str | os.PathLike, what: str, suffixes: tuple[str, ...] = ()) -> None:
+    """Refuse, before any work, an output file that could not be written: a directory, a missing
+    or read-only folder, or (given ``suffixes``) an extension that is not one of them."""
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    reason = None
+    if p.is_dir():
+        reason = "is a directory; give a file name"
+    elif not parent.is_dir():
+        reason = f"no such directory {parent}"
+    elif not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        reason = "permission denied"
+    elif suffixes and p.suffix.lower() not in suffixes:
+        reason = f"unknown extension; use {', '.join(suffixes)}"
+    if reason:
+        raise Error(describe(p, f"cannot write the {what} ({reason})"))

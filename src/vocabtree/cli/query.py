@@ -6,14 +6,14 @@ import argparse
 
 from ..config import SCORES, QueryConfig
 from ..database import Database
-from ..errors import ImageError
+from ..errors import Error, ImageError
 from ..features import list_images
 from .options import option, verify_config, verify_options
 from .render import error, hit_json, hit_line, json_line
 
 
-def register(sub) -> None:
-    p = sub.add_parser("query", help="find the database images most similar to each query")
+def register(sub, common) -> None:
+    p = sub.add_parser("query", parents=[common], help="find the database images most similar to each query")
     p.add_argument("db", metavar="DB", help="database directory")
     p.add_argument("images", nargs="+", metavar="IMAGES", help="query images")
     option(p, "--top", QueryConfig, "top", "results per query", metavar="K")
@@ -21,27 +21,43 @@ def register(sub) -> None:
     option(p, "--score", QueryConfig, "score", "score; none: the database's", choices=SCORES)
     option(p, "--stop-words", QueryConfig, "stop_words", "ignore the N most frequent words (faster, "
            "approximate)", metavar="N")
+    option(p, "--min-score", QueryConfig, "min_score", "leave out results scoring less; an image that "
+           "shares no word with the query is never a result", type=float, metavar="S")
     verify_options(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     paths = list_images(args.images)
-    status = 0
-    config = QueryConfig(top=args.top, score=args.score, stop_words=args.stop_words, verify=args.verify,
-                         verify_top=args.verify_top, verify_config=verify_config(args))
+    if not paths:
+        raise Error(f"{' '.join(args.images)}: no image files found")
+    config = QueryConfig(top=args.top, score=args.score, stop_words=args.stop_words, min_score=args.min_score,
+                         verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args))
+    failed = answered = 0
     with Database.open(args.db) as db:
+        if len(db) == 0:
+            raise Error(f"{args.db}: the database holds no images; add some first")
         for path in paths:
             try:
                 hits = db.query(path, config)
             except ImageError as e:
                 error(e)
-                status = 1
+                failed += 1
                 continue
+            answered += bool(hits)
             if args.json:
                 json_line({"query": path, "results": [hit_json(h, args.verify) for h in hits]})
             else:
                 print(path)
                 for rank, h in enumerate(hits, 1):
                     print(hit_line(rank, h, args.verify))
-    return status
+            if not hits:
+                args.out.warning(f"{path}: no match ({_why_none(args)})")
+    return 1 if failed or not answered else 0
+
+
+def _why_none(args: argparse.Namespace) -> str:
+    if args.min_score is not None:
+        return f"no result scores --min-score {args.min_score} or more"
+    stop = f" outside the {args.stop_words} most frequent" if args.stop_words else ""
+    return f"no database image shares a visual word{stop} with it"

@@ -1,21 +1,40 @@
-"""``vocabtree remove``: images out of a database, by id."""
+"""``vocabtree remove``: images out of a database, by id or by path."""
 
 from __future__ import annotations
 
 import argparse
 
+from ..config import AddConfig
 from ..database import Database
+from ..errors import NotFound, ParameterError
+from .options import option
+from .render import plural
 
 
-def register(sub) -> None:
-    p = sub.add_parser("remove", help="remove images from a database by id")
+def register(sub, common) -> None:
+    p = sub.add_parser("remove", parents=[common], help="remove images from a database by id or path")
     p.add_argument("db", metavar="DB", help="database directory")
-    p.add_argument("ids", nargs="+", type=int, metavar="ID", help="image ids (as query results give them)")
+    p.add_argument("ids", nargs="*", metavar="ID", help="image ids (as query and list give them)")
+    p.add_argument("--path", nargs="+", default=[], metavar="P",
+                   help="remove the images added under these paths (exactly as given to add)")
+    option(p, "--wait", AddConfig, "wait", "seconds to wait for another process writing DB",
+           metavar="SECONDS")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    with Database.open(args.db, writable=True) as db:
-        db.remove(args.ids)
-        print(f"{args.db}: removed {len(set(args.ids))} images; {len(db)} left")
+    if not args.ids and not args.path:
+        raise ParameterError("remove: give image ids or --path")
+    bad = [i for i in args.ids if not i.lstrip("-").isdigit()]
+    if bad:
+        raise ParameterError(f"{bad[0]}: not an image id; to remove by path: --path {bad[0]}")
+    with Database.open(args.db, writable=True, wait=args.wait) as db:
+        ids = {int(i) for i in args.ids}
+        found = db.ids_of(args.path)
+        missing = [p for p, i in found.items() if not i]
+        if missing:
+            raise NotFound(f"{args.db}: no image with path {', '.join(missing)}")
+        ids.update(i for group in found.values() for i in group)
+        db.remove(ids)
+        args.out.info(f"{args.db}: removed {plural(len(ids), 'image')}; {len(db)} left")
     return 0

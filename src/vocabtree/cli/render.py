@@ -1,20 +1,35 @@
-"""How results are printed: one JSON object per line (``--json``) or aligned text, and the one
-prefix of every message on stderr."""
+"""How results are printed: one JSON object per line (``--json``) or aligned text, and the
+messages around them (``-q`` keeps only results and errors, ``-v`` adds details), each on stderr
+with the one prefix ``vocabtree: warning:`` or ``vocabtree: error:``."""
 
 from __future__ import annotations
 
 import json
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..database import Hit
 
+#: Significant digits of scores in JSON output.
+SCORE_DIGITS = 6
+
+
+def plural(n: int, noun: str) -> str:
+    """``1 image``, ``2 images``."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def score(x: float) -> float:
+    """A score as JSON shows it: 6 significant digits (float32 arithmetic has no more)."""
+    return float(f"{x:.{SCORE_DIGITS}g}")
+
 
 def hit_json(h: Hit, verify: bool) -> dict:
     """A result as JSON; with verification also ``inliers``, ``verified`` and ``model`` (whose
     matrix maps query pixels to the result's; null when no model was fitted or tried)."""
-    out = {"id": h.id, "path": h.path, "score": h.score}
+    out = {"id": h.id, "path": h.path, "score": score(h.score)}
     if verify:
         v = h.verification
         out.update({"inliers": 0 if v is None else v.inliers,
@@ -42,5 +57,30 @@ def error(message: object) -> None:
     print(f"vocabtree: error: {message}", file=sys.stderr)
 
 
-def warning(message: object) -> None:
-    print(f"vocabtree: warning: {message}", file=sys.stderr)
+@dataclass(frozen=True)
+class Output:
+    """Where a command's messages go, by verbosity."""
+
+    quiet: bool = False
+    verbose: bool = False
+    #: with ``--json``, stdout holds JSON only: summaries go to stderr
+    json: bool = False
+
+    def info(self, message: str) -> None:
+        """A summary line (not with ``-q``)."""
+        if not self.quiet:
+            print(message, file=sys.stderr if self.json else sys.stdout, flush=True)
+
+    def detail(self, message: str) -> None:
+        """A line only ``-v`` shows."""
+        if self.verbose:
+            self.info(message)
+
+    def warning(self, message: object) -> None:
+        """A warning on stderr (not with ``-q``)."""
+        if not self.quiet:
+            print(f"vocabtree: warning: {message}", file=sys.stderr, flush=True)
+
+    def wrote(self, path: object, what: str = "") -> None:
+        """The line every command that writes a file prints: its path (and what it holds)."""
+        self.info(f"wrote {path}" + (f": {what}" if what else ""))

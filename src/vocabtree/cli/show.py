@@ -4,27 +4,42 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import QueryConfig
+from ..config import QueryConfig, VerifyConfig
 from ..database import Database
+from ..errors import Error
 from ..features import extract
 from ..viz import draw_results
-from .options import option
+from .options import PICTURES, check_output, option
 
 
-def register(sub) -> None:
-    p = sub.add_parser("show", help="draw a query beside its top results with inlier matches")
+def register(sub, common) -> None:
+    p = sub.add_parser("show", parents=[common],
+                       help="draw a query beside its top results with inlier matches")
     p.add_argument("db", metavar="DB", help="database directory")
     p.add_argument("query", metavar="QUERY", help="query image")
     p.add_argument("--top", type=int, default=5, metavar="K", help="results drawn (default 5)")
     p.add_argument("-o", "--output", required=True, metavar="OUT.png", help="picture to write (PNG, JPEG)")
     option(p, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
+    option(p, "--min-inliers", VerifyConfig, "min_inliers", "inliers of a verified homography", metavar="N")
+    p.add_argument("--image-root", metavar="DIR",
+                   help="where the database's images are now, when they moved (default: their paths "
+                        "as given to add, relative ones from the directory add ran in)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.output, "image", PICTURES)
+    if args.top < 1:
+        raise Error(f"--top must be >= 1 (got {args.top})")
+    config = QueryConfig(top=args.top, verify=True, verify_top=max(args.verify_top, args.top),
+                         verify_config=VerifyConfig(min_inliers=args.min_inliers))
     with Database.open(args.db) as db:
         feats = extract(args.query, db.vocabulary.feature)
-        hits = db.query(feats, top=args.top, verify=True, verify_top=max(args.verify_top, args.top))
-        draw_results(args.query, hits, args.output, feats.xy, [db.keypoints(h.id)["xy"] for h in hits])
-    print(f"{args.output}: {args.query} and its top {len(hits)} results")
-    return 0
+        hits = db.query(feats, config)
+        files = [db.locate(h.id, args.image_root) for h in hits]
+        unreadable = draw_results(args.query, hits, args.output, feats.xy,
+                                  [db.keypoints(h.id)["xy"] for h in hits], files)
+    for reason in unreadable:
+        args.out.warning(f"drawn as a grey box: {reason}")
+    args.out.wrote(args.output, f"{args.query} and its top {len(hits)} results")
+    return 1 if unreadable else 0

@@ -5,15 +5,15 @@ from __future__ import annotations
 import argparse
 import time
 
-from ..config import FeatureConfig, TreeConfig
+from ..config import CENTRES, FeatureConfig, TreeConfig
 from ..errors import Error
 from ..features import list_images
 from ..vocab import Vocabulary
-from .options import feature_options, option, tree_options
+from .options import check_output, feature_options, option, tree_options
 
 
-def register(sub) -> None:
-    p = sub.add_parser("train", help="train a vocabulary tree from images")
+def register(sub, common) -> None:
+    p = sub.add_parser("train", parents=[common], help="train a vocabulary tree from images")
     p.add_argument("images", nargs="+", metavar="IMAGES", help="images to train on")
     p.add_argument("-o", "--output", required=True, metavar="VOCAB", help="vocabulary file to write")
     feature_options(p)
@@ -21,21 +21,25 @@ def register(sub) -> None:
     option(p, "--sample", TreeConfig, "sample", "descriptors kept for training, sampled uniformly",
            metavar="N")
     option(p, "--max-iter", TreeConfig, "max_iter", "cap on Lloyd iterations per node", metavar="N")
+    option(p, "--centres", TreeConfig, "centres", "how float centres are stored: exact (float32), float16 "
+           "(half the room), uint8 (a quarter, SIFT only); rounding costs corridor recall@1 about 0.02 "
+           "(docs/tuning.md)", choices=CENTRES)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output(args.output, "vocabulary")
     paths = list_images(args.images)
     if not paths:
-        raise Error("train: no images given")
+        raise Error(f"{' '.join(args.images)}: no image files found")
     t0 = time.perf_counter()
     tree = TreeConfig(branching=args.branching, depth=args.depth, sample=args.sample,
-                      max_iter=args.max_iter, seed=args.seed)
+                      max_iter=args.max_iter, seed=args.seed, centres=args.centres)
     feature = FeatureConfig(kind=args.feature, max_features=args.max_features)
     voc = Vocabulary.train(paths, tree, feature=feature, show_progress=args.progress)
     size = voc.save(args.output)
     m = voc.meta
-    print(f"{args.output}: {voc.n_words} words (branching {voc.branching}, depth {voc.depth}, "
+    args.out.info(f"{args.output}: {voc.n_words} words (branching {voc.branching}, depth {voc.depth}, "
           f"{voc.feature.kind}) from {m['n_train_descriptors']} descriptors of "
           f"{m['n_train_items']} images, {size / 1e6:.1f} MB, {time.perf_counter() - t0:.1f} s")
     return 0

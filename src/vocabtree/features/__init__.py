@@ -3,10 +3,10 @@
 from .batch import Extracted, extract_many
 from .decode import decode, read_bytes, to_gray8
 from .extractors import EXTRACTORS, Extractor, Features, extract, extract_gray, extractor, work_scale
-from .sources import frames, frames_for, list_images
+from .sources import Frame, frames, frames_for, list_images
 
 __all__ = [
-    "EXTRACTORS", "Extracted", "Extractor", "Features", "decode", "extract", "extract_gray",
+    "EXTRACTORS", "Extracted", "Frame", "Extractor", "Features", "decode", "extract", "extract_gray",
     "extract_many", "extractor", "frames", "frames_for", "list_images", "read_bytes", "to_gray8",
     "work_scale",
 ]

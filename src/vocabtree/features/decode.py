@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import os
+import struct
 import warnings
 
 import cv2
@@ -17,7 +18,7 @@ from PIL import Image
 from ..config import FeatureConfig, default
 from ..errors import ImageError, describe
 
-cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)  # we report bad files ourselves
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # we report bad files ourselves
 
 IMAGE_EXTENSIONS = frozenset(
     {".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".pbm", ".pnm", ".bmp", ".tif", ".tiff", ".webp"}
@@ -61,6 +62,21 @@ def _signature(data: bytes) -> str | None:
     return None
 
 
+def _without_colour_profile(data: bytes) -> bytes:
+    """PNG bytes without their iCCP chunks: the colour profile means nothing to a gray image, and
+    libpng prints warnings about malformed ones straight to stderr."""
+    if data[:8] != b"\x89PNG\r\n\x1a\n" or b"iCCP" not in data:
+        return data
+    out, pos = [data[:8]], 8
+    while pos + 12 <= len(data):
+        (length,) = struct.unpack(">I", data[pos: pos + 4])
+        end = pos + 12 + length
+        if data[pos + 4: pos + 8] != b"iCCP":
+            out.append(data[pos:end])
+        pos = end
+    return b"".join(out) + data[pos:]
+
+
 def _looks_truncated(data: bytes) -> bool:
     if data[:2] == b"\xff\xd8":  # JPEG must end with an EOI marker (small trailers allowed)
         return b"\xff\xd9" not in data[-4096:]
@@ -94,7 +110,7 @@ def decode(data: bytes, name: object = "<bytes>", max_pixels: int | None = None)
         )
     if _looks_truncated(data):
         raise ImageError(describe(name, "truncated image file"))
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    img = cv2.imdecode(np.frombuffer(_without_colour_profile(data), dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise ImageError(describe(name, "cannot decode (corrupt or truncated image)"))
     return to_gray8(img)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -12,6 +13,9 @@ import numpy as np
 
 from ..errors import ImageError, ParameterError, describe
 from .decode import IMAGE_EXTENSIONS, decode, read_bytes, to_gray8
+
+# FFmpeg (inside OpenCV) prints its own complaints about broken videos; we report them ourselves
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET, read at the first VideoCapture
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 
@@ -46,10 +50,25 @@ def list_images(args: Iterable[str | os.PathLike]) -> list[str]:
     return out
 
 
-def frames(source: str, every: int) -> Iterator[tuple[str, np.ndarray | ImageError]]:
-    """``(name, gray image)`` of a sequence, in order: a directory (files sorted by name), an
-    ``@listfile`` (one path per line), or a video file (every ``every``-th frame, named
-    ``video#index``). A frame that cannot be read comes as ``(name, ImageError)``."""
+@dataclass(frozen=True, repr=False)
+class Frame:
+    """One frame of a sequence: its 0-based ``position`` in the input (after thinning), its
+    ``name`` (the file, or ``video#index``), the gray ``image`` or the :class:`ImageError` that
+    reading it raised, and for videos its time in seconds."""
+
+    position: int
+    name: str
+    image: np.ndarray | ImageError
+    time_s: float | None = None
+
+    def __repr__(self) -> str:
+        return f"Frame({self.position}, {self.name!r})"
+
+
+def frames(source: str, every: int) -> Iterator[Frame]:
+    """The frames of a sequence, in order: a directory (files sorted by name), an ``@listfile``
+    (one path per line), or a video file (every ``every``-th frame, named ``video#index``). A
+    frame that cannot be read comes with the :class:`ImageError` as its image."""
     if every < 1:
         raise ParameterError(f"every must be >= 1 (got {every})")
     path = Path(source[1:] if source.startswith("@") else source)
@@ -58,11 +77,11 @@ def frames(source: str, every: int) -> Iterator[tuple[str, np.ndarray | ImageErr
         return
     if not (source.startswith("@") or path.is_dir()):
         raise ImageError(describe(path, "not a directory, @listfile or video file"))
-    for name in list_images([source])[::every]:
+    for position, name in enumerate(list_images([source])[::every]):
         try:
-            yield name, decode(read_bytes(name), name)
+            yield Frame(position, name, decode(read_bytes(name), name))
         except ImageError as e:
-            yield name, e
+            yield Frame(position, name, e)
 
 
 def frames_for(window: str, source: str, every: int) -> int:
@@ -87,12 +106,13 @@ def frames_for(window: str, source: str, every: int) -> int:
     return max(1, int(np.ceil(seconds * fps / every)))
 
 
-def _video(path: Path, every: int) -> Iterator[tuple[str, np.ndarray]]:
+def _video(path: Path, every: int) -> Iterator[Frame]:
     if not path.is_file():
         raise ImageError(describe(path, "file not found"))
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise ImageError(describe(path, "cannot open the video"))
+    fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
     k = 0
     try:
         while True:
@@ -100,7 +120,7 @@ def _video(path: Path, every: int) -> Iterator[tuple[str, np.ndarray]]:
             if not ok:
                 break
             if k % every == 0:
-                yield f"{path}#{k}", to_gray8(img)
+                yield Frame(k // every, f"{path}#{k}", to_gray8(img), round(k / fps, 4) if fps > 0 else None)
             k += 1
     finally:
         cap.release()

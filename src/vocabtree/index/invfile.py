@@ -7,7 +7,6 @@ every term are kept in flat arrays, so idf and the normalisation follow every ad
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from .. import kernels
@@ -19,6 +18,9 @@ from .scores import SCORES
 
 #: Segments are merged into one when there are more than this many.
 MAX_SEGMENTS = 8
+#: Each term's postings are voted in this many parts (threads take parts), summed in a fixed
+#: order: the scores are the same bit for bit on every machine, whatever its number of cores.
+VOTE_PARTS = 4
 
 
 class InvertedFile:
@@ -166,9 +168,10 @@ class InvertedFile:
         return self._stop[n_stop]
 
     def scores(self, words: np.ndarray, counts: np.ndarray, score: str = "l1", stop_words: int = 0,
-               max_id: int | None = None) -> np.ndarray:
+               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
         """Similarity of a query bag to every slot (float32, ``-inf`` for dead slots and, given
-        ``max_id``, for the slots after it).
+        ``max_id``, for the slots after it). ``unmatched``, when given, is the value of the images
+        that share no (non-stop) term with the query.
 
         Only the postings of the query's words are read. ``stop_words`` ignores that many of the
         most frequent words (faster, no longer exact).
@@ -180,12 +183,15 @@ class InvertedFile:
         q = sc.query_weights(np.asarray(counts), g, counting)
         keep = ~self.stop_mask(stop_words)[words] if stop_words else slice(None)
         vw, vq, vg = words[keep], q[keep], g[keep]
-        acc = np.zeros((numba.get_num_threads(), self.n_slots), np.float32)
+        acc = np.zeros((VOTE_PARTS, self.n_slots), np.float32)
         img_scale = self.scale(score)
         for s in self.segments:
             kernels.vote(acc, s.offsets[vw], s.offsets[vw + 1], vq, vg, s.ids, s.counts, img_scale,
                           counting, sc.kernel)
-        out = sc.finish(acc.sum(axis=0), q).astype(np.float32)
+        raw = acc.sum(axis=0)
+        out = sc.finish(raw, q).astype(np.float32)
+        if unmatched is not None:
+            out[raw == 0] = unmatched  # every shared term adds a non-zero vote
         out[~self.alive] = -np.inf
         if max_id is not None:
             out[max(int(max_id) + 1, 0):] = -np.inf

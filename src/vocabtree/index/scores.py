@@ -68,11 +68,18 @@ class L1(Score):
     name = "l1"
 
 
+#: Squared L2 distances below this are zero: the voted dot product of two unit vectors is only
+#: good to a few float32 units in the last place, and ``sqrt`` turns one unit (1.2e-7) into a
+#: score error of 3.5e-4 — the same image, voted in another order, scored 0.99965 or 1.0.
+L2_RESOLUTION = 2.0**-20
+
+
 class L2(Score):
     name, kernel, norm = "l2", kernels.L2, "l2"
 
     def finish(self, raw, q):
-        return 1.0 - np.sqrt(np.maximum(0.0, 1.0 - raw))
+        d2 = 1.0 - raw
+        return 1.0 - np.sqrt(np.where(d2 < L2_RESOLUTION, 0.0, d2))
 
 
 class Chi2(Score):

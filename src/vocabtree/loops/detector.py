@@ -39,7 +39,8 @@ from .sequence import best_island, sequence_scores
 
 @dataclass(frozen=True, repr=False)
 class Loop:
-    """An accepted loop: ``frame`` (0-based, in processing order) closes on earlier ``match``."""
+    """An accepted loop: ``frame`` closes on the earlier frame ``match`` (both 0-based positions
+    in the input sequence)."""
 
     frame: int
     match: int
@@ -53,9 +54,10 @@ class Loop:
 
 @dataclass(repr=False)
 class FrameResult:
-    """One processed frame: its loop (or None), why a candidate was turned down, the candidate's
-    decision score, the time it took, and (when kept) its scores against the candidate frames
-    (``-inf`` for frames too recent to match)."""
+    """One frame: its position in the input, its loop (or None), why a candidate was turned down
+    (or why the frame was skipped), the candidate's decision score, the time it took, (when kept)
+    its scores against the frames processed before it (``-inf`` for frames too recent to match),
+    and for videos its time in seconds."""
 
     frame: int
     loop: Loop | None
@@ -63,6 +65,8 @@ class FrameResult:
     score: float | None
     ms: float
     scores: np.ndarray | None = None
+    skipped: bool = False
+    time_s: float | None = None
 
     def __repr__(self) -> str:
         return f"FrameResult({self.frame}, {self.reason!r}, loop={self.loop!r})"
@@ -83,16 +87,19 @@ class LoopDetector:
         self.config = config or LoopConfig()
         self.keep_scores = keep_scores
         self.db = Database.memory(vocabulary, index, idf=idf)
+        self.positions: list[int] = []  # input position of each processed frame (database id)
         self._z: deque[np.ndarray] = deque(maxlen=self.config.sequence)  # newest first
         self._matches: deque[int | None] = deque(maxlen=self.config.consistency)
 
     def __len__(self) -> int:
         return len(self.db)
 
-    def process(self, features: Features) -> FrameResult:
-        """Query with one frame, decide, then add it; returns the frame's result."""
+    def process(self, features: Features, frame: int | None = None) -> FrameResult:
+        """Query with one frame, decide, then add it; returns the frame's result. ``frame`` is its
+        position in the input (default: the number of frames processed before it)."""
         t0 = time.perf_counter()
         i = len(self.db)
+        frame = i if frame is None else int(frame)
         words = self.vocabulary.quantize(features.descriptors, self.db.config.beam)
         loop, reason, value, kept = None, "first frame", None, None
         if i >= 1:
@@ -105,12 +112,13 @@ class LoopDetector:
                 else:
                     v = self.db.verify(features, words, [match], self.config.verify)[match]
                     if v.verified:
-                        loop, reason = Loop(i, match, value, v), "accepted"
+                        loop, reason = Loop(frame, self.positions[match], value, v), "accepted"
                     else:
                         reason = f"geometry rejected ({v.inliers} inliers)"
             self._matches.append(match)
-        self.db.add_features([features], [str(i)], words=[words])
-        return FrameResult(i, loop, reason, value, (time.perf_counter() - t0) * 1e3, kept)
+        self.db.add_features([features], [str(frame)], words=[words])
+        self.positions.append(frame)
+        return FrameResult(frame, loop, reason, value, (time.perf_counter() - t0) * 1e3, kept)
 
     def _similarity(self, words: np.ndarray, i: int) -> np.ndarray:
         """Stage 1: scores against the candidate frames (the previous frame too with

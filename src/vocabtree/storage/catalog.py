@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
@@ -27,6 +28,11 @@ CREATE TABLE images (
 );
 CREATE INDEX images_sha256 ON images (sha256);
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+"""
+#: Added since format 2 was fixed; a writer adds them to older catalogues (readers cope without).
+_UPGRADE = """
+CREATE INDEX IF NOT EXISTS images_path ON images (path);
+CREATE TABLE IF NOT EXISTS origins (id INTEGER PRIMARY KEY, cwd TEXT NOT NULL);
 """
 #: Largest number of ids bound in one ``IN (...)`` (SQLite's limit is 999 in old builds).
 _CHUNK = 500
@@ -57,36 +63,80 @@ _COLUMNS = ", ".join(f.name for f in fields(ImageRow))
 
 
 class Catalog:
-    """A connection to a catalogue (a file, or ``":memory:"`` for an in-memory database)."""
+    """A catalogue: one SQLite connection per thread to a file, or one shared in-memory database
+    (``":memory:"``, guarded by a lock) for an in-memory store."""
 
-    def __init__(self, conn: sqlite3.Connection, where: object) -> None:
-        self._conn = conn
+    def __init__(self, connect, where: object) -> None:
+        self._connect = connect
         self._where = where
+        self._local = threading.local()
+        self._all: list[sqlite3.Connection] = []
+        self._guard = threading.Lock()
+
+    @property
+    def _conn(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = self._connect()
+            self._local.conn = conn
+            with self._guard:
+                self._all.append(conn)
+        return conn
 
     @classmethod
     def create(cls, path: Path | str) -> Catalog:
         """A new, empty catalogue whose generation 0 has no files."""
-        conn = sqlite3.connect(str(path))
-        conn.executescript(_SCHEMA)
+        if str(path) == ":memory:":
+            shared = sqlite3.connect(":memory:", check_same_thread=False)
+            catalog = cls(lambda: shared, path)
+        else:
+            catalog = cls(lambda: sqlite3.connect(str(path), check_same_thread=False), path)
+        conn = catalog._conn
+        conn.executescript(_SCHEMA + _UPGRADE)
         conn.execute("INSERT INTO meta VALUES ('generation', ?)",
                      (json.dumps({"number": 0, "segments": [], "state": None}),))
         conn.commit()
-        return cls(conn, path)
+        return catalog
 
     @classmethod
     def open(cls, path: Path, writable: bool) -> Catalog:
         """Open an existing catalogue (raises :class:`FormatError` naming the file)."""
         if not path.is_file():
             raise FormatError(describe(path, "catalogue missing"))
+        uri = f"file:{path}?mode={'rw' if writable else 'ro'}"
+        catalog = cls(lambda: sqlite3.connect(uri, uri=True, timeout=30, check_same_thread=False), path)
         try:
-            conn = sqlite3.connect(f"file:{path}?mode={'rw' if writable else 'ro'}", uri=True, timeout=30)
-            conn.execute("SELECT count(*) FROM images").fetchone()
+            catalog._conn.execute("SELECT count(*) FROM images").fetchone()
         except sqlite3.DatabaseError as e:
+            catalog.close()
             raise FormatError(describe(path, f"damaged catalogue ({e})")) from None
-        return cls(conn, path)
+        return catalog
 
     def close(self) -> None:
-        self._conn.close()
+        with self._guard:
+            for conn in {id(c): c for c in self._all}.values():
+                conn.close()
+            self._all.clear()
+        self._local = threading.local()
+
+    def upgrade(self) -> None:
+        """Add what newer versions keep (an index on paths, where each add ran)."""
+        with self._conn:
+            self._conn.executescript(_UPGRADE)
+
+    def origins(self, ids: Sequence[int]) -> dict[int, str]:
+        """The working directory each image was added from (relative paths resolve against it);
+        images added by older versions have none."""
+        try:
+            ids = [int(i) for i in ids]
+            out: dict[int, str] = {}
+            for start in range(0, len(ids), _CHUNK):
+                part = ids[start: start + _CHUNK]
+                out.update(self._conn.execute(
+                    f"SELECT id, cwd FROM origins WHERE id IN ({','.join('?' * len(part))})", part))
+            return out
+        except sqlite3.OperationalError:  # an older catalogue opened read-only
+            return {}
 
     def generation(self) -> dict:
         """The generation the catalogue names now: ``{"number", "segments", "state"}``."""
@@ -134,12 +184,18 @@ class Catalog:
         """Names of the array files that hold the images' features."""
         return {r[0] for r in self._conn.execute("SELECT DISTINCT keypoints FROM images")}
 
-    def commit(self, generation: dict, insert: Sequence[ImageRow] = (), delete: Sequence[int] = ()) -> None:
-        """In one transaction: delete rows, insert rows, and name the new generation."""
+    def commit(self, generation: dict, insert: Sequence[ImageRow] = (), delete: Sequence[int] = (),
+               cwd: str | None = None) -> None:
+        """In one transaction: delete rows, insert rows (added from working directory ``cwd``), and
+        name the new generation."""
         with self._conn:  # all or nothing
             if delete:
-                self._conn.executemany("DELETE FROM images WHERE id=?", [(int(i),) for i in delete])
+                gone = [(int(i),) for i in delete]
+                self._conn.executemany("DELETE FROM images WHERE id=?", gone)
+                self._conn.executemany("DELETE FROM origins WHERE id=?", gone)
             if insert:
                 self._conn.executemany(f"INSERT INTO images ({_COLUMNS}) VALUES (?,?,?,?,?,?,?,?,?)",
                                        [astuple(r) for r in insert])
+                if cwd is not None:
+                    self._conn.executemany("INSERT INTO origins VALUES (?, ?)", [(r.id, cwd) for r in insert])
             self._conn.execute("UPDATE meta SET value=? WHERE key='generation'", (json.dumps(generation),))

@@ -20,6 +20,8 @@ import numpy as np
 from ..errors import FormatError, ParameterError, describe
 
 VERSION = 1
+#: Magic of vocabulary files (database array files have their own, in ``store``).
+VOCABULARY_MAGIC = b"VTVOCAB\0"
 _ALIGN = 64
 
 
@@ -57,17 +59,21 @@ def write(path: str | os.PathLike, magic: bytes, arrays: dict[str, np.ndarray], 
         header = new
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as f:
-        f.write(magic + struct.pack("<Q", len(header)) + header)
-        pos = 16 + len(header)
-        for name, a in specs:
-            pad = table[name]["offset"] - pos
-            f.write(b"\0" * pad)
-            f.write(memoryview(a).cast("B") if a.nbytes else b"")
-            pos += pad + a.nbytes
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(magic + struct.pack("<Q", len(header)) + header)
+            pos = 16 + len(header)
+            for name, a in specs:
+                pad = table[name]["offset"] - pos
+                f.write(b"\0" * pad)
+                f.write(memoryview(a).cast("B") if a.nbytes else b"")
+                pos += pad + a.nbytes
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # a failed or interrupted write leaves nothing behind
+        tmp.unlink(missing_ok=True)
+        raise
     return pos
 
 
@@ -88,7 +94,7 @@ def read(path: str | os.PathLike, magic: bytes) -> tuple[dict, dict[str, np.ndar
     except (OSError, ValueError) as e:
         raise FormatError(describe(path, f"cannot read ({getattr(e, 'strerror', None) or e})")) from None
     if mm[:8] != magic:
-        raise FormatError(describe(path, f"not a {magic.decode(errors='replace').strip()} file"))
+        raise FormatError(describe(path, "not a vocabtree file of this kind"))
     (hlen,) = struct.unpack("<Q", mm[8:16])
     if 16 + hlen > size:
         raise FormatError(describe(path, "file is truncated (header)"))

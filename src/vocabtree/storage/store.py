@@ -19,6 +19,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +29,7 @@ import numpy as np
 from ..errors import Busy, FormatError, describe
 from . import container
 from .catalog import Catalog, ImageRow
+from .container import VOCABULARY_MAGIC
 
 MAGIC = "vocabtree-database"
 FORMAT_VERSION = 2  # 2: keypoint files also hold the descriptors (verification)
@@ -35,7 +37,12 @@ HEADER = "vocabtree.json"
 VOCABULARY = "vocabulary.vtv"
 CATALOG = "catalog.sqlite"
 DATA = "data"
+LOCK = "lock"
 ARRAY_MAGIC = b"VTARRAY\0"
+
+
+class Exists(FormatError):
+    """The database to create exists already (perhaps another process just created it)."""
 
 
 def is_database(path: str | os.PathLike) -> bool:
@@ -108,18 +115,33 @@ class Store:
     @classmethod
     def create(cls, root: str | os.PathLike, header: dict,
                write_vocabulary: Callable[[Path], None]) -> Store:
-        """Make a new database directory atomically (built under a temporary name, renamed)."""
+        """Make a new database directory atomically: built under a temporary name with its writer
+        lock already held, then renamed. Raises :class:`Exists` when ``root`` exists (also when
+        another process created it first); nothing is left behind in any outcome."""
         root = Path(root)
-        if root.exists():
-            raise FormatError(describe(root, "already exists"))
-        tmp = root.with_name(f".{root.name}.creating-{os.getpid()}")
-        (tmp / DATA).mkdir(parents=True)
-        write_vocabulary(tmp / VOCABULARY)
-        Catalog.create(tmp / CATALOG).close()
-        full = {"magic": MAGIC, "format_version": FORMAT_VERSION, **header}
-        (tmp / HEADER).write_text(json.dumps(full, indent=2) + "\n")
-        os.replace(tmp, root)
-        return cls.open(root, writable=True)
+        if root.exists() or root.is_symlink():
+            raise Exists(describe(root, "already exists"))
+        tmp = root.with_name(f".{root.name}.creating-{os.getpid()}-{os.urandom(4).hex()}")
+        fd = None
+        try:
+            (tmp / DATA).mkdir(parents=True)
+            fd = _locked(tmp / LOCK, wait=0.0)
+            write_vocabulary(tmp / VOCABULARY)
+            Catalog.create(tmp / CATALOG).close()
+            full = {"magic": MAGIC, "format_version": FORMAT_VERSION, **header}
+            (tmp / HEADER).write_text(json.dumps(full, indent=2) + "\n")
+            try:
+                os.rename(tmp, root)  # fails when another process made root meanwhile
+            except OSError as e:
+                if not root.exists():
+                    raise
+                raise Exists(describe(root, "already exists")) from e
+        except BaseException:
+            if fd is not None:
+                os.close(fd)
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return cls._opened(root, read_header(root), writable=True, lock_fd=fd)
 
     @classmethod
     def memory(cls, header: dict) -> Store:
@@ -128,26 +150,27 @@ class Store:
         return cls(None, full, Catalog.create(":memory:"), MemoryArrays(), writable=True)
 
     @classmethod
-    def open(cls, root: str | os.PathLike, writable: bool = False) -> Store:
-        """Open an existing database directory (raises :class:`FormatError` naming the file)."""
+    def open(cls, root: str | os.PathLike, writable: bool = False, wait: float = 0.0) -> Store:
+        """Open an existing database directory (raises :class:`FormatError` naming the file).
+        A writer waits up to ``wait`` seconds for another writer's lock, then raises :class:`Busy`."""
         root = Path(root)
         header = read_header(root)
-        store = cls(root, header, Catalog.open(root / CATALOG, writable), DiskArrays(root / DATA), writable)
+        return cls._opened(root, header, writable, _locked(root / LOCK, wait) if writable else None)
+
+    @classmethod
+    def _opened(cls, root: Path, header: dict, writable: bool, lock_fd: int | None) -> Store:
+        try:
+            catalog = Catalog.open(root / CATALOG, writable)
+        except BaseException:
+            if lock_fd is not None:
+                os.close(lock_fd)
+            raise
+        store = cls(root, header, catalog, DiskArrays(root / DATA), writable)
+        store._lock_fd = lock_fd
         if writable:
-            store._lock()
+            catalog.upgrade()
             store.collect_garbage()
         return store
-
-    def _lock(self) -> None:
-        fd = os.open(self.root / "lock", os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
-            self.catalog.close()
-            raise Busy(describe(self.root, "another process is writing this database")) from None
-        self._lock_fd = fd
-        self.generation = self.catalog.generation()  # may have moved while we waited
 
     def close(self) -> None:
         self.catalog.close()
@@ -184,11 +207,11 @@ class Store:
     # ------------------------------------------------------------------ commit
 
     def commit(self, segments: list[str], state: str, insert: list[ImageRow] = (),
-               delete: list[int] = ()) -> None:
+               delete: list[int] = (), cwd: str | None = None) -> None:
         """Make a new generation visible in one transaction, then drop unreferenced files."""
         old = self.referenced()
         gen = {"number": self.generation["number"] + 1, "segments": segments, "state": state}
-        self.catalog.commit(gen, insert, delete)
+        self.catalog.commit(gen, insert, delete, cwd)
         self.generation = gen
         for name in old - self.referenced():
             self.files.delete(name)
@@ -199,17 +222,61 @@ class Store:
         return sum(p.stat().st_size for p in self.root.rglob("*") if p.is_file())
 
 
+def _locked(path: Path, wait: float) -> int:
+    """A file descriptor holding the exclusive lock on ``path``, waiting up to ``wait`` seconds."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    deadline = time.monotonic() + max(wait, 0.0)
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return fd
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                os.close(fd)
+                waited = f" (waited {wait:g} s)" if wait > 0 else ""
+                reason = f"another process is writing this database{waited}"
+                raise Busy(describe(path.parent, reason)) from None
+            time.sleep(0.05)
+
+
+def kind_of(path: str | os.PathLike) -> str:
+    """What a path holds: ``"database"``, ``"vocabulary"``, ``"array"`` (a database's array
+    file), ``"directory"``, ``"missing"`` or ``"other"``; read from content, not names."""
+    p = Path(path)
+    if p.is_dir():
+        return "database" if (p / HEADER).is_file() else "directory"
+    if not p.exists():
+        return "missing"
+    try:
+        with open(p, "rb") as f:
+            head = f.read(8)
+    except OSError:
+        return "other"
+    return {VOCABULARY_MAGIC: "vocabulary", ARRAY_MAGIC: "array"}.get(head, "other")
+
+
+def not_a(path: object, wanted: str) -> str:
+    """The one-line reason why ``path`` is not a ``wanted`` ("database" or "vocabulary")."""
+    kind = kind_of(path)
+    if kind == "missing":
+        return describe(path, f"no such {wanted}")
+    if kind in ("database", "vocabulary") and kind != wanted:
+        return f"{path} is a {kind}, not a {wanted}"
+    if kind == "array":
+        return describe(path, f"a database's array file, not a {wanted}")
+    if kind == "directory":
+        return describe(path, f"not a vocabtree database (no {HEADER})" if wanted == "database"
+                        else "a directory, not a vocabulary")
+    return describe(path, "not a vocabtree file")
+
+
 def read_header(root: Path) -> dict:
     """A database directory's header, checked (raises :class:`FormatError` naming the file)."""
-    if not root.exists():
-        raise FormatError(describe(root, "no such database"))
-    if not root.is_dir():
-        raise FormatError(describe(root, "not a database (not a directory)"))
+    if kind_of(root) != "database":
+        raise FormatError(not_a(root, "database"))
     hp = root / HEADER
     try:
         header = json.loads(hp.read_text())
-    except FileNotFoundError:
-        raise FormatError(describe(root, f"not a vocabtree database (no {HEADER})")) from None
     except (OSError, ValueError):
         raise FormatError(describe(hp, "damaged database header")) from None
     if not isinstance(header, dict) or header.get("magic") != MAGIC:

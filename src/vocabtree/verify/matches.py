@@ -30,11 +30,10 @@ def tentative_matches(q: Side, d: Side, ratio: float, binary: bool) -> tuple[np.
     Hamming distance, else Euclidean)."""
     qo = np.argsort(q.nodes, kind="stable")
     do = np.argsort(d.nodes, kind="stable")
-    if binary:
-        fn, r = kernels.match_hamming, ratio
-        qd, dd = q.descriptors, d.descriptors
-    else:
-        fn, r = kernels.match_l2, ratio * ratio
+    if binary:  # Hamming distance
+        r, qd, dd = ratio, q.descriptors, d.descriptors
+    else:  # squared distance: the ratio squared
+        r = ratio * ratio
         qd = np.ascontiguousarray(q.descriptors, dtype=np.float32)
         dd = np.ascontiguousarray(d.descriptors, dtype=np.float32)
-    return fn(qd, qo, q.nodes[qo], dd, do, d.nodes[do], np.float32(r))
+    return kernels.match(qd, qo, q.nodes[qo], dd, do, d.nodes[do], np.float32(r))

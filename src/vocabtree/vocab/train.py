@@ -84,6 +84,7 @@ def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
         raise ParameterError(f"{feature.kind} descriptors must be {np.dtype(expected)}, got {x.dtype}")
     t1 = time.perf_counter()
     arrays = _build_tree(x, config, rng, show_progress)
+    arrays["centres"] = _compact(arrays["centres"], config.centres, feature)
     meta = {
         "feature": feature.to_dict(),
         "branching": config.branching,
@@ -92,6 +93,7 @@ def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
         "seed": config.seed,
         "max_iter": config.max_iter,
         "tol": config.tol,
+        "centres": config.centres,
         "n_train_descriptors": len(x),
         "n_seen_descriptors": reservoir.seen,
         "n_train_items": n_images,
@@ -185,6 +187,18 @@ def _build_tree(x: np.ndarray, config: TreeConfig, rng: np.random.Generator,
         "parent": np.concatenate(parents),
         "level": np.concatenate(levels),
     }
+
+
+def _compact(centres: np.ndarray, how: str, feature: FeatureConfig) -> np.ndarray:
+    """Trained float centres as ``how`` keeps them (binary centres are bytes already)."""
+    if how == "exact":
+        return centres
+    if feature.binary or (how == "uint8" and feature.kind != "sift"):
+        raise ParameterError(f"centres {how!r} need {'SIFT' if how == 'uint8' else 'float'} descriptors "
+                             f"(got {feature.kind})")
+    if how == "float16":
+        return np.ascontiguousarray(centres, dtype=np.float16)
+    return np.ascontiguousarray(np.clip(np.rint(centres), 0, 255).astype(np.uint8))
 
 
 def _regroup(rows, lo, hi, base, labels):

@@ -19,22 +19,28 @@ from .. import kernels
 from ..config import FeatureConfig, TreeConfig, from_dict, updated
 from ..errors import FormatError, ParameterError, describe
 from ..storage import container
+from ..storage.store import kind_of, not_a
 from . import train as training
 
-MAGIC = b"VTVOCAB\0"
+MAGIC = container.VOCABULARY_MAGIC
 
 
 class Vocabulary:
     """A trained vocabulary tree. Build with :meth:`train`, read with :meth:`load`.
 
-    Attributes: ``centres (n_nodes, d)`` float32 or uint8 (row 0, the root, is unused),
+    Attributes: ``centres (n_nodes, d)`` float32 (float16 ones are widened on load), or uint8
+    (binary descriptors, or SIFT trained with ``centres="uint8"``); row 0, the root, is unused;
     ``first_child``, ``n_children``, ``word_of`` (word id of a leaf, -1 for inner nodes),
     ``parent`` and ``level`` per node; ``feature`` (the :class:`FeatureConfig` used),
     ``branching``, ``depth``, ``n_words``, ``meta`` (training parameters).
     """
 
     def __init__(self, arrays: dict[str, np.ndarray], meta: dict) -> None:
+        #: float16 on disk (half the room), float32 for the descent kernels
+        self.stored_centres = arrays["centres"]
         self.centres = arrays["centres"]
+        if self.centres.dtype == np.float16:
+            self.centres = self.centres.astype(np.float32)
         self.first_child = arrays["first_child"]
         self.n_children = arrays["n_children"]
         self.word_of = arrays["word_of"]
@@ -50,7 +56,8 @@ class Vocabulary:
 
     @property
     def binary(self) -> bool:
-        return self.centres.dtype == np.uint8
+        """Binary descriptors (Hamming distance)."""
+        return self.feature.binary
 
     def __repr__(self) -> str:
         return (
@@ -66,20 +73,24 @@ class Vocabulary:
         data: Iterable,
         config: TreeConfig | None = None,
         *,
-        feature: str | FeatureConfig = "sift",
+        feature: str | FeatureConfig | None = None,
         show_progress: bool | None = None,
         **changes,
     ) -> Vocabulary:
         """Train a tree from images (paths or bytes) or from descriptor arrays.
 
         ``config`` (a :class:`TreeConfig`; keyword ``changes`` such as ``depth=3, seed=1`` are
-        applied to it) sets branching, depth, sample size, iterations and seed. ``data`` is
+        applied to it) sets branching, depth, sample size, iterations and seed; ``feature`` (a
+        kind such as ``"orb"`` or a :class:`FeatureConfig`, default SIFT) how images are read. ``data`` is
         streamed: at most ``sample`` descriptors are kept (a uniform random sample), so the image
         collection need not fit in memory. Unreadable images are logged and skipped. Same data
         and seed give the same tree, bit for bit.
         """
         config = updated(config, TreeConfig, changes)
-        feat = feature if isinstance(feature, FeatureConfig) else FeatureConfig(kind=feature)
+        if isinstance(feature, FeatureConfig):
+            feat = feature
+        else:
+            feat = FeatureConfig() if feature is None else FeatureConfig(kind=feature)
         return cls(*training.fit(data, config, feat, show_progress))
 
     # ------------------------------------------------------------------ use
@@ -94,7 +105,7 @@ class Vocabulary:
         if beam < 1:
             raise ParameterError(f"beam must be >= 1 (got {beam})")
         d = np.asarray(descriptors)
-        want = self.centres.dtype
+        want = np.uint8 if self.binary else np.float32
         if d.ndim != 2 or d.shape[1] != self.centres.shape[1]:
             raise ParameterError(
                 f"descriptors of shape {d.shape} do not fit this vocabulary "
@@ -111,11 +122,10 @@ class Vocabulary:
         wide = self.binary and x.shape[1] % 8 == 0 and c.flags.c_contiguous
         if wide:  # 8 bytes at a time (ORB, BRISK)
             x, c = x.view(np.uint64), c.view(np.uint64)
-        metric = "hamming64" if wide else "hamming" if self.binary else "l2"
-        args = (x, c, self.first_child, self.n_children, self.word_of)
+        args = (x, c, self.first_child, self.n_children, self.word_of)  # the dtypes pick the metric
         if beam == 1:
-            return _DESCEND[metric](*args)
-        return _DESCEND_BEAM[metric](*args, beam, int(self.n_children.max()))
+            return kernels.descend(*args)
+        return kernels.descend_beam(*args, beam, int(self.n_children.max()))
 
     @property
     def n_nodes(self) -> int:
@@ -154,7 +164,7 @@ class Vocabulary:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
-            "centres": self.centres, "first_child": self.first_child,
+            "centres": self.stored_centres, "first_child": self.first_child,
             "n_children": self.n_children, "word_of": self.word_of,
             "parent": self.parent, "level": self.level,
         }
@@ -166,6 +176,8 @@ class Vocabulary:
     @classmethod
     def load(cls, path: str | os.PathLike) -> Vocabulary:
         """Open a vocabulary file (memory-mapped: opening costs no parsing)."""
+        if kind_of(path) != "vocabulary":
+            raise FormatError(not_a(path, "vocabulary"))
         meta, arrays = container.read(path, MAGIC)
         try:
             voc = cls(arrays, meta)
@@ -195,16 +207,11 @@ class Vocabulary:
             "depth": self.depth,
             "words": self.n_words,
             "nodes": self.n_nodes,
-            "descriptor": f"{self.centres.shape[1]}x{self.centres.dtype}",
+            "descriptor": f"{self.centres.shape[1]}x{'uint8' if self.binary else 'float32'}",
+            "centres": str(self.stored_centres.dtype),
             "trained_on": self.meta.get("n_train_descriptors"),
             "seed": self.meta.get("seed"),
         }
         if path is not None:
             out["bytes"] = os.path.getsize(path)
         return out
-
-
-_DESCEND = {"l2": kernels.descend_l2, "hamming": kernels.descend_hamming,
-            "hamming64": kernels.descend_hamming64}
-_DESCEND_BEAM = {"l2": kernels.descend_beam_l2, "hamming": kernels.descend_beam_hamming,
-                 "hamming64": kernels.descend_beam_hamming64}
