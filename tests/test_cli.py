@@ -76,23 +76,24 @@ def test_errors_are_one_line(args, message):
 
 
 def test_ukb56_protocol_ns_score(ukb56d):
-    """ukb56+d through train/add/query --top 4 (one seed): the N-S score stays above 3.88."""
-    lines = run("query", ukb56d["db"], ukb56d["ukb"], "--top", "4", "--json").stdout.splitlines()
+    """ukb56+d through train/add/query (one seed): the N-S score stays above 3.88, and
+    verification never lowers it. One `query --verify --top 20` run gives both rankings: its 20
+    candidates are the unverified top 20, so sorting them by score is the unverified ranking."""
+    out = run("query", ukb56d["db"], ukb56d["ukb"], "--top", "20", "--verify", "--json")
+    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    assert len(rows) == 56 and all(len(r["results"]) == 20 for r in rows)
 
     def group(path):
         name = path.rsplit("/", 1)[-1]
         return int(name[7:12]) // 4 if name.startswith("ukbench") else None
 
-    def ns(lines):
-        hits = [sum(group(h["path"]) == group(r["query"]) for h in r["results"])
-                for r in map(json.loads, lines)]
-        assert len(hits) == 56
-        return sum(hits) / 56
+    def ns(rankings):
+        return sum(sum(group(h["path"]) == group(r["query"]) for h in top[:4])
+                   for r, top in zip(rows, rankings, strict=True)) / 56
 
-    plain = ns(lines)
-    assert plain >= 3.88
-    verified = run("query", ukb56d["db"], ukb56d["ukb"], "--top", "4", "--json", "--verify")
-    assert ns(verified.stdout.splitlines()) >= plain  # verification never costs here
+    verified = ns([r["results"] for r in rows])
+    plain = ns([sorted(r["results"], key=lambda h: (-h["score"], h["id"])) for r in rows])
+    assert plain >= 3.88 and verified >= plain
 
 
 def test_graf_verified_homographies(shared_data, tmp_path):

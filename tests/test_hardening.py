@@ -231,9 +231,13 @@ def test_item11_output_summaries_plurals_and_verbosity(vocab, image_dir, tmp_pat
     (tmp_path / "bad.jpg").write_bytes(b"")
     out = run("add", tmp_path / "db", tmp_path / "bad.jpg", ok=False)
     assert out.stderr.startswith("vocabtree: warning: skipped: ")
-    for command in ("train", "add", "query", "show", "loops", "list", "remove", "info", "evaluate", "demo"):
-        helptext = run(command, "--help").stdout
-        assert "-q, --quiet" in helptext and "-v, --verbose" in helptext, command
+    from vocabtree.cli.main import parser
+
+    sub = next(a for a in parser()._actions if a.dest == "command")
+    for name, sp in sub.choices.items():
+        flags = {f for a in sp._actions for f in a.option_strings}
+        assert {"-q", "--quiet", "-v", "--verbose"} <= flags, name
+    assert run("info", tmp_path / "db", "-q").stdout.startswith("{")  # results still print
 
 
 @pytest.fixture(scope="module")
@@ -316,6 +320,21 @@ def test_item15_list_and_remove_by_path(vocab, image_dir, tmp_path):
     assert "photo.jpg: not an image id; to remove by path: --path photo.jpg" in out.stderr
     out = run("remove", tmp_path / "db", "--path", imgs[1], ok=False)
     assert out.returncode == 1 and "no image with path" in out.stderr
+
+
+def test_item16_compact_centres_shrink_the_vocabulary_and_every_database(image_dir, tmp_path):
+    sizes = {}
+    for centres in ("exact", "float16", "uint8"):
+        voc = tmp_path / f"{centres}.vtv"
+        run("train", image_dir, "-o", voc, "--max-features", "300", "--centres", centres)
+        info = json.loads(run("info", voc).stdout)
+        assert info["centres"] == {"exact": "float32"}.get(centres, centres)
+        with vt.Database.create(tmp_path / f"{centres}.vtdb", voc) as db:
+            sizes[centres] = db.info()["bytes_on_disk"]
+    assert sizes["float16"] < 0.55 * sizes["exact"] and sizes["uint8"] < 0.3 * sizes["exact"]
+    out = run("train", image_dir, "-o", tmp_path / "x.vtv", "--feature", "orb", "--centres", "uint8",
+              ok=False)
+    assert out.returncode == 2 and "centres 'uint8' need float descriptors (got orb)" in out.stderr
 
 
 def test_item17_identical_bags_score_exactly_one_whatever_the_voting_order():

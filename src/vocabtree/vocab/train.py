@@ -69,6 +69,7 @@ def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
         show_progress: bool | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """The tree arrays and metadata of a vocabulary trained on ``data`` (images or descriptor
     arrays, streamed: at most ``config.sample`` descriptors are kept)."""
+    _check_centres(config.centres, feature)  # before any work
     rng = np.random.default_rng(config.seed)
     reservoir = Reservoir(config.sample, rng)
     t0 = time.perf_counter()
@@ -189,13 +190,18 @@ def _build_tree(x: np.ndarray, config: TreeConfig, rng: np.random.Generator,
     }
 
 
+def _check_centres(how: str, feature: FeatureConfig) -> None:
+    if how != "exact" and feature.binary:
+        raise ParameterError(f"centres {how!r} need float descriptors (got {feature.kind}): binary "
+                             "centres are bytes already")
+    if how == "uint8" and feature.kind != "sift":
+        raise ParameterError(f"centres 'uint8' need SIFT descriptors, integers 0..255 (got {feature.kind})")
+
+
 def _compact(centres: np.ndarray, how: str, feature: FeatureConfig) -> np.ndarray:
     """Trained float centres as ``how`` keeps them (binary centres are bytes already)."""
     if how == "exact":
         return centres
-    if feature.binary or (how == "uint8" and feature.kind != "sift"):
-        raise ParameterError(f"centres {how!r} need {'SIFT' if how == 'uint8' else 'float'} descriptors "
-                             f"(got {feature.kind})")
     if how == "float16":
         return np.ascontiguousarray(centres, dtype=np.float16)
     return np.ascontiguousarray(np.clip(np.rint(centres), 0, 255).astype(np.uint8))
