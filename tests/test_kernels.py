@@ -130,3 +130,13 @@ def test_hamming64_is_the_bit_count():
         want = int(np.unpackbits(a[i] ^ b[i]).sum())
         assert kernels._hamming64(a64, i, b64, i) == want
     assert kernels._hamming64(a64, 0, b64, 0) == 256
+
+
+def test_distance_by_dtype_matches_reference():
+    rng = np.random.default_rng(3)
+    f = rng.random((3, 16)).astype(np.float32)
+    b = rng.integers(0, 256, (3, 16), dtype=np.uint8)
+    assert kernels.dist(f, 0, f, 1) == pytest.approx(reference.distances(f[:1], f[1:2])[0, 0], rel=1e-5)
+    assert kernels.dist(b, 0, b, 2) == reference.distances(b[:1], b[2:3])[0, 0]
+    assert kernels.dist(b.view(np.uint64), 0, b.view(np.uint64), 2) == kernels.dist(b, 0, b, 2)
+    assert kernels.dist2(b, 0, b, 2) == kernels.dist(b, 0, b, 2) ** 2

@@ -16,6 +16,7 @@ import numpy as np
 from .config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, default, from_dict, updated
 from .errors import Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly, describe
 from .features import Extracted, Features, extract, extract_many, extractor, work_scale
+from .features.decode import source_name
 from .index import InvertedFile, Segment, bag_of_words, top_k
 from .progress import progress
 from .storage import ImageRow, Store
@@ -269,7 +270,7 @@ class Database:
         # already indexed content is recognised by its hash before any decoding
         results = extract_many(images, self.vocabulary.feature, config.workers, skip=known.__contains__)
         for src, res in progress(results, total=len(images), desc="adding", enabled=show_progress):
-            name = "<bytes>" if isinstance(src, bytes | bytearray | memoryview) else os.fspath(src)
+            name = os.fspath(source_name(src))
             if isinstance(res, ImageError):
                 report.skipped.append((name, str(res)))
             elif res.features is None or res.sha256 in known:
@@ -438,10 +439,9 @@ class Database:
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
         """Like :meth:`query` (without verification), for a query already quantised to word ids."""
         config = updated(config, QueryConfig, changes)
-        self._alive()
         # an image that shares no term with the query is no match, whatever its score
-        scores = self.index.scores(*self._bag(words), config.score or self.config.score,
-                                   config.stop_words, config.max_id, unmatched=-np.inf)
+        scores = self.scores(words, score=config.score, stop_words=config.stop_words,
+                             max_id=config.max_id, unmatched=-np.inf)
         best = top_k(scores, config.top)
         if config.min_score is not None:
             best = best[scores[best] >= config.min_score]
@@ -449,13 +449,14 @@ class Database:
         return [Hit(int(i), paths[int(i)], float(scores[i])) for i in best]
 
     def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
-               max_id: int | None = None) -> np.ndarray:
+               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
         """Similarity (float32) of a query given as word ids to every image id; ``-inf`` for
-        removed ids and, with ``max_id``, for the ids after it."""
+        removed ids and, with ``max_id``, for the ids after it; ``unmatched`` (when given) for
+        the images that share no term with the query."""
         self._alive()
         query = updated(None, QueryConfig, {"score": score, "stop_words": stop_words})
         return self.index.scores(*self._bag(words), query.score or self.config.score,
-                                 query.stop_words, max_id)
+                                 query.stop_words, max_id, unmatched)
 
     def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
                config: VerifyConfig | None = None) -> dict[int, Verification]:

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
-from numba import types
 from numba.extending import overload
+from numba.np.numpy_support import as_dtype
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int32)
 
@@ -57,21 +57,23 @@ def _hamming64(a, i, b, j):
     return s
 
 
+#: The distance of each descriptor dtype (others: squared Euclidean).
+_DISTANCE = {np.dtype(np.uint64): _hamming64, np.dtype(np.uint8): _hamming}
+
+
 def dist(a, i, b, j):
-    """Distance of rows ``a[i]`` and ``b[j]`` inside compiled kernels, chosen by dtype when numba
-    compiles the caller: Hamming for uint8 rows, Hamming of uint64 words (binary descriptors
-    viewed 8 bytes at a time), squared Euclidean otherwise. One module-level kernel per algorithm
-    can so be cached on disk (numba does not reload closures made by a factory)."""
-    raise NotImplementedError("dist is defined inside compiled kernels only")
+    """Distance of rows ``a[i]`` and ``b[j]``, chosen by dtype: Hamming for uint8 rows, Hamming of
+    uint64 words (binary descriptors viewed 8 bytes at a time), squared Euclidean otherwise.
+    Inside kernels numba makes the choice once, when it compiles the caller: so one module-level
+    kernel per algorithm serves every metric and is cached on disk (numba does not reload
+    closures made by a factory)."""
+    return _DISTANCE.get(a.dtype, _sqdist)(a, i, b, j)
 
 
 @overload(dist, jit_options={"fastmath": True})
 def _dist_for(a, i, b, j):
-    if a.dtype == types.uint64:
-        return lambda a, i, b, j: _hamming64(a, i, b, j)
-    if a.dtype == types.uint8:
-        return lambda a, i, b, j: _hamming(a, i, b, j)
-    return lambda a, i, b, j: _sqdist(a, i, b, j)
+    fn = _DISTANCE.get(as_dtype(a.dtype), _sqdist)
+    return lambda a, i, b, j: fn(a, i, b, j)
 
 
 # --------------------------------------------------------------------------- tree descent
@@ -236,20 +238,26 @@ def match(qd, qorder, qnode, dd, dorder, dnode, ratio):
 # --------------------------------------------------------------------------- k-means
 
 
+@nb.njit(cache=True)
+def _hamming2(a, i, b, j):
+    h = _hamming(a, i, b, j)
+    return h * h
+
+
+#: The squared distance k-means++ seeds with, by dtype (others: squared Euclidean).
+_DISTANCE2 = {np.dtype(np.uint8): _hamming2}
+
+
 def dist2(a, i, b, j):
     """The squared distance k-means++ seeds with (see :func:`dist`): squared Euclidean for float
     rows, the square of the Hamming distance for uint8 rows."""
-    raise NotImplementedError("dist2 is defined inside compiled kernels only")
+    return _DISTANCE2.get(a.dtype, _sqdist)(a, i, b, j)
 
 
 @overload(dist2, jit_options={"fastmath": True})
 def _dist2_for(a, i, b, j):
-    if a.dtype == types.uint8:
-        def hamming2(a, i, b, j):
-            h = _hamming(a, i, b, j)
-            return h * h
-        return hamming2
-    return lambda a, i, b, j: _sqdist(a, i, b, j)
+    fn = _DISTANCE2.get(as_dtype(a.dtype), _sqdist)
+    return lambda a, i, b, j: fn(a, i, b, j)
 
 
 @nb.njit(cache=True)

@@ -10,6 +10,7 @@ spread over a grid of the image (:func:`spread`).
 from __future__ import annotations
 
 import os
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import cv2
@@ -23,7 +24,7 @@ from .decode import decode, read_bytes, source_name
 CANDIDATES = 1.5
 
 
-class Extractor:
+class Extractor(ABC):
     """One descriptor kind: its OpenCV detector, threshold ladder and descriptor storage.
 
     ``thresholds`` are tried in order until ``max_features`` are found; the last is the floor.
@@ -36,9 +37,9 @@ class Extractor:
     thresholds: tuple[float, ...] = ()
     describes_on_detect = False
 
+    @abstractmethod
     def detector(self, threshold: float, n: int):
         """An OpenCV Feature2D at ``threshold`` keeping at most ``n`` features (where it can)."""
-        raise NotImplementedError
 
     def finish(self, descriptors: np.ndarray) -> np.ndarray:
         """OpenCV's descriptors as vocabtree uses them: float32 rows, or uint8 for binary kinds."""

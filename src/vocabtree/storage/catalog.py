@@ -149,9 +149,6 @@ class Catalog:
             raise FormatError(describe(self._where, "damaged catalogue (generation)")) from None
         return gen
 
-    def count(self) -> int:
-        return int(self._conn.execute("SELECT count(*) FROM images").fetchone()[0])
-
     def hashes(self) -> dict[str, int]:
         """sha256 -> id of every indexed image."""
         return dict(self._conn.execute("SELECT sha256, id FROM images"))
