@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+import logging
 import os
 import subprocess
 import sys
@@ -14,6 +17,21 @@ import pytest
 DATA = Path(os.environ.get("VOCABTREE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def feature_cache(tmp_path_factory):
+    """One feature cache for the session (``VOCABTREE_FEATURE_CACHE``, inherited by the CLI's
+    processes): each image is extracted once per setting however many tests index or query it."""
+    from vocabtree.features.cache import ENV
+
+    before = os.environ.get(ENV)
+    os.environ[ENV] = str(tmp_path_factory.mktemp("feature-cache"))
+    yield Path(os.environ[ENV])
+    if before is None:
+        del os.environ[ENV]
+    else:
+        os.environ[ENV] = before
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """``../shared/data``; the tests that need it skip when it is absent."""
@@ -22,13 +40,38 @@ def shared_data() -> Path:
     return DATA
 
 
-def run(*args, ok=True) -> subprocess.CompletedProcess:
-    """The real ``vocabtree`` command with ``args``; asserts success unless ``ok=False``."""
-    out = subprocess.run([sys.executable, "-m", "vocabtree.cli", *map(str, args)],
-                         capture_output=True, text=True, timeout=600)
+def run(*args, ok=True, process=False) -> subprocess.CompletedProcess:
+    """The real ``vocabtree`` command with ``args``; asserts success unless ``ok=False``.
+
+    It runs in this process, through the console script's entry point (``vocabtree.cli.main``)
+    with stdout and stderr captured, which saves a Python start (1.2 s here) per call; with
+    ``process=True`` in a new process, for what only a process shows (exit on a closed pipe,
+    what other libraries write to the stderr file descriptor, concurrent writers)."""
+    argv = [str(a) for a in args]
+    if process:
+        out = subprocess.run([sys.executable, "-m", "vocabtree.cli", *argv],
+                             capture_output=True, text=True, timeout=600)
+    else:
+        out = _in_process(argv)
     if ok:
         assert out.returncode == 0, out.stderr
     return out
+
+
+def _in_process(argv: list[str]) -> subprocess.CompletedProcess:
+    from vocabtree.cli import main
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    handlers = logging.getLogger().handlers[:]
+    try:
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            try:
+                status = main(argv)
+            except SystemExit as e:  # argparse's usage errors and --help
+                status = e.code if isinstance(e.code, int) else 0 if e.code is None else 2
+    finally:
+        logging.getLogger().handlers[:] = handlers
+    return subprocess.CompletedProcess(["vocabtree", *argv], status, stdout.getvalue(), stderr.getvalue())
 
 
 def textured(seed: int = 0, size: tuple[int, int] = (480, 640)) -> np.ndarray:

@@ -207,10 +207,11 @@ def test_item10_no_other_library_writes_to_stderr(vocab, image_dir, tmp_path):
     (tmp_path / "cut.jpg").write_bytes((image_dir / "scene0_a.jpg").read_bytes()[:3000])
     (tmp_path / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 50)
     (tmp_path / "broken.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\x00" * 100)
-    runs = [run("train", tmp_path, image_dir, "-o", tmp_path / "v.vtv", "--depth", "2", ok=False),
-            run("add", tmp_path / "db", tmp_path, "--vocab", vocab, ok=False),
-            run("query", tmp_path / "db", tmp_path, ok=False),
-            run("loops", tmp_path / "broken.mp4", ok=False)]
+    runs = [run("train", tmp_path, image_dir, "-o", tmp_path / "v.vtv", "--depth", "2", ok=False,
+                process=True),
+            run("add", tmp_path / "db", tmp_path, "--vocab", vocab, ok=False, process=True),
+            run("query", tmp_path / "db", tmp_path, ok=False, process=True),
+            run("loops", tmp_path / "broken.mp4", ok=False, process=True)]
     lines = [line for r in runs for line in r.stderr.splitlines()]
     assert lines and all(line.startswith("vocabtree: ") for line in lines), lines
     assert any("cut.jpg: truncated" in line for line in lines)
@@ -360,6 +361,33 @@ def test_item17_identical_bags_score_exactly_one_whatever_the_voting_order():
             assert a[i] == pytest.approx(1.0, abs=1e-5) and d[i] == pytest.approx(1.0, abs=1e-5), score
             np.testing.assert_allclose(a, d, rtol=1e-5, atol=1e-6)
             np.testing.assert_array_equal(dynamic.scores(*bows[i], score=score), d)  # run to run
+
+
+def test_item18_a_feature_cache_returns_exactly_what_extraction_returns(image_dir, tmp_path, monkeypatch):
+    """The suite's time goes to SIFT; its session-wide feature cache must change no result."""
+    from vocabtree.features import cache
+
+    gray = vt.features.decode((image_dir / "scene1_a.jpg").read_bytes())
+    cfg = vt.FeatureConfig(max_features=300)
+    monkeypatch.delenv(cache.ENV, raising=False)
+    fresh = vt.features.extract_gray(gray, cfg)
+    monkeypatch.setenv(cache.ENV, str(tmp_path / "c"))
+    first, second = vt.features.extract_gray(gray, cfg), vt.features.extract_gray(gray, cfg)
+    files = list((tmp_path / "c").rglob("*.npz"))
+    assert len(files) == 1
+    for f in (first, second):
+        for k in ("xy", "size", "angle", "descriptors"):
+            np.testing.assert_array_equal(getattr(f, k), getattr(fresh, k))
+            assert getattr(f, k).dtype == getattr(fresh, k).dtype
+        assert (f.width, f.height, f.threshold) == (fresh.width, fresh.height, fresh.threshold)
+    # other settings, another ladder start or other pixels are other entries
+    keys = {cache.cache_key(gray, cfg, None), cache.cache_key(gray, vt.FeatureConfig(), None),
+            cache.cache_key(gray, cfg, 0.01), cache.cache_key(gray[:, ::-1].copy(), cfg, None)}
+    assert len(keys) == 4
+    files[0].write_bytes(b"damaged")  # a damaged entry is a miss, and is written anew
+    again = vt.features.extract_gray(gray, cfg)
+    np.testing.assert_array_equal(again.descriptors, fresh.descriptors)
+    assert files[0].stat().st_size > 1000
 
 
 def test_item19_every_figure_names_its_source_and_the_docs_agree():

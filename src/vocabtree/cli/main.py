@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_Lowercase("vocabtree: %(levelname)s: %(message)s"))
     level = logging.ERROR if args.quiet else logging.INFO if args.verbose else logging.WARNING
-    logging.basicConfig(level=level, handlers=[handler])
+    logging.basicConfig(level=level, handlers=[handler], force=True)  # the command owns its output
     try:
         return args.run(args)
     except BrokenPipeError:

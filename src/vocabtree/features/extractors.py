@@ -18,8 +18,11 @@ import numpy as np
 
 from ..config import FeatureConfig
 from ..errors import ImageError, describe
+from . import cache
 from .decode import decode, read_bytes, source_name
 
+#: The arrays a feature cache keeps per image.
+_CACHED = ("xy", "size", "angle", "descriptors", "width", "height", "threshold")
 #: With a grid, the ``CANDIDATES * max_features`` strongest keypoints are spread over the grid.
 CANDIDATES = 1.5
 
@@ -216,8 +219,24 @@ def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image
     The detector threshold is lowered along the extractor's ``thresholds`` until
     ``max_features`` are found. ``start`` begins the ladder at that threshold instead of the
     first: a sequence's frames resemble each other, so the threshold the previous frame settled
-    on saves failed passes.
+    on saves failed passes. With a feature cache (:mod:`vocabtree.features.cache`), features
+    extracted before are returned from it.
     """
+    root = cache.cache_dir()
+    if root is None:
+        return _extract_gray(gray, config, name, start)
+    key = cache.cache_key(gray, config, start)
+    hit = cache.load(root, key, _CACHED)
+    if hit is not None:
+        return Features(hit["xy"], hit["size"], hit["angle"], hit["descriptors"], int(hit["width"]),
+                        int(hit["height"]), float(hit["threshold"]))
+    f = _extract_gray(gray, config, name, start)
+    cache.store(root, key, {"xy": f.xy, "size": f.size, "angle": f.angle, "descriptors": f.descriptors,
+                            "width": f.width, "height": f.height, "threshold": f.threshold})
+    return f
+
+
+def _extract_gray(gray: np.ndarray, config: FeatureConfig, name: object, start: float | None) -> Features:
     ex = extractor(config.kind)
     h, w = gray.shape[:2]
     scale = work_scale(w, h, config)

@@ -1,0 +1,64 @@
+"""An optional on-disk cache of extracted features, for runs that extract the same images again.
+
+Tuning means many runs over one image set (``evaluate`` with other trees, ``train`` then ``add``
+of the same images, ``loops`` with other thresholds); extraction is most of their time. With the
+environment variable ``VOCABTREE_FEATURE_CACHE=DIR``, features are kept in ``DIR``, one file per
+image and setting, keyed by the sha256 of the decoded gray pixels, the feature settings, the
+detector's starting threshold and the OpenCV version: a hit returns exactly what extraction
+returned. Unset (the default), nothing is cached. A damaged cache file is a miss.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..config import FeatureConfig
+
+#: The environment variable naming the cache directory.
+ENV = "VOCABTREE_FEATURE_CACHE"
+#: Bumped when what extraction returns changes for the same settings.
+CACHE_VERSION = 1
+
+
+def cache_dir() -> Path | None:
+    """The cache directory the environment names, or None (caching off)."""
+    value = os.environ.get(ENV, "").strip()
+    return Path(value) if value else None
+
+
+def cache_key(gray: np.ndarray, config: FeatureConfig, start: float | None) -> str:
+    """The hex digest naming the features of ``gray`` under ``config`` (and ladder ``start``)."""
+    h = hashlib.sha256()
+    settings = {"config": config.to_dict(), "start": start, "opencv": cv2.__version__,
+                "version": CACHE_VERSION, "shape": list(gray.shape)}
+    h.update(json.dumps(settings, sort_keys=True).encode())
+    h.update(np.ascontiguousarray(gray).data)
+    return h.hexdigest()
+
+
+def load(root: Path, key: str, names: tuple[str, ...]) -> dict[str, np.ndarray] | None:
+    """The arrays ``names`` cached under ``key``, or None (missing or unreadable)."""
+    try:
+        with np.load(root / key[:2] / f"{key}.npz") as a:
+            return {n: a[n] for n in names}
+    except (OSError, KeyError, ValueError, EOFError):
+        return None
+
+
+def store(root: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
+    """Keep ``arrays`` under ``key`` (written to a temporary name, then renamed: readers never
+    see a partial file). A cache that cannot be written is skipped silently: it only saves time."""
+    path = root / key[:2] / f"{key}.npz"
+    tmp = path.with_name(f".{key}.{os.getpid()}.{os.urandom(4).hex()}.npz")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
