@@ -6,8 +6,10 @@ import contextlib
 import io
 import logging
 import os
+import struct
 import subprocess
 import sys
+import zlib
 from pathlib import Path
 
 import cv2
@@ -87,6 +89,16 @@ def textured(seed: int = 0, size: tuple[int, int] = (480, 640)) -> np.ndarray:
             w, h = int(rng.integers(8, 80)), int(rng.integers(8, 80))
             cv2.rectangle(img, (x, y), (x + w, y + h), c, -1)
     return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def png_header_only(w: int, h: int) -> bytes:
+    """A small PNG whose header announces ``w`` x ``h`` pixels (a decompression bomb's shape)."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+            + chunk(b"IEND", b""))
 
 
 @pytest.fixture(scope="session")

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-import struct
-import zlib
-
 import cv2
 import numpy as np
 import pytest
-from conftest import textured
+from conftest import png_header_only, textured
 
 from vocabtree import FeatureConfig, ImageError, extract
 from vocabtree.features import decode, extract_gray, extract_many, extractor, list_images
@@ -36,16 +33,6 @@ def test_decodes_16bit_gray_rgba():
     rgba = cv2.cvtColor(img, cv2.COLOR_BGR2BGRA)
     assert decode(encode(rgba, ".png")).shape == (480, 640)
     assert len(extract(encode(g16, ".png"))) > 100
-
-
-def png_header_only(w, h):
-    def chunk(kind, data):
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-
-    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(
-        b"IEND", b""
-    )
 
 
 @pytest.mark.parametrize(

@@ -33,7 +33,7 @@ LAYERS = [
     {"vocab", "verify"},
     {"database"},
     {"viz"},
-    {"loops", "eval", "demo"},
+    {"loops", "eval", "demo", "serve"},
     {"cli"},
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}

@@ -10,8 +10,18 @@ from .config import (
     VerifyConfig,
 )
 from .database import AddReport, Database, Hit
-from .errors import Busy, Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly
-from .features import Features, extract, extract_many, list_images
+from .errors import (
+    Busy,
+    Error,
+    FormatError,
+    ImageError,
+    NotAnImage,
+    NotFound,
+    ParameterError,
+    ReadOnly,
+    TooLarge,
+)
+from .features import Features, Upload, extract, extract_many, list_images
 from .loops import Loop, LoopDetector
 from .verify import Verification
 from .vocab import Vocabulary
@@ -20,7 +30,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "AddConfig", "FeatureConfig", "IndexConfig", "LoopConfig", "QueryConfig", "TreeConfig", "VerifyConfig",
-    "Error", "FormatError", "ImageError", "ParameterError", "NotFound", "Busy", "ReadOnly",
-    "Features", "extract", "extract_many", "list_images",
+    "Error", "FormatError", "ImageError", "NotAnImage", "TooLarge", "ParameterError", "NotFound", "Busy",
+    "ReadOnly", "Features", "Upload", "extract", "extract_many", "list_images",
     "Vocabulary", "Database", "Hit", "AddReport", "Verification", "LoopDetector", "Loop",
 ]

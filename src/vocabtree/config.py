@@ -263,3 +263,35 @@ class LoopConfig:
               f"velocities must be positive (got {self.velocities})")
         _need(self.train_frames >= 1, f"train_frames must be >= 1 (got {self.train_frames})")
         _need(self.every >= 1, f"every must be >= 1 (got {self.every})")
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    """The HTTP service (``vocabtree serve``).
+
+    host, port: where it listens (loopback by default). max_upload_mb: largest request body; larger
+    ones get 413 before they are read. write_wait: seconds a write waits for the writer lock
+    (another process adding, or another upload) before it gets 503. retry_after: the seconds a 503
+    asks the client to wait. thumbnail_side: longer side of thumbnails (made once per image).
+    workers: queries computed at once (None: one per core); more wait their turn, so that each
+    is answered as fast as the cores allow. page_size: images per page of ``GET /api/images``
+    when no limit is given (the largest limit is 1000).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    max_upload_mb: float = 20.0
+    write_wait: float = 2.0
+    retry_after: int = 5
+    thumbnail_side: int = 256
+    workers: int | None = None
+    page_size: int = 100
+
+    def __post_init__(self) -> None:
+        _need(0 <= self.port <= 65535, f"port must be in 0..65535 (got {self.port})")
+        _need(self.max_upload_mb > 0, f"max_upload_mb must be > 0 (got {self.max_upload_mb})")
+        _need(self.write_wait >= 0 and self.retry_after >= 1, "need write_wait >= 0 and retry_after >= 1")
+        _need(16 <= self.thumbnail_side <= 4096,
+              f"thumbnail_side must be in 16..4096 (got {self.thumbnail_side})")
+        _need(self.workers is None or self.workers >= 1, f"workers must be >= 1 (got {self.workers})")
+        _need(1 <= self.page_size <= 1000, f"page_size must be in 1..1000 (got {self.page_size})")

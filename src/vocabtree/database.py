@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
+import time
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -16,7 +18,7 @@ import numpy as np
 from .config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, default, from_dict, updated
 from .errors import Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly, describe
 from .features import Extracted, Features, extract, extract_many, extractor, work_scale
-from .features.decode import source_name
+from .features.decode import Upload, read_bytes, source_name
 from .index import InvertedFile, Segment, bag_of_words, top_k
 from .progress import progress
 from .storage import ImageRow, Store
@@ -32,6 +34,8 @@ log = logging.getLogger(__name__)
 KEYPOINT_BYTES = 16
 #: Keypoint files kept mapped at once (least recently used ones are dropped).
 KEYPOINT_CACHE = 64
+#: Significant digits of scores in JSON (float32 arithmetic has no more).
+SCORE_DIGITS = 6
 
 
 @dataclass(frozen=True, repr=False)
@@ -48,13 +52,28 @@ class Hit:
         v = "" if self.verification is None else f", {self.verification!r}"
         return f"Hit({self.id}, {self.path!r}, {self.score:.4f}{v})"
 
+    def to_json(self, verify: bool) -> dict:
+        """The result as ``query --json`` and the service give it: id, path, score (6 significant
+        digits); with ``verify`` also inliers, verified and model (its matrix maps query pixels to
+        the result's; null when no model was fitted or tried)."""
+        out = {"id": self.id, "path": self.path, "score": float(f"{self.score:.{SCORE_DIGITS}g}")}
+        if verify:
+            v = self.verification
+            out.update({"inliers": 0 if v is None else v.inliers,
+                        "verified": v is not None and v.verified,
+                        "model": None if v is None or v.model is None else
+                        {"type": v.model, "matrix": np.asarray(v.matrix).tolist()}})
+        return out
+
 
 @dataclass(repr=False)
 class AddReport:
-    """What :meth:`Database.add` did: new ids, and the inputs it skipped with the reason."""
+    """What :meth:`Database.add` did: new ids, and the inputs it skipped with the reason (the
+    errors themselves, in the same order, in ``errors``)."""
 
     ids: list[int] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
+    errors: list[ImageError] = field(default_factory=list)
     duplicates: list[tuple[str, int | str]] = field(default_factory=list)
     #: (path, old id, new id) of paths whose file changed: the old entry was replaced
     updated: list[tuple[str, int, int]] = field(default_factory=list)
@@ -75,6 +94,7 @@ class Database:
         self.config = from_dict(IndexConfig, {"score_levels": 1, "beam": 1, **st.header})
         self._idf = idf
         self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._keypoint_lock = threading.Lock()  # readers share the cache across threads
         self._pool: ThreadPoolExecutor | None = None
         self._load_index()
 
@@ -123,6 +143,17 @@ class Database:
         except Error:
             st.close()
             raise
+
+    def writer(self, wait: float | None = None) -> Database:
+        """A writable database on this one's directory that shares its (loaded) vocabulary: a
+        long-lived reader, such as the service, takes the writer lock only while it writes.
+        Close it (or use ``with``) to release the lock; then :meth:`refresh` this one."""
+        wait = default(AddConfig, "wait") if wait is None else wait
+        st = Store.open(self._st.root, writable=True, wait=wait)
+        if st.header.get("vocabulary") != self._st.header.get("vocabulary"):
+            st.close()
+            raise FormatError(describe(st.where, "its vocabulary changed since it was opened; reopen it"))
+        return type(self)(st, self.vocabulary, self._idf)
 
     @classmethod
     def open_or_create(cls, path: str | os.PathLike, vocabulary: Vocabulary | str | os.PathLike | None,
@@ -266,18 +297,19 @@ class Database:
         images = list(images)
         report = AddReport()
         known: dict[str, int | str] = dict(st.catalog.hashes())
-        pending: list[tuple[str, Extracted]] = []
+        pending: list[tuple[str, Extracted, object]] = []
         # already indexed content is recognised by its hash before any decoding
         results = extract_many(images, self.vocabulary.feature, config.workers, skip=known.__contains__)
         for src, res in progress(results, total=len(images), desc="adding", enabled=show_progress):
             name = os.fspath(source_name(src))
             if isinstance(res, ImageError):
                 report.skipped.append((name, str(res)))
+                report.errors.append(res)
             elif res.features is None or res.sha256 in known:
                 report.duplicates.append((name, known[res.sha256]))
             else:
                 known[res.sha256] = f"(this batch: {name})"
-                pending.append((name, res))
+                pending.append((name, res, src))
             if len(pending) >= config.batch_size:
                 self._commit_replacing(pending, report)
                 pending = []
@@ -285,13 +317,20 @@ class Database:
             self._commit_replacing(pending, report)
         return report
 
-    def _commit_replacing(self, batch: list[tuple[str, Extracted]], report: AddReport) -> None:
-        """Commit a batch of new content; entries of the same paths are replaced in the commit."""
-        old = self._st.catalog.ids_of_paths([n for n, _ in batch if n != "<bytes>"])
+    def _commit_replacing(self, batch: list[tuple[str, Extracted, object]], report: AddReport) -> None:
+        """Commit a batch of new content; entries of the same file paths are replaced in the commit.
+        Uploads are kept (their bytes, their metadata) and never replace another entry."""
+        st = self._st
+        files = [n for n, _, src in batch if not isinstance(src, Upload | bytes | bytearray | memoryview)]
+        old = st.catalog.ids_of_paths(files)
         replace = sorted({i for ids in old.values() for i in ids})
-        ids = self._commit_batch(batch, replace=replace)
+        for _, res, src in batch:
+            if isinstance(src, Upload):
+                st.keep_original(res.sha256, read_bytes(src))
+        metadata = [src.metadata if isinstance(src, Upload) else None for _, _, src in batch]
+        ids = self._commit_batch([(n, e) for n, e, _ in batch], replace=replace, metadata=metadata)
         report.ids += ids
-        for (name, _), new in zip(batch, ids, strict=True):
+        for (name, _, _), new in zip(batch, ids, strict=True):
             report.updated += [(name, o, new) for o in old.get(name, [])]
 
     def add_features(self, features: Sequence[Features], paths: Sequence[str],
@@ -307,7 +346,7 @@ class Database:
         return self._commit_batch(batch, words)
 
     def _commit_batch(self, batch: list[tuple[str, Extracted]], words: Sequence[np.ndarray] | None = None,
-                      replace: Sequence[int] = ()) -> list[int]:
+                      replace: Sequence[int] = (), metadata: Sequence[dict | None] = ()) -> list[int]:
         st, inv, voc = self._st, self.index, self.vocabulary
         feats = [e.features for _, e in batch]
         if words is None:
@@ -331,7 +370,8 @@ class Database:
                              added, kp_name, int(o))
                     for i, (p, e), o in zip(ids, batch, offsets, strict=True)]
             st.commit(names, state, insert=rows, delete=list(replace),
-                      cwd=os.getcwd() if st.root is not None else None)
+                      cwd=os.getcwd() if st.root is not None else None,
+                      metadata={int(i): m for i, m in zip(ids, metadata, strict=False) if m is not None})
         except BaseException:
             self._load_index()  # back to what is on disk
             raise
@@ -347,7 +387,8 @@ class Database:
         """Remove images by id (their postings are dropped at the next merge)."""
         st = self._writable()
         ids = sorted({int(i) for i in ids})
-        known = {r.id for r in st.catalog.rows(ids)}
+        rows = st.catalog.rows(ids)
+        known = {r.id for r in rows}
         missing = [i for i in ids if i not in known]
         if missing:
             raise NotFound(f"{st.where}: no image with id {', '.join(map(str, missing))}")
@@ -364,6 +405,7 @@ class Database:
         except BaseException:
             self._load_index()
             raise
+        st.drop_originals({r.sha256 for r in rows})
 
     # ------------------------------------------------------------------ reading
 
@@ -378,14 +420,16 @@ class Database:
         features (``desc`` is missing in databases of format version 1)."""
         row = self._row(image_id)
         cache = self._keypoint_files
-        if row.keypoints in cache:
-            cache.move_to_end(row.keypoints)
-        else:
-            cache[row.keypoints] = self._st.files.read(row.keypoints)
-            if len(cache) > KEYPOINT_CACHE:
-                cache.popitem(last=False)
+        with self._keypoint_lock:
+            arrays = cache.get(row.keypoints)
+            if arrays is None:
+                arrays = cache[row.keypoints] = self._st.files.read(row.keypoints)
+                if len(cache) > KEYPOINT_CACHE:
+                    cache.popitem(last=False)
+            else:
+                cache.move_to_end(row.keypoints)
         n, off = row.n_features, row.kp_offset
-        return {k: v[off: off + n] for k, v in cache[row.keypoints].items()}
+        return {k: v[off: off + n] for k, v in arrays.items()}
 
     def ids_of(self, paths: Iterable[str]) -> dict[str, list[int]]:
         """The ids of the images added under each path (a path added once has one)."""
@@ -393,8 +437,12 @@ class Database:
 
     def locate(self, image_id: int, image_root: str | os.PathLike | None = None) -> Path:
         """Where an image's file should be now: its path as given to ``add``, resolved against
-        ``image_root`` when given (also by file name), else against the directory ``add`` ran in."""
+        ``image_root`` when given (also by file name), else against the directory ``add`` ran in;
+        the database's own copy when it keeps the bytes (uploads)."""
         row = self._row(image_id)
+        kept = self._st.original(row.sha256)
+        if kept is not None:
+            return kept
         path = Path(row.path)
         if image_root is not None:
             root = Path(image_root)
@@ -413,25 +461,43 @@ class Database:
         """Catalogue rows (id, path, width, height, n_features, sha256, added_at) by id."""
         return [r.public() for r in self._st.catalog.rows(None, offset, limit)]
 
+    def entry(self, image_id: int) -> dict:
+        """One image's catalogue row with its ``metadata`` (None when it has none) and whether the
+        database keeps its bytes (``kept``); raises :class:`NotFound`."""
+        row = self._row(image_id)
+        return {**row.public(), "metadata": self._st.catalog.metadata([row.id]).get(row.id),
+                "kept": self._st.original(row.sha256) is not None}
+
     # ------------------------------------------------------------------ querying
 
     def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
-              **changes) -> list[Hit]:
+              timings: dict[str, float] | None = None, **changes) -> list[Hit]:
         """The ``top`` most similar database images, best first (:class:`QueryConfig`; keyword
         ``changes`` such as ``top=5, verify=True`` are applied to it).
 
         With ``verify``, the ``verify_top`` best candidates are verified geometrically
         (:mod:`vocabtree.verify`) and re-ranked: verified ones first, by inliers, then the rest in
-        score order. Each verified-or-tried hit carries its ``verification``.
+        score order. Each verified-or-tried hit carries its ``verification``. ``timings``, when
+        given, receives the milliseconds of each stage (extract, quantize, score, verify).
         """
         config = updated(config, QueryConfig, changes)
-        feats = image if isinstance(image, Features) else extract(image, self.vocabulary.feature)
+        clock = _Stages(timings)
+        if isinstance(image, Features):
+            feats = image
+        else:
+            feats = extract(image, self.vocabulary.feature)
+            clock.done("extract")
         words = self.vocabulary.quantize(feats.descriptors, self.config.beam)
+        clock.done("quantize")
         if not config.verify:
-            return self.query_words(words, config)
+            hits = self.query_words(words, config)
+            clock.done("score")
+            return hits
         hits = self.query_words(words, config, top=max(config.top, config.verify_top))
+        clock.done("score")
         results = self.verify(feats, words, [h.id for h in hits[: config.verify_top]],
                               config.verify_config)
+        clock.done("verify")
         by_id = {h.id: h for h in hits}
         order = rerank([h.id for h in hits], results)
         return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
@@ -446,7 +512,8 @@ class Database:
         if config.min_score is not None:
             best = best[scores[best] >= config.min_score]
         paths = self.paths(best)
-        return [Hit(int(i), paths[int(i)], float(scores[i])) for i in best]
+        # an id without a row was removed by another writer since the index was read
+        return [Hit(int(i), paths[int(i)], float(scores[i])) for i in best if int(i) in paths]
 
     def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
                max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
@@ -508,6 +575,19 @@ class Database:
                            **({"sha256": st.header["vocabulary"]["sha256"]}
                               if "sha256" in st.header.get("vocabulary", {}) else {})},
         }
+
+
+class _Stages:
+    """Milliseconds per stage into ``out`` (when there is one)."""
+
+    def __init__(self, out: dict[str, float] | None) -> None:
+        self.out, self.t = out, time.perf_counter()
+
+    def done(self, stage: str) -> None:
+        if self.out is not None:
+            t = time.perf_counter()
+            self.out[stage] = round((t - self.t) * 1000, 2)
+            self.t = t
 
 
 def _keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], kind: str) -> dict:

@@ -19,6 +19,18 @@ class ImageError(Error):
     code = "image"
 
 
+class NotAnImage(ImageError):
+    """Bytes in no image format vocabtree reads."""
+
+    code = "not_image"
+
+
+class TooLarge(ImageError):
+    """An image over the pixel limit, or an upload over the size limit."""
+
+    code = "too_large"
+
+
 class FormatError(Error):
     """A vocabulary or database file that is missing, damaged, or of an unsupported version."""
 

@@ -9,7 +9,7 @@ from ..database import Database
 from ..errors import Error, ImageError
 from ..features import list_images
 from .options import option, verify_config, verify_options
-from .render import error, hit_json, hit_line, json_line
+from .render import error, hit_line, json_line
 
 
 def register(sub, common) -> None:
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
                 continue
             answered += bool(hits)
             if args.json:
-                json_line({"query": path, "results": [hit_json(h, args.verify) for h in hits]})
+                json_line({"query": path, "results": [h.to_json(args.verify) for h in hits]})
             else:
                 print(path)
                 for rank, h in enumerate(hits, 1):

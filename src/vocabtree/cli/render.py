@@ -8,35 +8,12 @@ import json
 import sys
 from dataclasses import dataclass
 
-import numpy as np
-
 from ..database import Hit
-
-#: Significant digits of scores in JSON output.
-SCORE_DIGITS = 6
 
 
 def plural(n: int, noun: str) -> str:
     """``1 image``, ``2 images``."""
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
-
-
-def score(x: float) -> float:
-    """A score as JSON shows it: 6 significant digits (float32 arithmetic has no more)."""
-    return float(f"{x:.{SCORE_DIGITS}g}")
-
-
-def hit_json(h: Hit, verify: bool) -> dict:
-    """A result as JSON; with verification also ``inliers``, ``verified`` and ``model`` (whose
-    matrix maps query pixels to the result's; null when no model was fitted or tried)."""
-    out = {"id": h.id, "path": h.path, "score": score(h.score)}
-    if verify:
-        v = h.verification
-        out.update({"inliers": 0 if v is None else v.inliers,
-                    "verified": v is not None and v.verified,
-                    "model": None if v is None or v.model is None else
-                    {"type": v.model, "matrix": np.asarray(v.matrix).tolist()}})
-    return out
 
 
 def hit_line(rank: int, h: Hit, verify: bool) -> str:

@@ -10,13 +10,14 @@ import io
 import os
 import struct
 import warnings
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from PIL import Image
 
 from ..config import FeatureConfig, default
-from ..errors import ImageError, describe
+from ..errors import ImageError, NotAnImage, TooLarge, describe
 
 cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # we report bad files ourselves
 
@@ -25,13 +26,30 @@ IMAGE_EXTENSIONS = frozenset(
 )
 
 
+@dataclass(frozen=True, repr=False)
+class Upload:
+    """Image bytes under a name (what results report) with optional JSON-ready metadata: an image
+    that exists only in memory, such as an upload. A database keeps an upload's bytes."""
+
+    name: str
+    data: bytes
+    metadata: dict | None = None
+
+    def __repr__(self) -> str:
+        return f"Upload({self.name!r}, {len(self.data)} bytes)"
+
+
 def source_name(source: object) -> object:
-    """What error messages call an image given as a path or as bytes."""
+    """What error messages call an image given as a path, as bytes or as an :class:`Upload`."""
+    if isinstance(source, Upload):
+        return source.name
     return "<bytes>" if isinstance(source, bytes | bytearray | memoryview) else source
 
 
-def read_bytes(source: str | os.PathLike | bytes) -> bytes:
-    """The bytes of an image given as a path or as bytes (raises :class:`ImageError`)."""
+def read_bytes(source: str | os.PathLike | bytes | Upload) -> bytes:
+    """The bytes of an image given as a path, bytes or an upload (raises :class:`ImageError`)."""
+    if isinstance(source, Upload):
+        return source.data
     if isinstance(source, bytes | bytearray | memoryview):
         return bytes(source)
     try:
@@ -45,7 +63,7 @@ def read_bytes(source: str | os.PathLike | bytes) -> bytes:
         raise ImageError(describe(source, f"cannot read ({e.strerror or e})")) from None
 
 
-def _signature(data: bytes) -> str | None:
+def signature(data: bytes) -> str | None:
     """The image format that the first bytes announce, if any."""
     if data[:2] == b"\xff\xd8":
         return "JPEG"
@@ -99,13 +117,14 @@ def decode(data: bytes, name: object = "<bytes>", max_pixels: int | None = None)
             with Image.open(io.BytesIO(data)) as im:
                 w, h = im.size
     except Image.DecompressionBombError:
-        raise ImageError(describe(name, f"image too large (over {max_pixels} pixels)")) from None
+        raise TooLarge(describe(name, f"image too large (over {max_pixels} pixels)")) from None
     except Exception:  # Pillow raises many types for unknown or broken headers
-        kind = _signature(data)
-        reason = f"truncated or damaged {kind} file" if kind else "not an image (unrecognised format)"
-        raise ImageError(describe(name, reason)) from None
+        kind = signature(data)
+        if not kind:
+            raise NotAnImage(describe(name, "not an image (unrecognised format)")) from None
+        raise ImageError(describe(name, f"truncated or damaged {kind} file")) from None
     if w * h > max_pixels:
-        raise ImageError(
+        raise TooLarge(
             describe(name, f"image too large ({w}x{h} = {w * h} pixels > {max_pixels})")
         )
     if _looks_truncated(data):

@@ -33,6 +33,7 @@ CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 _UPGRADE = """
 CREATE INDEX IF NOT EXISTS images_path ON images (path);
 CREATE TABLE IF NOT EXISTS origins (id INTEGER PRIMARY KEY, cwd TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS metadata (id INTEGER PRIMARY KEY, json TEXT NOT NULL);
 """
 #: Largest number of ids bound in one ``IN (...)`` (SQLite's limit is 999 in old builds).
 _CHUNK = 500
@@ -138,6 +139,24 @@ class Catalog:
         except sqlite3.OperationalError:  # an older catalogue opened read-only
             return {}
 
+    def metadata(self, ids: Sequence[int]) -> dict[int, dict]:
+        """The metadata stored with each image that has some (the service's uploads)."""
+        try:
+            ids = [int(i) for i in ids]
+            out: dict[int, dict] = {}
+            for start in range(0, len(ids), _CHUNK):
+                part = ids[start: start + _CHUNK]
+                out.update((i, json.loads(m)) for i, m in self._conn.execute(
+                    f"SELECT id, json FROM metadata WHERE id IN ({','.join('?' * len(part))})", part))
+            return out
+        except sqlite3.OperationalError:  # an older catalogue opened read-only
+            return {}
+
+    def has_hash(self, sha256: str) -> bool:
+        """Whether an image with this content is indexed."""
+        row = self._conn.execute("SELECT 1 FROM images WHERE sha256=? LIMIT 1", (sha256,)).fetchone()
+        return row is not None
+
     def generation(self) -> dict:
         """The generation the catalogue names now: ``{"number", "segments", "state"}``."""
         try:
@@ -182,14 +201,17 @@ class Catalog:
         return {r[0] for r in self._conn.execute("SELECT DISTINCT keypoints FROM images")}
 
     def commit(self, generation: dict, insert: Sequence[ImageRow] = (), delete: Sequence[int] = (),
-               cwd: str | None = None) -> None:
-        """In one transaction: delete rows, insert rows (added from working directory ``cwd``), and
-        name the new generation."""
+               cwd: str | None = None, metadata: dict[int, dict] | None = None) -> None:
+        """In one transaction: delete rows, insert rows (added from working directory ``cwd``, with
+        ``metadata`` by id), and name the new generation."""
         with self._conn:  # all or nothing
             if delete:
                 gone = [(int(i),) for i in delete]
-                self._conn.executemany("DELETE FROM images WHERE id=?", gone)
-                self._conn.executemany("DELETE FROM origins WHERE id=?", gone)
+                for table in ("images", "origins", "metadata"):
+                    self._conn.executemany(f"DELETE FROM {table} WHERE id=?", gone)
+            if metadata:
+                self._conn.executemany("INSERT INTO metadata VALUES (?, ?)",
+                                       [(int(i), json.dumps(m)) for i, m in metadata.items()])
             if insert:
                 self._conn.executemany(f"INSERT INTO images ({_COLUMNS}) VALUES (?,?,?,?,?,?,?,?,?)",
                                        [astuple(r) for r in insert])

@@ -6,6 +6,7 @@
     DB/vocabulary.vtv      the vocabulary (array container, memory-mapped)
     DB/catalog.sqlite      images table + the name of the current generation
     DB/data/*.vta          immutable array files: postings segments, state, keypoints
+    DB/originals/ab/abc…   image bytes kept by the database (the service's uploads), named by sha256
 
 A change writes new array files, then one SQLite transaction inserts/deletes catalogue rows and
 points ``meta.generation`` at the new file set. A crash before that commit leaves the previous
@@ -37,6 +38,7 @@ HEADER = "vocabtree.json"
 VOCABULARY = "vocabulary.vtv"
 CATALOG = "catalog.sqlite"
 DATA = "data"
+ORIGINALS = "originals"
 LOCK = "lock"
 ARRAY_MAGIC = b"VTARRAY\0"
 
@@ -204,14 +206,42 @@ class Store:
             if name not in keep:
                 self.files.delete(name)
 
+    # ------------------------------------------------------------------ kept originals
+
+    def original(self, sha256: str) -> Path | None:
+        """The kept bytes of an image with this content, if the database keeps them."""
+        if self.root is None or len(sha256) < 3:
+            return None
+        path = self.root / ORIGINALS / sha256[:2] / sha256
+        return path if path.is_file() else None
+
+    def keep_original(self, sha256: str, data: bytes) -> None:
+        """Keep image bytes under their sha256 (before the commit that refers to them: a crash in
+        between leaves an unreferenced copy, which the next removal of that content deletes)."""
+        if self.root is None or self.original(sha256) is not None:
+            return
+        folder = self.root / ORIGINALS / sha256[:2]
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / f".{sha256}.{os.urandom(4).hex()}"
+        tmp.write_bytes(data)
+        os.replace(tmp, folder / sha256)
+
+    def drop_originals(self, hashes: set[str]) -> None:
+        """Delete kept bytes that no image refers to any more."""
+        for sha in hashes:
+            path = self.original(sha)
+            if path is not None and not self.catalog.has_hash(sha):
+                path.unlink(missing_ok=True)
+
     # ------------------------------------------------------------------ commit
 
     def commit(self, segments: list[str], state: str, insert: list[ImageRow] = (),
-               delete: list[int] = (), cwd: str | None = None) -> None:
+               delete: list[int] = (), cwd: str | None = None,
+               metadata: dict[int, dict] | None = None) -> None:
         """Make a new generation visible in one transaction, then drop unreferenced files."""
         old = self.referenced()
         gen = {"number": self.generation["number"] + 1, "segments": segments, "state": state}
-        self.catalog.commit(gen, insert, delete, cwd)
+        self.catalog.commit(gen, insert, delete, cwd, metadata)
         self.generation = gen
         for name in old - self.referenced():
             self.files.delete(name)

@@ -1,0 +1,195 @@
+"""What ``vocabtree serve`` does, without HTTP: queries on a shared reader, writes one at a time.
+
+One :class:`~vocabtree.Database` is opened for reading and kept; before each request it picks up
+what any process committed since (:meth:`Database.refresh`, one SQLite read), so a ``vocabtree
+add`` run from cron shows up at once, and readers always see the last committed generation. A
+write takes the database's writer lock only while it writes (:meth:`Database.writer`, sharing the
+loaded vocabulary), after the service's own write lock: one writer inside the server at a time,
+and none while another process writes beyond ``write_wait`` seconds (:class:`~vocabtree.Busy`).
+At most ``workers`` queries compute at once; extraction, the match kernel and OpenCV's model
+fitting release the GIL, so threads use every core.
+"""
+
+from __future__ import annotations
+
+import hmac
+import os
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from ..config import QueryConfig, ServeConfig
+from ..database import Database, Hit
+from ..errors import Busy, ImageError, NotFound
+from ..features import Upload, decode, extract_gray
+from ..features.decode import read_bytes
+from .pictures import cached_jpeg, media_type
+
+#: Longer side of the views the page draws inlier lines on.
+VIEW_SIDE = 1024
+#: Decimals of the pixel coordinates in answers.
+COORD_DECIMALS = 1
+
+
+class Service:
+    """The state of one server over one database directory."""
+
+    def __init__(self, path: str | os.PathLike, config: ServeConfig | None = None,
+                 api_key: str | None = None) -> None:
+        self.config = config or ServeConfig()
+        self.db = Database.open(path)
+        self.api_key = api_key or None
+        self._refresh_lock = threading.Lock()
+        self._write_lock = threading.Lock()
+        self._compute = threading.BoundedSemaphore(self.config.workers or os.cpu_count() or 1)
+        self._thumbnails = Path(self.db.path) / "thumbnails"
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Load the compiled kernels (numba's disk cache, about a second) before the first query."""
+        voc = self.db.vocabulary
+        one = np.zeros((1, voc.centres.shape[1]), voc.centres.dtype)
+        self.db.scores(voc.quantize(one, self.db.config.beam))
+
+    def close(self) -> None:
+        self.db.close()
+
+    @property
+    def writable(self) -> bool:
+        """Whether writes are possible at all (a key was configured)."""
+        return self.api_key is not None
+
+    def key_matches(self, given: str | None) -> bool:
+        """Whether ``given`` is the configured key (compared in constant time)."""
+        return self.api_key is not None and given is not None and hmac.compare_digest(
+            given.encode(), self.api_key.encode())
+
+    def current(self) -> Database:
+        """The reader, at the last committed generation."""
+        with self._refresh_lock:
+            self.db.refresh()
+        return self.db
+
+    # ------------------------------------------------------------------ reading
+
+    def info(self) -> dict:
+        """``vocabtree info``'s fields, and whether this server accepts writes."""
+        return {**self.current().info(), "writable": self.writable}
+
+    def query(self, data: bytes, name: str, config: QueryConfig) -> dict:
+        """``query --json``'s object for one image, each result with its size and pictures, and
+        with verification its ``matches`` (inlier coordinates, query then result) and ``polygon``
+        (the query's corners in the result through a verified homography); ``timing_ms`` per stage."""
+        db = self.current()
+        timings: dict[str, float] = {}
+        start = time.perf_counter()
+        with self._compute:
+            timings["wait"] = _ms(start)
+            t = time.perf_counter()
+            gray = decode(data, name, db.vocabulary.feature.max_pixels)
+            timings["decode"] = _ms(t)
+            t = time.perf_counter()
+            feats = extract_gray(gray, db.vocabulary.feature, name)
+            timings["extract"] = _ms(t)
+            hits = db.query(feats, config, timings=timings)
+        results = [self._result(db, h, feats, config.verify) for h in hits]
+        timings["total"] = _ms(start)
+        return {"query": name, "width": feats.width, "height": feats.height, "features": len(feats),
+                "results": results, "timing_ms": timings}
+
+    def _result(self, db: Database, h: Hit, feats, verify: bool) -> dict:
+        entry = db.entry(h.id)
+        out = {**h.to_json(verify), "width": entry["width"], "height": entry["height"],
+               "thumbnail": f"/api/images/{h.id}/thumbnail", "view": f"/api/images/{h.id}/view"}
+        if verify:
+            v = h.verification
+            out["polygon"] = None
+            out["matches"] = []
+            if v is not None and len(v.pairs):
+                theirs = db.keypoints(h.id)["xy"][v.pairs[:, 1]]
+                both = np.c_[feats.xy[v.pairs[:, 0]], theirs]
+                out["matches"] = np.round(both.astype(np.float64), COORD_DECIMALS).tolist()
+            if v is not None and v.verified and v.model == "homography":
+                out["polygon"] = _corners_through(v.matrix, feats.width, feats.height)
+        return out
+
+    def images(self, offset: int, limit: int | None) -> dict:
+        """A page of the catalogue, and the total."""
+        db = self.current()
+        limit = self.config.page_size if limit is None else limit
+        return {"images": db.list(offset, limit), "total": len(db), "offset": offset, "limit": limit}
+
+    def image(self, image_id: int) -> dict:
+        """One image's catalogue row with metadata (raises :class:`NotFound`)."""
+        return self.current().entry(image_id)
+
+    def original(self, image_id: int) -> tuple[bytes, str]:
+        """An image's bytes (the kept upload, or its file where ``add`` found it) and media type."""
+        data = self._bytes(self.current(), image_id)
+        return data, media_type(data)
+
+    def picture(self, image_id: int, side: int | None = None) -> bytes:
+        """A JPEG of an image, longer side at most ``side`` (default: the thumbnail side), made once."""
+        db = self.current()
+        entry = db.entry(image_id)
+        side = side or self.config.thumbnail_side
+        return cached_jpeg(self._thumbnails, entry["sha256"], side, lambda: self._bytes(db, image_id),
+                           entry["path"])
+
+    @staticmethod
+    def _bytes(db: Database, image_id: int) -> bytes:
+        path = db.locate(image_id)
+        try:
+            return read_bytes(path)
+        except ImageError:
+            raise NotFound(f"image {image_id}: its file {path} is not available to this server") from None
+
+    # ------------------------------------------------------------------ writing
+
+    def add(self, uploads: list[Upload]) -> dict:
+        """Index uploads (their bytes and metadata are kept): ``{"ids", "skipped", "duplicates"}``.
+        When none could be added or found, the first upload's error is raised instead."""
+        with self._writing() as w:
+            report = w.add(uploads, show_progress=False)
+        self.current()
+        if report.errors and not report.ids and not report.duplicates:
+            raise report.errors[0]
+        return {"ids": report.ids,
+                "skipped": [{"name": n, "error": r, "code": e.code}
+                            for (n, r), e in zip(report.skipped, report.errors, strict=True)],
+                "duplicates": [{"name": n, "id": i} for n, i in report.duplicates]}
+
+    def remove(self, image_id: int) -> dict:
+        """Remove one image (raises :class:`NotFound`)."""
+        with self._writing() as w:
+            w.remove([image_id])
+        return {"removed": [image_id], "images": len(self.current())}
+
+    @contextmanager
+    def _writing(self) -> Iterator[Database]:
+        """The writable twin, under the service's write lock; the writer lock is held only inside."""
+        wait = self.config.write_wait
+        if not self._write_lock.acquire(timeout=wait):
+            raise Busy(f"{self.db.path}: another upload is being written (waited {wait:g} s)")
+        try:
+            with self.db.writer(wait=wait) as writer:
+                yield writer
+        finally:
+            self._write_lock.release()
+
+
+def _ms(since: float) -> float:
+    return round((time.perf_counter() - since) * 1000, 2)
+
+
+def _corners_through(h: np.ndarray, width: int, height: int) -> list[list[float]]:
+    """The query image's corners (pixel-edge coordinates) mapped by homography ``h``."""
+    c = np.array([[-0.5, -0.5, 1], [width - 0.5, -0.5, 1], [width - 0.5, height - 0.5, 1],
+                  [-0.5, height - 0.5, 1]])
+    m = c @ np.asarray(h, np.float64).T
+    w = np.where(np.abs(m[:, 2:3]) < 1e-12, 1e-12, m[:, 2:3])
+    return np.round(m[:, :2] / w, COORD_DECIMALS).tolist()
