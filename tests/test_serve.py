@@ -329,7 +329,9 @@ def test_the_page_in_headless_chromium(server, ukb56d, tmp_path):
         page.fill("#key", KEY)
         page.set_input_files("#uploads", str(new))
         page.click("#upload-fields button")
-        page.wait_for_function("document.getElementById('upload-status').textContent.includes('added 1')")
+        page.wait_for_function("/added|error|wrong|read-only/.test("
+                               "document.getElementById('upload-status').textContent)")
+        assert "added 1" in page.inner_text("#upload-status"), page.inner_text("#upload-status")
         browser.close()
     assert not problems, problems
     assert (tmp_path / "page.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -155,11 +155,11 @@ function drawPair(q, d, r) {
 }
 
 function showUpload() {
+  // the form shows with a key on a writable server; an upload's outcome stays until the key changes
   const key = $("key").value.trim();
   $("upload-fields").hidden = !(key && state.writable);
   if (!state.writable) say($("upload-status"), "this server is read-only (started without an API key)");
   else if (!key) say($("upload-status"), "enter the API key to add images");
-  else say($("upload-status"), "");
 }
 
 async function upload(event) {
@@ -193,7 +193,11 @@ function setUp() {
     if (file) query(file);
   });
   $("key").value = localStorage.getItem(KEY_STORE) || "";
-  $("key").addEventListener("input", () => { localStorage.setItem(KEY_STORE, $("key").value.trim()); showUpload(); });
+  $("key").addEventListener("input", () => {
+    localStorage.setItem(KEY_STORE, $("key").value.trim());
+    say($("upload-status"), "");
+    showUpload();
+  });
   $("upload").addEventListener("submit", upload);
   loadInfo();
 }
