@@ -172,9 +172,9 @@ def test_item08_train_checks_its_output_first_and_leaves_no_part_file(image_dir,
         out = run("train", image_dir, "-o", target, ok=False)
         assert out.returncode == 1 and f"cannot write the vocabulary ({reason}" in out.stderr
         assert time.perf_counter() - t0 < 60  # refused before the features of 8 images
-    p = subprocess.Popen([*CLI, "train", str(image_dir), "-o", str(tmp_path / "v.vtv")],
+    p = subprocess.Popen([*CLI, "train", str(image_dir), "-o", str(tmp_path / "v.vtv"), "--progress"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    time.sleep(3)
+    p.stderr.read(1)  # its first progress bar: training is under way (Python has long started)
     p.send_signal(signal.SIGINT)
     p.communicate(timeout=120)
     assert p.returncode in (0, 130) and debris(tmp_path) == []
