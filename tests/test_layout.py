@@ -32,8 +32,9 @@ LAYERS = [
     {"features", "storage", "index"},
     {"vocab", "verify"},
     {"database"},
+    {"sharding"},
     {"viz"},
-    {"loops", "eval", "demo", "serve"},
+    {"loops", "eval", "demo", "serve", "distributed"},
     {"cli"},
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}

@@ -23,6 +23,7 @@ from .errors import (
 )
 from .features import Features, Upload, extract, extract_many, list_images
 from .loops import Loop, LoopDetector
+from .sharding import ShardedDatabase, open_database
 from .verify import Verification
 from .vocab import Vocabulary
 
@@ -32,5 +33,6 @@ __all__ = [
     "AddConfig", "FeatureConfig", "IndexConfig", "LoopConfig", "QueryConfig", "TreeConfig", "VerifyConfig",
     "Error", "FormatError", "ImageError", "NotAnImage", "TooLarge", "ParameterError", "NotFound", "Busy",
     "ReadOnly", "Features", "Upload", "extract", "extract_many", "list_images",
-    "Vocabulary", "Database", "Hit", "AddReport", "Verification", "LoopDetector", "Loop",
+    "Vocabulary", "Database", "ShardedDatabase", "open_database", "Hit", "AddReport", "Verification",
+    "LoopDetector", "Loop",
 ]

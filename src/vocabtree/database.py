@@ -7,8 +7,9 @@ import logging
 import os
 import threading
 import time
+from abc import ABC, abstractmethod
 from collections import OrderedDict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -83,7 +84,57 @@ class AddReport:
                 f"{len(self.duplicates)} duplicates, {len(self.skipped)} skipped)")
 
 
-class Database:
+class ImageIndex(ABC):
+    """What answers image queries — :class:`Database`, and
+    :class:`~vocabtree.sharding.ShardedDatabase` — with :meth:`query` written once over
+    :meth:`query_words` and :meth:`verify`."""
+
+    vocabulary: Vocabulary
+    config: IndexConfig
+
+    @abstractmethod
+    def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
+        """The best images for a query given as word ids (no verification)."""
+
+    @abstractmethod
+    def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
+               config: VerifyConfig | None = None) -> dict[int, Verification]:
+        """Verify a query against images by id."""
+
+    def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
+              timings: dict[str, float] | None = None, **changes) -> list[Hit]:
+        """The ``top`` most similar database images, best first (:class:`QueryConfig`; keyword
+        ``changes`` such as ``top=5, verify=True`` are applied to it).
+
+        With ``verify``, the ``verify_top`` best candidates are verified geometrically
+        (:mod:`vocabtree.verify`) and re-ranked: verified ones first, by inliers, then the rest in
+        score order. Each verified-or-tried hit carries its ``verification``. ``timings``, when
+        given, receives the milliseconds of each stage (extract, quantize, score, verify).
+        """
+        config = updated(config, QueryConfig, changes)
+        clock = _Stages(timings)
+        if isinstance(image, Features):
+            feats = image
+        else:
+            feats = extract(image, self.vocabulary.feature)
+            clock.done("extract")
+        words = self.vocabulary.quantize(feats.descriptors, self.config.beam)
+        clock.done("quantize")
+        if not config.verify:
+            hits = self.query_words(words, config)
+            clock.done("score")
+            return hits
+        hits = self.query_words(words, config, top=max(config.top, config.verify_top))
+        clock.done("score")
+        results = self.verify(feats, words, [h.id for h in hits[: config.verify_top]],
+                              config.verify_config)
+        clock.done("verify")
+        by_id = {h.id: h for h in hits}
+        order = rerank([h.id for h in hits], results)
+        return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
+
+
+class Database(ImageIndex):
     """An image database. Make one with :meth:`create` (on disk) or :meth:`memory`, reopen one
     with :meth:`open`."""
 
@@ -263,8 +314,10 @@ class Database:
             return
         a = st.files.read(gen["state"])
         try:
+            # stored norms follow the database's own idf; with another one they are recomputed
+            norms = (a["norm1"], a["norm2"]) if self._idf is None else None
             self.index = InvertedFile(n_words, self.config.weighting, segments, a["n_features"],
-                                      a["alive"], a["df"], norms=(a["norm1"], a["norm2"]), idf=self._idf)
+                                      a["alive"], a["df"], norms=norms, idf=self._idf)
         except (KeyError, ValueError):
             raise FormatError(describe(st.files.path(gen["state"]), "damaged state file")) from None
         if len(self.index.df) != n_words or any(len(s.offsets) != n_words + 1 for s in segments):
@@ -283,44 +336,36 @@ class Database:
 
     # ------------------------------------------------------------------ adding
 
-    def add(self, images: Iterable[str | os.PathLike | bytes], config: AddConfig | None = None, *,
-            show_progress: bool | None = None, **changes) -> AddReport:
+    def add(self, images: Iterable[str | os.PathLike | bytes | Upload], config: AddConfig | None = None, *,
+            show_progress: bool | None = None, extract: Callable | None = None, **changes) -> AddReport:
         """Index images (paths or bytes). Bad files are skipped and reported, never fatal.
 
         Work is committed every ``batch_size`` images (:class:`AddConfig`); if the process dies,
         completed batches stay and re-running the same call skips what is already indexed (same
         sha256). A path indexed before whose file has changed is replaced (old id removed, new id
-        given, in the same commit) and reported in ``updated``.
+        given, in the same commit) and reported in ``updated``. ``extract`` replaces the local
+        threads of :func:`~vocabtree.features.extract_many` (same arguments, results in input
+        order): :func:`vocabtree.distributed.dask_extract` runs it on a Dask cluster.
         """
         config = updated(config, AddConfig, changes)
         st = self._writable()
         images = list(images)
         report = AddReport()
         known: dict[str, int | str] = dict(st.catalog.hashes())
-        pending: list[tuple[str, Extracted, object]] = []
         # already indexed content is recognised by its hash before any decoding
-        results = extract_many(images, self.vocabulary.feature, config.workers, skip=known.__contains__)
-        for src, res in progress(results, total=len(images), desc="adding", enabled=show_progress):
-            name = os.fspath(source_name(src))
-            if isinstance(res, ImageError):
-                report.skipped.append((name, str(res)))
-                report.errors.append(res)
-            elif res.features is None or res.sha256 in known:
-                report.duplicates.append((name, known[res.sha256]))
-            else:
-                known[res.sha256] = f"(this batch: {name})"
-                pending.append((name, res, src))
-            if len(pending) >= config.batch_size:
-                self._commit_replacing(pending, report)
-                pending = []
-        if pending:
-            self._commit_replacing(pending, report)
+        results = (extract or extract_many)(images, self.vocabulary.feature, config.workers,
+                                            known.__contains__)
+        for batch in new_content(results, known, report, config.batch_size, len(images), show_progress):
+            ids, changed = self.index_batch(batch)
+            report.ids += ids
+            report.updated += changed
         return report
 
-    def _commit_replacing(self, batch: list[tuple[str, Extracted, object]], report: AddReport) -> None:
-        """Commit a batch of new content; entries of the same file paths are replaced in the commit.
-        Uploads are kept (their bytes, their metadata) and never replace another entry."""
-        st = self._st
+    def index_batch(self, batch: list[tuple[str, Extracted, object]]) -> tuple[list[int], list[tuple]]:
+        """Commit one batch of new content (:func:`new_content`): the new ids, and ``(path, old id,
+        new id)`` of the file paths whose earlier entries it replaced in the same commit. Uploads
+        are kept (their bytes, their metadata) and never replace another entry."""
+        st = self._writable()
         files = [n for n, _, src in batch if not isinstance(src, Upload | bytes | bytearray | memoryview)]
         old = st.catalog.ids_of_paths(files)
         replace = sorted({i for ids in old.values() for i in ids})
@@ -329,9 +374,9 @@ class Database:
                 st.keep_original(res.sha256, read_bytes(src))
         metadata = [src.metadata if isinstance(src, Upload) else None for _, _, src in batch]
         ids = self._commit_batch([(n, e) for n, e, _ in batch], replace=replace, metadata=metadata)
-        report.ids += ids
-        for (name, _, _), new in zip(batch, ids, strict=True):
-            report.updated += [(name, o, new) for o in old.get(name, [])]
+        changed = [(name, o, new) for (name, _, _), new in zip(batch, ids, strict=True)
+                   for o in old.get(name, [])]
+        return ids, changed
 
     def add_features(self, features: Sequence[Features], paths: Sequence[str],
                      sha256: Sequence[str] | None = None,
@@ -350,7 +395,9 @@ class Database:
         st, inv, voc = self._st, self.index, self.vocabulary
         feats = [e.features for _, e in batch]
         if words is None:
-            words = [voc.quantize(f.descriptors, self.config.beam) for f in feats]
+            beam = self.config.beam
+            words = [e.words if e.words is not None else voc.quantize(e.features.descriptors, beam)
+                     for _, e in batch]
         old_bows = [self._bag(self.keypoints(i)["words"]) for i in replace]
         try:
             if replace:
@@ -431,6 +478,10 @@ class Database:
         n, off = row.n_features, row.kp_offset
         return {k: v[off: off + n] for k, v in arrays.items()}
 
+    def hashes(self) -> dict[str, int]:
+        """sha256 -> id of every image (the content :meth:`add` recognises as already indexed)."""
+        return self._st.catalog.hashes()
+
     def ids_of(self, paths: Iterable[str]) -> dict[str, list[int]]:
         """The ids of the images added under each path (a path added once has one)."""
         return self._st.catalog.ids_of_paths(paths)
@@ -469,38 +520,6 @@ class Database:
                 "kept": self._st.original(row.sha256) is not None}
 
     # ------------------------------------------------------------------ querying
-
-    def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
-              timings: dict[str, float] | None = None, **changes) -> list[Hit]:
-        """The ``top`` most similar database images, best first (:class:`QueryConfig`; keyword
-        ``changes`` such as ``top=5, verify=True`` are applied to it).
-
-        With ``verify``, the ``verify_top`` best candidates are verified geometrically
-        (:mod:`vocabtree.verify`) and re-ranked: verified ones first, by inliers, then the rest in
-        score order. Each verified-or-tried hit carries its ``verification``. ``timings``, when
-        given, receives the milliseconds of each stage (extract, quantize, score, verify).
-        """
-        config = updated(config, QueryConfig, changes)
-        clock = _Stages(timings)
-        if isinstance(image, Features):
-            feats = image
-        else:
-            feats = extract(image, self.vocabulary.feature)
-            clock.done("extract")
-        words = self.vocabulary.quantize(feats.descriptors, self.config.beam)
-        clock.done("quantize")
-        if not config.verify:
-            hits = self.query_words(words, config)
-            clock.done("score")
-            return hits
-        hits = self.query_words(words, config, top=max(config.top, config.verify_top))
-        clock.done("score")
-        results = self.verify(feats, words, [h.id for h in hits[: config.verify_top]],
-                              config.verify_config)
-        clock.done("verify")
-        by_id = {h.id: h for h in hits}
-        order = rerank([h.id for h in hits], results)
-        return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
         """Like :meth:`query` (without verification), for a query already quantised to word ids."""
@@ -549,6 +568,14 @@ class Database:
         return Side(kp["xy"], kp["desc"], self.vocabulary.nodes_at(kp["words"], cfg.match_levels),
                     work_scale(row.width, row.height, self.vocabulary.feature))
 
+    def set_idf(self, idf: np.ndarray | None) -> None:
+        """Score with this idf (one weight per tree node) instead of the one this database's own
+        images give — a shard of a larger collection scores with the collection's; None goes back
+        to its own. The image norms are recomputed from the postings (which are read once)."""
+        self._alive()
+        self._idf = None if idf is None else np.asarray(idf, np.float32)
+        self._load_index()
+
     def idf(self) -> np.ndarray:
         """The current idf of every index term (tree node), float32: ``ln(N / N_t)`` over the N
         images indexed, N_t of which contain term t (or the fixed idf the database was made with)."""
@@ -575,6 +602,31 @@ class Database:
                            **({"sha256": st.header["vocabulary"]["sha256"]}
                               if "sha256" in st.header.get("vocabulary", {}) else {})},
         }
+
+
+def new_content(results: Iterable[tuple[object, Extracted | ImageError]], known: dict[str, int | str],
+                report: AddReport, batch_size: int, total: int | None = None,
+                show_progress: bool | None = None) -> Iterator[list[tuple[str, Extracted, object]]]:
+    """The new content among extraction results (:func:`~vocabtree.features.extract_many`'s, in
+    input order), in batches of ``batch_size`` ``(name, extracted, source)``; unreadable inputs
+    go to ``report.skipped``, content already in ``known`` (sha256 -> id, extended as it goes)
+    to ``report.duplicates``."""
+    pending: list[tuple[str, Extracted, object]] = []
+    for src, res in progress(results, total=total, desc="adding", enabled=show_progress):
+        name = os.fspath(source_name(src))
+        if isinstance(res, ImageError):
+            report.skipped.append((name, str(res)))
+            report.errors.append(res)
+        elif res.features is None or res.sha256 in known:
+            report.duplicates.append((name, known[res.sha256]))
+        else:
+            known[res.sha256] = f"(this batch: {name})"
+            pending.append((name, res, src))
+        if len(pending) >= batch_size:
+            yield pending
+            pending = []
+    if pending:
+        yield pending
 
 
 class _Stages:

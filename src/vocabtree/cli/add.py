@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 import time
+from contextlib import ExitStack
 
 from ..config import SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
 from ..database import Database
 from ..errors import Error, ParameterError
 from ..features import list_images
+from ..sharding import ShardedDatabase, open_or_create
 from ..storage.store import kind_of
-from .options import option, shown
+from .options import dask_option, option, shown
 from .render import plural
 
 #: Settings fixed when a database is created: (option, IndexConfig field, help).
@@ -34,10 +36,13 @@ def register(sub, common) -> None:
     option(p, "--batch-size", AddConfig, "batch_size", "images per atomic commit", metavar="N")
     option(p, "--wait", AddConfig, "wait", "seconds to wait for another process writing DB; 0: fail "
            "at once", metavar="SECONDS")
+    p.add_argument("--shards", type=int, metavar="K", help="create DB as K shards sharing the vocabulary "
+                   "(ids and scores stay global; fixed at creation) (default: one plain database)")
+    dask_option(p, "read, extract and quantise the images")
     p.set_defaults(run=run)
 
 
-def _check_fixed(db: Database, args: argparse.Namespace) -> None:
+def _check_fixed(db: Database | ShardedDatabase, args: argparse.Namespace) -> None:
     """Refuse options that differ from what the database was created with (exit status 2)."""
     given = {name: getattr(args, name) for _, name, _ in FIXED}
     for name, have, want in db.differences(args.vocab, **given):
@@ -56,11 +61,20 @@ def run(args: argparse.Namespace) -> int:
     if kind_of(args.db) == "missing" and not args.vocab:
         raise Error(f"{args.db}: no such database; give --vocab VOCAB to create it")
     given = {name: getattr(args, name) for _, name, _ in FIXED if getattr(args, name) is not None}
-    db = Database.open_or_create(args.db, args.vocab, IndexConfig(**given), wait=args.wait)
+    if args.shards is not None and args.shards < 1:
+        raise ParameterError(f"--shards must be >= 1 (got {args.shards})")
+    db = open_or_create(args.db, args.vocab, IndexConfig(**given), shards=args.shards, wait=args.wait)
     t0 = time.perf_counter()
-    with db:
+    with ExitStack() as stack:
+        stack.enter_context(db)
         _check_fixed(db, args)
-        rep = db.add(paths, AddConfig(batch_size=args.batch_size), show_progress=args.progress)
+        extract = None
+        if args.dask:
+            from ..distributed import connect, dask_extract
+
+            extract = dask_extract(stack.enter_context(connect(args.dask)), db.vocabulary, db.config.beam)
+        rep = db.add(paths, AddConfig(batch_size=args.batch_size), show_progress=args.progress,
+                     extract=extract)
         total = len(db)
     dt = time.perf_counter() - t0
     updated = f", {len(rep.updated)} updated" if rep.updated else ""

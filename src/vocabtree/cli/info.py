@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..database import Database
 from ..errors import FormatError
+from ..sharding import open_database
 from ..storage.store import kind_of, not_a
 from ..vocab import Vocabulary
 
@@ -21,8 +21,8 @@ def run(args: argparse.Namespace) -> int:
     kind = kind_of(args.db)
     if kind == "vocabulary":
         info = Vocabulary.load(args.db).info(args.db)
-    elif kind == "database":
-        with Database.open(args.db) as db:
+    elif kind in ("database", "sharded"):
+        with open_database(args.db) as db:
             info = db.info()
     else:
         raise FormatError(not_a(args.db, "database"))

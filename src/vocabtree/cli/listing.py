@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..database import Database
+from ..sharding import open_database
 from .render import json_line
 
 
@@ -19,7 +19,7 @@ def register(sub, common) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with Database.open(args.db) as db:
+    with open_database(args.db) as db:
         rows = db.list(offset=max(args.offset, 0), limit=args.limit)
     for r in rows:
         if args.json:

@@ -60,6 +60,11 @@ def verify_config(args: argparse.Namespace) -> VerifyConfig:
     return VerifyConfig(min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers_fundamental)
 
 
+def dask_option(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--dask", metavar="ADDRESS", help=f"{what} on a Dask cluster: local (one worker process "
+                   "per core), local:N, or a scheduler's tcp://host:port (default: in this process)")
+
+
 def check_output(path: str | os.PathLike, what: str, suffixes: tuple[str, ...] = ()) -> None:
     """Refuse, before any work, an output file that could not be written: a directory, a missing
     or read-only folder, or (given ``suffixes``) an extension that is not one of them."""

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+from contextlib import ExitStack
 
 from ..config import SCORES, QueryConfig
-from ..database import Database
+from ..database import ImageIndex
 from ..errors import Error, ImageError
 from ..features import list_images
-from .options import option, verify_config, verify_options
+from ..sharding import open_database
+from .options import dask_option, option, verify_config, verify_options
 from .render import error, hit_line, json_line
 
 
@@ -24,6 +26,7 @@ def register(sub, common) -> None:
     option(p, "--min-score", QueryConfig, "min_score", "leave out results scoring less; an image that "
            "shares no word with the query is never a result", type=float, metavar="S")
     verify_options(p)
+    dask_option(p, "score on shards each opened once on a worker (verification where the keypoints are)")
     p.set_defaults(run=run)
 
 
@@ -33,26 +36,36 @@ def run(args: argparse.Namespace) -> int:
         raise Error(f"{' '.join(args.images)}: no image files found")
     config = QueryConfig(top=args.top, score=args.score, stop_words=args.stop_words, min_score=args.min_score,
                          verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args))
-    failed = answered = 0
-    with Database.open(args.db) as db:
+    with ExitStack() as stack:
+        if args.dask:
+            from ..distributed import DaskDatabase, connect
+
+            db = stack.enter_context(DaskDatabase(args.db, stack.enter_context(connect(args.dask))))
+        else:
+            db = stack.enter_context(open_database(args.db))
         if len(db) == 0:
             raise Error(f"{args.db}: the database holds no images; add some first")
-        for path in paths:
-            try:
-                hits = db.query(path, config)
-            except ImageError as e:
-                error(e)
-                failed += 1
-                continue
-            answered += bool(hits)
-            if args.json:
-                json_line({"query": path, "results": [h.to_json(args.verify) for h in hits]})
-            else:
-                print(path)
-                for rank, h in enumerate(hits, 1):
-                    print(hit_line(rank, h, args.verify))
-            if not hits:
-                args.out.warning(f"{path}: no match ({_why_none(args)})")
+        return _answer(db, paths, config, args)
+
+
+def _answer(db: ImageIndex, paths: list[str], config: QueryConfig, args: argparse.Namespace) -> int:
+    failed = answered = 0
+    for path in paths:
+        try:
+            hits = db.query(path, config)
+        except ImageError as e:
+            error(e)
+            failed += 1
+            continue
+        answered += bool(hits)
+        if args.json:
+            json_line({"query": path, "results": [h.to_json(args.verify) for h in hits]})
+        else:
+            print(path)
+            for rank, h in enumerate(hits, 1):
+                print(hit_line(rank, h, args.verify))
+        if not hits:
+            args.out.warning(f"{path}: no match ({_why_none(args)})")
     return 1 if failed or not answered else 0
 
 

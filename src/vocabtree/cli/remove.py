@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from ..config import AddConfig
-from ..database import Database
 from ..errors import NotFound, ParameterError
+from ..sharding import open_database
 from .options import option
 from .render import plural
 
@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     bad = [i for i in args.ids if not i.lstrip("-").isdigit()]
     if bad:
         raise ParameterError(f"{bad[0]}: not an image id; to remove by path: --path {bad[0]}")
-    with Database.open(args.db, writable=True, wait=args.wait) as db:
+    with open_database(args.db, writable=True, wait=args.wait) as db:
         ids = {int(i) for i in args.ids}
         found = db.ids_of(args.path)
         missing = [p for p, i in found.items() if not i]

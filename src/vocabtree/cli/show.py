@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 
 from ..config import QueryConfig, VerifyConfig
-from ..database import Database
 from ..errors import Error
 from ..features import extract
+from ..sharding import open_database
 from ..viz import draw_results
 from .options import PICTURES, check_output, option
 
@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         raise Error(f"--top must be >= 1 (got {args.top})")
     config = QueryConfig(top=args.top, verify=True, verify_top=max(args.verify_top, args.top),
                          verify_config=VerifyConfig(min_inliers=args.min_inliers))
-    with Database.open(args.db) as db:
+    with open_database(args.db) as db:
         feats = extract(args.query, db.vocabulary.feature)
         hits = db.query(feats, config)
         files = [db.locate(h.id, args.image_root) for h in hits]

@@ -8,8 +8,9 @@ import time
 from ..config import CENTRES, FeatureConfig, TreeConfig
 from ..errors import Error
 from ..features import list_images
+from ..progress import progress
 from ..vocab import Vocabulary
-from .options import check_output, feature_options, option, tree_options
+from .options import check_output, dask_option, feature_options, option, tree_options
 
 
 def register(sub, common) -> None:
@@ -24,6 +25,7 @@ def register(sub, common) -> None:
     option(p, "--centres", TreeConfig, "centres", "how float centres are stored: exact (float32), float16 "
            "(half the room), uint8 (a quarter, SIFT only); rounding costs corridor recall@1 about 0.02 "
            "(docs/tuning.md)", choices=CENTRES)
+    dask_option(p, "extract the sample's features")
     p.set_defaults(run=run)
 
 
@@ -36,7 +38,15 @@ def run(args: argparse.Namespace) -> int:
     tree = TreeConfig(branching=args.branching, depth=args.depth, sample=args.sample,
                       max_iter=args.max_iter, seed=args.seed, centres=args.centres)
     feature = FeatureConfig(kind=args.feature, max_features=args.max_features)
-    voc = Vocabulary.train(paths, tree, feature=feature, show_progress=args.progress)
+    if args.dask:
+        from ..distributed import connect, descriptors_on
+
+        with connect(args.dask) as client:
+            stream = progress(descriptors_on(client, paths, feature), total=len(paths), desc="features",
+                              enabled=args.progress)
+            voc = Vocabulary.train(stream, tree, feature=feature, show_progress=args.progress)
+    else:
+        voc = Vocabulary.train(paths, tree, feature=feature, show_progress=args.progress)
     size = voc.save(args.output)
     m = voc.meta
     args.out.info(f"{args.output}: {voc.n_words} words (branching {voc.branching}, depth {voc.depth}, "

@@ -10,6 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
+import numpy as np
 
 from ..config import FeatureConfig
 from ..errors import ImageError, describe
@@ -19,10 +20,12 @@ from .extractors import Features, extract_gray
 
 @dataclass(frozen=True)
 class Extracted:
-    """One image's features with the sha256 of its file's bytes (features None: skipped unread)."""
+    """One image's features with the sha256 of its file's bytes (features None: skipped unread),
+    and their word ids when they were quantised where they were extracted (a Dask worker)."""
 
     features: Features | None
     sha256: str
+    words: np.ndarray | None = None
 
 
 def _extract_hashed(source, config: FeatureConfig, skip: Callable[[str], bool] | None) -> Extracted:

@@ -31,6 +31,7 @@ from ..errors import Busy, FormatError, describe
 from . import container
 from .catalog import Catalog, ImageRow
 from .container import VOCABULARY_MAGIC
+from .manifest import MANIFEST
 
 MAGIC = "vocabtree-database"
 FORMAT_VERSION = 2  # 2: keypoint files also hold the descriptors (verification)
@@ -270,11 +271,14 @@ def _locked(path: Path, wait: float) -> int:
 
 
 def kind_of(path: str | os.PathLike) -> str:
-    """What a path holds: ``"database"``, ``"vocabulary"``, ``"array"`` (a database's array
-    file), ``"directory"``, ``"missing"`` or ``"other"``; read from content, not names."""
+    """What a path holds: ``"database"``, ``"sharded"`` (a sharded database), ``"vocabulary"``,
+    ``"array"`` (a database's array file), ``"directory"``, ``"missing"`` or ``"other"``; read
+    from content, not names."""
     p = Path(path)
     if p.is_dir():
-        return "database" if (p / HEADER).is_file() else "directory"
+        if (p / HEADER).is_file():
+            return "database"
+        return "sharded" if (p / MANIFEST).is_file() else "directory"
     if not p.exists():
         return "missing"
     try:
@@ -292,6 +296,8 @@ def not_a(path: object, wanted: str) -> str:
         return describe(path, f"no such {wanted}")
     if kind in ("database", "vocabulary") and kind != wanted:
         return f"{path} is a {kind}, not a {wanted}"
+    if kind == "sharded":
+        return f"{path} is a sharded database, not a {wanted}"
     if kind == "array":
         return describe(path, f"a database's array file, not a {wanted}")
     if kind == "directory":

@@ -1,0 +1,51 @@
+"""Where distributed work runs: ``local`` (a LocalCluster of one worker process per core),
+``local:N`` (N worker processes) or the address of a running scheduler (``tcp://host:port``)."""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from ..errors import Error, ParameterError
+
+#: Seconds to wait for a scheduler given by address.
+CONNECT_TIMEOUT = 30
+
+
+@contextmanager
+def connect(address: str) -> Iterator:
+    """A ``dask.distributed.Client`` for ``address``; a local cluster is started and stopped with
+    it (its worker processes end with the block), on 127.0.0.1 only."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError as e:
+        raise Error(f"--dask needs the [dask] extra ({e.name} is missing): pip install 'vocabtree[dask]'") \
+            from None
+    logging.getLogger("distributed").setLevel(logging.WARNING)  # its start and stop lines are noise here
+    if address == "local" or address.startswith("local:"):
+        n = address.partition(":")[2]
+        if n and not (n.isdigit() and int(n) >= 1):
+            raise ParameterError(f"--dask {address}: give local or local:N with N >= 1 workers")
+        workers = int(n) if n else os.cpu_count() or 1
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, scheduler_kwargs={"dashboard": False},
+                               silence_logs=logging.ERROR)
+        client = Client(cluster)
+        try:
+            yield client
+        finally:
+            client.close()
+            cluster.close()
+        return
+    if "://" not in address:
+        raise ParameterError(f"--dask {address}: give local, local:N or a scheduler address tcp://host:port")
+    try:
+        client = Client(address, timeout=CONNECT_TIMEOUT)
+    except OSError as e:
+        raise Error(f"--dask {address}: cannot reach the scheduler ({e})") from None
+    try:
+        yield client
+    finally:
+        client.close()

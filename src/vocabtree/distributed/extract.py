@@ -1,0 +1,120 @@
+"""Extraction on Dask workers: what ``add --dask`` and ``train --dask`` hand out.
+
+Images are read by the workers (their paths must be visible to them), in chunks of
+:data:`CHUNK`; a worker hashes, decodes, extracts and (for ``add``) quantises, and sends back the
+compact result: features and word ids, never pixels. The vocabulary goes to each worker once. At
+most two chunks per worker are in flight, and results come back in input order, so the
+database a distributed ``add`` writes is the one a local ``add`` of the same images writes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+
+import cv2
+import numpy as np
+
+from ..config import FeatureConfig
+from ..errors import ImageError, describe
+from ..features import Extracted, decode, extract_gray, read_bytes
+from ..features.decode import source_name
+from ..vocab import Vocabulary
+
+log = logging.getLogger(__name__)
+
+#: Images per task: small, so that the last tasks keep every worker busy (a task costs Dask about a
+#: millisecond, an image a few hundred).
+CHUNK = 2
+
+
+def _hash_chunk(sources: list) -> list[str | ImageError]:
+    out: list[str | ImageError] = []
+    for src in sources:
+        try:
+            out.append(hashlib.sha256(read_bytes(src)).hexdigest())
+        except ImageError as e:
+            out.append(e)
+    return out
+
+
+def _extract_chunk(sources: list, config: FeatureConfig, vocabulary: Vocabulary | None,
+                   beam: int) -> list[Extracted | ImageError]:
+    # a worker's threads are its share of the cores: OpenCV's own pool would oversubscribe them
+    cv2.setNumThreads(1)
+    out: list[Extracted | ImageError] = []
+    for src in sources:
+        name = source_name(src)
+        try:
+            data = read_bytes(src)
+            f = extract_gray(decode(data, name, config.max_pixels), config, name)
+        except ImageError as e:
+            out.append(e)
+            continue
+        except cv2.error as e:
+            out.append(ImageError(describe(name, f"OpenCV failed: {str(e).strip().splitlines()[-1]}")))
+            continue
+        words = None if vocabulary is None else vocabulary.quantize(f.descriptors, beam)
+        out.append(Extracted(f, hashlib.sha256(data).hexdigest(), words))
+    return out
+
+
+def _in_order(client, chunks: list[list], fn, window: int, **kwargs) -> Iterator[list]:
+    """``fn(chunk, **kwargs)`` on the workers for each chunk, results in order, ``window`` in flight."""
+    pending: deque = deque()
+    for chunk in chunks:
+        pending.append(client.submit(fn, chunk, pure=False, **kwargs))
+        if len(pending) >= window:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
+
+
+def dask_extract(client, vocabulary: Vocabulary, beam: int) -> Callable:
+    """An ``extract`` for :meth:`Database.add`: hashes on the workers first (content already
+    indexed is never decoded), then features and word ids of the rest."""
+    voc = client.scatter(vocabulary, broadcast=True, hash=False)
+    window = 4 * max(len(client.scheduler_info()["workers"]), 1)
+
+    def extract(sources: Iterable, config: FeatureConfig, workers: int | None,
+                skip: Callable[[str], bool] | None) -> Iterator[tuple[object, Extracted | ImageError]]:
+        sources = list(sources)
+        chunks = [sources[i: i + CHUNK] for i in range(0, len(sources), CHUNK)]
+        hashes = [h for part in _in_order(client, chunks, _hash_chunk, window) for h in part]
+        todo = [i for i, h in enumerate(hashes) if isinstance(h, str) and not (skip and skip(h))]
+        todo_chunks = [todo[i: i + CHUNK] for i in range(0, len(todo), CHUNK)]
+        done = _in_order(client, [[sources[i] for i in c] for c in todo_chunks], _extract_chunk, window,
+                         config=config, vocabulary=voc, beam=beam)
+        wanted, queue = set(todo), deque(todo_chunks)
+        ready: dict[int, Extracted | ImageError] = {}
+        for i, (src, h) in enumerate(zip(sources, hashes, strict=True)):
+            if isinstance(h, ImageError):
+                yield src, h
+            elif i not in wanted:
+                yield src, Extracted(None, h)  # already indexed: hashed, never decoded
+            else:
+                while i not in ready:
+                    ready.update(zip(queue.popleft(), next(done), strict=True))
+                yield src, ready.pop(i)
+
+    return extract
+
+
+def descriptors_on(client, images: list, config: FeatureConfig) -> Iterator[np.ndarray]:
+    """Descriptor arrays of ``images`` extracted on the workers, in input order (for
+    :meth:`Vocabulary.train`: the same sample, hence the same tree, as a local run); bad images
+    are logged and skipped."""
+    chunks = [images[i: i + CHUNK] for i in range(0, len(images), CHUNK)]
+    window = 4 * max(len(client.scheduler_info()["workers"]), 1)
+    skipped = 0
+    for part in _in_order(client, chunks, _extract_chunk, window, config=config, vocabulary=None, beam=1):
+        for res in part:
+            if isinstance(res, ImageError):
+                skipped += 1
+                log.warning("skipped %s", res)
+            else:
+                yield res.features.descriptors
+    if skipped:
+        log.warning("%d of %d images skipped", skipped, len(images))

@@ -1,0 +1,158 @@
+"""Sharded databases and Dask (issue 12): a sharded query is the one-database query; a distributed
+add is the local add; queries through actors; a real ``dask scheduler`` with two workers."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import run
+
+import vocabtree as vt
+
+
+def results(db, images, *flags) -> list[list[dict]]:
+    return [json.loads(line)["results"]
+            for line in run("query", db, *images, "--json", *flags).stdout.splitlines()]
+
+
+def same_rankings(a: list[list[dict]], b: list[list[dict]], verify: bool) -> None:
+    """Identical rankings by path (ids differ between layouts), scores within 1e-5 relative."""
+    assert len(a) == len(b)
+    for ra, rb in zip(a, b, strict=True):
+        assert [r["path"] for r in ra] == [r["path"] for r in rb]
+        np.testing.assert_allclose([r["score"] for r in ra], [r["score"] for r in rb], rtol=1e-5)
+        if verify:
+            assert [(r["inliers"], r["verified"]) for r in ra] == [(r["inliers"], r["verified"]) for r in rb]
+
+
+@pytest.fixture(scope="module")
+def sharded(ukb56d, tmp_path_factory):
+    """ukb56+d in 3 shards, built through the CLI with the same vocabulary."""
+    db = tmp_path_factory.mktemp("sharded") / "db3"
+    run("add", db, ukb56d["ukb"], ukb56d["distractors"], "--vocab", ukb56d["vocab"], "--shards", "3")
+    return db
+
+
+def test_sharded_queries_are_the_one_database_queries(ukb56d, sharded):
+    images = ukb56d["images"]
+    same_rankings(results(sharded, images), results(ukb56d["db"], images), verify=False)
+    few = images[::7]
+    same_rankings(results(sharded, few, "--verify"), results(ukb56d["db"], few, "--verify"), verify=True)
+    with vt.ShardedDatabase.open(sharded) as db, vt.Database.open(ukb56d["db"]) as one:
+        assert len(db) == len(one) == 93 and [len(s) for s in db.shards] == [31, 31, 31]
+        np.testing.assert_array_equal(db.idf(), one.idf())
+        ids = sorted(r["id"] for r in db.list())
+        assert ids == list(range(93))  # i * 3 + shard over 31 images a shard
+        assert {r["path"] for r in db.list()} == {r["path"] for r in one.list()}
+
+
+def test_sharded_database_behaves_as_a_database(sharded, tmp_path, image_dir):
+    db = tmp_path / "db3"
+    shutil.copytree(sharded, db)
+    info = json.loads(run("info", db).stdout)
+    assert info["shards"] == 3 and info["images"] == 93 and len(info["per_shard"]) == 3
+    listing = run("list", db, "--json").stdout.splitlines()
+    assert len(listing) == 93
+    out = run("add", db, image_dir / "scene0_a.jpg", "--shards", "2", ok=False)
+    assert out.returncode == 2 and "--shards 2" in out.stderr and "3" in out.stderr
+    added = run("add", db, image_dir / "scene0_a.jpg", image_dir / "scene0_b.jpg")
+    assert "added 2 images" in added.stdout
+    with vt.ShardedDatabase.open(db) as s:
+        new = s.ids_of([str(image_dir / "scene0_a.jpg")])[str(image_dir / "scene0_a.jpg")]
+        assert [len(x) for x in s.shards] == [32, 32, 31] and len(new) == 1
+    hits = results(db, [image_dir / "scene0_a.jpg"])[0]
+    assert hits[0]["id"] == new[0] and hits[0]["score"] == pytest.approx(1.0, abs=1e-5)
+    run("remove", db, str(new[0]))
+    assert json.loads(run("info", db).stdout)["images"] == 94
+    out = run("show", db, image_dir / "scene0_b.jpg", "-o", tmp_path / "s.png", "--top", "2")
+    assert (tmp_path / "s.png").is_file(), out.stderr
+    with vt.ShardedDatabase.open(db) as s:
+        assert s.query(str(image_dir / "scene0_b.jpg"), top=1)[0].path.endswith("scene0_b.jpg")
+        with pytest.raises(vt.ReadOnly):
+            s.remove([0])
+
+
+def test_dask_add_writes_the_local_database(ukb56d, tmp_path):
+    """``add --dask local:2``: workers extract and quantise; the index is the local one."""
+    images = [*ukb56d["images"][:24]]
+    local, dist = tmp_path / "local", tmp_path / "dist"
+    run("add", local, *images, "--vocab", ukb56d["vocab"], "--batch-size", "10")
+    out = run("add", dist, *images, "--vocab", ukb56d["vocab"], "--batch-size", "10", "--dask", "local:2")
+    assert "added 24 images" in out.stdout
+    with vt.Database.open(local) as a, vt.Database.open(dist) as b:
+        for key in ("offsets", "ids", "counts"):
+            np.testing.assert_array_equal(np.concatenate([getattr(s, key) for s in a.index.segments]),
+                                          np.concatenate([getattr(s, key) for s in b.index.segments]))
+        np.testing.assert_array_equal(a.index.norm1, b.index.norm1)
+        assert [{k: v for k, v in r.items() if k != "added_at"} for r in a.list()] == \
+               [{k: v for k, v in r.items() if k != "added_at"} for r in b.list()]
+        for i in range(24):
+            np.testing.assert_array_equal(a.keypoints(i)["desc"], b.keypoints(i)["desc"])
+    again = run("add", dist, *images, "--dask", "local:2")
+    assert "added 0 images" in again.stdout and "24 already indexed" in again.stdout
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def scheduler():
+    """A real ``dask scheduler`` and two ``dask worker --nthreads 1`` on 127.0.0.1."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    bin_dir = sys.executable.rsplit("/", 1)[0]
+    procs = [subprocess.Popen([f"{bin_dir}/dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            break
+        except OSError:
+            time.sleep(0.2)
+    procs += [subprocess.Popen([f"{bin_dir}/dask", "worker", address, "--nthreads", "1", "--no-dashboard",
+                                "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+              for _ in range(2)]
+    from dask.distributed import Client
+
+    with Client(address, timeout=60) as c:
+        c.wait_for_workers(2, timeout=60)
+    yield address
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.wait(timeout=30)
+
+
+def test_a_real_scheduler_trains_adds_and_queries_as_locally(ukb56d, tmp_path, scheduler):
+    images = ukb56d["images"][:16]
+    run("train", *images, "-o", tmp_path / "local.vtv", "--depth", "2")
+    run("train", *images, "-o", tmp_path / "dask.vtv", "--depth", "2", "--dask", scheduler)
+    digests = {vt.Vocabulary.load(tmp_path / f"{v}.vtv").digest for v in ("local", "dask")}
+    assert len(digests) == 1
+    run("add", tmp_path / "one", *images, "--vocab", tmp_path / "local.vtv")
+    run("add", tmp_path / "two", *images, "--vocab", tmp_path / "dask.vtv", "--shards", "2",
+        "--dask", scheduler)
+    expected = results(tmp_path / "one", images, "--verify")
+    same_rankings(results(tmp_path / "two", images, "--verify", "--dask", scheduler), expected, verify=True)
+    same_rankings(results(tmp_path / "two", images), results(tmp_path / "one", images), verify=False)
+    # nothing of ours is left running (the cluster's own processes aside)
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    assert "vocabtree.cli" not in ps
+
+
+def test_dask_addresses_are_checked(tmp_path, ukb56d):
+    out = run("query", ukb56d["db"], ukb56d["images"][0], "--dask", "nowhere", ok=False)
+    assert out.returncode == 2 and "tcp://host:port" in out.stderr
+    out = run("query", ukb56d["db"], ukb56d["images"][0], "--dask", "local:zero", ok=False)
+    assert out.returncode == 2 and "local:N" in out.stderr
