@@ -128,10 +128,14 @@ def scheduler():
     with Client(address, timeout=60) as c:
         c.wait_for_workers(2, timeout=60)
     yield address
+    with Client(address, timeout=30) as c:
+        c.shutdown()  # the scheduler stops its workers
     for p in procs:
-        p.terminate()
-    for p in procs:
-        p.wait(timeout=30)
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
 
 
 def test_a_real_scheduler_trains_adds_and_queries_as_locally(ukb56d, tmp_path, scheduler):
