@@ -6,6 +6,7 @@ import contextlib
 import io
 import logging
 import os
+import socket
 import struct
 import subprocess
 import sys
@@ -74,6 +75,13 @@ def _in_process(argv: list[str]) -> subprocess.CompletedProcess:
     finally:
         logging.getLogger().handlers[:] = handlers
     return subprocess.CompletedProcess(["vocabtree", *argv], status, stdout.getvalue(), stderr.getvalue())
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 (for servers and schedulers the tests start)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def textured(seed: int = 0, size: tuple[int, int] = (480, 640)) -> np.ndarray:

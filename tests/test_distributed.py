@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import run
+from conftest import free_port, run
 
 import vocabtree as vt
 
@@ -97,12 +97,6 @@ def test_dask_add_writes_the_local_database(ukb56d, tmp_path):
             np.testing.assert_array_equal(a.keypoints(i)["desc"], b.keypoints(i)["desc"])
     again = run("add", dist, *images, "--dask", "local:2")
     assert "added 0 images" in again.stdout and "24 already indexed" in again.stdout
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

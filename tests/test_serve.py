@@ -15,7 +15,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from conftest import png_header_only, run, textured
+from conftest import free_port, png_header_only, run, textured
 from fastapi.testclient import TestClient
 
 import vocabtree as vt
@@ -247,12 +247,6 @@ def test_serve_command_errors_and_key_sources(tmp_path, ukb56d, monkeypatch):
 
 
 # ---------------------------------------------------------------------------- the real server
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 @pytest.fixture
 def server(ukb56d, tmp_path):

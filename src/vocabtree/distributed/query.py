@@ -18,6 +18,7 @@ from ..database import Database, Hit, ImageIndex
 from ..errors import FormatError
 from ..features import Features
 from ..index import weights
+from ..sharding.database import local_max_id, split_ids
 from ..storage.manifest import read_manifest
 from ..storage.store import kind_of, not_a
 from ..verify import Verification
@@ -97,12 +98,10 @@ class DaskDatabase(ImageIndex):
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _max_local(self, max_id: int | None, shard: int) -> int | None:
-        return None if max_id is None else (int(max_id) - shard) // self.n_shards
-
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
         config = updated(config, QueryConfig, changes)
-        futures = [a.top(words, updated(config, QueryConfig, {"max_id": self._max_local(config.max_id, k)}))
+        futures = [a.top(words, updated(config, QueryConfig,
+                                        {"max_id": local_max_id(config.max_id, k, self.n_shards)}))
                    for k, a in enumerate(self.actors)]
         hits = [Hit(i * self.n_shards + k, p, s) for k, f in enumerate(futures) for i, p, s in f.result()]
         hits.sort(key=lambda h: (-h.score, h.id))
@@ -110,10 +109,8 @@ class DaskDatabase(ImageIndex):
 
     def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
                config: VerifyConfig | None = None) -> dict[int, Verification]:
-        by_shard: dict[int, list[int]] = {}
-        for i in ids:
-            by_shard.setdefault(int(i) % self.n_shards, []).append(int(i) // self.n_shards)
-        futures = {k: self.actors[k].verify(features, words, local, config) for k, local in by_shard.items()}
+        futures = {k: self.actors[k].verify(features, words, local, config)
+                   for k, local in split_ids(ids, self.n_shards).items()}
         out = {i * self.n_shards + k: v for k, f in futures.items() for i, v in f.result().items()}
         return {int(i): out[int(i)] for i in ids}
 

@@ -34,6 +34,19 @@ from ..verify import Verification
 from ..vocab import Vocabulary
 
 
+def split_ids(ids: Iterable[int], n_shards: int) -> dict[int, list[int]]:
+    """Global ids as local ids by shard (id ``i * K + s`` is local ``i`` of shard ``s``)."""
+    out: dict[int, list[int]] = {}
+    for i in ids:
+        out.setdefault(int(i) % n_shards, []).append(int(i) // n_shards)
+    return out
+
+
+def local_max_id(max_id: int | None, shard: int, n_shards: int) -> int | None:
+    """The largest local id of ``shard`` whose global id is at most ``max_id`` (-1: none)."""
+    return None if max_id is None else (int(max_id) - shard) // n_shards
+
+
 class ShardedDatabase(ImageIndex):
     """A sharded database. Make one with :meth:`create`, reopen it with :meth:`open`."""
 
@@ -155,11 +168,7 @@ class ShardedDatabase(ImageIndex):
         return int(local) * self.n_shards + shard
 
     def _split(self, ids: Iterable[int]) -> dict[int, list[int]]:
-        """Local ids by shard."""
-        out: dict[int, list[int]] = {}
-        for i in ids:
-            out.setdefault(int(i) % self.n_shards, []).append(int(i) // self.n_shards)
-        return out
+        return split_ids(ids, self.n_shards)
 
     def _shard_of(self, image_id: int) -> tuple[Database, int]:
         if int(image_id) < 0:
@@ -342,7 +351,7 @@ class ShardedDatabase(ImageIndex):
     # ------------------------------------------------------------------ querying
 
     def _max_local(self, max_id: int | None, shard: int) -> int | None:
-        return None if max_id is None else (int(max_id) - shard) // self.n_shards
+        return local_max_id(max_id, shard, self.n_shards)
 
     def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
                max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
