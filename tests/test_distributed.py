@@ -154,3 +154,19 @@ def test_dask_addresses_are_checked(tmp_path, ukb56d):
     assert out.returncode == 2 and "tcp://host:port" in out.stderr
     out = run("query", ukb56d["db"], ukb56d["images"][0], "--dask", "local:zero", ok=False)
     assert out.returncode == 2 and "local:N" in out.stderr
+
+
+def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path):
+    """``evaluate --shards 3 --dask local:2``: the sample and the images extracted on the workers,
+    the queries answered by shard actors; the same tree, hence the same figures."""
+    root = tmp_path / "ukb"
+    root.mkdir()
+    for src in ukb56d["images"][:16]:
+        (root / src.name).symlink_to(src)
+    args = ("evaluate", "ukbench", root, "--depth", "3", "--json")
+    plain = json.loads(run(*args).stdout)
+    spread = json.loads(run(*args, "--shards", "3", "--dask", "local:2").stdout)
+    assert spread["settings"]["words"] == plain["settings"]["words"]
+    for key in ("ns_score", "map", "recall@1"):
+        assert spread[key] == pytest.approx(plain[key], abs=1e-6), key
+    assert [q["top"] for q in spread["per_query"]] == [q["top"] for q in plain["per_query"]]

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+from contextlib import ExitStack
 
 from .. import eval as ev
 from ..config import SCORES, FeatureConfig, IndexConfig, QueryConfig, TreeConfig
+from ..errors import ParameterError
 from ..viz import plot_evaluation
 from ..vocab import Vocabulary
-from .options import PICTURES, check_output, feature_options, option, tree_options
+from .options import PICTURES, check_output, dask_option, feature_options, option, tree_options
 
 #: Figures printed, in order, when present.
 KEYS = ("ns_score", "map", "recall@1", "recall@5", "recall@10", "pr_auc", "recall@100%precision",
@@ -61,6 +63,9 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
     common.add_argument("--plot", metavar="OUT.png",
                         help="plot: PR curve (vpr), rank and corner error per image (homography), "
                              "per-query AP (others); matplotlib")
+    common.add_argument("--shards", type=int, metavar="K",
+                        help="index the database images in K shards (default: one plain database)")
+    dask_option(common, "extract the sample and the database images, and answer the queries,")
     common.add_argument("--vocab", metavar="VOCAB",
                         help="use this vocabulary instead of training one on the database images "
                              "(--feature, --max-features and the tree options then come from it)")
@@ -91,7 +96,16 @@ def run(args: argparse.Namespace) -> int:
         TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed),
         index=IndexConfig(score=args.score, score_levels=args.score_levels, beam=args.beam),
         query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top))
-    result = ev.run(protocol, settings, args.workdir, show_progress=args.progress, vocabulary=vocabulary)
+    if args.shards is not None and args.shards < 1:
+        raise ParameterError(f"--shards must be >= 1 (got {args.shards})")
+    with ExitStack() as stack:
+        cluster = None
+        if args.dask:
+            from ..distributed import DaskWork, connect
+
+            cluster = DaskWork(stack.enter_context(connect(args.dask)))
+        result = ev.run(protocol, settings, args.workdir, show_progress=args.progress, vocabulary=vocabulary,
+                        shards=args.shards, cluster=cluster)
     if args.plot:
         plot_evaluation(result, args.plot)
         args.out.wrote(args.plot, "evaluation plot")

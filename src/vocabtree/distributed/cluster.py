@@ -5,10 +5,42 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
+import numpy as np
+
+from ..config import FeatureConfig
+from ..database import ImageIndex
 from ..errors import Error, ParameterError
+from ..vocab import Vocabulary
+
+
+class DaskWork:
+    """What :func:`vocabtree.eval.run` hands to a cluster: the training sample's extraction, the
+    database images' extraction and quantisation, and the queries (shards held by workers)."""
+
+    def __init__(self, client) -> None:
+        self.client = client
+
+    def descriptors(self, images: list, feature: FeatureConfig) -> Iterator[np.ndarray]:
+        """The sample's descriptor arrays, extracted on the workers."""
+        from .extract import descriptors_on
+
+        return descriptors_on(self.client, images, feature)
+
+    def extract(self, vocabulary: Vocabulary, beam: int) -> Callable:
+        """Extraction and quantisation on the workers, for :meth:`Database.add`."""
+        from .extract import dask_extract
+
+        return dask_extract(self.client, vocabulary, beam)
+
+    def open(self, path: str | os.PathLike) -> ImageIndex:
+        """The database at ``path`` with its shards held by the workers."""
+        from .query import DaskDatabase
+
+        return DaskDatabase(path, self.client)
+
 
 #: Seconds to wait for a scheduler given by address.
 CONNECT_TIMEOUT = 30

@@ -1,21 +1,28 @@
 """Running a protocol the way a user runs the tool: a vocabulary is trained on the database images
 (:meth:`Vocabulary.train`, the defaults of ``vocabtree train``), a database is built
-(:meth:`Database.add`) and each query is answered by :meth:`Database.query`."""
+(:meth:`Database.add`; with ``shards``, a :class:`ShardedDatabase`) and each query is answered by
+:meth:`Database.query`. A ``cluster`` (:class:`vocabtree.distributed.DaskWork`) extracts the
+training sample and the database images on its workers, and answers the queries from shards it
+holds."""
 
 from __future__ import annotations
 
 import os
 import tempfile
 import time
+from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol as Interface
 
 import numpy as np
 
 from ..config import FeatureConfig, IndexConfig, QueryConfig, TreeConfig
-from ..database import Database
+from ..database import Database, ImageIndex
 from ..errors import Error, describe
 from ..features import Features, extract
+from ..sharding import ShardedDatabase
 from ..vocab import Vocabulary
 from .datasets import Protocol
 from .metrics import corner_error, metrics
@@ -39,6 +46,19 @@ class Settings:
                 "beam": self.index.beam, "verify": self.query.verify, "verify_top": self.query.verify_top}
 
 
+class Cluster(Interface):
+    """Where a run's extraction and queries can go instead of this process."""
+
+    def descriptors(self, images: list, feature: FeatureConfig) -> Iterable[np.ndarray]:
+        """Descriptor arrays of ``images``, in order (bad images left out)."""
+
+    def extract(self, vocabulary: Vocabulary, beam: int) -> Callable:
+        """An ``extract`` for :meth:`Database.add`."""
+
+    def open(self, path: Path) -> AbstractContextManager[ImageIndex]:
+        """The database at ``path``, queried there."""
+
+
 @dataclass
 class _Answers:
     rankings: list = field(default_factory=list)
@@ -50,9 +70,10 @@ class _Answers:
 
 
 def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.PathLike | None = None,
-        show_progress: bool | None = None, vocabulary: Vocabulary | None = None) -> dict:
-    """Train (unless ``vocabulary`` is given), index and query ``protocol``; returns metrics,
-    rankings and timings."""
+        show_progress: bool | None = None, vocabulary: Vocabulary | None = None,
+        shards: int | None = None, cluster: Cluster | None = None) -> dict:
+    """Train (unless ``vocabulary`` is given), index (in ``shards`` shards when given) and query
+    ``protocol`` (on ``cluster`` when given); returns metrics, rankings and timings."""
     settings = settings or Settings()
     tmp = None
     if workdir is None:
@@ -62,7 +83,9 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
     work.mkdir(parents=True, exist_ok=True)
     try:
         t0 = time.perf_counter()
-        voc = vocabulary or Vocabulary.train(protocol.database, settings.tree, feature=settings.feature,
+        data = protocol.database if cluster is None else cluster.descriptors(protocol.database,
+                                                                              settings.feature)
+        voc = vocabulary or Vocabulary.train(data, settings.tree, feature=settings.feature,
                                              show_progress=show_progress)
         train_s = time.perf_counter() - t0
         db_path = work / "database.vtdb"
@@ -70,10 +93,15 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
             raise Error(describe(db_path, "already exists; give an empty --workdir"))
         voc.save(work / "vocabulary.vtv")
         t0 = time.perf_counter()
-        with Database.create(db_path, work / "vocabulary.vtv", settings.index) as db:
-            report = db.add(protocol.database, show_progress=show_progress)
+        vocab_file = work / "vocabulary.vtv"
+        made = Database.create(db_path, vocab_file, settings.index) if shards is None else \
+            ShardedDatabase.create(db_path, vocab_file, shards, settings.index)
+        with made as db:
+            extract = None if cluster is None else cluster.extract(db.vocabulary, db.config.beam)
+            report = db.add(protocol.database, show_progress=show_progress, extract=extract)
             add_ms = (time.perf_counter() - t0) / max(len(protocol.database), 1) * 1e3
-            answers = _answer(db, protocol, settings)
+            with nullcontext(db) if cluster is None else cluster.open(db_path) as searcher:
+                answers = _answer(db, protocol, settings, searcher)
     finally:
         if tmp is not None:
             tmp.cleanup()
@@ -98,9 +126,11 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
     return out
 
 
-def _answer(db: Database, protocol: Protocol, settings: Settings) -> _Answers:
+def _answer(db: Database | ShardedDatabase, protocol: Protocol, settings: Settings,
+            searcher: ImageIndex) -> _Answers:
     """Every query's full ranking (database indices), top-1 score, timings and, for homography
-    sequences with verification, the corner error of each verified homography."""
+    sequences with verification, the corner error of each verified homography; ``searcher``
+    answers the queries (``db`` itself, or the same database elsewhere)."""
     slot: dict[str, int] = {}
     for r in db.list():
         slot.setdefault(r["path"], r["id"])
@@ -122,7 +152,7 @@ def _answer(db: Database, protocol: Protocol, settings: Settings) -> _Answers:
             a.top1.append(-np.inf)
             continue
         t = time.perf_counter()
-        hits = db.query(feats, query)
+        hits = searcher.query(feats, query)
         a.query_s.append(time.perf_counter() - t)
         if settings.query.verify and protocol.homographies:
             for h in hits:
