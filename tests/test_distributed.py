@@ -79,7 +79,7 @@ def test_sharded_database_behaves_as_a_database(sharded, tmp_path, image_dir):
             s.remove([0])
 
 
-def test_dask_add_writes_the_local_database(ukb56d, tmp_path):
+def test_dask_add_writes_the_local_database(ukb56d, tmp_path, scheduler):
     """``add --dask local:2``: workers extract and quantise; the index is the local one."""
     images = [*ukb56d["images"][:24]]
     local, dist = tmp_path / "local", tmp_path / "dist"
@@ -95,7 +95,7 @@ def test_dask_add_writes_the_local_database(ukb56d, tmp_path):
                [{k: v for k, v in r.items() if k != "added_at"} for r in b.list()]
         for i in range(24):
             np.testing.assert_array_equal(a.keypoints(i)["desc"], b.keypoints(i)["desc"])
-    again = run("add", dist, *images, "--dask", "local:2")
+    again = run("add", dist, *images, "--dask", scheduler)  # hashed on the workers, nothing decoded
     assert "added 0 images" in again.stdout and "24 already indexed" in again.stdout
 
 
@@ -156,8 +156,8 @@ def test_dask_addresses_are_checked(tmp_path, ukb56d):
     assert out.returncode == 2 and "local:N" in out.stderr
 
 
-def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path):
-    """``evaluate --shards 3 --dask local:2``: the sample and the images extracted on the workers,
+def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path, scheduler):
+    """``evaluate --shards 3 --dask``: the sample and the images extracted on the workers,
     the queries answered by shard actors; the same tree, hence the same figures."""
     root = tmp_path / "ukb"
     root.mkdir()
@@ -165,7 +165,7 @@ def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path):
         (root / src.name).symlink_to(src)
     args = ("evaluate", "ukbench", root, "--depth", "3", "--json")
     plain = json.loads(run(*args).stdout)
-    spread = json.loads(run(*args, "--shards", "3", "--dask", "local:2").stdout)
+    spread = json.loads(run(*args, "--shards", "3", "--dask", scheduler).stdout)
     assert spread["settings"]["words"] == plain["settings"]["words"]
     for key in ("ns_score", "map", "recall@1"):
         assert spread[key] == pytest.approx(plain[key], abs=1e-6), key

@@ -62,8 +62,7 @@ def connect(address: str) -> Iterator:
             raise ParameterError(f"--dask {address}: give local or local:N with N >= 1 workers")
         workers = int(n) if n else os.cpu_count() or 1
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, scheduler_kwargs={"dashboard": False},
-                               silence_logs=logging.ERROR)
+                               dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
         client = Client(cluster)
         try:
             yield client
