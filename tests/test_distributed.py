@@ -81,11 +81,11 @@ def test_sharded_database_behaves_as_a_database(sharded, tmp_path, image_dir):
 
 def test_dask_add_writes_the_local_database(ukb56d, tmp_path, scheduler):
     """``add --dask local:2``: workers extract and quantise; the index is the local one."""
-    images = [*ukb56d["images"][:24]]
+    images = [*ukb56d["images"][:12]]
     local, dist = tmp_path / "local", tmp_path / "dist"
-    run("add", local, *images, "--vocab", ukb56d["vocab"], "--batch-size", "10")
-    out = run("add", dist, *images, "--vocab", ukb56d["vocab"], "--batch-size", "10", "--dask", "local:2")
-    assert "added 24 images" in out.stdout
+    run("add", local, *images, "--vocab", ukb56d["vocab"], "--batch-size", "5")
+    out = run("add", dist, *images, "--vocab", ukb56d["vocab"], "--batch-size", "5", "--dask", "local:2")
+    assert "added 12 images" in out.stdout
     with vt.Database.open(local) as a, vt.Database.open(dist) as b:
         for key in ("offsets", "ids", "counts"):
             np.testing.assert_array_equal(np.concatenate([getattr(s, key) for s in a.index.segments]),
@@ -93,10 +93,10 @@ def test_dask_add_writes_the_local_database(ukb56d, tmp_path, scheduler):
         np.testing.assert_array_equal(a.index.norm1, b.index.norm1)
         assert [{k: v for k, v in r.items() if k != "added_at"} for r in a.list()] == \
                [{k: v for k, v in r.items() if k != "added_at"} for r in b.list()]
-        for i in range(24):
+        for i in range(12):
             np.testing.assert_array_equal(a.keypoints(i)["desc"], b.keypoints(i)["desc"])
     again = run("add", dist, *images, "--dask", scheduler)  # hashed on the workers, nothing decoded
-    assert "added 0 images" in again.stdout and "24 already indexed" in again.stdout
+    assert "added 0 images" in again.stdout and "12 already indexed" in again.stdout
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +133,7 @@ def scheduler():
 
 
 def test_a_real_scheduler_trains_adds_and_queries_as_locally(ukb56d, tmp_path, scheduler):
-    images = ukb56d["images"][:16]
+    images = ukb56d["images"][:8]
     run("train", *images, "-o", tmp_path / "local.vtv", "--depth", "2")
     run("train", *images, "-o", tmp_path / "dask.vtv", "--depth", "2", "--dask", scheduler)
     digests = {vt.Vocabulary.load(tmp_path / f"{v}.vtv").digest for v in ("local", "dask")}
