@@ -19,7 +19,7 @@ import numpy as np
 from .config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, default, from_dict, updated
 from .errors import Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly, describe
 from .features import Extracted, Features, extract, extract_many, extractor, work_scale
-from .features.decode import Upload, read_bytes, source_name
+from .features.decode import Upload, is_file, read_bytes, source_name
 from .index import InvertedFile, Segment, bag_of_words, top_k
 from .progress import progress
 from .storage import ImageRow, Store
@@ -198,13 +198,14 @@ class Database(ImageIndex):
     def writer(self, wait: float | None = None) -> Database:
         """A writable database on this one's directory that shares its (loaded) vocabulary: a
         long-lived reader, such as the service, takes the writer lock only while it writes.
-        Close it (or use ``with``) to release the lock; then :meth:`refresh` this one."""
+        Close it (or use ``with``) to release the lock; then :meth:`refresh` this one. It scores
+        with the database's own idf (what its stored norms follow), whatever :meth:`set_idf` set here."""
         wait = default(AddConfig, "wait") if wait is None else wait
         st = Store.open(self._st.root, writable=True, wait=wait)
         if st.header.get("vocabulary") != self._st.header.get("vocabulary"):
             st.close()
             raise FormatError(describe(st.where, "its vocabulary changed since it was opened; reopen it"))
-        return type(self)(st, self.vocabulary, self._idf)
+        return type(self)(st, self.vocabulary)
 
     @classmethod
     def open_or_create(cls, path: str | os.PathLike, vocabulary: Vocabulary | str | os.PathLike | None,
@@ -366,7 +367,7 @@ class Database(ImageIndex):
         new id)`` of the file paths whose earlier entries it replaced in the same commit. Uploads
         are kept (their bytes, their metadata) and never replace another entry."""
         st = self._writable()
-        files = [n for n, _, src in batch if not isinstance(src, Upload | bytes | bytearray | memoryview)]
+        files = [n for n, _, src in batch if is_file(src)]
         old = st.catalog.ids_of_paths(files)
         replace = sorted({i for ids in old.values() for i in ids})
         for _, res, src in batch:

@@ -14,6 +14,8 @@ from ..config import FeatureConfig
 from ..database import ImageIndex
 from ..errors import Error, ParameterError
 from ..vocab import Vocabulary
+from .extract import dask_extract, descriptors_on
+from .query import DaskDatabase
 
 
 class DaskWork:
@@ -25,20 +27,14 @@ class DaskWork:
 
     def descriptors(self, images: list, feature: FeatureConfig) -> Iterator[np.ndarray]:
         """The sample's descriptor arrays, extracted on the workers."""
-        from .extract import descriptors_on
-
         return descriptors_on(self.client, images, feature)
 
     def extract(self, vocabulary: Vocabulary, beam: int) -> Callable:
         """Extraction and quantisation on the workers, for :meth:`Database.add`."""
-        from .extract import dask_extract
-
         return dask_extract(self.client, vocabulary, beam)
 
     def open(self, path: str | os.PathLike) -> ImageIndex:
         """The database at ``path`` with its shards held by the workers."""
-        from .query import DaskDatabase
-
         return DaskDatabase(path, self.client)
 
 

@@ -13,14 +13,14 @@ import hashlib
 import logging
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import replace
 
 import cv2
 import numpy as np
 
 from ..config import FeatureConfig
-from ..errors import ImageError, describe
-from ..features import Extracted, decode, extract_gray, read_bytes
-from ..features.decode import source_name
+from ..errors import ImageError
+from ..features import Extracted, extract_one, read_bytes
 from ..vocab import Vocabulary
 
 log = logging.getLogger(__name__)
@@ -44,21 +44,16 @@ def _extract_chunk(sources: list, config: FeatureConfig, vocabulary: Vocabulary 
                    beam: int) -> list[Extracted | ImageError]:
     # a worker's threads are its share of the cores: OpenCV's own pool would oversubscribe them
     cv2.setNumThreads(1)
-    out: list[Extracted | ImageError] = []
-    for src in sources:
-        name = source_name(src)
-        try:
-            data = read_bytes(src)
-            f = extract_gray(decode(data, name, config.max_pixels), config, name)
-        except ImageError as e:
-            out.append(e)
-            continue
-        except cv2.error as e:
-            out.append(ImageError(describe(name, f"OpenCV failed: {str(e).strip().splitlines()[-1]}")))
-            continue
-        words = None if vocabulary is None else vocabulary.quantize(f.descriptors, beam)
-        out.append(Extracted(f, hashlib.sha256(data).hexdigest(), words))
-    return out
+    out = [extract_one(src, config) for src in sources]
+    if vocabulary is None:
+        return out
+    return [r if isinstance(r, ImageError) else
+            replace(r, words=vocabulary.quantize(r.features.descriptors, beam)) for r in out]
+
+
+def _window(client) -> int:
+    """Chunks in flight: four a worker."""
+    return 4 * max(len(client.scheduler_info()["workers"]), 1)
 
 
 def _in_order(client, chunks: list[list], fn, window: int, **kwargs) -> Iterator[list]:
@@ -76,7 +71,7 @@ def dask_extract(client, vocabulary: Vocabulary, beam: int) -> Callable:
     """An ``extract`` for :meth:`Database.add`: hashes on the workers first (content already
     indexed is never decoded), then features and word ids of the rest."""
     voc = client.scatter(vocabulary, broadcast=True, hash=False)
-    window = 4 * max(len(client.scheduler_info()["workers"]), 1)
+    window = _window(client)
 
     def extract(sources: Iterable, config: FeatureConfig, workers: int | None,
                 skip: Callable[[str], bool] | None) -> Iterator[tuple[object, Extracted | ImageError]]:
@@ -107,7 +102,7 @@ def descriptors_on(client, images: list, config: FeatureConfig) -> Iterator[np.n
     :meth:`Vocabulary.train`: the same sample, hence the same tree, as a local run); bad images
     are logged and skipped."""
     chunks = [images[i: i + CHUNK] for i in range(0, len(images), CHUNK)]
-    window = 4 * max(len(client.scheduler_info()["workers"]), 1)
+    window = _window(client)
     skipped = 0
     for part in _in_order(client, chunks, _extract_chunk, window, config=config, vocabulary=None, beam=1):
         for res in part:

@@ -28,13 +28,21 @@ class Extracted:
     words: np.ndarray | None = None
 
 
-def _extract_hashed(source, config: FeatureConfig, skip: Callable[[str], bool] | None) -> Extracted:
-    data = read_bytes(source)
-    sha = hashlib.sha256(data).hexdigest()
-    if skip is not None and skip(sha):
-        return Extracted(None, sha)
-    name = source_name(source)
-    return Extracted(extract_gray(decode(data, name, config.max_pixels), config, name), sha)
+def extract_one(source, config: FeatureConfig,
+                skip: Callable[[str], bool] | None = None) -> Extracted | ImageError:
+    """One image's features and sha256 (features None when ``skip(sha256)``), or the
+    :class:`ImageError` it gave (OpenCV's own failures included)."""
+    try:
+        data = read_bytes(source)
+        sha = hashlib.sha256(data).hexdigest()
+        if skip is not None and skip(sha):
+            return Extracted(None, sha)
+        name = source_name(source)
+        return Extracted(extract_gray(decode(data, name, config.max_pixels), config, name), sha)
+    except ImageError as e:
+        return e
+    except cv2.error as e:
+        return ImageError(describe(source, f"OpenCV failed: {str(e).strip().splitlines()[-1]}"))
 
 
 def extract_many(
@@ -55,17 +63,10 @@ def extract_many(
     pending: deque = deque()
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for src in sources:
-            pending.append((src, pool.submit(_extract_hashed, src, config, skip)))
+            pending.append((src, pool.submit(extract_one, src, config, skip)))
             if len(pending) >= 2 * workers:
-                yield _result(*pending.popleft())
+                src, future = pending.popleft()
+                yield src, future.result()
         while pending:
-            yield _result(*pending.popleft())
-
-
-def _result(src, future) -> tuple[object, Extracted | ImageError]:
-    try:
-        return src, future.result()
-    except ImageError as e:
-        return src, e
-    except cv2.error as e:
-        return src, ImageError(describe(src, f"OpenCV failed: {str(e).strip().splitlines()[-1]}"))
+            src, future = pending.popleft()
+            yield src, future.result()

@@ -39,6 +39,11 @@ class Upload:
         return f"Upload({self.name!r}, {len(self.data)} bytes)"
 
 
+def is_file(source: object) -> bool:
+    """Whether an image source is a path (not bytes or an :class:`Upload`)."""
+    return not isinstance(source, Upload | bytes | bytearray | memoryview)
+
+
 def source_name(source: object) -> object:
     """What error messages call an image given as a path, as bytes or as an :class:`Upload`."""
     if isinstance(source, Upload):

@@ -26,7 +26,7 @@ from ..config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, default,
 from ..database import AddReport, Database, Hit, ImageIndex, new_content
 from ..errors import Busy, FormatError, NotFound, ParameterError, ReadOnly, describe
 from ..features import Extracted, Features, extract_many
-from ..features.decode import Upload
+from ..features.decode import Upload, is_file
 from ..index import weights
 from ..storage.manifest import read_manifest, shard_name, share_file, write_manifest
 from ..storage.store import VOCABULARY, Exists, now
@@ -167,9 +167,6 @@ class ShardedDatabase(ImageIndex):
     def _gid(self, shard: int, local: int) -> int:
         return int(local) * self.n_shards + shard
 
-    def _split(self, ids: Iterable[int]) -> dict[int, list[int]]:
-        return split_ids(ids, self.n_shards)
-
     def _shard_of(self, image_id: int) -> tuple[Database, int]:
         if int(image_id) < 0:
             raise NotFound(f"{self.root}: no image with id {image_id}")
@@ -183,7 +180,7 @@ class ShardedDatabase(ImageIndex):
                                                "ShardedDatabase.open(path, writable=True)"))
 
     @contextmanager
-    def _writers(self, wait: float) -> Iterator[dict[int, Database]]:
+    def _writers(self) -> Iterator[dict[int, Database]]:
         """Writers opened on demand (see :meth:`_writer`), all closed at the end."""
         open_: dict[int, Database] = {}
         try:
@@ -195,7 +192,7 @@ class ShardedDatabase(ImageIndex):
 
     def _writer(self, writers: dict[int, Database], shard: int, wait: float) -> Database:
         if shard not in writers:
-            writers[shard] = Database.open(self.root / shard_name(shard), writable=True, wait=wait)
+            writers[shard] = self.shards[shard].writer(wait)
         return writers[shard]
 
     def _free_shard(self, writers: dict[int, Database], sizes: list[int], wait: float) -> int:
@@ -225,7 +222,7 @@ class ShardedDatabase(ImageIndex):
         report = AddReport()
         results = (extract or extract_many)(images, self.vocabulary.feature, config.workers,
                                             known.__contains__)
-        with self._writers(config.wait) as writers:
+        with self._writers() as writers:
             sizes = [len(s) for s in self.shards]
             for batch in new_content(results, known, report, config.batch_size, len(images), show_progress):
                 self._index(batch, report, writers, sizes, config.wait)
@@ -234,7 +231,7 @@ class ShardedDatabase(ImageIndex):
     def _index(self, batch: list[tuple[str, Extracted, object]], report: AddReport,
                writers: dict[int, Database], sizes: list[int], wait: float) -> None:
         """Deal a batch over the shards and commit each shard's part; ids in input order."""
-        files = [n for n, _, src in batch if not isinstance(src, Upload | bytes | bytearray | memoryview)]
+        files = [n for n, _, src in batch if is_file(src)]
         holder = {p: s for s, shard in enumerate(self.shards)
                   for p, ids in shard.ids_of(files).items() if ids}
         parts: dict[int, list[int]] = {}
@@ -262,7 +259,7 @@ class ShardedDatabase(ImageIndex):
             raise ParameterError("add_features: features, paths (and words) differ in length")
         hashes = sha256 or [""] * len(paths)
         out: dict[int, int] = {}
-        with self._writers(self.wait) as writers:
+        with self._writers() as writers:
             sizes = [len(s) for s in self.shards]
             parts: dict[int, list[int]] = {}
             for k in range(len(paths)):
@@ -281,13 +278,13 @@ class ShardedDatabase(ImageIndex):
         self._need_writable()
         ids = sorted({int(i) for i in ids})
         missing = [i for i in ids if i < 0]
-        for s, local in self._split(i for i in ids if i >= 0).items():
+        for s, local in split_ids((i for i in ids if i >= 0), self.n_shards).items():
             have = self.shards[s].paths(local)
             missing += [self._gid(s, i) for i in local if i not in have]
         if missing:
             raise NotFound(f"{self.root}: no image with id {', '.join(map(str, sorted(missing)))}")
-        with self._writers(self.wait) as writers:
-            for s, local in self._split(ids).items():
+        with self._writers() as writers:
+            for s, local in split_ids(ids, self.n_shards).items():
                 self._writer(writers, s, self.wait).remove(local)
 
     # ------------------------------------------------------------------ reading
@@ -318,7 +315,7 @@ class ShardedDatabase(ImageIndex):
 
     def paths(self, ids: Sequence[int]) -> dict[int, str]:
         out: dict[int, str] = {}
-        for s, local in self._split(i for i in ids if int(i) >= 0).items():
+        for s, local in split_ids((i for i in ids if int(i) >= 0), self.n_shards).items():
             out.update((self._gid(s, i), p) for i, p in self.shards[s].paths(local).items())
         return out
 
@@ -350,14 +347,11 @@ class ShardedDatabase(ImageIndex):
 
     # ------------------------------------------------------------------ querying
 
-    def _max_local(self, max_id: int | None, shard: int) -> int | None:
-        return local_max_id(max_id, shard, self.n_shards)
-
     def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
                max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
         """As :meth:`Database.scores`, indexed by global id."""
-        parts = [s.scores(words, score=score, stop_words=stop_words, max_id=self._max_local(max_id, k),
-                          unmatched=unmatched) for k, s in enumerate(self.shards)]
+        parts = [s.scores(words, score=score, stop_words=stop_words, unmatched=unmatched,
+                          max_id=local_max_id(max_id, k, self.n_shards)) for k, s in enumerate(self.shards)]
         out = np.full(max(len(p) for p in parts) * self.n_shards, -np.inf, np.float32)
         for k, p in enumerate(parts):
             out[np.arange(len(p)) * self.n_shards + k] = p
@@ -368,7 +362,7 @@ class ShardedDatabase(ImageIndex):
         config = updated(config, QueryConfig, changes)
         hits = []
         for k, s in enumerate(self.shards):
-            part = s.query_words(words, config, max_id=self._max_local(config.max_id, k))
+            part = s.query_words(words, config, max_id=local_max_id(config.max_id, k, self.n_shards))
             hits += [Hit(self._gid(k, h.id), h.path, h.score) for h in part]
         hits.sort(key=lambda h: (-h.score, h.id))
         return hits[: config.top]
@@ -377,7 +371,7 @@ class ShardedDatabase(ImageIndex):
                config: VerifyConfig | None = None) -> dict[int, Verification]:
         """Verification by the shard that holds each candidate's keypoints."""
         out: dict[int, Verification] = {}
-        for s, local in self._split(ids).items():
+        for s, local in split_ids(ids, self.n_shards).items():
             done = self.shards[s].verify(features, words, local, config)
             out.update((self._gid(s, i), v) for i, v in done.items())
         return {int(i): out[int(i)] for i in ids}
