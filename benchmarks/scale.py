@@ -58,20 +58,24 @@ def save(inv: InvertedFile, root: Path) -> tuple[list[Path], Path]:
 
 
 def reopen(n_words: int, segs: list[Path], state: Path) -> InvertedFile:
-    segments = [Segment(**container.read(p, ARRAY_MAGIC)[1]) for p in segs]
+    segments = [Segment.from_arrays(container.read(p, ARRAY_MAGIC)[1], n_words) for p in segs]
     a = container.read(state, ARRAY_MAGIC)[1]
     return InvertedFile(n_words, "tf-idf", segments, a["n_features"], a["alive"], a["df"],
                         norms=(a["norm1"], a["norm2"]))
 
 
-def time_queries(fn, queries) -> float:
-    fn(queries[0])  # warm-up (JIT, page cache)
-    ts = []
+def time_queries(fns: dict, queries) -> dict[str, float]:
+    """Median milliseconds per query of each function; each query runs through all of them in
+    turn, so a busy spell of the (shared) machine weighs on every method alike."""
+    for fn in fns.values():
+        fn(queries[0])  # warm-up (JIT, page cache)
+    ts: dict[str, list[float]] = {name: [] for name in fns}
     for q in queries:
-        t = time.perf_counter()
-        fn(q)
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn(q)
+            ts[name].append(time.perf_counter() - t)
+    return {name: statistics.median(v) * 1e3 for name, v in ts.items()}
 
 
 def main() -> None:
@@ -103,21 +107,21 @@ def main() -> None:
 
         queries = [bag_of_words(zipf_words(rng, cdf, perm, args.words_per_image))
                    for _ in range(args.queries)]
-        exact = time_queries(lambda q: top_k(inv.scores(*q), 10), queries)
-        stopped = time_queries(lambda q: top_k(inv.scores(*q, stop_words=stop), 10), queries)
         touched = statistics.median(
-            float(sum(np.diff(s.offsets)[q[0]].sum() for s in inv.segments)) for q in queries[:20]
+            float(sum((e - b).sum() for s in inv.segments for blk in s.blocks()
+                      for b, e, _, _ in [blk.ranges(q[0], args.vocabulary)]))
+            for q in queries[:20]
         )
 
         # the same postings and weights as a plain scipy.sparse (V x N) CSR matrix
         import scipy.sparse as sp
 
-        s = inv.segments[0]
-        word_of = np.repeat(np.arange(args.vocabulary), np.diff(s.offsets))
-        data = (np.asarray(s.counts, np.float32) * inv.g[word_of] * inv.scale("dot")[s.ids])
-        mat = sp.csr_matrix((data, np.asarray(s.ids), np.asarray(s.offsets)),
-                            shape=(args.vocabulary, inv.n_slots))
-        del word_of, data
+        flat = [b.expand(args.vocabulary) for s in inv.segments for b in s.blocks()]
+        words, ids, counts = (np.concatenate([f[i] for f in flat]) for i in range(3))
+        del flat
+        data = counts.astype(np.float32) * inv.g[words] * inv.scale("dot")[ids]
+        mat = sp.csr_matrix((data, (words, ids)), shape=(args.vocabulary, inv.n_slots))
+        del words, ids, counts, data
 
         def scipy_query(q):
             w, c = q
@@ -125,7 +129,12 @@ def main() -> None:
                                 w, [0, len(w)]), shape=(1, args.vocabulary))
             return top_k((qv @ mat).toarray()[0], 10)
 
-        scipy_ms = time_queries(scipy_query, queries)
+        ms = time_queries({
+            "exact": lambda q: top_k(inv.scores(*q), 10),
+            "stoplist": lambda q: top_k(inv.scores(*q, stop_words=stop), 10),
+            "scipy": scipy_query,
+        }, queries)
+        exact, stopped, scipy_ms = ms["exact"], ms["stoplist"], ms["scipy"]
 
     out = {
         "images": args.images, "words_per_image": args.words_per_image,

@@ -103,19 +103,25 @@ def kmeans_one(x: np.ndarray, k: int, max_iter: int, tol: float, u: np.ndarray):
     return c, labels
 
 
-def build_csr(words, images, counts, n_words):
-    """Reference of ``build_csr``: stable sort of postings by word."""
-    order = np.argsort(words, kind="stable")
-    offsets = np.zeros(n_words + 1, dtype=np.int64)
-    np.add.at(offsets, words + 1, 1)
-    return np.cumsum(offsets), images[order].astype(np.int32), counts[order].astype(np.uint16)
+def build_csr(keys, ids, counts, n_keys):
+    """Reference of ``build_csr``: stable sort of postings by key."""
+    order = np.argsort(keys, kind="stable")
+    offsets = np.zeros(n_keys + 1, dtype=np.int64)
+    np.add.at(offsets, keys + 1, 1)
+    return np.cumsum(offsets), ids[order], counts[order]
 
 
-def vote(n_images, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
+def expand(offsets, ids, counts, base, n_words, chunk):
+    """Reference of ``expand``: key ``k`` is word ``k % n_words`` of chunk ``k // n_words``."""
+    keys = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+    return keys % n_words, base + (keys // n_words) * chunk + ids.astype(np.int64), counts
+
+
+def vote(n_images, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, kind):
     """Reference of ``vote``: the summed per-image score terms (float64)."""
     acc = np.zeros(n_images)
-    for s, e, q, g in zip(starts, ends, qw, gw, strict=True):
-        j = ids[s:e]
+    for s, e, f, q, g in zip(starts, ends, firsts, qw, gw, strict=True):
+        j = f + ids[s:e].astype(np.int64)
         d = (g * counts[s:e].astype(np.float64) if use_count else np.full(e - s, g)) * img_scale[j]
         if kind == L1:
             term = np.minimum(q, d)

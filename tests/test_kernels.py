@@ -7,6 +7,7 @@ import pytest
 import reference
 
 from vocabtree import Vocabulary, kernels
+from vocabtree.index.postings import CHUNK
 from vocabtree.vocab import kmeans, kmeans_segments
 
 
@@ -74,35 +75,63 @@ def test_descend_matches_reference(width):
 
 def test_build_csr_matches_reference():
     rng = np.random.default_rng(3)
-    words = rng.integers(0, 50, 1000).astype(np.int32)
-    images = np.sort(rng.integers(0, 30, 1000)).astype(np.int32)
-    counts = rng.integers(1, 9, 1000).astype(np.uint16)
-    got = kernels.build_csr(words, images, counts, 50)
-    want = reference.build_csr(words, images, counts, 50)
+    keys = rng.integers(0, 50, 1000).astype(np.int64)
+    ids = np.sort(rng.integers(0, 30, 1000)).astype(np.uint16)
+    counts = rng.integers(1, 9, 1000).astype(np.uint8)
+    got = kernels.build_csr(keys, ids, counts, 50)
+    want = reference.build_csr(keys, ids, counts, 50)
     for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(g, w)
+        assert g.dtype == w.dtype
+
+
+def _chunked(rng, n_words, n_img, n, base):
+    """Random postings in the chunked layout (several chunks) and their flat form."""
+    words = rng.integers(0, n_words, n).astype(np.int32)
+    images = np.sort(rng.integers(base, base + n_img, n))
+    counts = rng.integers(1, 5, n).astype(np.uint8)
+    rel = images - base
+    keys = (rel // CHUNK) * n_words + words
+    offsets, ids, cnt = kernels.build_csr(keys, (rel % CHUNK).astype(np.uint16), counts,
+                                          (int(rel.max()) // CHUNK + 1) * n_words)
+    return (offsets, ids, cnt), (words, images, counts)
+
+
+def test_expand_and_norms_match_reference():
+    rng = np.random.default_rng(4)
+    n_words, base = 40, 1000
+    (offsets, ids, cnt), _ = _chunked(rng, n_words, 3 * CHUNK, 5000, base)
+    got = kernels.expand(offsets, ids, cnt, base, n_words, CHUNK)
+    for g, w in zip(got, reference.expand(offsets, ids, cnt, base, n_words, CHUNK), strict=True):
+        np.testing.assert_array_equal(g, w)
+    words, images, counts = got
+    factor = rng.random(n_words) + 0.5
+    n1, n2 = np.zeros(base + 3 * CHUNK), np.zeros(base + 3 * CHUNK)
+    kernels.accumulate_norms(offsets, ids, cnt, base, n_words, CHUNK, factor, True, n1, n2)
+    v = factor[words] * counts
+    np.testing.assert_allclose(n1, np.bincount(images, v, len(n1)))
+    np.testing.assert_allclose(n2, np.bincount(images, v * v, len(n2)))
 
 
 @pytest.mark.parametrize("kind", [0, 1, 2, 3, 4, 5])
 @pytest.mark.parametrize("use_count", [True, False])
 def test_vote_matches_reference(kind, use_count):
     rng = np.random.default_rng(kind)
-    n_words = 60
-    n_img = 20000
-    words = rng.integers(0, n_words, 20000).astype(np.int32)
-    images = np.sort(rng.integers(0, n_img, 20000)).astype(np.int32)
-    counts = rng.integers(1, 5, 20000).astype(np.uint16)
-    offsets, ids, cnt = kernels.build_csr(words, images, counts, n_words)
+    n_words, base = 60, 7
+    n_img = 2 * CHUNK + 5000  # three chunks
+    (offsets, ids, cnt), _ = _chunked(rng, n_words, n_img, 20000, base)
     qwords = rng.choice(n_words, 25, replace=False)
-    qw = rng.random(25).astype(np.float32) + 0.01
-    gw = rng.random(25).astype(np.float32) + 0.1
-    scale = (rng.random(n_img) + 0.1).astype(np.float32) / 10
-    want = reference.vote(
-        n_img, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind
-    )
+    keys = (np.arange(3)[:, None] * n_words + qwords).ravel()
+    firsts = np.repeat(base + CHUNK * np.arange(3), 25)
+    qw = np.tile(rng.random(25).astype(np.float32) + 0.01, 3)
+    gw = np.tile(rng.random(25).astype(np.float32) + 0.1, 3)
+    scale = (rng.random(base + n_img) + 0.1).astype(np.float32) / 10
+    want = reference.vote(base + n_img, offsets[keys], offsets[keys + 1], firsts, qw, gw, ids, cnt,
+                          scale, use_count, kind)
     for threads in (1, 2, 3):
-        acc = np.zeros((threads, n_img), np.float32)
-        kernels.vote(acc, offsets[qwords], offsets[qwords + 1], qw, gw, ids, cnt, scale, use_count, kind)
+        acc = np.zeros((threads, base + n_img), np.float32)
+        kernels.vote(acc, offsets[keys], offsets[keys + 1], firsts, qw, gw, ids, cnt, scale,
+                     use_count, kind)
         np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)
 
 

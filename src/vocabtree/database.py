@@ -308,8 +308,13 @@ class Database(ImageIndex):
         st = self._st
         gen = st.generation
         self._segment_names = list(gen["segments"])
-        segments = [Segment(**st.files.read(n)) for n in self._segment_names]
         n_words = self.vocabulary.n_nodes
+        segments = []
+        for name in self._segment_names:
+            try:
+                segments.append(Segment.from_arrays(st.files.read(name), n_words))
+            except ValueError as e:
+                raise FormatError(describe(st.files.path(name), str(e))) from None
         if gen["state"] is None:
             self.index = InvertedFile(n_words, self.config.weighting, segments, idf=self._idf)
             return
@@ -321,7 +326,7 @@ class Database(ImageIndex):
                                       a["alive"], a["df"], norms=norms, idf=self._idf)
         except (KeyError, ValueError):
             raise FormatError(describe(st.files.path(gen["state"]), "damaged state file")) from None
-        if len(self.index.df) != n_words or any(len(s.offsets) != n_words + 1 for s in segments):
+        if len(self.index.df) != n_words:
             raise FormatError(describe(st.where, "index does not match its vocabulary"))
 
     def _writable(self) -> Store:

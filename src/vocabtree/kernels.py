@@ -467,42 +467,62 @@ def kmeans_segments_hamming(x, lo, hi, k, max_iter, uniforms):
 
 
 @nb.njit(cache=True)
-def build_csr(words, images, counts, n_words):
-    """Counting sort of postings by word; postings of a word keep their input order."""
-    offsets = np.zeros(n_words + 1, dtype=np.int64)
-    for p in range(words.shape[0]):
-        offsets[words[p] + 1] += 1
-    for w in range(n_words):
-        offsets[w + 1] += offsets[w]
+def build_csr(keys, ids, counts, n_keys):
+    """Counting sort of postings by key; postings of a key keep their input order (and dtypes)."""
+    offsets = np.zeros(n_keys + 1, dtype=np.int64)
+    for p in range(keys.shape[0]):
+        offsets[keys[p] + 1] += 1
+    for k in range(n_keys):
+        offsets[k + 1] += offsets[k]
     fill = offsets[:-1].copy()
-    out_ids = np.empty(words.shape[0], dtype=np.int32)
-    out_counts = np.empty(words.shape[0], dtype=np.uint16)
-    for p in range(words.shape[0]):
-        q = fill[words[p]]
-        out_ids[q] = images[p]
+    out_ids = np.empty_like(ids)
+    out_counts = np.empty_like(counts)
+    for p in range(keys.shape[0]):
+        q = fill[keys[p]]
+        out_ids[q] = ids[p]
         out_counts[q] = counts[p]
-        fill[words[p]] = q + 1
+        fill[keys[p]] = q + 1
     return offsets, out_ids, out_counts
 
 
 @nb.njit(cache=True)
-def accumulate_norms(offsets, ids, counts, word_factor, use_count, norm1, norm2):
-    """Add each posting's weight ``f(count) * word_factor[w]`` to its image's L1 and L2 sums."""
-    for w in range(offsets.shape[0] - 1):
-        g = word_factor[w]
-        for p in range(offsets[w], offsets[w + 1]):
+def expand(offsets, ids, counts, base, n_words, chunk):
+    """The postings of a chunked CSR block as flat ``(words int32, image ids int64, counts
+    uint32)``, in storage order. Key ``k`` holds word ``k % n_words`` of images
+    ``base + (k // n_words) * chunk + ids[p]``."""
+    n = ids.shape[0]
+    words = np.empty(n, np.int32)
+    images = np.empty(n, np.int64)
+    out_counts = np.empty(n, np.uint32)
+    for k in range(offsets.shape[0] - 1):
+        first = base + (k // n_words) * chunk
+        for p in range(offsets[k], offsets[k + 1]):
+            words[p] = k % n_words
+            images[p] = first + ids[p]
+            out_counts[p] = counts[p]
+    return words, images, out_counts
+
+
+@nb.njit(cache=True)
+def accumulate_norms(offsets, ids, counts, base, n_words, chunk, word_factor, use_count, norm1, norm2):
+    """Add each posting's weight ``f(count) * word_factor[w]`` to its image's L1 and L2 sums
+    (postings in the chunked layout of :func:`expand`)."""
+    for k in range(offsets.shape[0] - 1):
+        g = word_factor[k % n_words]
+        first = base + (k // n_words) * chunk
+        for p in range(offsets[k], offsets[k + 1]):
             v = g * counts[p] if use_count else g
-            j = ids[p]
+            j = first + ids[p]
             norm1[j] += v
             norm2[j] += v * v
 
 
 @nb.njit(cache=True, fastmath=True)
-def _vote_range(kind, row, ids, counts, p0, p1, q, g, img_scale, use_count):
-    # float32 throughout: mixing in the uint16 count would promote to float64 and halve the speed
+def _vote_range(kind, row, ids, counts, p0, p1, first, q, g, img_scale, use_count):
+    # float32 throughout: mixing in the integer count would promote to float64 and halve the speed
     le = np.log(np.float32(np.finfo(np.float32).eps))
     for p in range(p0, p1):
-        j = nb.uint32(ids[p])  # unsigned: no negative-index wraparound check
+        j = first + nb.uint32(ids[p])  # unsigned: no negative-index wraparound check
         d = (g * np.float32(counts[p]) if use_count else g) * img_scale[j]
         if kind == L1:
             row[j] += min(q, d)
@@ -517,14 +537,15 @@ def _vote_range(kind, row, ids, counts, p0, p1, q, g, img_scale, use_count):
 
 
 @nb.njit(cache=True, parallel=True)
-def vote(acc, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
+def vote(acc, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, kind):
     """Accumulate the per-word score terms of a query into ``acc (T, N)``, one row per part.
 
-    For query word ``i`` the postings ``ids/counts[starts[i]:ends[i]]`` (image ids ascending) are
-    visited; a posting of image ``j`` has database weight ``d = f(count) * gw[i] * img_scale[j]``
-    and adds ``term(qw[i], d)`` to ``acc[t, j]``. Every word's postings are cut into T equal
-    parts, thread t taking part t: the load is even, and since ids ascend, each thread works in
-    its own stretch of images (its accumulators stay in cache). The caller sums the rows.
+    Range ``i`` is the postings ``ids/counts[starts[i]:ends[i]]`` of one query word (image ids
+    ``firsts[i] + ids[p]``, ascending); a posting of image ``j`` has database weight
+    ``d = f(count) * gw[i] * img_scale[j]`` and adds ``term(qw[i], d)`` to ``acc[t, j]``. Every
+    range is cut into T equal parts, thread t taking part t: the load is even, and since ids
+    ascend, each thread works in its own stretch of images (its accumulators stay in cache).
+    The caller sums the rows.
     """
     n_threads = acc.shape[0]
     for t in nb.prange(n_threads):
@@ -534,5 +555,5 @@ def vote(acc, starts, ends, qw, gw, ids, counts, img_scale, use_count, kind):
             p0 = starts[i] + length * t // n_threads
             p1 = starts[i] + length * (t + 1) // n_threads
             if p0 < p1:
-                _vote_range(kind, row, ids, counts, p0, p1, np.float32(qw[i]), np.float32(gw[i]),
-                            img_scale, use_count)
+                _vote_range(kind, row, ids, counts, p0, p1, nb.uint32(firsts[i]), np.float32(qw[i]),
+                            np.float32(gw[i]), img_scale, use_count)

@@ -13,7 +13,7 @@ from .. import kernels
 from ..config import IndexConfig
 from ..errors import ParameterError
 from . import weights
-from .postings import Segment
+from .postings import CHUNK, Segment
 from .scores import SCORES
 
 #: Segments are merged into one when there are more than this many.
@@ -95,7 +95,9 @@ class InvertedFile:
         norm2 = np.zeros(self.n_slots, np.float64)
         use_count = weights.uses_count(self.weighting)
         for s in self.segments:
-            kernels.accumulate_norms(s.offsets, s.ids, s.counts, g, use_count, norm1, norm2)
+            for b in s.blocks():
+                kernels.accumulate_norms(b.offsets, b.ids, b.counts, b.base, self.n_words, CHUNK, g,
+                                         use_count, norm1, norm2)
         self._set_weights(norm1.astype(np.float32), norm2.astype(np.float32))
 
     def _set_weights(self, norm1: np.ndarray, norm2: np.ndarray) -> None:
@@ -186,8 +188,10 @@ class InvertedFile:
         acc = np.zeros((VOTE_PARTS, self.n_slots), np.float32)
         img_scale = self.scale(score)
         for s in self.segments:
-            kernels.vote(acc, s.offsets[vw], s.offsets[vw + 1], vq, vg, s.ids, s.counts, img_scale,
-                          counting, sc.kernel)
+            for b in s.blocks():
+                starts, ends, firsts, i = b.ranges(vw, self.n_words)
+                kernels.vote(acc, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
+                             counting, sc.kernel)
         raw = acc.sum(axis=0)
         out = sc.finish(raw, q).astype(np.float32)
         if unmatched is not None:

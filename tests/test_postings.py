@@ -1,0 +1,91 @@
+"""Postings segments: the chunked 3-byte layout holds exactly the postings it was given."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vocabtree.index import InvertedFile, Segment, bag_of_words
+from vocabtree.index.postings import CHUNK, NARROW_MAX
+
+
+def _flat(seg: Segment, n_words: int) -> tuple[np.ndarray, ...]:
+    """A segment's postings sorted by (word, image)."""
+    parts = [b.expand(n_words) for b in seg.blocks()]
+    words, images, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    order = np.lexsort((images, words))
+    return words[order], images[order], counts[order]
+
+
+def _postings(rng, n_words, n, hi, wide_every=0):
+    words = rng.integers(0, n_words, n).astype(np.int32)
+    images = rng.integers(0, hi, n)
+    key = np.unique(words.astype(np.int64) * hi + images)  # one posting per (word, image)
+    words, images = (key // hi).astype(np.int32), key % hi
+    counts = rng.integers(1, 9, len(key)).astype(np.uint32)
+    if wide_every:
+        extra = NARROW_MAX + rng.integers(0, 5000, len(counts[::wide_every]))
+        counts[::wide_every] += extra.astype(np.uint32)
+    return words, images, counts
+
+
+def test_layout_round_trips_across_chunks_and_wide_counts():
+    rng = np.random.default_rng(0)
+    n_words = 30
+    words, images, counts = _postings(rng, n_words, 4000, 3 * CHUNK + 17, wide_every=97)
+    seg = Segment.from_postings(words, images, counts, n_words)
+    assert seg.ids.dtype == np.uint16 and seg.counts.dtype == np.uint8
+    assert seg.wide is not None and seg.wide.counts.dtype == np.uint32
+    assert seg.n_chunks(n_words) == (images.max() - images.min()) // CHUNK + 1 >= 3
+    assert seg.n_postings == len(words)
+    for got, want in zip(_flat(seg, n_words), (words, images, counts), strict=True):
+        np.testing.assert_array_equal(got, want)
+    back = Segment.from_arrays(seg.arrays(), n_words)
+    for got, want in zip(_flat(back, n_words), (words, images, counts), strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_earlier_layout_is_converted_on_reading():
+    rng = np.random.default_rng(1)
+    n_words = 25
+    words, images, counts = _postings(rng, n_words, 500, 200)
+    order = np.lexsort((images, words))
+    legacy = {"offsets": np.concatenate([[0], np.cumsum(np.bincount(words, minlength=n_words))]),
+              "ids": images[order].astype(np.int32), "counts": counts[order].astype(np.uint16)}
+    seg = Segment.from_arrays(legacy, n_words)
+    for got, want in zip(_flat(seg, n_words), (words[order], images[order], counts[order]),
+                         strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_merge_keeps_live_postings_and_scores():
+    rng = np.random.default_rng(2)
+    n_words = 50
+    bows = []
+    for i in range(60):
+        w = rng.integers(0, n_words, 40)
+        if i % 7 == 0:
+            w = np.concatenate([w, np.full(NARROW_MAX + 3 * i, 5)])  # a count the narrow block cannot hold
+        bows.append(bag_of_words(w))
+    inv = InvertedFile(n_words)
+    for a in range(0, 60, 15):
+        inv.add(bows[a:a + 15])
+    inv.remove(np.array([3, 14, 15, 40]), [bows[i] for i in (3, 14, 15, 40)])
+    inv.refresh()
+    before = [inv.scores(*bows[q]) for q in (0, 7, 21)]
+    assert inv.maybe_compact(force=True) and len(inv.segments) == 1
+    inv.refresh()
+    seg = inv.segments[0]
+    assert seg.wide is not None
+    alive = [i for i in range(60) if i not in (3, 14, 15, 40)]
+    assert seg.n_postings == sum(len(bows[i][0]) for i in alive)
+    for q, want in zip((0, 7, 21), before, strict=True):
+        np.testing.assert_allclose(inv.scores(*bows[q]), want, rtol=1e-6)
+
+
+def test_bytes_per_posting_is_about_three():
+    rng = np.random.default_rng(3)
+    n_words = 1000
+    words, images, counts = _postings(rng, n_words, 200_000, 20_000)
+    seg = Segment.from_postings(words, images, counts, n_words)
+    size = sum(a.nbytes for a in seg.arrays().values())
+    assert size / len(words) < 3.1
