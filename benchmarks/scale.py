@@ -7,6 +7,13 @@ product over the same postings::
 
     python benchmarks/scale.py --images 100000 --words-per-image 1000 --vocabulary 1000000 \
         --queries 200 --json
+
+With ``--shards K --dask ADDRESS`` (``local:N`` or ``tcp://host:port``) it builds K such shards
+instead, each on a Dask worker inside an actor (the same index code, every shard its own images
+and seed, one word distribution), makes the idf global, and times queries through Dask: the
+query's words go to every shard, each votes and returns its top 10, the lists are merged here::
+
+    python benchmarks/scale.py --shards 4 --dask local:2 --images 100000 --json
 """
 
 from __future__ import annotations
@@ -64,6 +71,11 @@ def reopen(n_words: int, segs: list[Path], state: Path) -> InvertedFile:
                         norms=(a["norm1"], a["norm2"]))
 
 
+def postings_of(inv: InvertedFile, words: np.ndarray) -> float:
+    """Postings of ``words`` in the index (every image is alive here: its document frequency)."""
+    return float(inv.df[words].sum())
+
+
 def time_queries(fns: dict, queries) -> dict[str, float]:
     """Median milliseconds per query of each function; each query runs through all of them in
     turn, so a busy spell of the (shared) machine weighs on every method alike."""
@@ -78,6 +90,127 @@ def time_queries(fns: dict, queries) -> dict[str, float]:
     return {name: statistics.median(v) * 1e3 for name, v in ts.items()}
 
 
+class SyntheticShard:
+    """A Dask actor holding one synthetic shard, built, written and reopened on its worker."""
+
+    def __init__(self, args: argparse.Namespace, shard: int, root: str) -> None:
+        import os
+
+        import psutil
+
+        rng = np.random.default_rng(args.seed)
+        ranks = 1.0 / np.arange(1, args.vocabulary + 1)
+        self.cdf = np.cumsum(ranks) / ranks.sum()
+        self.perm = rng.permutation(args.vocabulary).astype(np.int32)  # shared by all shards
+        inv, self.build_s = build(args, np.random.default_rng([args.seed, shard + 1]), self.cdf, self.perm)
+        path = Path(root) / f"shard-{shard}"
+        path.mkdir(parents=True, exist_ok=True)
+        segs, state = save(inv, path)
+        self.disk = sum(f.stat().st_size for f in [*segs, state])
+        self.n_postings = inv.n_postings
+        del inv
+        self.inv = reopen(args.vocabulary, segs, state)
+        self.n_words = args.vocabulary
+        self.pid, self.process = os.getpid(), psutil.Process()
+
+    def describe(self) -> dict:
+        return {"images": self.inv.n_images, "postings": self.n_postings, "disk_bytes": self.disk,
+                "build_s": self.build_s, "pid": self.pid, "rss_bytes": self.process.memory_info().rss}
+
+    def frequencies(self) -> tuple[int, np.ndarray]:
+        return self.inv.n_images, self.inv.df.astype(np.int64)
+
+    def set_idf(self, idf: np.ndarray) -> None:
+        inv = self.inv
+        self.inv = InvertedFile(self.n_words, inv.weighting, inv.segments, inv.n_features, inv.alive,
+                                inv.df, idf=idf)
+
+    def ping(self) -> int:
+        return 0
+
+    def top(self, words: np.ndarray, counts: np.ndarray, k: int) -> tuple:
+        """Top ``k`` (local ids, scores), seconds spent, postings read."""
+        t = time.perf_counter()
+        scores = self.inv.scores(words, counts)
+        best = top_k(scores, k)
+        dt = time.perf_counter() - t
+        return best, scores[best], dt, postings_of(self.inv, words)
+
+
+def sharded(args: argparse.Namespace) -> dict:
+    """Build ``args.shards`` shards on the cluster and time queries through it."""
+    from vocabtree.distributed import connect
+    from vocabtree.index import weights
+
+    rng = np.random.default_rng(args.seed)
+    ranks = 1.0 / np.arange(1, args.vocabulary + 1)
+    cdf = np.cumsum(ranks) / ranks.sum()
+    perm = rng.permutation(args.vocabulary).astype(np.int32)
+    qrng = np.random.default_rng([args.seed, 0])
+    queries = [bag_of_words(zipf_words(qrng, cdf, perm, args.words_per_image)) for _ in range(args.queries)]
+    k_shards = args.shards
+    with tempfile.TemporaryDirectory() as tmp, connect(args.dask) as client:
+        n_workers = len(client.scheduler_info()["workers"])
+        t = time.perf_counter()
+        futures = [client.submit(SyntheticShard, args, k, tmp, actor=True, pure=False)
+                   for k in range(k_shards)]
+        actors = [f.result() for f in futures]
+        built_s = time.perf_counter() - t
+        freq = [f.result() for f in [a.frequencies() for a in actors]]
+        idf = weights.idf(np.sum([df for _, df in freq], axis=0), sum(n for n, _ in freq))
+        for f in [a.set_idf(idf) for a in actors]:
+            f.result()
+        shards = [f.result() for f in [a.describe() for a in actors]]
+
+        def query(q):
+            parts = [f.result() for f in [a.top(q[0], q[1], 10) for a in actors]]
+            hits = sorted(((-float(sc), int(i) * k_shards + k) for k, (ids, scs, _, _) in enumerate(parts)
+                           for i, sc in zip(ids, scs, strict=True)))[:10]
+            return hits, parts
+
+        query(queries[0])  # warm-up (JIT on every worker, page cache)
+        latency, slowest, busy, read = [], [], [], []
+        for q in queries:
+            t = time.perf_counter()
+            _, parts = query(q)
+            latency.append(time.perf_counter() - t)
+            slowest.append(max(p[2] for p in parts))
+            # the shards of one worker run one after another: the critical path is the busiest worker
+            by_worker: dict[int, float] = {}
+            for shard, p in zip(shards, parts, strict=True):
+                by_worker[shard["pid"]] = by_worker.get(shard["pid"], 0.0) + p[2]
+            busy.append(max(by_worker.values()))
+            read.append(sum(p[3] for p in parts) / k_shards)
+        pings = []
+        for _ in range(args.queries):
+            t = time.perf_counter()
+            for f in [a.ping() for a in actors]:
+                f.result()
+            pings.append(time.perf_counter() - t)
+        rss = {s["pid"]: s["rss_bytes"] for s in shards}
+
+    ms = statistics.median
+    return {
+        "shards": k_shards, "workers": n_workers, "images_per_shard": args.images,
+        "words_per_image": args.words_per_image, "vocabulary": args.vocabulary, "queries": args.queries,
+        "query_ms_median": round(ms(latency) * 1e3, 3),
+        "query_ms_p95": round(float(np.quantile(latency, 0.95)) * 1e3, 3),
+        "shard_vote_ms_median": round(ms(slowest) * 1e3, 3),
+        "busiest_worker_ms_median": round(ms(busy) * 1e3, 3),
+        "dask_overhead_ms_median": round(ms(np.array(latency) - np.array(busy)) * 1e3, 3),
+        "dask_round_trip_ms_median": round(ms(pings) * 1e3, 3),
+        "postings_read_per_shard_median": ms(read),
+        "postings_per_s_per_shard": round(ms(read) / ms(slowest)),
+        "disk_mb_per_shard": round(statistics.mean(s["disk_bytes"] for s in shards) / 1e6, 1),
+        "rss_mb_per_worker": round(statistics.mean(rss.values()) / 1e6, 1),
+        "bytes_per_posting": round(sum(s["disk_bytes"] for s in shards)
+                                   / sum(s["postings"] for s in shards), 3),
+        "index_images_per_s_per_worker": round(
+            args.images / statistics.mean(s["build_s"] for s in shards), 1),
+        "build_all_shards_s": round(built_s, 1),
+    }
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--images", type=int, default=100_000)
@@ -87,8 +220,14 @@ def main() -> None:
     p.add_argument("--stop-words", type=int, default=None,
                    help="most frequent words ignored for query_ms_median_stoplist (default V/100)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shards", type=int, default=0, help="build this many shards on a Dask cluster")
+    p.add_argument("--dask", default="local:2", help="the cluster for --shards: local:N or tcp://host:port")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
+    if args.shards:
+        out = sharded(args)
+        print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+        return
     stop = args.stop_words if args.stop_words is not None else args.vocabulary // 100
     rng = np.random.default_rng(args.seed)
     ranks = 1.0 / np.arange(1, args.vocabulary + 1)
@@ -107,22 +246,17 @@ def main() -> None:
 
         queries = [bag_of_words(zipf_words(rng, cdf, perm, args.words_per_image))
                    for _ in range(args.queries)]
-        touched = statistics.median(
-            float(sum((e - b).sum() for s in inv.segments for blk in s.blocks()
-                      for b, e, _, _ in [blk.ranges(q[0], args.vocabulary)]))
-            for q in queries[:20]
-        )
+        touched = statistics.median(postings_of(inv, q[0]) for q in queries[:20])
 
         # the same postings and weights as a plain scipy.sparse (V x N) CSR matrix
         import scipy.sparse as sp
 
-        flat = [b.expand(args.vocabulary) for s in inv.segments for b in s.blocks()]
+        flat = [s.postings(args.vocabulary) for s in inv.segments]
         words, ids, counts = (np.concatenate([f[i] for f in flat]) for i in range(3))
         del flat
         data = counts.astype(np.float32) * inv.g[words] * inv.scale("dot")[ids]
         mat = sp.csr_matrix((data, (words, ids)), shape=(args.vocabulary, inv.n_slots))
         del words, ids, counts, data
-
         def scipy_query(q):
             w, c = q
             qv = sp.csr_matrix((SCORES["dot"].query_weights(c, inv.g[w], True),
@@ -143,6 +277,7 @@ def main() -> None:
         "query_ms_median": round(exact, 3),
         "query_ms_median_stoplist": round(stopped, 3), "stop_words": stop,
         "scipy_sparse_ms_median": round(scipy_ms, 3),
+        "query_over_scipy": round(exact / scipy_ms, 3),
         "bytes_per_posting": round(seg_bytes / max(n_post, 1), 3),
         "open_s": round(open_s, 4), "build_s": round(build_s, 2),
     }

@@ -117,6 +117,12 @@ def expand(offsets, ids, counts, base, n_words, chunk):
     return keys % n_words, base + (keys // n_words) * chunk + ids.astype(np.int64), counts
 
 
+def expand_dense(words, dense, first):
+    """Reference of ``expand_dense``: the non-zero cells, by term then image."""
+    rows, cols = np.nonzero(dense)
+    return words[rows], first + cols.astype(np.int64), dense[rows, cols].astype(np.uint32)
+
+
 def vote(n_images, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, kind):
     """Reference of ``vote``: the summed per-image score terms (float64)."""
     acc = np.zeros(n_images)

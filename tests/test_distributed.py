@@ -156,6 +156,16 @@ def test_dask_addresses_are_checked(tmp_path, ukb56d):
     assert out.returncode == 2 and "local:N" in out.stderr
 
 
+def test_local_workers_keep_the_fast_allocator():
+    # Dask's nanny default MALLOC_TRIM_THRESHOLD_ slowed extraction in its workers by 30 %
+    from vocabtree.distributed import connect
+    from vocabtree.distributed.cluster import SLOW_MALLOC_SETTING
+
+    with connect("local:1") as client:
+        seen = client.run(lambda: __import__("os").environ.get(SLOW_MALLOC_SETTING, ""))
+    assert list(seen.values()) == [""]
+
+
 def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path, scheduler):
     """``evaluate --shards 3 --dask``: the sample and the images extracted on the workers,
     the queries answered by shard actors; the same tree, hence the same figures."""

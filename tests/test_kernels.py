@@ -115,6 +115,41 @@ def test_expand_and_norms_match_reference():
 
 @pytest.mark.parametrize("kind", [0, 1, 2, 3, 4, 5])
 @pytest.mark.parametrize("use_count", [True, False])
+def test_dense_kernels_match_reference(kind, use_count):
+    rng = np.random.default_rng(10 + kind)
+    n_terms, span, first = 12, 5000, 300
+    dense = (rng.integers(0, 4, (n_terms, span)) * (rng.random((n_terms, span)) < 0.4)).astype(np.uint8)
+    words = np.sort(rng.choice(50, n_terms, replace=False)).astype(np.int32)
+    got = kernels.expand_dense(words, dense, first)
+    want = reference.expand_dense(words, dense, first)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
+    flat_w, flat_i, flat_c = got
+    factor = rng.random(50) + 0.5
+    n1, n2 = np.zeros(first + span), np.zeros(first + span)
+    kernels.accumulate_norms_dense(words, dense, first, factor, use_count, n1, n2)
+    v = factor[flat_w] * (flat_c if use_count else 1)
+    np.testing.assert_allclose(n1, np.bincount(flat_i, v, len(n1)))
+    np.testing.assert_allclose(n2, np.bincount(flat_i, v * v, len(n2)))
+    rows = np.array([0, 3, 4, 11])
+    qw = rng.random(4).astype(np.float32) + 0.01
+    gw = rng.random(4).astype(np.float32) + 0.1
+    scale = (rng.random(first + span) + 0.1).astype(np.float32) / 10
+    # the same terms as postings: one range per term
+    sel = [np.nonzero(dense[r])[0] for r in rows]
+    ids = np.concatenate(sel).astype(np.int64)
+    cnt = np.concatenate([dense[r][s] for r, s in zip(rows, sel, strict=True)])
+    ends = np.cumsum([len(s) for s in sel])
+    want = reference.vote(first + span, ends - [len(s) for s in sel], ends, np.full(4, first), qw, gw,
+                          ids, cnt, scale, use_count, kind)
+    for threads in (1, 2, 3):
+        acc = np.zeros((threads, first + span), np.float32)
+        kernels.vote_dense(acc, rows, qw, gw, dense, first, scale, use_count, kind)
+        np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)
+
+
+@pytest.mark.parametrize("kind", [0, 1, 2, 3, 4, 5])
+@pytest.mark.parametrize("use_count", [True, False])
 def test_vote_matches_reference(kind, use_count):
     rng = np.random.default_rng(kind)
     n_words, base = 60, 7

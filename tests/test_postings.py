@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 from vocabtree.index import InvertedFile, Segment, bag_of_words
-from vocabtree.index.postings import CHUNK, NARROW_MAX
+from vocabtree.index.postings import CHUNK, DENSE_SHARE, NARROW_MAX
 
 
 def _flat(seg: Segment, n_words: int) -> tuple[np.ndarray, ...]:
     """A segment's postings sorted by (word, image)."""
-    parts = [b.expand(n_words) for b in seg.blocks()]
-    words, images, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
+    words, images, counts = seg.postings(n_words)
     order = np.lexsort((images, words))
     return words[order], images[order], counts[order]
 
@@ -42,6 +41,30 @@ def test_layout_round_trips_across_chunks_and_wide_counts():
     back = Segment.from_arrays(seg.arrays(), n_words)
     for got, want in zip(_flat(back, n_words), (words, images, counts), strict=True):
         np.testing.assert_array_equal(got, want)
+
+
+def test_frequent_terms_are_stored_dense():
+    rng = np.random.default_rng(5)
+    n_words, n_img = 40, 3000
+    words, images, counts = _postings(rng, n_words, 9000, n_img, wide_every=211)
+    # word 7 in every image, word 8 in one image of DENSE_SHARE - 1 (not quite dense)
+    extra = [(7, np.arange(n_img)), (8, np.arange(0, n_img, DENSE_SHARE + 1))]
+    keep = ~np.isin(words, [7, 8])
+    words, images, counts = words[keep], images[keep], counts[keep]
+    for w, ims in extra:
+        words = np.concatenate([words, np.full(len(ims), w, np.int32)])
+        images = np.concatenate([images, ims])
+        counts = np.concatenate([counts, rng.integers(1, 9, len(ims)).astype(np.uint32)])
+    order = np.lexsort((images, words))
+    words, images, counts = words[order], images[order], counts[order]
+    seg = Segment.from_postings(words, images, counts, n_words)
+    assert 7 in seg.dense_words and 8 not in seg.dense_words
+    assert seg.n_postings == len(words)
+    for got, want in zip(_flat(Segment.from_arrays(seg.arrays(), n_words), n_words),
+                         (words, images, counts), strict=True):
+        np.testing.assert_array_equal(got, want)
+    rows, hit = seg.dense_rows(np.array([3, 7, 8, 39], np.int32))
+    assert [int(seg.dense_words[r]) for r in rows] == [7] and hit.tolist() == [1]
 
 
 def test_earlier_layout_is_converted_on_reading():

@@ -70,6 +70,26 @@ def test_idf_guards():
     assert idf(np.array([0, 1, 4]), 4).tolist() == pytest.approx([np.log(4), np.log(4), 1e-3])
 
 
+@pytest.mark.parametrize("score", list(SCORES))
+def test_zero_fixed_idf_words_vote_nothing(score):
+    # a fixed idf (DBoW2's weights) can be 0; such words add nothing, even to chi2 and KL
+    fixed = np.ones(10, np.float32)
+    fixed[[0, 1]] = 0.0
+    bows = [bag_of_words(np.array([0, 1, 2 + i, 2 + i])) for i in range(4)]
+    inv = InvertedFile(10, idf=fixed)
+    inv.add(bows)
+    inv.refresh()
+    s = inv.scores(*bows[2], score=score)
+    assert np.all(np.isfinite(s)) and int(np.argmax(s)) == 2
+    if score == "dot":  # normalised by the feature count, which the zero-weight words are part of
+        return
+    without = InvertedFile(10, idf=fixed)
+    without.add([bag_of_words(np.array([2 + i, 2 + i])) for i in range(4)])
+    without.refresh()
+    np.testing.assert_allclose(s, without.scores(*bag_of_words(np.array([4, 4])), score=score),
+                               rtol=1e-6)
+
+
 def test_stop_words_drop_frequent_words():
     bows = [bag_of_words(np.array([0, 1, i + 2])) for i in range(5)]
     inv = InvertedFile(10)

@@ -517,11 +517,13 @@ def accumulate_norms(offsets, ids, counts, base, n_words, chunk, word_factor, us
             norm2[j] += v * v
 
 
-@nb.njit(cache=True, fastmath=True)
-def _vote_range(kind, row, ids, counts, p0, p1, first, q, g, img_scale, use_count):
-    # float32 throughout: mixing in the integer count would promote to float64 and halve the speed
+@nb.njit(cache=True, fastmath=True, inline="never")
+def _vote_range(kind, row, ids, counts, first, q, g, img_scale, use_count):
+    # float32 throughout: mixing in the integer count would promote to float64 and halve the speed.
+    # ``ids``/``counts`` are the range's slices: a loop from 0 compiles to faster code (30 % on
+    # the scale benchmark) than one over ``range(p0, p1)`` of the whole arrays
     le = np.log(np.float32(np.finfo(np.float32).eps))
-    for p in range(p0, p1):
+    for p in range(ids.shape[0]):
         j = first + nb.uint32(ids[p])  # unsigned: no negative-index wraparound check
         d = (g * np.float32(counts[p]) if use_count else g) * img_scale[j]
         if kind == L1:
@@ -555,5 +557,78 @@ def vote(acc, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, k
             p0 = starts[i] + length * t // n_threads
             p1 = starts[i] + length * (t + 1) // n_threads
             if p0 < p1:
-                _vote_range(kind, row, ids, counts, p0, p1, nb.uint32(firsts[i]), np.float32(qw[i]),
-                            np.float32(gw[i]), img_scale, use_count)
+                _vote_range(kind, row, ids[p0:p1], counts[p0:p1], nb.uint32(firsts[i]),
+                            np.float32(qw[i]), np.float32(gw[i]), img_scale, use_count)
+
+
+@nb.njit(cache=True, fastmath=True, inline="never")
+def _vote_dense_row(kind, row, counts, q, g, img_scale, use_count):
+    # slices from 0, no branch in the common scores: the loop compiles to SIMD code
+    le = np.log(np.float32(np.finfo(np.float32).eps))
+    for j in range(counts.shape[0]):
+        c = np.float32(counts[j])
+        d = (g * c if use_count else g * np.float32(c > 0)) * img_scale[j]
+        if kind == L1:
+            row[j] += min(q, d)
+        elif kind in (L2, DOT):
+            row[j] += q * d
+        elif kind == CHI2:
+            row[j] += q * d / (q + d)
+        elif kind == KL:
+            if c > 0:
+                row[j] += q * (le - np.log(d))
+        else:
+            row[j] += np.sqrt(q * d)
+
+
+@nb.njit(cache=True, parallel=True)
+def vote_dense(acc, rows, qw, gw, dense, first, img_scale, use_count, kind):
+    """Accumulate the votes of dense terms into ``acc (T, N)``: term ``i`` has count
+    ``dense[rows[i], k]`` (0: absent) in image ``first + k``. Thread t takes the t-th stretch of
+    the images, so every image's votes are summed in term order whatever the thread count."""
+    n_threads = acc.shape[0]
+    span = dense.shape[1]
+    for t in nb.prange(n_threads):
+        lo = span * t // n_threads
+        hi = span * (t + 1) // n_threads
+        row = acc[t, first + lo: first + hi]
+        scale = img_scale[first + lo: first + hi]
+        for i in range(rows.shape[0]):
+            _vote_dense_row(kind, row, dense[rows[i], lo:hi], np.float32(qw[i]), np.float32(gw[i]),
+                            scale, use_count)
+
+
+@nb.njit(cache=True)
+def expand_dense(words, dense, first):
+    """The postings of dense terms as flat ``(words int32, image ids int64, counts uint32)``,
+    by term then image."""
+    n = 0
+    for i in range(dense.shape[0]):
+        for k in range(dense.shape[1]):
+            if dense[i, k]:
+                n += 1
+    out_words = np.empty(n, np.int32)
+    images = np.empty(n, np.int64)
+    counts = np.empty(n, np.uint32)
+    p = 0
+    for i in range(dense.shape[0]):
+        for k in range(dense.shape[1]):
+            if dense[i, k]:
+                out_words[p] = words[i]
+                images[p] = first + k
+                counts[p] = dense[i, k]
+                p += 1
+    return out_words, images, counts
+
+
+@nb.njit(cache=True)
+def accumulate_norms_dense(words, dense, first, word_factor, use_count, norm1, norm2):
+    """:func:`accumulate_norms` for dense terms (layout of :func:`vote_dense`)."""
+    for i in range(dense.shape[0]):
+        g = word_factor[words[i]]
+        for k in range(dense.shape[1]):
+            c = dense[i, k]
+            if c:
+                v = g * c if use_count else g
+                norm1[first + k] += v
+                norm2[first + k] += v * v

@@ -40,6 +40,12 @@ class DaskWork:
 
 #: Seconds to wait for a scheduler given by address.
 CONNECT_TIMEOUT = 30
+#: Dask's nannies start workers with this variable set (to hand freed memory back to the system
+#: early). Set at all, it also turns off glibc's adaptive mmap threshold, so every large
+#: allocation (a decoded image, a SIFT pyramid) is mapped, faulted in and unmapped again: image
+#: extraction ran 30 % slower in such workers (0.17 s an image against 0.23 s on 2 workers).
+#: A local cluster's workers are started without it.
+SLOW_MALLOC_SETTING = "MALLOC_TRIM_THRESHOLD_"
 
 
 @contextmanager
@@ -47,6 +53,7 @@ def connect(address: str) -> Iterator:
     """A ``dask.distributed.Client`` for ``address``; a local cluster is started and stopped with
     it (its worker processes end with the block), on 127.0.0.1 only."""
     try:
+        import dask
         from dask.distributed import Client, LocalCluster
     except ImportError as e:
         raise Error(f"--dask needs the [dask] extra ({e.name} is missing): pip install 'vocabtree[dask]'") \
@@ -57,8 +64,12 @@ def connect(address: str) -> Iterator:
         if n and not (n.isdigit() and int(n) >= 1):
             raise ParameterError(f"--dask {address}: give local or local:N with N >= 1 workers")
         workers = int(n) if n else os.cpu_count() or 1
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
+        environ = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
+                   if k != SLOW_MALLOC_SETTING}
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                   silence_logs=logging.ERROR)
         client = Client(cluster)
         try:
             yield client

@@ -98,6 +98,9 @@ class InvertedFile:
             for b in s.blocks():
                 kernels.accumulate_norms(b.offsets, b.ids, b.counts, b.base, self.n_words, CHUNK, g,
                                          use_count, norm1, norm2)
+            if s.dense is not None:
+                kernels.accumulate_norms_dense(s.dense_words, s.dense, s.base, g, use_count, norm1,
+                                               norm2)
         self._set_weights(norm1.astype(np.float32), norm2.astype(np.float32))
 
     def _set_weights(self, norm1: np.ndarray, norm2: np.ndarray) -> None:
@@ -175,15 +178,18 @@ class InvertedFile:
         ``max_id``, for the slots after it). ``unmatched``, when given, is the value of the images
         that share no (non-stop) term with the query.
 
-        Only the postings of the query's words are read. ``stop_words`` ignores that many of the
-        most frequent words (faster, no longer exact).
+        Only the postings of the query's words of non-zero weight are read (a fixed idf, such as
+        DBoW2's, can be 0: such a word's votes are all zero, and chi2/KL would make them NaN).
+        ``stop_words`` ignores that many of the most frequent words (faster, no longer exact).
         """
         sc = SCORES[score]
         words = np.asarray(words, dtype=np.int32)
         g = self.g[words]
         counting = weights.uses_count(self.weighting)
         q = sc.query_weights(np.asarray(counts), g, counting)
-        keep = ~self.stop_mask(stop_words)[words] if stop_words else slice(None)
+        keep = g > 0
+        if stop_words:
+            keep &= ~self.stop_mask(stop_words)[words]
         vw, vq, vg = words[keep], q[keep], g[keep]
         acc = np.zeros((VOTE_PARTS, self.n_slots), np.float32)
         img_scale = self.scale(score)
@@ -192,6 +198,10 @@ class InvertedFile:
                 starts, ends, firsts, i = b.ranges(vw, self.n_words)
                 kernels.vote(acc, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
                              counting, sc.kernel)
+            rows, i = s.dense_rows(vw)
+            if len(rows):
+                kernels.vote_dense(acc, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting,
+                                   sc.kernel)
         raw = acc.sum(axis=0)
         out = sc.finish(raw, q).astype(np.float32)
         if unmatched is not None:

@@ -1,16 +1,25 @@
 """Postings in immutable segments: for each index term, the images it occurs in and how often.
 
-A segment's images are cut into chunks of :data:`CHUNK` consecutive ids starting at ``base``;
-postings are a CSR over keys ``chunk * V + word`` (``offsets (C*V+1) int64``), each posting a
-16-bit id inside its chunk and an 8-bit count: 3 bytes a posting, image ids ascending within a
-key. Counts above 255 (a word repeated that often in one image is rare) go to a second, *wide*
-block of the same layout with 32-bit counts. Adding images appends a segment; segments are
-merged (dropping removed images) when there are too many.
+A segment covers the image ids from ``base`` and stores each term's postings in one of three
+forms, each read by the vote kernels as it lies (no decoding step):
+
+- **narrow** (most terms): the ids are cut into chunks of :data:`CHUNK` consecutive ids; a CSR over
+  keys ``chunk * V + word`` (``offsets (C*V+1) int64``) holds 16-bit ids inside the chunk and
+  8-bit counts, 3 bytes a posting, ids ascending within a key;
+- **dense** (the terms found in at least 1/:data:`DENSE_SHARE` of the segment's images): one row
+  of 8-bit counts per term, one column per image (0: absent). The long lists of frequent terms
+  are most of what a query reads; as rows they are voted by SIMD loops, and take no more bytes;
+- **wide**: postings whose count exceeds :data:`NARROW_MAX` (a word repeated that often in one
+  image is rare), in the narrow layout with 32-bit counts.
+
+Adding images appends a segment; segments are merged (dropping removed images) when there are too
+many.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -18,25 +27,32 @@ from .. import kernels
 
 #: Image ids a chunk spans: ids inside a chunk fit 16 bits.
 CHUNK = 1 << 16
-#: The largest count a narrow posting holds.
+#: The largest count a narrow or dense posting holds.
 NARROW_MAX = 255
+#: A term is stored dense when at least one in this many of the segment's images holds it: its row
+#: then takes at most this many bytes a posting (3 in the narrow form), and is voted far faster.
+DENSE_SHARE = 8
 
 
 @dataclass(frozen=True)
 class Segment:
     """One block of postings: key ``c * V + w`` holds word w of images ``base + c * CHUNK + ids``,
-    at ``ids/counts[offsets[key]:offsets[key + 1]]``; ``wide`` holds the postings whose count
-    exceeds :data:`NARROW_MAX` (``None`` when there are none)."""
+    at ``ids/counts[offsets[key]:offsets[key + 1]]``; ``dense[i, k]`` is the count of word
+    ``dense_words[i]`` in image ``base + k``; ``wide`` holds the postings whose count exceeds
+    :data:`NARROW_MAX` (``None`` when there are none)."""
 
     base: int
     offsets: np.ndarray
     ids: np.ndarray
     counts: np.ndarray
     wide: Segment | None = None
+    dense_words: np.ndarray | None = None
+    dense: np.ndarray | None = None
 
-    @property
+    @cached_property
     def n_postings(self) -> int:
-        return int(len(self.ids)) + (self.wide.n_postings if self.wide is not None else 0)
+        dense = int(np.count_nonzero(self.dense)) if self.dense is not None else 0
+        return int(len(self.ids)) + dense + (self.wide.n_postings if self.wide is not None else 0)
 
     def n_chunks(self, n_words: int) -> int:
         return (len(self.offsets) - 1) // n_words
@@ -47,6 +63,8 @@ class Segment:
                "counts": self.counts}
         if self.wide is not None:
             out |= {f"wide_{k}": v for k, v in self.wide.arrays().items() if k != "base"}
+        if self.dense is not None:
+            out |= {"dense_words": self.dense_words, "dense": self.dense}
         return out
 
     @classmethod
@@ -63,11 +81,18 @@ class Segment:
             words = np.repeat(np.arange(n_words, dtype=np.int32), np.diff(a["offsets"]))
             return cls.from_postings(words, np.asarray(a["ids"], np.int64), np.asarray(a["counts"]),
                                      n_words)
-        seg = cls._checked(int(a["base"][0]), a["offsets"], a["ids"], a["counts"], n_words)
+        base = int(a["base"][0])
+        narrow = cls._checked(base, a["offsets"], a["ids"], a["counts"], n_words)
+        wide = None
         if "wide_offsets" in a:
-            wide = cls._checked(seg.base, a["wide_offsets"], a["wide_ids"], a["wide_counts"], n_words)
-            seg = cls(seg.base, seg.offsets, seg.ids, seg.counts, wide)
-        return seg
+            wide = cls._checked(base, a["wide_offsets"], a["wide_ids"], a["wide_counts"], n_words)
+        dense_words = dense = None
+        if "dense" in a:
+            dense_words, dense = a["dense_words"], a["dense"]
+            if dense.ndim != 2 or len(dense_words) != len(dense) or (
+                    len(dense_words) and not 0 <= dense_words.min() <= dense_words.max() < n_words):
+                raise ValueError("damaged postings segment")
+        return cls(base, narrow.offsets, narrow.ids, narrow.counts, wide, dense_words, dense)
 
     @classmethod
     def _checked(cls, base, offsets, ids, counts, n_words) -> Segment:
@@ -80,26 +105,41 @@ class Segment:
     # ------------------------------------------------------------------ construction
 
     @classmethod
+    def _csr(cls, base: int, words, rel, counts, n_chunks: int, n_words: int, dtype) -> Segment:
+        keys = (rel // CHUNK) * n_words + words.astype(np.int64)
+        return cls(base, *kernels.build_csr(keys, (rel % CHUNK).astype(np.uint16),
+                                            counts.astype(dtype), n_chunks * n_words))
+
+    @classmethod
     def from_postings(cls, words: np.ndarray, images: np.ndarray, counts: np.ndarray,
                       n_words: int, base: int | None = None) -> Segment:
         """Segment of the postings ``(word, image id, count)``, image ids ascending per word."""
+        words = np.asarray(words, np.int32)
         images = np.asarray(images, np.int64)
         counts = np.asarray(counts)
         if base is None:
             base = int(images.min()) if len(images) else 0
         rel = images - base
-        n_chunks = max(1, int(rel.max()) // CHUNK + 1 if len(rel) else 1)
-        keys = (rel // CHUNK) * n_words + np.asarray(words, np.int64)
-        low = (rel % CHUNK).astype(np.uint16)
+        span = int(rel.max()) + 1 if len(rel) else 0
+        n_chunks = max(1, (span - 1) // CHUNK + 1)
         narrow = counts <= NARROW_MAX
-        offsets, ids, cnt = kernels.build_csr(keys[narrow], low[narrow],
-                                              counts[narrow].astype(np.uint8), n_chunks * n_words)
+        df = np.bincount(words[narrow], minlength=n_words)
+        dense_words = np.nonzero(df * DENSE_SHARE >= max(span, 1))[0].astype(np.int32)
+        dense = None
+        if len(dense_words):
+            row_of = np.full(n_words, -1, np.int64)
+            row_of[dense_words] = np.arange(len(dense_words))
+            in_dense = narrow & (row_of[words] >= 0)
+            dense = np.zeros((len(dense_words), span), np.uint8)
+            dense[row_of[words[in_dense]], rel[in_dense]] = counts[in_dense]
+            narrow &= ~in_dense
+        seg = cls._csr(base, words[narrow], rel[narrow], counts[narrow], n_chunks, n_words, np.uint8)
         wide = None
-        if not narrow.all():
-            wide = cls(base, *kernels.build_csr(keys[~narrow], low[~narrow],
-                                                counts[~narrow].astype(np.uint32),
-                                                n_chunks * n_words))
-        return cls(base, offsets, ids, cnt, wide)
+        if (counts > NARROW_MAX).any():
+            big = counts > NARROW_MAX
+            wide = cls._csr(base, words[big], rel[big], counts[big], n_chunks, n_words, np.uint32)
+        return cls(base, seg.offsets, seg.ids, seg.counts, wide,
+                   dense_words if dense is not None else None, dense)
 
     @classmethod
     def build(cls, bows: list[tuple[np.ndarray, np.ndarray]], first_id: int, n_words: int) -> Segment:
@@ -118,36 +158,47 @@ class Segment:
     def merge(cls, segments: list[Segment], alive: np.ndarray, n_words: int) -> Segment:
         """One segment holding the postings of live images from ``segments``, in order.
 
-        Segments hold ascending id ranges and expand in ascending ids per key, so the narrow
-        blocks' postings, concatenated, are in order for the (stable) counting sort; so are the
-        wide blocks'."""
+        Segments hold ascending id ranges, and within a segment a term's postings are in one
+        form, narrow or dense (each expanding in ascending ids), besides the wide ones: the
+        narrow and dense postings, concatenated segment by segment, are in order for the (stable)
+        counting sort; so are the wide ones, apart."""
 
-        def live(blocks: list[Segment]) -> tuple[np.ndarray, ...]:
-            parts = [b.expand(n_words) for b in blocks]
+        def live(parts: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
             words, images, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
             keep = alive[images]
             return words[keep], images[keep], counts[keep]
 
-        narrow = live(segments)
-        wide = live([s.wide for s in segments if s.wide is not None]) if any(
-            s.wide is not None for s in segments) else None
-        ids = np.concatenate([narrow[1]] + ([wide[1]] if wide else []))
+        main = live([p for s in segments for p in (s.expand(n_words), s.expand_dense())])
+        wides = [s.wide.expand(n_words) for s in segments if s.wide is not None]
+        wide = live(wides) if wides else None
+        ids = np.concatenate([main[1]] + ([wide[1]] if wide else []))
         base = int(ids.min()) if len(ids) else 0
-        seg = cls.from_postings(*narrow, n_words, base=base)
-        if wide is not None and len(wide[0]):
-            seg = cls(base, seg.offsets, seg.ids, seg.counts,
-                      cls.from_postings(*wide, n_words, base=base).wide)
-        return seg
+        if wide is None or not len(wide[0]):
+            return cls.from_postings(*main, n_words, base=base)
+        words, images, counts = (np.concatenate([m, w]) for m, w in zip(main, wide, strict=True))
+        order = np.lexsort((images, words))  # rare: only segments holding counts above 255
+        return cls.from_postings(words[order], images[order], counts[order], n_words, base=base)
 
     # ------------------------------------------------------------------ reading
 
     def blocks(self) -> list[Segment]:
-        """The narrow block and, when there is one, the wide block."""
+        """The narrow block and, when there is one, the wide block (dense terms apart)."""
         return [self] if self.wide is None else [self, self.wide]
 
     def expand(self, n_words: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """This block's postings as flat ``(words, image ids, counts)`` in storage order."""
+        """This block's CSR postings as flat ``(words, image ids, counts)`` in storage order."""
         return kernels.expand(self.offsets, self.ids, self.counts, self.base, n_words, CHUNK)
+
+    def expand_dense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The dense terms' postings as flat ``(words, image ids, counts)``, by term then image."""
+        if self.dense is None:
+            return np.empty(0, np.int32), np.empty(0, np.int64), np.empty(0, np.uint32)
+        return kernels.expand_dense(self.dense_words, self.dense, self.base)
+
+    def postings(self, n_words: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every posting of the segment, flat ``(words, image ids, counts)`` (no order)."""
+        parts = [b.expand(n_words) for b in self.blocks()] + [self.expand_dense()]
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
 
     def ranges(self, words: np.ndarray, n_words: int) -> tuple[np.ndarray, ...]:
         """``(starts, ends, first ids, word index)`` of each (chunk, word) range of ``words``,
@@ -156,3 +207,12 @@ class Segment:
         keys = (np.arange(c, dtype=np.int64)[:, None] * n_words + words[None, :]).ravel()
         firsts = np.repeat(self.base + CHUNK * np.arange(c, dtype=np.int64), len(words))
         return self.offsets[keys], self.offsets[keys + 1], firsts, np.tile(np.arange(len(words)), c)
+
+    def dense_rows(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(rows, word index)`` of the query ``words`` stored dense here."""
+        if self.dense is None:
+            return np.empty(0, np.int64), np.empty(0, np.int64)
+        pos = np.searchsorted(self.dense_words, words)
+        hit = np.nonzero((pos < len(self.dense_words))
+                         & (self.dense_words[np.minimum(pos, len(self.dense_words) - 1)] == words))[0]
+        return pos[hit].astype(np.int64), hit

@@ -1,7 +1,7 @@
 """Distributed against local, side by side in one run: ``add`` (images/s) and ``query`` through
 Dask actors over shards (ms a query), on the same images and vocabulary, feature cache off.
 
-    python benchmarks/distributed.py [--data ../shared/data] [--workers 2] [--shards 3] [--json F]
+    python benchmarks/cluster.py [--data ../shared/data] [--workers 2] [--shards 3] [--json F]
 
 Rows: the ``add`` command locally (threads) and with ``--dask local:N`` (the cluster's start and
 stop counted); ``Database.add`` alone, locally and with warmed-up workers (the rate of a long
