@@ -34,7 +34,7 @@ LAYERS = [
     {"database"},
     {"sharding"},
     {"viz"},
-    {"loops", "eval", "demo", "serve", "distributed"},
+    {"loops", "eval", "demo", "serve", "distributed", "io"},
     {"cli"},
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}

@@ -221,6 +221,20 @@ class AddConfig:
         _need(self.wait >= 0, f"wait must be >= 0 seconds (got {self.wait})")
 
 
+@dataclass(frozen=True)
+class PairsConfig:
+    """Image pairs for matching (hloc's / COLMAP's pair lists). top: other images kept per image.
+    directed: one line per (image, neighbour), else each unordered pair once. query: how each
+    image queries the others (its ``top`` is ``top`` + 1: the image itself is left out)."""
+
+    top: int = 20
+    directed: bool = False
+    query: QueryConfig = field(default_factory=QueryConfig)
+
+    def __post_init__(self) -> None:
+        _need(self.top >= 1, f"top must be >= 1 (got {self.top})")
+
+
 #: Verification of a loop candidate. The sequence evidence has already picked the place, so the
 #: geometry only has to agree: at least 12 inliers of either model, with no share of the matches
 #: required. On the 160x120 corridor frames true revisits give fundamental matrices of 11-25

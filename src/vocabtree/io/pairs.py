@@ -1,0 +1,74 @@
+"""Image pairs for structure from motion: every image's most similar other images, as the pair
+lists hloc (``pairs_from_retrieval``) and COLMAP (``matches_importer --match_type pairs``) read:
+``name_a name_b`` per line, names as the database holds them.
+
+Each image queries the database with its stored word ids (no image is read); with verification,
+its stored keypoints are verified against the candidates' and the candidates re-ranked, verified
+first, as ``query --verify`` does.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+
+from ..config import PairsConfig, updated
+from ..database import ImageIndex
+from ..errors import ParameterError
+from ..features import Features
+from ..progress import progress
+from ..verify import rerank
+
+
+def _neighbours(db: ImageIndex, image_id: int, config: PairsConfig) -> list[int]:
+    """Ids of ``image_id``'s best ``top`` other images, best first."""
+    q = config.query
+    kp = db.keypoints(image_id)
+    words = kp["words"]
+    wanted = config.top + 1  # the image finds itself
+    hits = db.query_words(words, replace(q, top=max(wanted, q.verify_top) if q.verify else wanted))
+    order = [h.id for h in hits if h.id != image_id]
+    if q.verify and order:
+        row = db.entry(image_id)
+        feats = Features(kp["xy"], kp["size"], kp["angle"], kp["desc"], row["width"], row["height"])
+        results = db.verify(feats, words, order[: q.verify_top], q.verify_config)
+        order = rerank(order, results)
+    return order[: config.top]
+
+
+def image_pairs(db: ImageIndex, config: PairsConfig | None = None, *, show_progress: bool | None = None,
+                **changes) -> Iterator[tuple[str, str]]:
+    """``(name_a, name_b)`` of every image and its ``top`` neighbours (:class:`PairsConfig`):
+    never a self pair; directed, one pair per image and neighbour in rank order; otherwise each
+    unordered pair once, where it first appears."""
+    config = updated(config, PairsConfig, changes)
+    rows = db.list()
+    names = {r["id"]: r["path"] for r in rows}
+    spaced = next((n for n in names.values() if len(n.split()) != 1), None)
+    if spaced is not None:
+        raise ParameterError(f"image name {spaced!r} holds white space, which a pair list cannot hold")
+    seen: set[tuple[int, int]] = set()
+    for r in progress(rows, total=len(rows), desc="pairs", enabled=show_progress):
+        for other in _neighbours(db, r["id"], config):
+            if not config.directed:
+                key = (min(r["id"], other), max(r["id"], other))
+                if key in seen:
+                    continue
+                seen.add(key)
+            yield names[r["id"]], names[other]
+
+
+def write_pairs(pairs: Iterator[tuple[str, str]], path: str | os.PathLike) -> int:
+    """Write pairs as ``name_a name_b`` lines; the file appears whole or not at all. Returns the
+    number of lines."""
+    lines = [f"{a} {b}\n" for a, b in pairs]
+    dest = Path(path)
+    tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}")
+    try:
+        tmp.write_text("".join(lines))
+        os.replace(tmp, dest)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return len(lines)
