@@ -519,7 +519,8 @@ def accumulate_norms(offsets, ids, counts, base, n_words, chunk, word_factor, us
 
 @nb.njit(cache=True, fastmath=True, inline="never")
 def _vote_range(kind, row, ids, counts, first, q, g, img_scale, use_count):
-    # float32 throughout: mixing in the integer count would promote to float64 and halve the speed.
+    # terms in float32 (mixing in the integer count would promote them to float64 and halve the
+    # speed); ``row`` may be float64, so that sums do not depend on the order of the votes.
     # ``ids``/``counts`` are the range's slices: a loop from 0 compiles to faster code (30 % on
     # the scale benchmark) than one over ``range(p0, p1)`` of the whole arrays
     le = np.log(np.float32(np.finfo(np.float32).eps))

@@ -191,7 +191,8 @@ class InvertedFile:
         if stop_words:
             keep &= ~self.stop_mask(stop_words)[words]
         vw, vq, vg = words[keep], q[keep], g[keep]
-        acc = np.zeros((VOTE_PARTS, self.n_slots), np.float32)
+        # float64 sums: a score is the same to 1e-12 whatever the order of its votes (shards, segments)
+        acc = np.zeros((VOTE_PARTS, self.n_slots), np.float64)
         img_scale = self.scale(score)
         for s in self.segments:
             for b in s.blocks():
