@@ -517,6 +517,20 @@ def accumulate_norms(offsets, ids, counts, base, n_words, chunk, word_factor, us
             norm2[j] += v * v
 
 
+@nb.njit(cache=True, fastmath=True, inline="always")
+def _term(kind, q, d, le):
+    """The score term of query weight ``q`` and database weight ``d`` (``le``: log of float32 eps)."""
+    if kind == L1:
+        return min(q, d)
+    if kind in (L2, DOT):
+        return q * d
+    if kind == CHI2:
+        return q * d / (q + d)
+    if kind == KL:
+        return q * (le - np.log(d))
+    return np.sqrt(q * d)
+
+
 @nb.njit(cache=True, fastmath=True, inline="never")
 def _vote_range(kind, row, ids, counts, first, q, g, img_scale, use_count):
     # terms in float32 (mixing in the integer count would promote them to float64 and halve the
@@ -527,16 +541,7 @@ def _vote_range(kind, row, ids, counts, first, q, g, img_scale, use_count):
     for p in range(ids.shape[0]):
         j = first + nb.uint32(ids[p])  # unsigned: no negative-index wraparound check
         d = (g * np.float32(counts[p]) if use_count else g) * img_scale[j]
-        if kind == L1:
-            row[j] += min(q, d)
-        elif kind in (L2, DOT):
-            row[j] += q * d
-        elif kind == CHI2:
-            row[j] += q * d / (q + d)
-        elif kind == KL:
-            row[j] += q * (le - np.log(d))
-        else:
-            row[j] += np.sqrt(q * d)
+        row[j] += _term(kind, q, d, le)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -569,17 +574,8 @@ def _vote_dense_row(kind, row, counts, q, g, img_scale, use_count):
     for j in range(counts.shape[0]):
         c = np.float32(counts[j])
         d = (g * c if use_count else g * np.float32(c > 0)) * img_scale[j]
-        if kind == L1:
-            row[j] += min(q, d)
-        elif kind in (L2, DOT):
-            row[j] += q * d
-        elif kind == CHI2:
-            row[j] += q * d / (q + d)
-        elif kind == KL:
-            if c > 0:
-                row[j] += q * (le - np.log(d))
-        else:
-            row[j] += np.sqrt(q * d)
+        if kind != KL or c > 0:  # an absent term adds 0 to every score but KL's log
+            row[j] += _term(kind, q, d, le)
 
 
 @nb.njit(cache=True, parallel=True)

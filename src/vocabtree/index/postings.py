@@ -122,7 +122,8 @@ class Segment:
         rel = images - base
         span = int(rel.max()) + 1 if len(rel) else 0
         n_chunks = max(1, (span - 1) // CHUNK + 1)
-        narrow = counts <= NARROW_MAX
+        big = counts > NARROW_MAX
+        narrow = ~big
         df = np.bincount(words[narrow], minlength=n_words)
         dense_words = np.nonzero(df * DENSE_SHARE >= max(span, 1))[0].astype(np.int32)
         dense = None
@@ -135,8 +136,7 @@ class Segment:
             narrow &= ~in_dense
         seg = cls._csr(base, words[narrow], rel[narrow], counts[narrow], n_chunks, n_words, np.uint8)
         wide = None
-        if (counts > NARROW_MAX).any():
-            big = counts > NARROW_MAX
+        if big.any():
             wide = cls._csr(base, words[big], rel[big], counts[big], n_chunks, n_words, np.uint32)
         return cls(base, seg.offsets, seg.ids, seg.counts, wide,
                    dense_words if dense is not None else None, dense)
