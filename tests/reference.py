@@ -215,3 +215,55 @@ def match(qd, qnode, dd, dnode, ratio, binary):
             pairs.append((int(qnode[i]), i, j))
     pairs.sort()
     return (np.array([p[1] for p in pairs], np.int64), np.array([p[2] for p in pairs], np.int64))
+
+
+# --------------------------------------------------------------------------- DBoW2 / DBoW3
+
+def dbow_word(tree: dict, desc: np.ndarray) -> int:
+    """DBoW3's ``transform`` of one descriptor on a tree given as DBoW holds it (``children``:
+    node id -> ordered child ids, ``descriptor``, ``word_id``): the first nearest child wins;
+    Hamming distance for bytes, float32 squared differences summed in float64 and truncated
+    to an integer for floats."""
+    node = 0
+    while tree["children"].get(node):
+        best, best_d = None, None
+        for c in tree["children"][node]:
+            other = tree["descriptor"][c]
+            if desc.dtype == np.uint8:
+                dist = int(_POPCOUNT[np.bitwise_xor(desc, other)].sum())
+            else:
+                terms = (desc - other) * (desc - other)  # float32 arithmetic
+                total = 0.0
+                for t in terms.tolist():
+                    total += t
+                dist = int(total)
+            if best_d is None or dist < best_d:
+                best, best_d = c, dist
+        node = best
+    return tree["word_id"][node]
+
+
+def dbow_bow(tree: dict, descriptors: np.ndarray, weighting: int, scoring: int) -> dict[int, float]:
+    """DBoW's BowVector, written as its C++ (a sorted map, added to feature by feature)."""
+    v: dict[int, float] = {}
+    for desc in descriptors:
+        w_id = dbow_word(tree, desc)
+        w = tree["weight"][tree["word_node"][w_id]]
+        if w <= 0:
+            continue
+        if weighting in (0, 1):
+            v[w_id] = v.get(w_id, 0.0) + w
+        elif w_id not in v:
+            v[w_id] = w
+    must = scoring != 5
+    if weighting in (0, 1) and v and not must:
+        v = {k: x / len(v) for k, x in v.items()}
+    if must:
+        norm = 0.0
+        for k in sorted(v):
+            norm += abs(v[k]) if scoring != 1 else v[k] * v[k]
+        if scoring == 1:
+            norm = norm ** 0.5
+        if norm > 0:
+            v = {k: x / norm for k, x in v.items()}
+    return dict(sorted(v.items()))

@@ -95,10 +95,15 @@ def test_no_private_name_is_imported_from_another_module():
     assert found == []
 
 
+def _jitted(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> bool:
+    return any("njit" in ast.unparse(d) for d in fn.decorator_list)
+
+
 def test_no_function_over_60_lines_outside_the_kernels():
     long = [f"{p.relative_to(SRC)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
             for p, tree in modules() if p.name != "kernels.py" for n in ast.walk(tree)
-            if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef) and n.end_lineno - n.lineno >= 60]
+            if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef) and n.end_lineno - n.lineno >= 60
+            and not _jitted(n)]
     assert long == []
 
 

@@ -103,6 +103,37 @@ def descend(x, centres, first_child, n_children, word_of):
 
 
 @nb.njit(cache=True)
+def _sqdist_dbow(a, i, b, j):
+    """DBoW3's float distance: float32 squared differences summed in float64, truncated to an
+    integer (its fast ``transform`` keeps the distance in a uint64)."""
+    s = 0.0
+    for t in range(a.shape[1]):
+        d = np.float32(a[i, t] - b[j, t])
+        s += np.float32(d * d)
+    return np.floor(s)
+
+
+@nb.njit(cache=True, parallel=True)
+def descend_dbow(x, centres, first_child, n_children, word_of):
+    """:func:`descend` with DBoW3's float distance (no fastmath: the sum in DBoW3's order)."""
+    out = np.empty(x.shape[0], dtype=np.int32)
+    for i in nb.prange(x.shape[0]):
+        node = 0
+        while n_children[node] > 0:
+            c0 = first_child[node]
+            best = c0
+            bd = _sqdist_dbow(x, i, centres, c0)
+            for c in range(c0 + 1, c0 + n_children[node]):
+                d = _sqdist_dbow(x, i, centres, c)
+                if d < bd:
+                    bd = d
+                    best = c
+            node = best
+        out[i] = word_of[node]
+    return out
+
+
+@nb.njit(cache=True)
 def _keep_best(cand, cd, nc, beam, front, fd):
     """Move the ``beam`` nearest candidates (ties: lower node id) into ``front``; returns how many."""
     nf = min(beam, nc)

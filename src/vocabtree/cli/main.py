@@ -10,11 +10,27 @@ import sys
 
 from .. import __version__
 from ..errors import Error
-from . import add, demo, evaluate, info, listing, loops, pairs, query, remove, serve, show, train
+from . import (
+    add,
+    demo,
+    evaluate,
+    export_vocab,
+    import_vocab,
+    info,
+    listing,
+    loops,
+    pairs,
+    query,
+    remove,
+    serve,
+    show,
+    train,
+)
 from .render import Output, error
 
 #: Subcommands, in the order ``--help`` lists them.
-COMMANDS = (train, add, query, pairs, show, loops, listing, remove, info, serve, evaluate, demo)
+COMMANDS = (train, add, query, pairs, show, loops, listing, remove, info, serve, evaluate, demo,
+            import_vocab, export_vocab)
 #: Exit status of each error code (others: 1). Parameter errors are usage errors, as argparse's.
 EXIT_STATUS = {"parameter": 2}
 #: Exit status when the reader of our output went away (``| head``): 128 + SIGPIPE, silently.

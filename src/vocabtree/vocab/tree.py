@@ -20,6 +20,7 @@ from ..config import FeatureConfig, TreeConfig, from_dict, updated
 from ..errors import FormatError, ParameterError, describe
 from ..storage import container
 from ..storage.store import kind_of, not_a
+from . import dbow, dbow_files
 from . import train as training
 
 MAGIC = container.VOCABULARY_MAGIC
@@ -32,7 +33,9 @@ class Vocabulary:
     (binary descriptors, or SIFT trained with ``centres="uint8"``); row 0, the root, is unused;
     ``first_child``, ``n_children``, ``word_of`` (word id of a leaf, -1 for inner nodes),
     ``parent`` and ``level`` per node; ``feature`` (the :class:`FeatureConfig` used),
-    ``branching``, ``depth``, ``n_words``, ``meta`` (training parameters).
+    ``branching``, ``depth``, ``n_words``, ``meta`` (training parameters). A tree imported from
+    DBoW2/DBoW3/ORB-SLAM (:meth:`load` reads their files) also has ``node_weight`` and
+    ``node_id`` per node and ``meta["dbow"]`` (k, L, scoring, weighting), and quantises as DBoW.
     """
 
     def __init__(self, arrays: dict[str, np.ndarray], meta: dict) -> None:
@@ -46,6 +49,9 @@ class Vocabulary:
         self.word_of = arrays["word_of"]
         self.parent = arrays["parent"]
         self.level = arrays["level"]
+        #: DBoW's node weights (the idf of words) and original node ids, for imported trees
+        self.node_weight: np.ndarray | None = arrays.get("node_weight")
+        self.node_id: np.ndarray | None = arrays.get("node_id")
         self.meta = meta
         self.feature = from_dict(FeatureConfig, meta["feature"])
         self.branching = int(meta["branching"])
@@ -98,7 +104,9 @@ class Vocabulary:
     def quantize(self, descriptors: np.ndarray, beam: int = 1) -> np.ndarray:
         """Word id (int32) of each descriptor row, by tree descent.
 
-        ``beam=1`` is greedy descent (b comparisons a level). A wider beam expands the ``beam``
+        ``beam=1`` is greedy descent (b comparisons a level), the first of equally near children
+        winning, as in DBoW2 (an imported tree's word ids are DBoW's; float ones compare
+        DBoW3's integer-truncated distances). A wider beam expands the ``beam``
         nearest nodes of every level and returns the nearest leaf reached: ``beam`` times the
         work, fewer descent errors (on the corridor frames beam 3 lifted recall@1 by about 0.1).
         """
@@ -124,8 +132,45 @@ class Vocabulary:
             x, c = x.view(np.uint64), c.view(np.uint64)
         args = (x, c, self.first_child, self.n_children, self.word_of)  # the dtypes pick the metric
         if beam == 1:
+            if self.dbow is not None and not self.binary:
+                return kernels.descend_dbow(*args)
             return kernels.descend(*args)
         return kernels.descend_beam(*args, beam, int(self.n_children.max()))
+
+    @property
+    def dbow(self) -> dict | None:
+        """``{"k", "L", "scoring", "weighting"}`` (DBoW's enums) of an imported tree, else None."""
+        return self.meta.get("dbow")
+
+    def _dbow_header(self) -> tuple[int, int, int, int]:
+        h = self.dbow or {}
+        return (int(h.get("k", self.branching)), int(h.get("L", self.depth)),
+                int(h.get("scoring", dbow.L1)), int(h.get("weighting", dbow.TF_IDF)))
+
+    def transform(self, descriptors: np.ndarray) -> dict[int, float]:
+        """DBoW2's ``transform``: the bag-of-words vector of an image's descriptors as
+        ``{word_id: weight}``, with this tree's node weights, weighting and normalisation (an
+        imported tree; a vocabtree-trained one has no word weights)."""
+        if self.node_weight is None:
+            raise ParameterError("this vocabulary has no word weights (DBoW's idf): transform needs "
+                                 "one imported from DBoW2/DBoW3/ORB-SLAM, or exported with a "
+                                 "database's idf (vocabtree export-vocab --database)")
+        _, _, scoring, weighting = self._dbow_header()
+        word_weight = self.node_weight[self._leaves()]
+        return dbow.bow_vector(self.quantize(descriptors), word_weight, weighting, scoring)
+
+    def score(self, a: dict[int, float], b: dict[int, float]) -> float:
+        """DBoW2's score of two :meth:`transform` vectors, with this tree's scoring type."""
+        return dbow.score(a, b, self._dbow_header()[2])
+
+    def _leaves(self) -> np.ndarray:
+        """Node of each word id."""
+        if self._leaf_node is None:
+            leaf = np.empty(self.n_words, dtype=np.int32)
+            nodes = np.nonzero(self.word_of >= 0)[0]
+            leaf[self.word_of[nodes]] = nodes
+            self._leaf_node = leaf
+        return self._leaf_node
 
     @property
     def n_nodes(self) -> int:
@@ -150,9 +195,7 @@ class Vocabulary:
     def nodes_at(self, words: np.ndarray, levels_up: int) -> np.ndarray:
         """Node of each leaf word at tree level ``max(1, depth - levels_up)`` (the leaf itself when
         it is shallower): the direct index that verification matches features within."""
-        if self._leaf_node is None:
-            self._leaf_node = np.nonzero(self.word_of >= 0)[0].astype(np.int32)
-        node = self._leaf_node[np.asarray(words)]
+        node = self._leaves()[np.asarray(words)]
         target = max(1, self.depth - levels_up)
         while True:
             up = self.level[node] > target
@@ -163,20 +206,28 @@ class Vocabulary:
     # ------------------------------------------------------------------ files
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {
+        out = {
             "centres": self.stored_centres, "first_child": self.first_child,
             "n_children": self.n_children, "word_of": self.word_of,
             "parent": self.parent, "level": self.level,
         }
+        for name in ("node_weight", "node_id"):
+            if getattr(self, name) is not None:
+                out[name] = getattr(self, name)
+        return out
 
     def save(self, path: str | os.PathLike) -> int:
         """Write the vocabulary to ``path`` (atomic); returns the size in bytes."""
         return container.write(path, MAGIC, self.arrays(), self.meta)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> Vocabulary:
-        """Open a vocabulary file (memory-mapped: opening costs no parsing)."""
+    def load(cls, path: str | os.PathLike, feature: str | None = None) -> Vocabulary:
+        """Open a vocabulary file, recognised by content: vocabtree's own (memory-mapped: opening
+        costs no parsing) or DBoW2/DBoW3/ORB-SLAM's (text, YAML, ``.yml.gz``, ``.dbow3``), whose
+        feature kind is read from the descriptors unless ``feature`` names it."""
         if kind_of(path) != "vocabulary":
+            if kind_of(path) == "other" and dbow_files.sniff(path) is not None:
+                return cls.from_dbow(dbow_files.read(path), feature)
             raise FormatError(not_a(path, "vocabulary"))
         meta, arrays = container.read(path, MAGIC)
         try:
@@ -186,6 +237,37 @@ class Vocabulary:
         if len(voc.first_child) != len(voc.centres) or voc.n_words != int((voc.word_of >= 0).sum()):
             raise FormatError(describe(path, "damaged vocabulary (inconsistent tree arrays)"))
         return voc
+
+    @classmethod
+    def from_dbow(cls, nodes: dbow_files.Nodes, feature: str | None = None) -> Vocabulary:
+        """A vocabulary of a DBoW tree (as :func:`vocabtree.vocab.dbow_files.read` gives it)."""
+        arrays = dbow.to_arrays(nodes)
+        kind = feature or dbow.feature_kind(nodes.descriptors)
+        feat = FeatureConfig(kind=kind)
+        if feat.binary != (nodes.descriptors.dtype == np.uint8):
+            raise FormatError(f"{kind} descriptors are {'binary' if feat.binary else 'float'}, the "
+                              f"vocabulary's are {nodes.descriptors.dtype}")
+        meta = {"feature": feat.to_dict(), "branching": int(arrays["n_children"].max()),
+                "depth": int(arrays["level"].max()), "n_words": len(nodes.words),
+                "dbow": {"k": nodes.k, "L": nodes.L, "scoring": nodes.scoring,
+                         "weighting": nodes.weighting}}
+        return cls(arrays, meta)
+
+    def save_dbow(self, path: str | os.PathLike, node_weight: np.ndarray | None = None,
+                  compressed: bool = True) -> None:
+        """Write the tree in DBoW's formats: ORB-SLAM text for a ``.txt`` path, else DBoW3
+        binary. ``node_weight`` (the idf of each node, e.g. a database's) replaces the tree's own."""
+        weight = self.node_weight if node_weight is None else np.asarray(node_weight, np.float64)
+        if weight is None:
+            raise ParameterError("this vocabulary has no word weights (idf), which DBoW needs: give "
+                                 "a database's (vocabtree export-vocab --database DB)")
+        if weight.shape != (self.n_nodes,):
+            raise ParameterError(f"node weights of shape {weight.shape} for {self.n_nodes} nodes")
+        nodes = dbow.to_nodes(self.arrays(), self._dbow_header(), weight, self.binary)
+        if str(path).endswith(".txt"):
+            dbow_files.write_text(nodes, path)
+        else:
+            dbow_files.write_binary(nodes, path, compressed)
 
     @property
     def digest(self) -> str:
