@@ -164,6 +164,8 @@ class Database(ImageIndex):
         if not isinstance(vocabulary, Vocabulary):
             source = Path(vocabulary)
             vocabulary = Vocabulary.load(source)
+            if kind_of(source) != "vocabulary":  # imported from DBoW's formats: stored as ours
+                source = None
 
         def write_vocabulary(dest: Path) -> None:
             if source is not None:

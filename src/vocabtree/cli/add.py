@@ -10,6 +10,7 @@ from ..config import SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
 from ..database import Database
 from ..errors import Error, ParameterError
 from ..features import list_images
+from ..io import colmap
 from ..sharding import ShardedDatabase, open_or_create
 from ..storage.store import kind_of
 from .options import dask_option, option, shown
@@ -24,7 +25,10 @@ FIXED = (("--weighting", "weighting", "word weighting"), ("--score", "score", "d
 def register(sub, common) -> None:
     p = sub.add_parser("add", parents=[common], help="add images to a database (created when missing)")
     p.add_argument("db", metavar="DB", help="database directory (created when missing)")
-    p.add_argument("images", nargs="+", metavar="IMAGES", help="images to add")
+    p.add_argument("images", nargs="*", metavar="IMAGES", help="images to add")
+    p.add_argument("--colmap", metavar="DATABASE.db",
+                   help="index the images of a COLMAP database from its stored SIFT features instead "
+                        "(no image is read; names as COLMAP has them; a rootsift or sift vocabulary)")
     p.add_argument("--vocab", metavar="VOCAB",
                    help="vocabulary file: required to create DB; an existing DB accepts only its own")
     for flag, name, what in FIXED:
@@ -55,9 +59,15 @@ def _check_fixed(db: Database | ShardedDatabase, args: argparse.Namespace) -> No
 
 def run(args: argparse.Namespace) -> int:
     out = args.out
-    paths = list_images(args.images)
-    if not paths:
+    if args.colmap and (args.images or args.dask):
+        raise ParameterError("--colmap indexes the COLMAP database's images: give no IMAGES nor --dask")
+    if not args.colmap and not args.images:
+        raise ParameterError("give IMAGES to add, or --colmap DATABASE.db")
+    paths = [] if args.colmap else list_images(args.images)
+    if not paths and not args.colmap:
         raise Error(f"{' '.join(args.images)}: no image files found")
+    if args.colmap:
+        colmap.connect(args.colmap).close()  # a bad file is refused before a database is made
     if kind_of(args.db) == "missing" and not args.vocab:
         raise Error(f"{args.db}: no such database; give --vocab VOCAB to create it")
     given = {name: getattr(args, name) for _, name, _ in FIXED if getattr(args, name) is not None}
@@ -65,6 +75,15 @@ def run(args: argparse.Namespace) -> int:
         raise ParameterError(f"--shards must be >= 1 (got {args.shards})")
     db = open_or_create(args.db, args.vocab, IndexConfig(**given), shards=args.shards, wait=args.wait)
     t0 = time.perf_counter()
+    if args.colmap:
+        with db:
+            _check_fixed(db, args)
+            ids, known = colmap.add_from(db, args.colmap, AddConfig(batch_size=args.batch_size).batch_size,
+                                         args.progress)
+            total = len(db)
+        out.info(f"{args.db}: added {plural(len(ids), 'image')} of {args.colmap} in "
+                 f"{time.perf_counter() - t0:.1f} s ({known} already indexed); {total} in all")
+        return 0 if ids or known else 1
     with ExitStack() as stack:
         stack.enter_context(db)
         _check_fixed(db, args)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from ..config import PairsConfig, QueryConfig
-from ..errors import Error
-from ..io import image_pairs, write_pairs
+from ..errors import Error, ParameterError
+from ..io import colmap, image_pairs, pair_results, write_pairs
 from ..sharding import open_database
 from .options import option, verify_config, verify_options
 from .render import plural
@@ -24,16 +24,42 @@ def register(sub, common) -> None:
     option(p, "--min-score", QueryConfig, "min_score", "leave out neighbours scoring less",
            type=float, metavar="S")
     verify_options(p)
+    p.add_argument("--colmap", metavar="DATABASE.db",
+                   help="the COLMAP database the images came from (add --colmap): with --write-matches")
+    p.add_argument("--write-matches", action="store_true",
+                   help="write each verified pair's inlier matches and two-view geometry into the "
+                        "--colmap database, so 'colmap mapper' runs next without a matcher "
+                        "(implies --verify)")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.write_matches and not args.colmap:
+        raise ParameterError("--write-matches writes into a COLMAP database: give --colmap DATABASE.db")
+    if args.colmap and not args.write_matches:
+        raise ParameterError("--colmap is the database --write-matches writes into; give --write-matches")
+    verify = args.verify or args.write_matches
     config = PairsConfig(top=args.top, directed=args.directed,
-                         query=QueryConfig(min_score=args.min_score, verify=args.verify,
+                         query=QueryConfig(min_score=args.min_score, verify=verify,
                                            verify_top=args.verify_top, verify_config=verify_config(args)))
     with open_database(args.db) as db:
         if len(db) == 0:
             raise Error(f"{args.db}: the database holds no images; add some first")
-        n = write_pairs(image_pairs(db, config, show_progress=args.progress), args.output)
-        args.out.info(f"{args.output}: {plural(n, 'pair')} of {plural(len(db), 'image')}")
+        if not args.write_matches:
+            n = write_pairs(image_pairs(db, config, show_progress=args.progress), args.output)
+            args.out.info(f"{args.output}: {plural(n, 'pair')} of {plural(len(db), 'image')}")
+            return 0
+        ids = colmap.image_ids(args.colmap)
+        names = {r["id"]: r["path"] for r in db.list()}
+        unknown = sorted(set(names.values()) - set(ids))
+        if unknown:
+            raise Error(f"{args.colmap}: no image named {unknown[0]!r} (of {len(unknown)} in {args.db}); "
+                        "index it with add --colmap")
+        found = list(pair_results(db, config, show_progress=args.progress))
+        n = write_pairs(((names[a], names[b]) for a, b, _ in found), args.output)
+        geometries = [colmap.TwoView(ids[names[a]], ids[names[b]], v.pairs, v.model, v.matrix)
+                      for a, b, v in found if v is not None and v.verified]
+        written = colmap.write_two_view(args.colmap, geometries)
+        args.out.info(f"{args.output}: {plural(n, 'pair')} of {plural(len(db), 'image')}; "
+                      f"{args.colmap}: {plural(written, 'verified pair')} with matches and geometry")
     return 0

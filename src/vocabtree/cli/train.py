@@ -5,9 +5,12 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
+
 from ..config import CENTRES, FeatureConfig, TreeConfig
-from ..errors import Error
+from ..errors import Error, ParameterError
 from ..features import list_images
+from ..io import colmap
 from ..progress import progress
 from ..vocab import Vocabulary
 from .options import check_output, dask_option, feature_options, option, tree_options
@@ -15,7 +18,10 @@ from .options import check_output, dask_option, feature_options, option, tree_op
 
 def register(sub, common) -> None:
     p = sub.add_parser("train", parents=[common], help="train a vocabulary tree from images")
-    p.add_argument("images", nargs="+", metavar="IMAGES", help="images to train on")
+    p.add_argument("images", nargs="*", metavar="IMAGES", help="images to train on")
+    p.add_argument("--colmap", metavar="DATABASE.db",
+                   help="train on the SIFT features a COLMAP database stores instead (no image is read; "
+                        "--feature sift or rootsift)")
     p.add_argument("-o", "--output", required=True, metavar="VOCAB", help="vocabulary file to write")
     feature_options(p)
     tree_options(p)
@@ -31,14 +37,24 @@ def register(sub, common) -> None:
 
 def run(args: argparse.Namespace) -> int:
     check_output(args.output, "vocabulary")
-    paths = list_images(args.images)
-    if not paths:
+    if args.colmap and (args.images or args.dask):
+        raise ParameterError("--colmap trains on the COLMAP database's features: give no IMAGES nor --dask")
+    if not args.colmap and not args.images:
+        raise ParameterError("give IMAGES to train on, or --colmap DATABASE.db")
+    paths = [] if args.colmap else list_images(args.images)
+    if not paths and not args.colmap:
         raise Error(f"{' '.join(args.images)}: no image files found")
     t0 = time.perf_counter()
     tree = TreeConfig(branching=args.branching, depth=args.depth, sample=args.sample,
                       max_iter=args.max_iter, seed=args.seed, centres=args.centres)
     feature = FeatureConfig(kind=args.feature, max_features=args.max_features)
-    if args.dask:
+    if args.colmap:
+        colmap.descriptors_as(np.zeros((0, 128), np.uint8), feature.kind)  # the kind is refused first
+        stream = (im.features.descriptors for im in colmap.images(args.colmap, feature.kind))
+        voc = Vocabulary.train(progress(stream, total=len(colmap.image_ids(args.colmap)), desc="features",
+                                        enabled=args.progress), tree, feature=feature,
+                               show_progress=args.progress)
+    elif args.dask:
         from ..distributed import connect, descriptors_on
 
         with connect(args.dask) as client:

@@ -1,5 +1,6 @@
-"""Other tools' files: pair lists for hloc and COLMAP."""
+"""Other tools' files: pair lists for hloc and COLMAP, COLMAP databases."""
 
-from .pairs import image_pairs, write_pairs
+from . import colmap
+from .pairs import image_pairs, pair_results, write_pairs
 
-__all__ = ["image_pairs", "write_pairs"]
+__all__ = ["colmap", "image_pairs", "pair_results", "write_pairs"]

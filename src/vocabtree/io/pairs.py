@@ -19,45 +19,53 @@ from ..database import ImageIndex
 from ..errors import ParameterError
 from ..features import Features
 from ..progress import progress
-from ..verify import rerank
+from ..verify import Verification, rerank
 
 
-def _neighbours(db: ImageIndex, image_id: int, config: PairsConfig) -> list[int]:
-    """Ids of ``image_id``'s best ``top`` other images, best first."""
+def _neighbours(db: ImageIndex, image_id: int, config: PairsConfig) -> list[tuple[int, Verification | None]]:
+    """``image_id``'s best ``top`` other images, best first, each with its verification (None
+    without ``--verify``)."""
     q = config.query
     kp = db.keypoints(image_id)
     words = kp["words"]
     wanted = config.top + 1  # the image finds itself
     hits = db.query_words(words, replace(q, top=max(wanted, q.verify_top) if q.verify else wanted))
     order = [h.id for h in hits if h.id != image_id]
+    checked: dict[int, Verification] = {}
     if q.verify and order:
         row = db.entry(image_id)
         feats = Features(kp["xy"], kp["size"], kp["angle"], kp["desc"], row["width"], row["height"])
-        results = db.verify(feats, words, order[: q.verify_top], q.verify_config)
-        order = rerank(order, results)
-    return order[: config.top]
+        checked = db.verify(feats, words, order[: q.verify_top], q.verify_config)
+        order = rerank(order, checked)
+    return [(i, checked.get(i)) for i in order[: config.top]]
 
 
-def image_pairs(db: ImageIndex, config: PairsConfig | None = None, *, show_progress: bool | None = None,
-                **changes) -> Iterator[tuple[str, str]]:
-    """``(name_a, name_b)`` of every image and its ``top`` neighbours (:class:`PairsConfig`):
-    never a self pair; directed, one pair per image and neighbour in rank order; otherwise each
-    unordered pair once, where it first appears."""
+def pair_results(db: ImageIndex, config: PairsConfig | None = None, *, show_progress: bool | None = None,
+                 **changes) -> Iterator[tuple[int, int, Verification | None]]:
+    """``(id_a, id_b, verification)`` of every image ``a`` and its ``top`` neighbours
+    (:class:`PairsConfig`): never a self pair; directed, one per image and neighbour in rank
+    order; otherwise each unordered pair once, where it first appears."""
     config = updated(config, PairsConfig, changes)
-    rows = db.list()
-    names = {r["id"]: r["path"] for r in rows}
-    spaced = next((n for n in names.values() if len(n.split()) != 1), None)
-    if spaced is not None:
-        raise ParameterError(f"image name {spaced!r} holds white space, which a pair list cannot hold")
     seen: set[tuple[int, int]] = set()
-    for r in progress(rows, total=len(rows), desc="pairs", enabled=show_progress):
-        for other in _neighbours(db, r["id"], config):
+    for r in progress(db.list(), total=len(db), desc="pairs", enabled=show_progress):
+        for other, result in _neighbours(db, r["id"], config):
             if not config.directed:
                 key = (min(r["id"], other), max(r["id"], other))
                 if key in seen:
                     continue
                 seen.add(key)
-            yield names[r["id"]], names[other]
+            yield r["id"], other, result
+
+
+def image_pairs(db: ImageIndex, config: PairsConfig | None = None, *, show_progress: bool | None = None,
+                **changes) -> Iterator[tuple[str, str]]:
+    """``(name_a, name_b)`` of the pairs of :func:`pair_results`."""
+    names = {r["id"]: r["path"] for r in db.list()}
+    spaced = next((n for n in names.values() if len(n.split()) != 1), None)
+    if spaced is not None:
+        raise ParameterError(f"image name {spaced!r} holds white space, which a pair list cannot hold")
+    for a, b, _ in pair_results(db, config, show_progress=show_progress, **changes):
+        yield names[a], names[b]
 
 
 def write_pairs(pairs: Iterator[tuple[str, str]], path: str | os.PathLike) -> int:

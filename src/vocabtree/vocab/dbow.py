@@ -54,11 +54,11 @@ def to_arrays(nodes: Nodes) -> dict[str, np.ndarray]:
     if (parents > ids.max()).any() or (pos[parents] < 0).any():
         raise FormatError("a node names a parent that is not in the tree")
     parent = np.concatenate([[-1], pos[parents[order]]]).astype(np.int32)
-    sorted_pid = parents[order]  # children blocks, in the order of their parents' DBoW ids
-    own = np.concatenate([[0], ids[order]])
-    lo = np.searchsorted(sorted_pid, own, "left")
-    n_children = (np.searchsorted(sorted_pid, own, "right") - lo).astype(np.int32)
-    first_child = np.where(n_children > 0, 1 + lo, -1).astype(np.int32)
+    own = np.concatenate([[0], ids[order]])  # DBoW id of each node, in array order
+    count = np.bincount(parents, minlength=len(pos))  # children blocks: by parent DBoW id
+    start = np.cumsum(count) - count
+    n_children = count[own].astype(np.int32)
+    first_child = np.where(n_children > 0, 1 + start[own], -1).astype(np.int32)
     level = _levels(parent)
     word_of = np.full(n + 1, -1, dtype=np.int32)
     words = nodes.words.astype(np.int64)

@@ -294,6 +294,10 @@ class Vocabulary:
             "trained_on": self.meta.get("n_train_descriptors"),
             "seed": self.meta.get("seed"),
         }
+        if self.dbow is not None:
+            out["dbow"] = {"k": self.dbow["k"], "L": self.dbow["L"],
+                           "scoring": dbow.SCORINGS[self.dbow["scoring"]],
+                           "weighting": dbow.WEIGHTINGS[self.dbow["weighting"]]}
         if path is not None:
             out["bytes"] = os.path.getsize(path)
         return out
