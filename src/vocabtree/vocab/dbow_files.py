@@ -278,12 +278,56 @@ def write_text(nodes: Nodes, path: str | os.PathLike) -> None:
         raise FormatError("word ids are not numbered in node order, as ORB-SLAM text numbers them; "
                           "write .dbow3 instead")
     desc, weights = nodes.descriptors[perm], nodes.weights[perm]
-    fmt = "%d" if desc.dtype == np.uint8 else "%.9g"
-    lines = [f"{nodes.k} {nodes.L}  {nodes.scoring} {nodes.weighting}\n"]
-    for i in range(len(ids)):
-        row = " ".join(fmt % v for v in desc[i].tolist())
-        lines.append(f"{parents[i]} {int(leaf[ids[i]])} {row}  {float(weights[i])!r}\n")
-    _atomic(path, "".join(lines).encode())
+    head = f"{nodes.k} {nodes.L}  {nodes.scoring} {nodes.weighting}\n".encode()
+    words = weights.astype("U32")  # the shortest decimals that read back as the same doubles
+    wbytes = np.frombuffer("".join(words.tolist()).encode(), dtype=np.uint8)
+    wend = np.cumsum(np.char.str_len(words), dtype=np.int64)
+    if desc.dtype == np.uint8:
+        out = np.empty(len(ids) * (4 * desc.shape[1] + 48) + len(wbytes), dtype=np.uint8)
+        n = _format_lines(parents, leaf[ids].astype(np.int8), desc, wbytes, wend, out)
+        body = out[:n].tobytes()
+    else:
+        body = "".join(f"{p} {int(f)} {' '.join(f'{v:.9g}' for v in row.tolist())}  {w}\n"
+                       for p, f, row, w in zip(parents.tolist(), leaf[ids].tolist(), desc, words.tolist(),
+                                               strict=True)).encode()
+    _atomic(path, head + body)
+
+
+@nb.njit(cache=True)
+def _put_int(out, at, v):
+    n, rest = 1, v // 10
+    while rest > 0:
+        n += 1
+        rest //= 10
+    for t in range(n - 1, -1, -1):
+        out[at + t] = 48 + v % 10
+        v //= 10
+    return at + n
+
+
+@nb.njit(cache=True)
+def _format_lines(parents, leaf, desc, wbytes, wend, out):
+    """ORB-SLAM text lines ``parent is_leaf d_0 .. d_n  weight`` into ``out``; returns its length."""
+    at, w0 = 0, 0
+    for i in range(len(parents)):
+        at = _put_int(out, at, parents[i])
+        out[at] = 32
+        out[at + 1] = 48 + leaf[i]
+        out[at + 2] = 32
+        at += 3
+        for t in range(desc.shape[1]):
+            at = _put_int(out, at, np.int64(desc[i, t]))
+            out[at] = 32
+            at += 1
+        out[at] = 32
+        at += 1
+        for b in range(w0, wend[i]):
+            out[at] = wbytes[b]
+            at += 1
+        w0 = wend[i]
+        out[at] = 10
+        at += 1
+    return at
 
 
 # ------------------------------------------------------------------------------ YAML
