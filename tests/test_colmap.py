@@ -45,11 +45,12 @@ def test_colmap_features_are_indexed_and_pair_the_groups(colmap_db):
         names = sorted(r["path"] for r in db.list())
         assert names == sorted(GRAF + UKB)
         con = sqlite3.connect(tmp / "database.db")
-        first = con.execute("SELECT i.image_id, k.rows, k.data FROM images i JOIN keypoints k USING (image_id) "
-                            "WHERE i.name = 'img1.ppm'").fetchone()
+        first = con.execute("SELECT i.image_id, k.rows, k.data FROM images i "
+                            "JOIN keypoints k USING (image_id) WHERE i.name = 'img1.ppm'").fetchone()
         kp = db.keypoints(db.ids_of(["img1.ppm"])["img1.ppm"][0])
         assert len(kp["xy"]) == first[1]  # every stored feature, in COLMAP's order
-        assert np.allclose(kp["xy"], np.frombuffer(first[2], np.float32).reshape(first[1], -1)[:, :2], atol=0.01)
+        stored = np.frombuffer(first[2], np.float32).reshape(first[1], -1)
+        assert np.allclose(kp["xy"], stored[:, :2], atol=0.01)
     r = run("add", tmp / "db", "--colmap", tmp / "database.db")  # again: nothing new
     assert "added 0 images" in r.stdout and "18 already indexed" in r.stdout
     run("pairs", tmp / "db", "--top", "3", "--directed", "--verify", "-o", tmp / "pairs.txt")
@@ -69,7 +70,8 @@ def test_written_matches_let_colmap_map_graf(colmap_db, tmp_path):
     tmp = colmap_db
     db_copy = tmp_path / "database.db"
     shutil.copy(tmp / "database.db", db_copy)
-    run("pairs", tmp / "db", "--top", "5", "-o", tmp_path / "pairs.txt", "--colmap", db_copy, "--write-matches")
+    run("pairs", tmp / "db", "--top", "5", "-o", tmp_path / "pairs.txt", "--colmap", db_copy,
+        "--write-matches")
     con = sqlite3.connect(db_copy)
     ids = dict(con.execute("SELECT name, image_id FROM images"))
     graf = {ids[n] for n in GRAF}
@@ -99,12 +101,13 @@ def test_foreign_and_damaged_colmap_databases_are_one_line_errors(colmap_db, tmp
     con.execute("UPDATE keypoints SET data = substr(data, 1, 40) WHERE image_id = 1")
     con.commit()
     con.close()
-    for bad, why in ((tmp_path / "missing.db", "no such COLMAP database"), (tmp_path / "text.db", "not an SQLite"),
+    for bad, why in ((tmp_path / "missing.db", "no such COLMAP database"),
+                     (tmp_path / "text.db", "not an SQLite"),
                      (tmp_path / "other.db", "not a COLMAP database"), (broken, "values for")):
         r = run("add", tmp_path / "new", "--colmap", bad, "--vocab", tmp / "v.vtv", ok=False)
         assert r.returncode == 1 and why in r.stderr and r.stderr.count("\n") == 1, (bad, r.stderr)
-    r = run("add", tmp_path / "new", tmp / "images", "--colmap", tmp / "database.db", "--vocab", tmp / "v.vtv",
-            ok=False)
+    r = run("add", tmp_path / "new", tmp / "images", "--colmap", tmp / "database.db",
+            "--vocab", tmp / "v.vtv", ok=False)
     assert r.returncode == 2 and "give no IMAGES" in r.stderr
     r = run("pairs", tmp / "db", "-o", tmp_path / "p.txt", "--write-matches", ok=False)
     assert r.returncode == 2 and "--colmap" in r.stderr

@@ -144,9 +144,10 @@ def test_a_real_scheduler_trains_adds_and_queries_as_locally(ukb56d, tmp_path, s
     expected = results(tmp_path / "one", images, "--verify")
     same_rankings(results(tmp_path / "two", images, "--verify", "--dask", scheduler), expected, verify=True)
     same_rankings(results(tmp_path / "two", images), results(tmp_path / "one", images), verify=False)
-    # nothing of ours is left running (the cluster's own processes aside)
-    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
-    assert "vocabtree.cli" not in ps
+    # nothing of ours is left running (the cluster's own processes aside; other processes of the
+    # machine, such as a benchmark, are not this test's)
+    ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout.splitlines()
+    assert [line for line in ps if "vocabtree.cli" in line and str(tmp_path) in line] == []
 
 
 def test_dask_addresses_are_checked(tmp_path, ukb56d):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, default, from_dict, updated
+from .config import AddConfig, IndexConfig, QueryConfig, TreeConfig, VerifyConfig, default, from_dict, updated
 from .errors import Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly, describe
 from .features import Extracted, Features, extract, extract_many, extractor, work_scale
 from .features.decode import Upload, is_file, read_bytes, source_name
@@ -147,6 +147,7 @@ class Database(ImageIndex):
         self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
         self._keypoint_lock = threading.Lock()  # readers share the cache across threads
         self._pool: ThreadPoolExecutor | None = None
+        self._vocabulary_name = st.generation.get("vocabulary")
         self._load_index()
 
     # ------------------------------------------------------------------ life cycle
@@ -192,7 +193,7 @@ class Database(ImageIndex):
         wait = default(AddConfig, "wait") if wait is None else wait
         st = Store.open(path, writable=writable, wait=wait)
         try:
-            return cls(st, Vocabulary.load(st.root / VOCABULARY))
+            return cls(st, _current_vocabulary(st))
         except Error:
             st.close()
             raise
@@ -239,7 +240,10 @@ class Database(ImageIndex):
 
     @property
     def vocabulary_digest(self) -> str:
-        """The content hash of this database's vocabulary (as recorded at creation)."""
+        """The content hash of this database's vocabulary (as recorded at creation, or of the
+        one an update made)."""
+        if self._st.generation.get("vocabulary"):
+            return self.vocabulary.digest
         return self._st.header.get("vocabulary", {}).get("sha256") or self.vocabulary.digest
 
     def close(self) -> None:
@@ -288,9 +292,19 @@ class Database(ImageIndex):
         latest = st.catalog.generation()
         if latest["number"] == st.generation["number"]:
             return False
-        st.generation = latest
+        self._follow(latest)
         self._load_index()
         return True
+
+    def _follow(self, generation: dict) -> None:
+        """Take ``generation`` as current, with its vocabulary when an update changed it."""
+        st = self._st
+        st.generation = generation
+        if generation.get("vocabulary") != self._vocabulary_name:
+            self.vocabulary = _current_vocabulary(st)
+            self._vocabulary_name = st.generation.get("vocabulary")
+            with self._keypoint_lock:
+                self._keypoint_files.clear()
 
     def _load_index(self) -> None:
         """Map the current generation's arrays; a reader racing a writer's commit retries."""
@@ -304,7 +318,7 @@ class Database(ImageIndex):
                 latest = st.catalog.generation()
                 if latest == st.generation:
                     raise  # really damaged, not superseded
-                st.generation = latest
+                self._follow(latest)
 
     def _map_generation(self) -> None:
         st = self._st
@@ -435,6 +449,78 @@ class Database(ImageIndex):
 
     def _bag(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return bag_of_words(self.vocabulary.terms(words, self.config.score_levels))
+
+    # ------------------------------------------------------------------ vocabulary update
+
+    def update_vocabulary(self, config: TreeConfig | None = None, *, show_progress: bool | None = None,
+                          **changes) -> dict:
+        """Retrain the vocabulary on the descriptors the database stores (no image is read),
+        re-quantise every stored feature and switch to the new vocabulary and index in one commit.
+
+        ``config`` (:class:`TreeConfig`; keyword ``changes`` such as ``sample=``, ``seed=``)
+        defaults to the current tree's branching and depth. Readers keep querying the previous
+        generation until they refresh; a crash before the commit leaves the database as it was.
+        Image ids, paths and everything else stay. Returns the figures of the update.
+        """
+        st = self._writable()
+        old = self.vocabulary
+        if st.root is None:
+            raise ParameterError("an in-memory database cannot update its vocabulary")
+        rows = st.catalog.rows()
+        if not any(r.n_features for r in rows):
+            raise Error(f"{st.where}: the database holds no features to train on")
+        if "desc" not in self.keypoints(rows[0].id):
+            raise FormatError(describe(st.where, "format version 1 stores no descriptors; rebuild it"))
+        base = TreeConfig(branching=old.branching, depth=old.depth)
+        config = updated(config or base, TreeConfig, changes)
+        ex = extractor(old.feature.kind)
+        t0 = time.perf_counter()
+        stream = (ex.restored(self.keypoints(r.id)["desc"]) for r in rows if r.n_features)
+        voc = Vocabulary.train(progress(stream, total=len(rows), desc="sample", enabled=show_progress),
+                               config, feature=old.feature, show_progress=show_progress)
+        t1 = time.perf_counter()
+        inv, names, moved = self._requantised(voc, rows, show_progress)
+        vocab_name = st.write_vocabulary(voc.save)
+        try:
+            st.commit(names, st.write_arrays("state", inv.state_arrays()), moved=moved,
+                      vocabulary=vocab_name)
+        except BaseException:
+            self._load_index()
+            raise
+        self.vocabulary, self.index, self._segment_names = voc, inv, names
+        self._vocabulary_name = vocab_name
+        with self._keypoint_lock:
+            self._keypoint_files.clear()
+        return {"images": len(rows), "words_before": old.n_words, "words": voc.n_words,
+                "sample": voc.meta["n_train_descriptors"], "train_s": round(t1 - t0, 2),
+                "requantise_s": round(time.perf_counter() - t1, 2)}
+
+    def _requantised(self, voc: Vocabulary, rows: list[ImageRow], show_progress: bool | None
+                     ) -> tuple[InvertedFile, list[str], list[tuple[int, str, int]]]:
+        """Every stored feature quantised by ``voc``: the new index (same ids, dead slots stay
+        dead), the names of its segment, and where each image's keypoint rows now are."""
+        st, inv = self._st, self.index
+        empty = (np.zeros(0, np.int32), np.zeros(0, np.uint16))
+        bows = [empty] * inv.n_slots
+        ex, beam, size = extractor(voc.feature.kind), self.config.beam, default(AddConfig, "batch_size")
+        moved: list[tuple[int, str, int]] = []
+        for start in progress(range(0, len(rows), size), total=-(-len(rows) // size), desc="re-quantise",
+                              enabled=show_progress):
+            part = rows[start:start + size]
+            kps = [dict(self.keypoints(r.id)) for r in part]
+            for r, kp in zip(part, kps, strict=True):
+                kp["words"] = voc.quantize(ex.restored(kp["desc"]), beam).astype(np.int32)
+                bows[r.id] = bag_of_words(voc.terms(kp["words"], self.config.score_levels))
+            name = st.write_arrays("kp", {k: np.concatenate([kp[k] for kp in kps]) for k in kps[0]})
+            offsets = np.concatenate([[0], np.cumsum([len(kp["words"]) for kp in kps])[:-1]])
+            moved += [(r.id, name, int(o)) for r, o in zip(part, offsets, strict=True)]
+        new = InvertedFile(voc.n_nodes, self.config.weighting)
+        new.add(bows)
+        dead = np.flatnonzero(~inv.alive)
+        if len(dead):
+            new.remove(dead, [empty] * len(dead))
+        new.refresh()
+        return new, [st.write_arrays("seg", new.segments[0].arrays())], moved
 
     # ------------------------------------------------------------------ removing
 
@@ -593,7 +679,7 @@ class Database(ImageIndex):
     def info(self) -> dict:
         """Counts, sizes and parameters, JSON-ready."""
         st = self._st
-        vocab_file = st.root / VOCABULARY if st.root is not None else None
+        vocab_file = st.vocabulary_path() if st.root is not None else None
         return {
             "path": str(st.where),
             "format_version": st.header["format_version"],
@@ -606,10 +692,23 @@ class Database(ImageIndex):
             "bytes_on_disk": st.bytes_on_disk(),
             "weighting": self.config.weighting,
             "score": self.config.score,
-            "vocabulary": {**self.vocabulary.info(vocab_file),
-                           **({"sha256": st.header["vocabulary"]["sha256"]}
-                              if "sha256" in st.header.get("vocabulary", {}) else {})},
+            "vocabulary": {**self.vocabulary.info(vocab_file), "sha256": self.vocabulary_digest,
+                           "updated": bool(st.generation.get("vocabulary"))},
         }
+
+
+def _current_vocabulary(st: Store) -> Vocabulary:
+    """The vocabulary of the store's generation; a reader racing an update's commit rereads the
+    generation (the superseded vocabulary file is deleted by the commit)."""
+    attempt = 0
+    while True:
+        try:
+            return Vocabulary.load(st.vocabulary_path())
+        except FormatError:
+            latest, attempt = st.catalog.generation(), attempt + 1
+            if st.writable or attempt == 3 or latest == st.generation:
+                raise
+            st.generation = latest
 
 
 def new_content(results: Iterable[tuple[object, Extracted | ImageError]], known: dict[str, int | str],

@@ -25,12 +25,13 @@ from . import (
     serve,
     show,
     train,
+    update_vocab,
 )
 from .render import Output, error
 
 #: Subcommands, in the order ``--help`` lists them.
 COMMANDS = (train, add, query, pairs, show, loops, listing, remove, info, serve, evaluate, demo,
-            import_vocab, export_vocab)
+            import_vocab, export_vocab, update_vocab)
 #: Exit status of each error code (others: 1). Parameter errors are usage errors, as argparse's.
 EXIT_STATUS = {"parameter": 2}
 #: Exit status when the reader of our output went away (``| head``): 128 + SIGPIPE, silently.

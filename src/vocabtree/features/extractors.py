@@ -56,6 +56,10 @@ class Extractor(ABC):
             return np.ascontiguousarray(d)
         return np.ascontiguousarray(np.clip(np.rint(d), 0, 255).astype(np.uint8))
 
+    def restored(self, stored: np.ndarray) -> np.ndarray:
+        """Stored descriptors (:meth:`storable`) as extraction gives them, for re-quantising."""
+        return np.ascontiguousarray(stored, dtype=np.uint8 if self.binary else np.float32)
+
 
 class Sift(Extractor):
     """SIFT (Lowe 2004). The contrast threshold starts at half OpenCV's default (0.04): on ukb56+d
@@ -81,6 +85,9 @@ class RootSift(Sift):
     def storable(self, descriptors: np.ndarray) -> np.ndarray:
         """Values in 0..1, stored scaled by 255 and rounded."""
         return super().storable(np.asarray(descriptors) * 255.0)
+
+    def restored(self, stored: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(np.asarray(stored, dtype=np.float32) / 255.0)
 
 
 class Orb(Extractor):

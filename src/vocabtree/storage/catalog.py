@@ -201,10 +201,15 @@ class Catalog:
         return {r[0] for r in self._conn.execute("SELECT DISTINCT keypoints FROM images")}
 
     def commit(self, generation: dict, insert: Sequence[ImageRow] = (), delete: Sequence[int] = (),
-               cwd: str | None = None, metadata: dict[int, dict] | None = None) -> None:
+               cwd: str | None = None, metadata: dict[int, dict] | None = None,
+               moved: Sequence[tuple[int, str, int]] = ()) -> None:
         """In one transaction: delete rows, insert rows (added from working directory ``cwd``, with
-        ``metadata`` by id), and name the new generation."""
+        ``metadata`` by id), point rows at new keypoint files (``moved``: id, file, offset), and
+        name the new generation."""
         with self._conn:  # all or nothing
+            if moved:
+                self._conn.executemany("UPDATE images SET keypoints=?, kp_offset=? WHERE id=?",
+                                       [(f, int(o), int(i)) for i, f, o in moved])
             if delete:
                 gone = [(int(i),) for i in delete]
                 for table in ("images", "origins", "metadata"):

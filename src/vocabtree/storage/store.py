@@ -196,9 +196,27 @@ class Store:
 
     def referenced(self) -> set[str]:
         names = set(self.generation["segments"])
-        if self.generation.get("state"):
-            names.add(self.generation["state"])
+        for key in ("state", "vocabulary"):
+            if self.generation.get(key):
+                names.add(self.generation[key])
         return names | self.catalog.keypoint_files()
+
+    def vocabulary_path(self, generation: dict | None = None) -> Path:
+        """The vocabulary file of ``generation`` (default: the current one): the one it names in
+        ``data/`` after a vocabulary update, else the one the database was created with."""
+        gen = self.generation if generation is None else generation
+        if self.root is None:
+            raise FormatError("an in-memory database has no vocabulary file")
+        name = gen.get("vocabulary")
+        return self.root / DATA / name if name else self.root / VOCABULARY
+
+    def write_vocabulary(self, write: Callable[[Path], None]) -> str:
+        """Write a new vocabulary file for the next generation (``write(path)``); returns its name."""
+        if self.root is None:
+            raise FormatError("an in-memory database cannot change its vocabulary")
+        name = f"vocab-{self.generation['number'] + 1:06d}-{os.urandom(4).hex()}.vtv"
+        write(self.root / DATA / name)
+        return name
 
     def collect_garbage(self) -> None:
         """Delete array files no generation refers to (left by an interrupted write)."""
@@ -238,11 +256,16 @@ class Store:
 
     def commit(self, segments: list[str], state: str, insert: list[ImageRow] = (),
                delete: list[int] = (), cwd: str | None = None,
-               metadata: dict[int, dict] | None = None) -> None:
-        """Make a new generation visible in one transaction, then drop unreferenced files."""
+               metadata: dict[int, dict] | None = None, moved: list[tuple[int, str, int]] = (),
+               vocabulary: str | None = None) -> None:
+        """Make a new generation visible in one transaction, then drop unreferenced files.
+        ``vocabulary`` names a new vocabulary file (default: the current one is kept)."""
         old = self.referenced()
         gen = {"number": self.generation["number"] + 1, "segments": segments, "state": state}
-        self.catalog.commit(gen, insert, delete, cwd, metadata)
+        vocabulary = vocabulary or self.generation.get("vocabulary")
+        if vocabulary:
+            gen["vocabulary"] = vocabulary
+        self.catalog.commit(gen, insert, delete, cwd, metadata, moved)
         self.generation = gen
         for name in old - self.referenced():
             self.files.delete(name)

@@ -1,0 +1,37 @@
+"""``vocabtree update-vocab``: retrain a database's vocabulary on the features it stores."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..config import AddConfig, TreeConfig
+from ..database import Database
+from .options import option
+
+
+def register(sub, common) -> None:
+    p = sub.add_parser("update-vocab", parents=[common],
+                       help="retrain a database's vocabulary on its stored descriptors and re-index "
+                            "(no image is read; queries go on meanwhile)")
+    p.add_argument("db", metavar="DB", help="database directory")
+    option(p, "--sample", TreeConfig, "sample", "stored descriptors kept for training, sampled "
+           "uniformly", metavar="N")
+    option(p, "--seed", TreeConfig, "seed", "random seed of the k-means", metavar="S")
+    p.add_argument("--branching", type=int, metavar="B",
+                   help="children per node (default: the current tree's)")
+    p.add_argument("--depth", type=int, metavar="L", help="tree depth (default: the current tree's)")
+    option(p, "--wait", AddConfig, "wait", "seconds to wait for another process writing DB",
+           metavar="SECONDS")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    with Database.open(args.db, writable=True, wait=args.wait) as db:
+        old = db.vocabulary
+        tree = TreeConfig(branching=args.branching or old.branching, depth=args.depth or old.depth,
+                          sample=args.sample, seed=args.seed)
+        rep = db.update_vocabulary(tree, show_progress=args.progress)
+    args.out.info(f"{args.db}: vocabulary retrained on {rep['sample']} stored descriptors of "
+                  f"{rep['images']} images ({rep['words_before']} -> {rep['words']} words) in "
+                  f"{rep['train_s']:.1f} s, re-indexed in {rep['requantise_s']:.1f} s")
+    return 0

@@ -1,0 +1,109 @@
+"""update-vocab: a database retrained on its own stored descriptors keeps its images, ids, paths
+and metadata, answers better, is read by other processes throughout, and survives kill -9 at any
+point of the update."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from conftest import run
+
+from vocabtree import Database
+from vocabtree.storage.store import DATA
+
+UKB = [f"ukbench{i:05d}.jpg" for i in range(16)]
+
+
+@pytest.fixture(scope="module")
+def foreign_db(shared_data, tmp_path_factory):
+    """16 UKBench images + the distractors, indexed with a vocabulary of the distractors alone."""
+    tmp = tmp_path_factory.mktemp("update")
+    dis = shared_data / "distractors"
+    run("train", dis, "-o", tmp / "d.vtv", "--depth", "3", "--seed", "0")
+    run("add", tmp / "db", *[shared_data / "ukbench56" / "images" / n for n in UKB], dis,
+        "--vocab", tmp / "d.vtv")
+    return tmp
+
+
+def queries(db_path, shared_data) -> list[str]:
+    return run("query", db_path, *[shared_data / "ukbench56" / "images" / n for n in UKB[::3]], "--top", "5",
+               "--json").stdout.splitlines()
+
+
+def test_update_keeps_the_images_and_answers_better(foreign_db, shared_data, tmp_path):
+    db_path = tmp_path / "db"
+    shutil.copytree(foreign_db / "db", db_path)
+    with Database.open(db_path) as db:
+        before = {r["id"]: r["path"] for r in db.list()}
+        old_digest = db.vocabulary_digest
+    reader = Database.open(db_path)  # open across the update: follows it on refresh
+    r = run("update-vocab", db_path, "--seed", "1")
+    assert "retrained on" in r.stdout
+    # the same as a database made afresh from the same images with the new vocabulary
+    with Database.open(db_path) as db:
+        shutil.copy(db._st.vocabulary_path(), tmp_path / "new.vtv")
+    run("add", tmp_path / "fresh", *[shared_data / "ukbench56" / "images" / n for n in UKB],
+        shared_data / "distractors", "--vocab", tmp_path / "new.vtv")
+    assert queries(db_path, shared_data) == [q.replace(str(tmp_path / "fresh"), str(db_path))
+                                             for q in queries(tmp_path / "fresh", shared_data)]
+    with Database.open(db_path) as db:
+        assert {r["id"]: r["path"] for r in db.list()} == before
+        info = db.info()
+        assert info["vocabulary"]["updated"] and db.vocabulary_digest != old_digest
+        assert info["vocabulary"]["sha256"] == db.vocabulary.digest
+        gen = db._st.generation
+        named = set(gen["segments"]) | {gen["state"], gen["vocabulary"]} | db._st.catalog.keypoint_files()
+        assert set(os.listdir(db_path / DATA)) == named  # the old generation's files are gone
+    assert reader.refresh() and reader.vocabulary.digest != old_digest
+    hits = reader.query(shared_data / "ukbench56" / "images" / UKB[5], top=1)
+    assert hits[0].path.endswith(UKB[5])
+    reader.close()
+    r = run("add", db_path, shared_data / "ukbench56" / "images", "--vocab", foreign_db / "d.vtv", ok=False)
+    assert r.returncode == 2 and "not this database's vocabulary" in r.stderr
+    run("add", db_path, shared_data / "ukbench56" / "images" / "ukbench00020.jpg")
+    run("remove", db_path, "0")
+    with Database.open(db_path) as db:
+        assert len(db) == len(before)
+        hits = db.query(shared_data / "ukbench56" / "images" / "ukbench00020.jpg", top=1)
+        assert hits[0].path.endswith("ukbench00020.jpg")
+
+
+def _update(db_path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "vocabtree.cli", "--no-progress", "-q", "update-vocab",
+                             str(db_path), "--depth", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def test_queries_succeed_during_the_update_and_kill_9_keeps_the_database(foreign_db, shared_data, tmp_path):
+    db_path = tmp_path / "db"
+    shutil.copytree(foreign_db / "db", db_path)
+    probe = shared_data / "ukbench56" / "images" / UKB[9]
+    with Database.open(db_path) as db:
+        expected = [(h.id, round(h.score, 6)) for h in db.query(probe, top=5)]
+    for delay in (0.4, 1.2, 2.0):  # into the sampling, the training, the re-quantisation
+        proc = _update(db_path)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        with Database.open(db_path) as db:
+            assert [(h.id, round(h.score, 6)) for h in db.query(probe, top=5)] == expected, delay
+    with Database.open(db_path, writable=True) as db:  # a writer clears what the kills left
+        gen = db._st.generation
+        named = set(gen["segments"]) | {gen["state"]} | db._st.catalog.keypoint_files()
+        assert set(os.listdir(db_path / DATA)) == named
+    proc = _update(db_path)
+    answered = 0
+    while proc.poll() is None:
+        with Database.open(db_path) as db:
+            hits = db.query(probe, top=5)
+            assert hits and hits[0].path.endswith(UKB[9])
+            answered += 1
+    assert proc.returncode == 0, proc.stderr.read()
+    assert answered >= 3
+    with Database.open(db_path) as db:
+        assert db.info()["vocabulary"]["depth"] == 4
