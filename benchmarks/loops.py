@@ -12,6 +12,9 @@ loops / 111 query frames.
 - **sweep**: the same detector through the API on the same features, as ``min_score`` varies;
 - **ORB timing**: ``vocabtree loops`` with ``--feature orb``, median ms a frame (features,
   quantisation, query, checks, add: everything but decoding).
+- **FAB-MAP**: ``vocabtree loops --method fabmap`` with SIFT and ORB (precision, recall, the share
+  of first-traversal frames with ``p_new >= 0.9``, ms a frame), and its sweep over ``min_p``;
+  ``--pr-plot OUT.png`` draws both sweeps as precision-recall curves.
 """
 
 from __future__ import annotations
@@ -46,10 +49,35 @@ def score(loops: list[tuple[int, int]], n_ref: int, n_query: int, gt: dict[int, 
             "recall": round(correct / n_query, 4)}
 
 
+def pr_plot(sweep: list[dict], fab: list[dict], path: str) -> None:
+    """Precision against recall of the default detector (min_score) and FAB-MAP (min_p)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for rows, label, key in ((sweep, "default (sequence, min_score)", "min_score"),
+                             (fab, "FAB-MAP (min_p)", "min_p")):
+        pts = [(r["recall"], r["precision"], r[key]) for r in rows if r["precision"] is not None]
+        ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=label)
+        for x, y, t in pts:
+            ax.annotate(f"{t:g}", (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlabel("recall (correct loops / 111 query frames)")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 0.6)
+    ax.set_ylim(0, 1.05)
+    ax.set_title("corridor, SIFT, loops with verification")
+    ax.legend(loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--pr-plot", metavar="OUT.png", help="precision-recall of both detectors' sweeps")
     args = p.parse_args()
     c = args.data / "corridor"
     refs, queries = list_images([c / "ref"]), list_images([c / "query"])
@@ -80,6 +108,25 @@ def main() -> None:
             sweep.append({"min_score": t, **score(found, len(refs), len(queries), gt)})
         out["sweep"] = sweep
         out["sift_features_per_frame_median"] = statistics.median(len(f) for f in feats)
+        for kind in ("sift", "orb"):
+            rows = vocabtree("loops", f"@{lst}", "--json", "--all-frames", "--method", "fabmap",
+                             "--feature", kind)
+            frames_ = [r for r in rows if "frame" in r]
+            first = [r["p_new"] >= 0.9 for r in frames_ if r["frame"] < len(refs)]
+            found = [(r["frame"], r["match"]) for r in frames_ if "match" in r]
+            out[f"fabmap_{kind}"] = {
+                **score(found, len(refs), len(queries), gt),
+                "first_traversal_p_new_0.9": round(sum(first) / len(first), 3), **rows[-1]["summary"]}
+        fab = []
+        det_cfg = dataclasses.replace(LoopConfig(), method="fabmap",
+                                      fabmap=dataclasses.replace(LoopConfig().fabmap, min_p=1e-9))
+        results = list(map(LoopDetector(voc, det_cfg, idf=idf, training=feats[:TRAIN_FRAMES]).process, feats))
+        for t in (0.5, 0.9, 0.99, 0.999, 0.9999):
+            found = [(r.loop.frame, r.loop.match) for r in results if r.loop and r.p_match >= t]
+            fab.append({"min_p": t, **score(found, len(refs), len(queries), gt)})
+        out["fabmap_sweep"] = fab
+        if args.pr_plot:
+            pr_plot(sweep, fab, args.pr_plot)
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

@@ -267,3 +267,60 @@ def dbow_bow(tree: dict, descriptors: np.ndarray, weighting: int, scoring: int) 
         if norm > 0:
             v = {k: x / norm for k, x in v.items()}
     return dict(sorted(v.items()))
+
+
+# --------------------------------------------------------------------------- FAB-MAP
+
+def chow_liu_parents(x: np.ndarray, a: float, root: int) -> np.ndarray:
+    """Reference of ``kernels.chow_liu_tree``: the pairwise mutual information of the binary
+    columns of ``x`` (each cell of a pair's 2 x 2 table smoothed by ``a``) written out, then
+    Prim's maximum spanning tree from ``root``, ties to the lowest index: (parents, the
+    information matrix)."""
+    n_frames, n = x.shape
+    norm = n_frames + 4 * a
+    mi = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            total = 0.0
+            for vi in (0, 1):
+                for vj in (0, 1):
+                    pxy = (np.sum((x[:, i] == vi) & (x[:, j] == vj)) + a) / norm
+                    px = (np.sum(x[:, i] == vi) + 2 * a) / norm
+                    py = (np.sum(x[:, j] == vj) + 2 * a) / norm
+                    total += pxy * np.log(pxy / (px * py))
+            mi[i, j] = total
+    parent = np.full(n, -1)
+    inside = {root}
+    while len(inside) < n:
+        best = max((mi[u, v], -v, u) for u in sorted(inside) for v in range(n) if v not in inside)
+        _, v, u = best
+        parent[-v] = u
+        inside.add(-v)
+    return parent, mi
+
+
+def fabmap_log_likelihood(query: np.ndarray, place: np.ndarray, parent, marginal, seen, unseen,
+                          p_detect: float, p_false: float) -> float:
+    """FAB-MAP 1.0's log p(Z | L) summed over every word, written as the paper states it."""
+    total = 0.0
+    for q in range(len(query)):
+        z = bool(query[q])
+        zp = bool(query[parent[q]]) if parent[q] >= 0 else False
+        cond = seen[q] if zp else unseen[q]
+        pz = {True: marginal[q], False: 1 - marginal[q]}
+        pc = {True: cond, False: 1 - cond}
+        lik = 0.0
+        for e, pd in ((True, p_detect), (False, p_false)):
+            pdet = {True: pd, False: 1 - pd}
+            alpha = pz[z] * pdet[not z] * pc[not z]
+            beta = pz[not z] * pdet[z] * pc[z]
+            g = 1 / (1 + alpha / beta)
+            saw = bool(place[q])
+            l1 = p_detect if saw else 1 - p_detect
+            l0 = p_false if saw else 1 - p_false
+            pe = l1 * marginal[q] / (l1 * marginal[q] + l0 * (1 - marginal[q]))
+            lik += (pe if e else 1 - pe) * g
+        total += np.log(lik)
+    return total

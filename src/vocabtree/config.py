@@ -240,6 +240,42 @@ class PairsConfig:
 #: required. On the 160x120 corridor frames true revisits give fundamental matrices of 11-25
 #: inliers, short of what a retrieval query needs to be verified (docs/loops.md).
 LOOP_VERIFY = VerifyConfig(min_inliers=12, min_inliers_fundamental=12, min_share_fundamental=0.0)
+#: Loop detectors: the sequence/consistency stages of docs/loops.md, or FAB-MAP's probabilities.
+LOOP_METHODS = ("default", "fabmap")
+#: FAB-MAP's likelihood of a new place: the average place, or training frames as sampled places.
+NEW_PLACE = ("mean-field", "sampling")
+
+
+@dataclass(frozen=True)
+class FabMapConfig:
+    """FAB-MAP (Cummins & Newman 2008, 2011) over the vocabulary tree (docs/loops.md).
+
+    max_words: its words are the tree's nodes at the deepest level with at most this many (the
+    Chow-Liu tree is learned over all pairs of them). p_detect, p_false: the detector model
+    p(z=1 | e=1) and p(z=1 | e=0). p_new: prior probability that a frame is a new place. motion:
+    share of the remaining prior that follows the last frame's posterior one place on (the rest
+    is uniform over the places). min_p: least posterior of the best place to accept a loop (the
+    temporal consistency of :class:`LoopConfig` and the geometry still apply).
+    new_place: how p(Z | new place) is estimated. smoothing: pseudo-count of the training
+    frequencies.
+    """
+
+    max_words: int = 12000
+    p_detect: float = 0.39
+    p_false: float = 0.05
+    p_new: float = 0.9
+    motion: float = 0.8
+    min_p: float = 0.99
+    new_place: str = "sampling"
+    smoothing: float = 0.5
+
+    def __post_init__(self) -> None:
+        _need(self.max_words >= 2, f"max_words must be >= 2 (got {self.max_words})")
+        _need(0 < self.p_false < self.p_detect < 1, "need 0 < p_false < p_detect < 1")
+        _need(0 < self.p_new < 1 and 0 <= self.motion <= 1 and 0 < self.min_p <= 1,
+              "need 0 < p_new < 1, 0 <= motion <= 1 and 0 < min_p <= 1")
+        _choice("new-place model", self.new_place, NEW_PLACE)
+        _need(self.smoothing > 0, f"smoothing must be > 0 (got {self.smoothing})")
 
 
 @dataclass(frozen=True)
@@ -255,7 +291,9 @@ class LoopConfig:
     frames in a row whose matches must advance together, each within ``island_gap`` frames of
     the last plus one. train_frames: frames read ahead to train a vocabulary (when none is given)
     and to fix the idf weights. every: only every such frame of the source is used (a video's
-    frame rate thinned). verify: the geometric check of the accepted pair.
+    frame rate thinned). verify: the geometric check of the accepted pair. method: ``"default"``
+    (the stages above) or ``"fabmap"`` (:class:`FabMapConfig`: FAB-MAP's posterior replaces the
+    similarity, sequence and consistency stages; verification still gates the loops).
     """
 
     exclude_recent: int = 40
@@ -268,8 +306,11 @@ class LoopConfig:
     train_frames: int = 100
     every: int = 1
     verify: VerifyConfig = field(default_factory=lambda: LOOP_VERIFY)
+    method: str = "default"
+    fabmap: FabMapConfig = field(default_factory=FabMapConfig)
 
     def __post_init__(self) -> None:
+        _choice("loop method", self.method, LOOP_METHODS)
         _need(self.exclude_recent >= 1, f"exclude_recent must be >= 1 (got {self.exclude_recent})")
         _need(self.sequence >= 1 and self.consistency >= 1 and self.island_gap >= 0,
               "need sequence >= 1, consistency >= 1 and island_gap >= 0")

@@ -10,7 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import FEATURE_KINDS, FeatureConfig, LoopConfig, TreeConfig, default
+from ..config import (
+    FEATURE_KINDS,
+    LOOP_METHODS,
+    NEW_PLACE,
+    FabMapConfig,
+    FeatureConfig,
+    LoopConfig,
+    TreeConfig,
+    default,
+)
 from ..errors import Error, FormatError, describe
 from ..features import frames_for
 from ..loops import FrameResult, detect
@@ -47,6 +56,14 @@ def register(sub, common) -> None:
     p.add_argument("--min-inliers", type=int, default=verify.min_inliers, metavar="N",
                    help=f"inliers of the geometric check, either model (default {verify.min_inliers})")
     option(p, "--seed", TreeConfig, "seed", "seed of the vocabulary trained without --vocab", metavar="S")
+    option(p, "--method", LoopConfig, "method", "the detector: the sequence stages, or FAB-MAP's probability "
+           "of a new place (docs/loops.md)", choices=LOOP_METHODS)
+    p.add_argument("--train-source", metavar="SOURCE",
+                   help="frames that train the vocabulary, idf and FAB-MAP instead of SOURCE's first ones")
+    option(p, "--min-p", FabMapConfig, "min_p", "with --method fabmap: least posterior of the matched "
+           "place", metavar="P")
+    option(p, "--new-place", FabMapConfig, "new_place", "with --method fabmap: how p(Z | new place) is "
+           "estimated", choices=NEW_PLACE)
     p.add_argument("--json", action="store_true", help="one JSON line per loop, then a summary")
     p.add_argument("--all-frames", action="store_true",
                    help="with --json, also one line per frame without a loop ({frame, reason})")
@@ -67,7 +84,9 @@ def _config(args: argparse.Namespace) -> LoopConfig:
     return LoopConfig(exclude_recent=frames_for(args.exclude_recent, args.source, args.every),
                       sequence=args.sequence, velocities=velocities, min_score=args.min_score,
                       min_ratio=args.min_ratio, consistency=args.consistency,
-                      train_frames=args.train_frames, every=args.every, verify=verify)
+                      train_frames=args.train_frames, every=args.every, verify=verify,
+                      method=args.method,
+                      fabmap=FabMapConfig(min_p=args.min_p, new_place=args.new_place))
 
 
 def read_truth(path: str) -> dict[int, set[int]]:
@@ -93,7 +112,8 @@ def _loop_line(args, r: FrameResult, name: str, names: dict, times: dict) -> Non
     lo = r.loop
     if args.json:
         row = {"frame": lo.frame, "match": lo.match, "score": round(lo.score, 4),
-               "inliers": lo.verification.inliers, "path": name, "match_path": names[lo.match]}
+               "inliers": lo.verification.inliers, "path": name, "match_path": names[lo.match],
+               **_probabilities(r)}
         if r.time_s is not None:
             row.update(time_s=r.time_s, match_time_s=times.get(lo.match))
         json_line(row)
@@ -101,6 +121,16 @@ def _loop_line(args, r: FrameResult, name: str, names: dict, times: dict) -> Non
         print(f"loop: frame {lo.frame} -> {lo.match}  score {lo.score:.2f}  "
               f"{lo.verification.inliers} inliers ({lo.verification.model})  "
               f"{name} -> {names[lo.match]}", flush=True)
+
+
+def _probabilities(r: FrameResult) -> dict:
+    """FAB-MAP's ``p_new`` and ``p_match`` of a frame (nothing for the default detector)."""
+    out = {}
+    if r.p_new is not None:
+        out["p_new"] = round(r.p_new, 6)
+    if r.p_match is not None:
+        out["p_match"] = round(r.p_match, 6)
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -112,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
     names, times, results, loops, skipped = {}, {}, [], [], 0
     t0 = time.perf_counter()
     for name, r in detect(args.source, voc, cfg, feature=FeatureConfig(kind=args.feature),
-                          keep_scores=bool(args.plot), tree=TreeConfig(seed=args.seed)):
+                          keep_scores=bool(args.plot), tree=TreeConfig(seed=args.seed),
+                          train_source=args.train_source):
         names[r.frame], times[r.frame] = name, r.time_s
         if r.skipped:
             skipped += 1
@@ -123,7 +154,8 @@ def run(args: argparse.Namespace) -> int:
             loops.append(r.loop)
             _loop_line(args, r, name, names, times)
         elif args.json and args.all_frames:
-            json_line({"frame": r.frame, "reason": r.reason, "path": name})
+            json_line({"frame": r.frame, "reason": r.reason, "path": name,
+                       **({"p_new": round(r.p_new, 6)} if r.p_new is not None else {})})
     ms = [r.ms for r in results]
     summary = {"frames": len(results), "loops": len(loops), "skipped": skipped,
                "ms_per_frame_median": round(float(np.median(ms)), 2) if ms else None,

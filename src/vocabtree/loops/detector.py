@@ -17,7 +17,9 @@
    together: each within ``island_gap`` frames of its predecessor's match plus one.
 4. **Geometric verification** of ``frame`` against ``match``, which must yield a verified model.
 
-FAB-MAP (later) replaces the first two stages.
+With ``method="fabmap"`` (:mod:`.fabmap`) FAB-MAP's posterior replaces stages 1-3: the best
+earlier place must reach ``fabmap.min_p``, and stage 4 still gates it. Each frame's result then
+carries ``p_new`` (the probability of a new place) and ``p_match`` (the best place's).
 """
 
 from __future__ import annotations
@@ -31,9 +33,11 @@ import numpy as np
 
 from ..config import IndexConfig, LoopConfig
 from ..database import Database
+from ..errors import ParameterError
 from ..features import Features
 from ..verify import Verification
 from ..vocab import Vocabulary
+from .fabmap import FabMap, FabMapWords
 from .sequence import best_island, sequence_scores
 
 
@@ -57,7 +61,8 @@ class FrameResult:
     """One frame: its position in the input, its loop (or None), why a candidate was turned down
     (or why the frame was skipped), the candidate's decision score, the time it took, (when kept)
     its scores against the frames processed before it (``-inf`` for frames too recent to match),
-    and for videos its time in seconds."""
+    for videos its time in seconds, and with FAB-MAP the posterior of a new place and of the best
+    earlier place."""
 
     frame: int
     loop: Loop | None
@@ -67,6 +72,8 @@ class FrameResult:
     scores: np.ndarray | None = None
     skipped: bool = False
     time_s: float | None = None
+    p_new: float | None = None
+    p_match: float | None = None
 
     def __repr__(self) -> str:
         return f"FrameResult({self.frame}, {self.reason!r}, loop={self.loop!r})"
@@ -77,16 +84,25 @@ class LoopDetector:
 
     def __init__(self, vocabulary: Vocabulary, config: LoopConfig | None = None, *,
                  index: IndexConfig | None = None, keep_scores: bool = False,
-                 idf: np.ndarray | None = None) -> None:
+                 idf: np.ndarray | None = None, training: list[Features] | None = None) -> None:
         """``index``: weighting, score, score levels and beam of the frames' database (tf-idf
         weighting is what the similarity stage assumes). ``idf`` (one weight per tree node, see
         :func:`~vocabtree.loops.sample_idf`) fixes the word weights, as DBoW2 does with its
         training images: each frame then costs the same however many came before. Without it
-        idf follows the frames seen, and every frame re-reads all postings."""
+        idf follows the frames seen, and every frame re-reads all postings. ``training``: the
+        frames FAB-MAP learns its model from (needed with ``method="fabmap"``)."""
         self.vocabulary = vocabulary
         self.config = config or LoopConfig()
         self.keep_scores = keep_scores
         self.db = Database.memory(vocabulary, index, idf=idf)
+        self.fabmap: FabMap | None = None
+        if self.config.method == "fabmap":
+            if not training:
+                raise ParameterError("FAB-MAP needs training frames (LoopDetector(..., training=[...]))")
+            words = FabMapWords(vocabulary, self.config.fabmap.max_words)
+            beam = self.db.config.beam
+            self.fabmap = FabMap(words, [words.observe(vocabulary.quantize(f.descriptors, beam))
+                                         for f in training], self.config.fabmap)
         self.positions: list[int] = []  # input position of each processed frame (database id)
         self._z: deque[np.ndarray] = deque(maxlen=self.config.sequence)  # newest first
         self._matches: deque[int | None] = deque(maxlen=self.config.consistency)
@@ -101,6 +117,8 @@ class LoopDetector:
         i = len(self.db)
         frame = i if frame is None else int(frame)
         words = self.vocabulary.quantize(features.descriptors, self.db.config.beam)
+        if self.fabmap is not None:
+            return self._fabmap_step(features, words, frame, t0)
         loop, reason, value, kept = None, "first frame", None, None
         if i >= 1:
             scores = self._similarity(words, i)
@@ -119,6 +137,37 @@ class LoopDetector:
         self.db.add_features([features], [str(frame)], words=[words])
         self.positions.append(frame)
         return FrameResult(frame, loop, reason, value, (time.perf_counter() - t0) * 1e3, kept)
+
+    def _fabmap_step(self, features: Features, words: np.ndarray, frame: int, t0: float) -> FrameResult:
+        """FAB-MAP's decision for one frame, then the frame is added as a place."""
+        i, fm = len(self.db), self.fabmap
+        observed = fm.words.observe(words)
+        n_old = max(i - self.config.exclude_recent, 0)
+        places, p_new = fm.posterior(observed, n_old)
+        loop, reason, p_match, kept = None, "no place old enough", None, None
+        match = None
+        if n_old:
+            match = int(np.argmax(places))
+            p_match = float(places[match])
+            if p_match < self.config.fabmap.min_p:
+                reason = f"p_match {p_match:.3f} below min_p (p_new {p_new:.3f})"
+            elif not self._consistent(match):
+                reason = "not temporally consistent"
+            else:
+                v = self.db.verify(features, words, [match], self.config.verify)[match]
+                if v.verified:
+                    loop, reason = Loop(frame, self.positions[match], p_match, v), "accepted"
+                else:
+                    reason = f"geometry rejected ({v.inliers} inliers)"
+        self._matches.append(match)
+        if self.keep_scores and i:
+            kept = np.full(i, -np.inf)
+            kept[:n_old] = places
+        fm.add(observed)
+        self.db.add_features([features], [str(frame)], words=[words])
+        self.positions.append(frame)
+        return FrameResult(frame, loop, reason, p_match, (time.perf_counter() - t0) * 1e3, kept,
+                           p_new=p_new, p_match=p_match)
 
     def _similarity(self, words: np.ndarray, i: int) -> np.ndarray:
         """Stage 1: scores against the candidate frames (the previous frame too with

@@ -31,7 +31,8 @@ def sample_idf(vocabulary: Vocabulary, sample: list[Features],
 
 def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig | None = None, *,
            feature: FeatureConfig | None = None, keep_scores: bool = False,
-           tree: TreeConfig | None = None) -> Iterator[tuple[str, FrameResult]]:
+           tree: TreeConfig | None = None, train_source: str | None = None
+           ) -> Iterator[tuple[str, FrameResult]]:
     """Run a :class:`LoopDetector` over a sequence, yielding ``(name, result)`` per frame.
 
     The first ``config.train_frames`` frames are read ahead: with no ``vocabulary``, one is
@@ -40,7 +41,8 @@ def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig
     included, is processed in order, online. ``frame`` is always the 0-based position in the
     input; frames that cannot be read or have no features are not given to the detector: they come
     as results with ``skipped`` set and reason ``"skipped: ..."``. ``FrameResult.ms`` includes the
-    feature extraction (not the decoding).
+    feature extraction (not the decoding). ``train_source``: another sequence whose first
+    ``train_frames`` frames train the vocabulary, the idf and FAB-MAP instead.
     """
     config = config or LoopConfig()
     cfg_feature = vocabulary.feature if vocabulary is not None else feature or FeatureConfig()
@@ -59,13 +61,17 @@ def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig
         return fr, f, (time.perf_counter() - t) * 1e3
 
     warm = [extracted(fr) for fr in itertools.islice(stream, config.train_frames)]
-    sample = [f for _, f, _ in warm if isinstance(f, Features)]
+    trained_on = warm if train_source is None else [
+        extracted(fr) for fr in itertools.islice(frames(train_source, config.every), config.train_frames)]
+    sample = [f for _, f, _ in trained_on if isinstance(f, Features)]
     if not sample:
-        raise ImageError(describe(source, f"no frame with features among the first {config.train_frames}"))
+        raise ImageError(describe(train_source or source,
+                                  f"no frame with features among the first {config.train_frames}"))
     if vocabulary is None:
         vocabulary = Vocabulary.train([f.descriptors for f in sample], tree, feature=cfg_feature,
                                       show_progress=False)
-    det = LoopDetector(vocabulary, config, keep_scores=keep_scores, idf=sample_idf(vocabulary, sample))
+    det = LoopDetector(vocabulary, config, keep_scores=keep_scores, idf=sample_idf(vocabulary, sample),
+                       training=sample)
     for fr, f, ms in itertools.chain(warm, map(extracted, stream)):
         if isinstance(f, ImageError):
             yield fr.name, FrameResult(fr.position, None, f"skipped: {f}", None, 0.0, skipped=True,
