@@ -111,7 +111,8 @@ def _save(fig, out: str | os.PathLike) -> None:
         plt.close(fig)
 
 
-def plot_loops(results: Sequence, out: str | os.PathLike, truth: dict[int, set[int]] | None = None) -> None:
+def plot_loops(results: Sequence, out: str | os.PathLike, truth: dict[int, set[int]] | None = None,
+               what: str = "bag-of-words score") -> None:
     """The frames' similarity matrix (each row: a frame's scores against the frames it could
     match), a colour bar, the accepted loops and (given ``truth``: frame -> true earlier frames)
     the true loops, as a PNG (results kept with ``keep_scores``)."""
@@ -125,7 +126,7 @@ def plot_loops(results: Sequence, out: str | os.PathLike, truth: dict[int, set[i
             sim[r.frame, position[:k]] = np.where(np.isfinite(r.scores), r.scores, np.nan)
     fig, ax = plt.subplots(figsize=(7.2, 6), dpi=110)
     im = ax.imshow(sim, cmap="viridis", interpolation="nearest", origin="upper")
-    fig.colorbar(im, ax=ax, label="bag-of-words score")
+    fig.colorbar(im, ax=ax, label=what)
     if truth:
         pairs = [(j, f) for f, js in truth.items() for j in js if f < n]
         ax.scatter([p[0] for p in pairs], [p[1] for p in pairs], s=6, c="white", marker="s",
@@ -136,7 +137,7 @@ def plot_loops(results: Sequence, out: str | os.PathLike, truth: dict[int, set[i
                    marker="x", label=f"{len(loops)} accepted loops")
     if loops or truth:
         ax.legend(loc="lower left")
-    ax.set(xlabel="earlier frame", ylabel="frame", title="bag-of-words similarity")
+    ax.set(xlabel="earlier frame", ylabel="frame", title=f"{what}, frame against earlier frames")
     fig.tight_layout()
     _save(fig, out)
 

@@ -163,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
     if truth is not None:
         summary.update(accuracy(loops, truth))
     if args.plot:
-        plot_loops(results, args.plot, truth)
+        plot_loops(results, args.plot, truth, "FAB-MAP posterior p(place | frame)"
+                   if cfg.method == "fabmap" else "bag-of-words score")
     if args.json:
         json_line({"summary": summary})
     else:
