@@ -65,7 +65,7 @@ def pr_plot(sweep: list[dict], fab: list[dict], path: str) -> None:
             ax.annotate(f"{t:g}", (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
     ax.set_xlabel("recall (correct loops / 111 query frames)")
     ax.set_ylabel("precision")
-    ax.set_xlim(0, 0.6)
+    ax.set_xlim(0, max(0.6, max(r["recall"] for r in sweep + fab) + 0.05))
     ax.set_ylim(0, 1.05)
     ax.set_title("corridor, SIFT, loops with verification")
     ax.legend(loc="lower left")
@@ -121,7 +121,7 @@ def main() -> None:
         det_cfg = dataclasses.replace(LoopConfig(), method="fabmap",
                                       fabmap=dataclasses.replace(LoopConfig().fabmap, min_p=1e-9))
         results = list(map(LoopDetector(voc, det_cfg, idf=idf, training=feats[:TRAIN_FRAMES]).process, feats))
-        for t in (0.5, 0.9, 0.99, 0.999, 0.9999):
+        for t in (0.04, 0.06, 0.08, 0.1, 0.12, 0.14, 0.2):
             found = [(r.loop.frame, r.loop.match) for r in results if r.loop and r.p_match >= t]
             fab.append({"min_p": t, **score(found, len(refs), len(queries), gt)})
         out["fabmap_sweep"] = fab

@@ -1,6 +1,7 @@
 """update-vocab: a database retrained on its own stored descriptors keeps its images, ids, paths
-and metadata, answers better, is read by other processes throughout, and survives kill -9 at any
-point of the update."""
+and metadata, answers as one made afresh with the new vocabulary (the N-S gain is measured in
+benchmarks/update.py), is read by other processes throughout, and survives kill -9 at any point
+of the update."""
 
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ def queries(db_path, shared_data) -> list[str]:
                "--json").stdout.splitlines()
 
 
-def test_update_keeps_the_images_and_answers_better(foreign_db, shared_data, tmp_path):
+def test_update_keeps_the_images_and_answers_as_a_fresh_database(foreign_db, shared_data, tmp_path):
     db_path = tmp_path / "db"
     shutil.copytree(foreign_db / "db", db_path)
     with Database.open(db_path) as db:

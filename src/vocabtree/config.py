@@ -257,17 +257,20 @@ class FabMapConfig:
     is uniform over the places). min_p: least posterior of the best place to accept a loop (the
     temporal consistency of :class:`LoopConfig` and the geometry still apply).
     new_place: how p(Z | new place) is estimated. smoothing: pseudo-count of the training
-    frequencies.
+    frequencies. temperature: log-likelihoods are divided by it before the posterior, because
+    FAB-MAP's product over thousands of words is over-confident: untempered, one frame's evidence
+    swamps the motion prior (the corridor's measured choices: docs/loops.md).
     """
 
     max_words: int = 12000
     p_detect: float = 0.39
     p_false: float = 0.05
-    p_new: float = 0.9
-    motion: float = 0.8
-    min_p: float = 0.99
+    p_new: float = 0.05
+    motion: float = 0.99
+    min_p: float = 0.06
     new_place: str = "sampling"
     smoothing: float = 0.5
+    temperature: float = 70.0
 
     def __post_init__(self) -> None:
         _need(self.max_words >= 2, f"max_words must be >= 2 (got {self.max_words})")
@@ -276,6 +279,7 @@ class FabMapConfig:
               "need 0 < p_new < 1, 0 <= motion <= 1 and 0 < min_p <= 1")
         _choice("new-place model", self.new_place, NEW_PLACE)
         _need(self.smoothing > 0, f"smoothing must be > 0 (got {self.smoothing})")
+        _need(self.temperature > 0, f"temperature must be > 0 (got {self.temperature})")
 
 
 @dataclass(frozen=True)

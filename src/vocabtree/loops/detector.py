@@ -147,8 +147,11 @@ class LoopDetector:
         loop, reason, p_match, kept = None, "no place old enough", None, None
         match = None
         if n_old:
-            match = int(np.argmax(places))
-            p_match = float(places[match])
+            best = int(np.argmax(places))
+            p_match = float(places[best])
+            lo, hi = max(best - 3, 0), min(best + 4, n_old)  # the belief's centre near its peak
+            w = places[lo:hi]
+            match = int(round(float((np.arange(lo, hi) * w).sum() / w.sum()))) if w.sum() > 0 else best
             if p_match < self.config.fabmap.min_p:
                 reason = f"p_match {p_match:.3f} below min_p (p_new {p_new:.3f})"
             elif not self._consistent(match):

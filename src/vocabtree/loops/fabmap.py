@@ -139,6 +139,7 @@ class FabMap:
             self._belief, self._belief_new = None, 1.0
             return np.zeros(0), 1.0
         ll, ll_new = self.log_likelihoods(z, n_places)
+        ll, ll_new = ll / cfg.temperature, ll_new / cfg.temperature
         prior = self._prior(n_places)
         logs = np.concatenate([ll + np.log(np.maximum(prior * (1 - cfg.p_new), 1e-300)),
                                [ll_new + np.log(cfg.p_new)]])
