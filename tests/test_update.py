@@ -108,3 +108,14 @@ def test_queries_succeed_during_the_update_and_kill_9_keeps_the_database(foreign
     assert answered >= 3
     with Database.open(db_path) as db:
         assert db.info()["vocabulary"]["depth"] == 4
+
+
+def test_update_on_dask_workers_is_the_local_update(foreign_db, shared_data, tmp_path):
+    pytest.importorskip("distributed")
+    for name in ("local", "dask"):
+        shutil.copytree(foreign_db / "db", tmp_path / name)
+    run("update-vocab", tmp_path / "local", "--seed", "2")
+    run("update-vocab", tmp_path / "dask", "--seed", "2", "--dask", "local:2")
+    with Database.open(tmp_path / "local") as a, Database.open(tmp_path / "dask") as b:
+        assert a.vocabulary_digest == b.vocabulary_digest
+    assert queries(tmp_path / "dask", shared_data) == queries(tmp_path / "local", shared_data)

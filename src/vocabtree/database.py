@@ -453,14 +453,16 @@ class Database(ImageIndex):
     # ------------------------------------------------------------------ vocabulary update
 
     def update_vocabulary(self, config: TreeConfig | None = None, *, show_progress: bool | None = None,
-                          **changes) -> dict:
+                          quantize: Callable | None = None, **changes) -> dict:
         """Retrain the vocabulary on the descriptors the database stores (no image is read),
         re-quantise every stored feature and switch to the new vocabulary and index in one commit.
 
         ``config`` (:class:`TreeConfig`; keyword ``changes`` such as ``sample=``, ``seed=``)
         defaults to the current tree's branching and depth. Readers keep querying the previous
         generation until they refresh; a crash before the commit leaves the database as it was.
-        Image ids, paths and everything else stay. Returns the figures of the update.
+        Image ids, paths and everything else stay. ``quantize(voc)`` gives a function from a list
+        of descriptor arrays to their word ids that runs elsewhere
+        (:func:`vocabtree.distributed.dask_quantize`); default: here. Returns the figures.
         """
         st = self._writable()
         old = self.vocabulary
@@ -479,7 +481,7 @@ class Database(ImageIndex):
         voc = Vocabulary.train(progress(stream, total=len(rows), desc="sample", enabled=show_progress),
                                config, feature=old.feature, show_progress=show_progress)
         t1 = time.perf_counter()
-        inv, names, moved = self._requantised(voc, rows, show_progress)
+        inv, names, moved = self._requantised(voc, rows, show_progress, quantize and quantize(voc))
         vocab_name = st.write_vocabulary(voc.save)
         try:
             st.commit(names, st.write_arrays("state", inv.state_arrays()), moved=moved,
@@ -495,7 +497,8 @@ class Database(ImageIndex):
                 "sample": voc.meta["n_train_descriptors"], "train_s": round(t1 - t0, 2),
                 "requantise_s": round(time.perf_counter() - t1, 2)}
 
-    def _requantised(self, voc: Vocabulary, rows: list[ImageRow], show_progress: bool | None
+    def _requantised(self, voc: Vocabulary, rows: list[ImageRow], show_progress: bool | None,
+                     quantize: Callable | None = None
                      ) -> tuple[InvertedFile, list[str], list[tuple[int, str, int]]]:
         """Every stored feature quantised by ``voc``: the new index (same ids, dead slots stay
         dead), the names of its segment, and where each image's keypoint rows now are."""
@@ -508,8 +511,10 @@ class Database(ImageIndex):
                               enabled=show_progress):
             part = rows[start:start + size]
             kps = [dict(self.keypoints(r.id)) for r in part]
-            for r, kp in zip(part, kps, strict=True):
-                kp["words"] = voc.quantize(ex.restored(kp["desc"]), beam).astype(np.int32)
+            descs = [ex.restored(kp["desc"]) for kp in kps]
+            words = quantize(descs) if quantize else [voc.quantize(d, beam) for d in descs]
+            for r, kp, w in zip(part, kps, words, strict=True):
+                kp["words"] = np.asarray(w, np.int32)
                 bows[r.id] = bag_of_words(voc.terms(kp["words"], self.config.score_levels))
             name = st.write_arrays("kp", {k: np.concatenate([kp[k] for kp in kps]) for k in kps[0]})
             offsets = np.concatenate([[0], np.cumsum([len(kp["words"]) for kp in kps])[:-1]])

@@ -6,7 +6,7 @@ import argparse
 
 from ..config import AddConfig, TreeConfig
 from ..database import Database
-from .options import option
+from .options import dask_option, option
 
 
 def register(sub, common) -> None:
@@ -22,6 +22,7 @@ def register(sub, common) -> None:
     p.add_argument("--depth", type=int, metavar="L", help="tree depth (default: the current tree's)")
     option(p, "--wait", AddConfig, "wait", "seconds to wait for another process writing DB",
            metavar="SECONDS")
+    dask_option(p, "re-quantise the stored features")
     p.set_defaults(run=run)
 
 
@@ -30,7 +31,14 @@ def run(args: argparse.Namespace) -> int:
         old = db.vocabulary
         tree = TreeConfig(branching=args.branching or old.branching, depth=args.depth or old.depth,
                           sample=args.sample, seed=args.seed)
-        rep = db.update_vocabulary(tree, show_progress=args.progress)
+        if args.dask:
+            from ..distributed import connect, dask_quantize
+
+            with connect(args.dask) as client:
+                rep = db.update_vocabulary(tree, show_progress=args.progress,
+                                           quantize=lambda voc: dask_quantize(client, voc, db.config.beam))
+        else:
+            rep = db.update_vocabulary(tree, show_progress=args.progress)
     args.out.info(f"{args.db}: vocabulary retrained on {rep['sample']} stored descriptors of "
                   f"{rep['images']} images ({rep['words_before']} -> {rep['words']} words) in "
                   f"{rep['train_s']:.1f} s, re-indexed in {rep['requantise_s']:.1f} s")

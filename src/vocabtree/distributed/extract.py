@@ -97,6 +97,24 @@ def dask_extract(client, vocabulary: Vocabulary, beam: int) -> Callable:
     return extract
 
 
+def _quantize_chunk(descriptors: list[np.ndarray], vocabulary: Vocabulary, beam: int) -> list[np.ndarray]:
+    return [vocabulary.quantize(d, beam) for d in descriptors]
+
+
+def dask_quantize(client, vocabulary: Vocabulary, beam: int) -> Callable:
+    """A ``quantize`` for :meth:`Database.update_vocabulary`: word ids of descriptor arrays,
+    computed on the workers (the vocabulary sent once), in input order."""
+    voc = client.scatter(vocabulary, broadcast=True, hash=False)
+    window = _window(client)
+
+    def quantize(descriptors: list[np.ndarray]) -> list[np.ndarray]:
+        chunks = [descriptors[i: i + 8] for i in range(0, len(descriptors), 8)]
+        return [w for part in _in_order(client, chunks, _quantize_chunk, window, vocabulary=voc, beam=beam)
+                for w in part]
+
+    return quantize
+
+
 def descriptors_on(client, images: list, config: FeatureConfig) -> Iterator[np.ndarray]:
     """Descriptor arrays of ``images`` extracted on the workers, in input order (for
     :meth:`Vocabulary.train`: the same sample, hence the same tree, as a local run); bad images
