@@ -32,7 +32,7 @@ def colmap_db(shared_data, tmp_path_factory):
         shutil.copy(shared_data / "ukbench56" / "images" / name, images / name)
     opts = pycolmap.FeatureExtractionOptions()
     opts.sift.first_octave = 0  # no upsampled octave: 4x faster, ~1,500 features an image
-    opts.num_threads = 2
+    opts.num_threads = 1  # image ids in name order: COLMAP numbers images as its threads finish
     pycolmap.extract_features(tmp / "database.db", images, extraction_options=opts)
     run("train", "--colmap", tmp / "database.db", "-o", tmp / "v.vtv", "--depth", "4", "--seed", "0")
     run("add", tmp / "db", "--colmap", tmp / "database.db", "--vocab", tmp / "v.vtv")
@@ -85,7 +85,9 @@ def test_written_matches_let_colmap_map_graf(colmap_db, tmp_path):
     con.close()
     out = tmp_path / "sparse"
     out.mkdir()
-    options = pycolmap.IncrementalPipelineOptions(min_model_size=3, image_names=GRAF, random_seed=0)
+    # one thread: with the seed, the mapper's result is the same in every run (threads made it vary)
+    options = pycolmap.IncrementalPipelineOptions(min_model_size=3, image_names=GRAF, random_seed=0,
+                                                  num_threads=1)
     models = pycolmap.incremental_mapping(db_copy, tmp / "images", out, options=options)
     registered = {im.name for m in models.values() for im in m.images.values()}
     assert registered == set(GRAF)

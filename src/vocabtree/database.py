@@ -303,8 +303,12 @@ class Database(ImageIndex):
         if generation.get("vocabulary") != self._vocabulary_name:
             self.vocabulary = _current_vocabulary(st)
             self._vocabulary_name = st.generation.get("vocabulary")
-            with self._keypoint_lock:
-                self._keypoint_files.clear()
+            self._forget_keypoints()
+
+    def _forget_keypoints(self) -> None:
+        """Drop the mapped keypoint files (their word ids belong to a vocabulary left behind)."""
+        with self._keypoint_lock:
+            self._keypoint_files.clear()
 
     def _load_index(self) -> None:
         """Map the current generation's arrays; a reader racing a writer's commit retries."""
@@ -491,8 +495,7 @@ class Database(ImageIndex):
             raise
         self.vocabulary, self.index, self._segment_names = voc, inv, names
         self._vocabulary_name = vocab_name
-        with self._keypoint_lock:
-            self._keypoint_files.clear()
+        self._forget_keypoints()
         return {"images": len(rows), "words_before": old.n_words, "words": voc.n_words,
                 "sample": voc.meta["n_train_descriptors"], "train_s": round(t1 - t0, 2),
                 "requantise_s": round(time.perf_counter() - t1, 2)}

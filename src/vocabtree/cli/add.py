@@ -9,11 +9,10 @@ from contextlib import ExitStack
 from ..config import SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
 from ..database import Database
 from ..errors import Error, ParameterError
-from ..features import list_images
 from ..io import colmap
 from ..sharding import ShardedDatabase, open_or_create
 from ..storage.store import kind_of
-from .options import dask_option, option, shown
+from .options import dask_option, images_or_colmap, option, shown
 from .render import plural
 
 #: Settings fixed when a database is created: (option, IndexConfig field, help).
@@ -59,13 +58,7 @@ def _check_fixed(db: Database | ShardedDatabase, args: argparse.Namespace) -> No
 
 def run(args: argparse.Namespace) -> int:
     out = args.out
-    if args.colmap and (args.images or args.dask):
-        raise ParameterError("--colmap indexes the COLMAP database's images: give no IMAGES nor --dask")
-    if not args.colmap and not args.images:
-        raise ParameterError("give IMAGES to add, or --colmap DATABASE.db")
-    paths = [] if args.colmap else list_images(args.images)
-    if not paths and not args.colmap:
-        raise Error(f"{' '.join(args.images)}: no image files found")
+    paths = images_or_colmap(args, "add")
     if args.colmap:
         colmap.connect(args.colmap).close()  # a bad file is refused before a database is made
     if kind_of(args.db) == "missing" and not args.vocab:

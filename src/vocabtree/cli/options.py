@@ -8,7 +8,8 @@ import os
 from pathlib import Path
 
 from ..config import FEATURE_KINDS, FeatureConfig, QueryConfig, TreeConfig, VerifyConfig, default
-from ..errors import Error, describe
+from ..errors import Error, ParameterError, describe
+from ..features import list_images
 
 #: Picture formats the commands write.
 PICTURES = (".png", ".jpg", ".jpeg")
@@ -63,6 +64,21 @@ def verify_config(args: argparse.Namespace) -> VerifyConfig:
 def dask_option(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--dask", metavar="ADDRESS", help=f"{what} on a Dask cluster: local (one worker process "
                    "per core), local:N, or a scheduler's tcp://host:port (default: in this process)")
+
+
+def images_or_colmap(args: argparse.Namespace, what: str) -> list[str]:
+    """The image files of ``args.images``, or none with ``--colmap`` (which reads a COLMAP
+    database instead, so it takes neither IMAGES nor ``--dask``); ``what``: "add", "train on"."""
+    if args.colmap and (args.images or args.dask):
+        raise ParameterError("--colmap reads the COLMAP database's features: give no IMAGES nor --dask")
+    if not args.colmap and not args.images:
+        raise ParameterError(f"give IMAGES to {what}, or --colmap DATABASE.db")
+    if args.colmap:
+        return []
+    paths = list_images(args.images)
+    if not paths:
+        raise Error(f"{' '.join(args.images)}: no image files found")
+    return paths
 
 
 def check_output(path: str | os.PathLike, what: str, suffixes: tuple[str, ...] = ()) -> None:

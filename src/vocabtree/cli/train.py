@@ -5,15 +5,11 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
 from ..config import CENTRES, FeatureConfig, TreeConfig
-from ..errors import Error, ParameterError
-from ..features import list_images
 from ..io import colmap
 from ..progress import progress
 from ..vocab import Vocabulary
-from .options import check_output, dask_option, feature_options, option, tree_options
+from .options import check_output, dask_option, feature_options, images_or_colmap, option, tree_options
 
 
 def register(sub, common) -> None:
@@ -37,19 +33,13 @@ def register(sub, common) -> None:
 
 def run(args: argparse.Namespace) -> int:
     check_output(args.output, "vocabulary")
-    if args.colmap and (args.images or args.dask):
-        raise ParameterError("--colmap trains on the COLMAP database's features: give no IMAGES nor --dask")
-    if not args.colmap and not args.images:
-        raise ParameterError("give IMAGES to train on, or --colmap DATABASE.db")
-    paths = [] if args.colmap else list_images(args.images)
-    if not paths and not args.colmap:
-        raise Error(f"{' '.join(args.images)}: no image files found")
+    paths = images_or_colmap(args, "train on")
     t0 = time.perf_counter()
     tree = TreeConfig(branching=args.branching, depth=args.depth, sample=args.sample,
                       max_iter=args.max_iter, seed=args.seed, centres=args.centres)
     feature = FeatureConfig(kind=args.feature, max_features=args.max_features)
     if args.colmap:
-        colmap.descriptors_as(np.zeros((0, 128), np.uint8), feature.kind)  # the kind is refused first
+        colmap.check_kind(feature.kind)  # before any work
         stream = (im.features.descriptors for im in colmap.images(args.colmap, feature.kind))
         voc = Vocabulary.train(progress(stream, total=len(colmap.image_ids(args.colmap)), desc="features",
                                         enabled=args.progress), tree, feature=feature,

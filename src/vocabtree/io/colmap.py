@@ -26,6 +26,7 @@ import numpy as np
 
 from ..errors import FormatError, ParameterError, describe
 from ..features import Features
+from ..progress import progress
 
 MAX_IMAGE_ID = 2147483647
 #: COLMAP's TwoViewGeometry configurations written here.
@@ -61,17 +62,22 @@ def connect(path: str | os.PathLike, writable: bool = False) -> sqlite3.Connecti
     return con
 
 
+def check_kind(kind: str) -> None:
+    """Refuse a feature kind that COLMAP's SIFT cannot become."""
+    if kind not in KINDS:
+        raise ParameterError(f"a COLMAP database holds SIFT; a {kind} vocabulary cannot index it "
+                             f"(use {' or '.join(KINDS)})")
+
+
 def descriptors_as(raw: np.ndarray, kind: str) -> np.ndarray:
     """COLMAP's uint8 RootSIFT rows as vocabtree ``rootsift`` or ``sift`` descriptors (float32)."""
+    check_kind(kind)
     r = raw.astype(np.float32) / 512.0
     if kind == "rootsift":
         return np.ascontiguousarray(r / np.maximum(np.linalg.norm(r, axis=1, keepdims=True), 1e-7))
-    if kind == "sift":
-        p = r * r
-        p = p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-7)
-        return np.ascontiguousarray(np.minimum(np.rint(512.0 * p), 255.0).astype(np.float32))
-    raise ParameterError(f"a COLMAP database holds SIFT; a {kind} vocabulary cannot index it "
-                         f"(use {' or '.join(KINDS)})")
+    p = r * r  # sift
+    p = p / np.maximum(np.linalg.norm(p, axis=1, keepdims=True), 1e-7)
+    return np.ascontiguousarray(np.minimum(np.rint(512.0 * p), 255.0).astype(np.float32))
 
 
 def _shape(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -184,8 +190,6 @@ def add_from(db, path: str | os.PathLike, batch_size: int, show_progress: bool |
     """Index the images of COLMAP database ``path`` into ``db`` (a :class:`~vocabtree.Database`)
     from its stored features, named as COLMAP names them, ``batch_size`` images a commit; images
     indexed before (same features) are skipped. Returns (new ids, number skipped)."""
-    from ..progress import progress
-
     known = db.hashes()
     kind = db.vocabulary.feature.kind
     n = len(image_ids(path))

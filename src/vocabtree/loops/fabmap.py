@@ -82,7 +82,10 @@ class FabMap:
         self.words, self.config = words, config
         self.parent, self.marginal, self.seen, self.unseen = chow_liu(training, words.n, config.smoothing)
         self.training = training
-        self._flat = np.zeros(0, np.int64)
+        self._train_words = np.concatenate(training).astype(np.int64)  # the samples, flat, once
+        self._train_of = np.repeat(np.arange(len(training)), [len(o) for o in training])
+        self._words = np.zeros(1024, np.int64)  # the places' observations, flat (grown by doubling)
+        self._place_of = np.zeros(1024, np.int64)
         self._offsets = [0]
         self._belief: np.ndarray | None = None  # last posterior over places (new place excluded)
         self._belief_new = 1.0
@@ -120,12 +123,12 @@ class FabMap:
         t0, t1, t_avg = self.terms(z)
         base, diff = float(t0.sum()), t1 - t0
         end = self._offsets[n_places]
-        place_of = np.repeat(np.arange(n_places), np.diff(self._offsets[: n_places + 1]))
-        ll = base + np.bincount(place_of, weights=diff[self._flat[:end]], minlength=n_places)
+        ll = base + np.bincount(self._place_of[:end], weights=diff[self._words[:end]], minlength=n_places)
         if self.config.new_place == "mean-field":
             new = float(t_avg.sum())
         else:  # the training frames as sampled places
-            samples = np.array([base + diff[o].sum() for o in self.training])
+            samples = base + np.bincount(self._train_of, weights=diff[self._train_words],
+                                         minlength=len(self.training))
             new = float(_logsumexp(samples) - np.log(len(samples)))
         return ll, new
 
@@ -168,8 +171,14 @@ class FabMap:
 
     def add(self, observed: np.ndarray) -> None:
         """Add a frame's observation as the next place."""
-        self._flat = np.concatenate([self._flat, np.asarray(observed, np.int64)])
-        self._offsets.append(len(self._flat))
+        start, end = self._offsets[-1], self._offsets[-1] + len(observed)
+        if end > len(self._words):
+            size = max(end, 2 * len(self._words))
+            self._words = np.resize(self._words, size)
+            self._place_of = np.resize(self._place_of, size)
+        self._words[start:end] = observed
+        self._place_of[start:end] = len(self)
+        self._offsets.append(end)
 
 
 def _logsumexp(x: np.ndarray) -> float:

@@ -201,13 +201,12 @@ class Store:
                 names.add(self.generation[key])
         return names | self.catalog.keypoint_files()
 
-    def vocabulary_path(self, generation: dict | None = None) -> Path:
-        """The vocabulary file of ``generation`` (default: the current one): the one it names in
-        ``data/`` after a vocabulary update, else the one the database was created with."""
-        gen = self.generation if generation is None else generation
+    def vocabulary_path(self) -> Path:
+        """The current generation's vocabulary file: the one it names in ``data/`` after a
+        vocabulary update, else the one the database was created with."""
         if self.root is None:
             raise FormatError("an in-memory database has no vocabulary file")
-        name = gen.get("vocabulary")
+        name = self.generation.get("vocabulary")
         return self.root / DATA / name if name else self.root / VOCABULARY
 
     def write_vocabulary(self, write: Callable[[Path], None]) -> str:

@@ -105,11 +105,11 @@ def to_nodes(arrays: dict[str, np.ndarray], header: tuple[int, int, int, int],
     leaves = np.nonzero(word_of >= 0)[0]
     words = np.empty(len(leaves), np.int64)
     words[word_of[leaves]] = node_id[leaves]
-    order = np.arange(1, n)  # siblings contiguous and in order
-    centres = arrays["centres"] if binary else arrays["centres"].astype(np.float32)
-    return Nodes(*header, ids=node_id[order], parents=node_id[parent[order]],
-                 weights=np.asarray(node_weight, dtype=np.float64)[order],
-                 descriptors=np.ascontiguousarray(centres[order]), words=words)
+    centres = arrays["centres"][1:]  # every node but the root, siblings contiguous and in order
+    return Nodes(*header, ids=node_id[1:], parents=node_id[parent[1:]],
+                 weights=np.asarray(node_weight, dtype=np.float64)[1:],
+                 descriptors=np.ascontiguousarray(centres if binary else centres.astype(np.float32)),
+                 words=words)
 
 
 # ------------------------------------------------------------------------------ bag of words
