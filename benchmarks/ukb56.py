@@ -5,7 +5,8 @@ N-S score = mean number of the query's group (file index // 4) in the top 4, the
 
     python benchmarks/ukb56.py [--data ../shared/data] [--seeds 0 1 2] [--depth 6] [--verify]
 
-With ``--verify`` each database is also queried with ``query --verify`` and both scores are given.
+Scores are of ``query --no-verify``; with ``--verify`` each database is also queried with
+``query --verify`` (the default of ``query``) and both scores are given.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def main() -> None:
     args = p.parse_args()
     ukb = f"{args.data}/ukbench56/images"
     dis = f"{args.data}/distractors"
-    runs = {"": [], "--verify": []} if args.verify else {"": []}
+    runs = {"--no-verify": [], "--verify": []} if args.verify else {"--no-verify": []}
     for seed in args.seeds:
         with tempfile.TemporaryDirectory() as tmp:
             voc = f"{tmp}/v.vtv"
@@ -49,13 +50,12 @@ def main() -> None:
                       "--feature", args.feature)
             vocabtree("add", f"{tmp}/db", ukb, dis, "--vocab", voc)
             for flag, scores in runs.items():
-                lines = vocabtree("query", f"{tmp}/db", ukb, "--top", "4", "--json",
-                                  *([flag] if flag else [])).splitlines()
+                lines = vocabtree("query", f"{tmp}/db", ukb, "--top", "4", "--json", flag).splitlines()
                 scores.append(ns_score(lines))
-                print(f"seed {seed} {flag or 'unverified'}: N-S {scores[-1]:.4f} over "
+                print(f"seed {seed} {flag[2:]}: N-S {scores[-1]:.4f} over "
                       f"{len(lines)} queries", file=sys.stderr)
     out = {"protocol": "ukb56+d", "feature": args.feature, "depth": args.depth, "seeds": args.seeds,
-           "ns_scores": runs[""], "ns_score_mean": round(statistics.mean(runs[""]), 4)}
+           "ns_scores": runs["--no-verify"], "ns_score_mean": round(statistics.mean(runs["--no-verify"]), 4)}
     if args.verify:
         out.update({"ns_scores_verified": runs["--verify"],
                     "ns_score_verified_mean": round(statistics.mean(runs["--verify"]), 4)})

@@ -4,10 +4,11 @@
 
 - **cost**: database = the 56 UKBench images + the distractors (1,000 SIFT features an image);
   every UKBench image queries, features extracted beforehand. Reported: median ms of ``query``
-  without and with ``verify=True`` (top 20), and the median per-query difference: the
-  verification's own cost.
-- **false verifications** through the real CLI: database = the 56 UKBench images; each
-  distractor queries with ``query --verify --json``; every verified result is a false one.
+  without verification, with it (top 20, no expansion) and with it and the default expansion,
+  and the median per-query differences: the verification's own cost, and the expansion's.
+- **false verifications** through the real CLI: database = the 56 UKBench images + the landmarks;
+  each distractor queries with ``query --json`` (verified, the default); every verified result
+  is a false one.
 """
 
 from __future__ import annotations
@@ -41,29 +42,36 @@ def cost(ukb: list[str], dis: list[str], seed: int, tmp: str) -> dict:
         db.add(images, show_progress=False)
         feats = {s: r.features for s, r in extract_many(ukb, db.vocabulary.feature)}
         db.query(feats[ukb[0]], verify=True)  # compile the kernels first
-        plain, verified, diff = [], [], []
+        plain, verified, expanded, diff, more = [], [], [], [], []
         for q in ukb:
             t = time.perf_counter()
-            db.query(feats[q], top=DEFAULT_VERIFY_TOP)
+            db.query(feats[q], top=DEFAULT_VERIFY_TOP, verify=False)
             a = time.perf_counter() - t
             t = time.perf_counter()
-            db.query(feats[q], top=DEFAULT_VERIFY_TOP, verify=True)
+            db.query(feats[q], top=DEFAULT_VERIFY_TOP, verify=True, expand=0)
             b = time.perf_counter() - t
+            t = time.perf_counter()
+            db.query(feats[q], top=DEFAULT_VERIFY_TOP, verify=True)
+            c = time.perf_counter() - t
             plain.append(a)
             verified.append(b)
+            expanded.append(c)
             diff.append(b - a)
+            more.append(c - b)
     n_feat = statistics.median(len(f) for f in feats.values())
     return {"queries": len(ukb), "features_per_image_median": n_feat,
             "verify_top": DEFAULT_VERIFY_TOP,
             "query_ms_median": round(statistics.median(plain) * 1e3, 2),
             "query_verify_ms_median": round(statistics.median(verified) * 1e3, 2),
-            "verify_ms_median": round(statistics.median(diff) * 1e3, 2)}
+            "query_verify_expand_ms_median": round(statistics.median(expanded) * 1e3, 2),
+            "verify_ms_median": round(statistics.median(diff) * 1e3, 2),
+            "expand_ms_median": round(statistics.median(more) * 1e3, 2)}
 
 
-def false_verifications(ukb: list[str], dis: list[str], seed: int, tmp: str) -> dict:
-    vocabtree("train", *ukb, "-o", f"{tmp}/u.vtv", "--seed", str(seed))
-    vocabtree("add", f"{tmp}/udb", *ukb, "--vocab", f"{tmp}/u.vtv")
-    lines = vocabtree("query", f"{tmp}/udb", *dis, "--verify", "--json",
+def false_verifications(known: list[str], dis: list[str], seed: int, tmp: str) -> dict:
+    vocabtree("train", *known, "-o", f"{tmp}/u.vtv", "--seed", str(seed))
+    vocabtree("add", f"{tmp}/udb", *known, "--vocab", f"{tmp}/u.vtv")
+    lines = vocabtree("query", f"{tmp}/udb", *dis, "--json",
                       "--top", str(DEFAULT_VERIFY_TOP)).splitlines()
     results = [json.loads(line) for line in lines]
     false = [(r["query"], h["path"], h["inliers"]) for r in results for h in r["results"]
@@ -83,9 +91,10 @@ def main() -> None:
     args = p.parse_args()
     ukb = list_images([args.data / "ukbench56" / "images"])
     dis = list_images([args.data / "distractors"])
+    landmarks = list_images([args.data / "landmarks" / "images"])
     with tempfile.TemporaryDirectory() as tmp:
         out = {"cost": cost(ukb, dis, args.seed, tmp),
-               "false_verification": false_verifications(ukb, dis, args.seed, tmp)}
+               "false_verification": false_verifications(ukb + landmarks, dis, args.seed, tmp)}
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

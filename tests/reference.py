@@ -324,3 +324,22 @@ def fabmap_log_likelihood(query: np.ndarray, place: np.ndarray, parent, marginal
             lik += (pe if e else 1 - pe) * g
         total += np.log(lik)
     return total
+
+
+# --------------------------------------------------------------------------- verification shapes
+
+
+def similarity_votes(p, r, log_scale, rotation, hypotheses, tol_sq, tol_rotation, tol_log_scale):
+    """Definition of :func:`vocabtree.kernels.similarity_votes`: for each hypothesis m, the
+    similarity x -> s R(theta) (x - p_m) + r_m of its scale and rotation, and the matches it maps
+    within the tolerance whose own rotation and log scale agree with it."""
+    out = []
+    for m in hypotheses:
+        s, t = np.exp(log_scale[m]), rotation[m]
+        a = s * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+        e = ((p - p[m]) @ a.T + r[m] - r) ** 2
+        da = np.abs((rotation - t + np.pi) % (2 * np.pi) - np.pi)
+        same = np.abs(log_scale - log_scale[m]) <= tol_log_scale
+        ok = (e.sum(axis=1) <= tol_sq) & (da <= tol_rotation) & same
+        out.append(int(ok.sum()))
+    return np.array(out, np.int64)

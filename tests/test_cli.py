@@ -19,7 +19,7 @@ def ukb(ukb56d, tmp_path):
 
 def test_query_json_contract(ukb):
     tmp, imgs = ukb
-    out = run("query", tmp / "db", imgs[0], imgs[5], "--top", "4", "--json")
+    out = run("query", tmp / "db", imgs[0], imgs[5], "--top", "4", "--json", "--no-verify")
     lines = [json.loads(line) for line in out.stdout.splitlines()]
     assert [r["query"] for r in lines] == [str(imgs[0]), str(imgs[5])]
     for q, r in zip((imgs[0], imgs[5]), lines, strict=True):
@@ -30,6 +30,13 @@ def test_query_json_contract(ukb):
         group = int(q.stem[-5:]) // 4
         same = sum(int(x["path"][-9:-4]) // 4 == group for x in res if "ukbench" in x["path"])
         assert same >= 3
+    # by default the candidates are verified: the same fields and more, verified results first
+    out = run("query", tmp / "db", imgs[0], "--top", "4", "--json")
+    res = json.loads(out.stdout)["results"]
+    assert set(res[0]) == {"id", "path", "score", "inliers", "verified", "model"}
+    assert res[0]["path"] == str(imgs[0]) and res[0]["verified"]
+    flags = [x["verified"] for x in res]
+    assert flags == sorted(flags, reverse=True)
 
 
 def test_info_remove_and_duplicates(ukb, tmp_path):

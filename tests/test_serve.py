@@ -62,7 +62,7 @@ def test_query_answers_what_query_json_answers(served, ukb56d):
     """Must show: ids, order and scores (to 1e-5) of ``query --json``, with and without verify."""
     images = ukb56d["images"]
     for verify, chosen in ((False, images), (True, images[::5])):
-        flags = ["--verify"] if verify else []
+        flags = ["--verify"] if verify else ["--no-verify"]
         cli = [json.loads(line)["results"] for line in
                run("query", ukb56d["db"], *chosen, "--json", *flags).stdout.splitlines()]
         for path, expected in zip(chosen, cli, strict=True):

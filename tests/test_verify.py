@@ -10,7 +10,8 @@ from vocabtree import kernels
 from vocabtree.errors import ParameterError
 from vocabtree.eval import corner_error
 from vocabtree.features import extractor
-from vocabtree.verify import Side, Verification, VerifyConfig, rerank, verify_pair
+from vocabtree.verify import Side, Verification, VerifyConfig, contrast, rerank, verify_pair
+from vocabtree.verify.shape import local_similarity
 
 
 @pytest.mark.parametrize("binary", [False, True])
@@ -54,19 +55,31 @@ def _descriptors(rng, n):
     return rng.integers(0, 120, (n, 128)).astype(np.float32)
 
 
-def _pair(rng, xy_q, xy_d, n_out, q_scale=1.0, d_scale=1.0, size=(640, 480)):
-    """Sides whose first len(xy_q) features correspond; n_out random features on each side."""
+def _pair(rng, xy_q, xy_d, n_out, q_scale=1.0, d_scale=1.0, size=(640, 480), h=None):
+    """Sides whose first len(xy_q) features correspond; n_out random features on each side.
+    Corresponding features turn and grow as homography ``h`` does where they are (as a detector
+    would find them); without ``h`` their shape is unknown (OpenCV's angle -1)."""
     n = len(xy_q)
     desc = _descriptors(rng, n)
     q_desc = np.concatenate([desc, _descriptors(rng, n_out)])
     d_desc = np.concatenate([desc + rng.normal(0, 1, desc.shape).astype(np.float32),
                              _descriptors(rng, n_out)])
-    w, h = size
-    q_xy = np.concatenate([xy_q, rng.random((n_out, 2)) * [w, h]]).astype(np.float32)
-    d_xy = np.concatenate([xy_d, rng.random((n_out, 2)) * [w, h]]).astype(np.float32)
+    w, ht = size
+    q_xy = np.concatenate([xy_q, rng.random((n_out, 2)) * [w, ht]]).astype(np.float32)
+    d_xy = np.concatenate([xy_d, rng.random((n_out, 2)) * [w, ht]]).astype(np.float32)
     nodes = np.zeros(n + n_out, np.int32)  # one node: matching is by descriptor alone
-    return (Side(q_xy, extractor("sift").storable(q_desc), nodes, q_scale),
-            Side(d_xy, extractor("sift").storable(d_desc), nodes, d_scale))
+    q_size = rng.uniform(2, 20, n + n_out).astype(np.float32)
+    q_angle = rng.uniform(0, 360, n + n_out).astype(np.float32)
+    d_size = rng.uniform(2, 20, n + n_out).astype(np.float32)
+    d_angle = rng.uniform(0, 360, n + n_out).astype(np.float32)
+    if h is None:
+        q_angle[:n] = d_angle[:n] = -1
+    else:
+        log_scale, rotation = local_similarity(h, xy_q.astype(np.float64))
+        d_size[:n] = q_size[:n] * np.exp(log_scale) * rng.uniform(0.9, 1.1, n)
+        d_angle[:n] = (q_angle[:n] + np.degrees(rotation) + rng.normal(0, 5, n)) % 360
+    return (Side(q_xy, extractor("sift").storable(q_desc), nodes, q_scale, q_size, q_angle),
+            Side(d_xy, extractor("sift").storable(d_desc), nodes, d_scale, d_size, d_angle))
 
 
 def _apply(h, xy):
@@ -80,7 +93,7 @@ TRUE_H = np.array([[0.9, 0.15, 30.0], [-0.1, 1.05, 12.0], [2e-4, 1e-4, 1.0]])
 def test_planar_scene_gives_the_homography():
     rng = np.random.default_rng(0)
     xy = rng.random((150, 2)) * [600, 440] + 20
-    q, d = _pair(rng, xy, _apply(TRUE_H, xy) + rng.normal(0, 0.3, (150, 2)), n_out=100)
+    q, d = _pair(rng, xy, _apply(TRUE_H, xy) + rng.normal(0, 0.3, (150, 2)), n_out=100, h=TRUE_H)
     v = verify_pair(q, d, VerifyConfig())
     assert v.verified and v.model == "homography"
     assert 140 <= v.inliers <= 160
@@ -95,7 +108,7 @@ def test_matrix_maps_original_pixels_whatever_the_detection_scale():
     small = rng.random((120, 2)) * [150, 110] + 5
     h = np.array([[4.0, 0.0, 10.0], [0.0, 4.0, 5.0], [0.0, 0.0, 1.0]])
     q, d = _pair(rng, small, _apply(h, small) + rng.normal(0, 0.5, (120, 2)), n_out=60,
-                 q_scale=4.0, size=(160, 120))
+                 q_scale=4.0, size=(160, 120), h=h)
     v = verify_pair(q, d, VerifyConfig())
     assert v.verified and v.model == "homography"
     assert corner_error(v.matrix, h, 160, 120) < 1.0
@@ -124,6 +137,59 @@ def test_general_scene_gives_the_fundamental_matrix():
     e = np.abs(np.sum(np.c_[xy_d, np.ones(n)] * (np.c_[xy_q, np.ones(n)] @ v.matrix.T), axis=1))
     line = np.linalg.norm((np.c_[xy_q, np.ones(n)] @ v.matrix.T)[:, :2], axis=1)
     assert np.median(e / line) < 1.0
+
+
+def test_similarity_votes_match_reference():
+    rng = np.random.default_rng(7)
+    for n in (1, 40, 300):
+        p, r = rng.random((n, 2)) * 600, rng.random((n, 2)) * 600
+        r[: n // 2] = p[: n // 2] * 1.3 + 20  # half of them agree on one similarity
+        log_scale = rng.normal(0, 0.5, n)
+        rotation = rng.uniform(-np.pi, np.pi, n)
+        log_scale[: n // 2], rotation[: n // 2] = np.log(1.3), 0.1
+        hyps = np.arange(0, n, 3, dtype=np.int64)
+        args = (p, r, log_scale, rotation, hyps, 30.0**2, np.radians(30), np.log(2))
+        np.testing.assert_array_equal(kernels.similarity_votes(*args), reference.similarity_votes(*args))
+
+
+def test_local_similarity_is_the_homographys_jacobian():
+    rng = np.random.default_rng(8)
+    xy = rng.random((20, 2)) * 600
+    log_scale, rotation = local_similarity(TRUE_H, xy)
+    eps = 1e-4
+    for k, (x, y) in enumerate(xy):
+        j = np.c_[(_apply(TRUE_H, [[x + eps, y]]) - _apply(TRUE_H, [[x - eps, y]]))[0],
+                  (_apply(TRUE_H, [[x, y + eps]]) - _apply(TRUE_H, [[x, y - eps]]))[0]] / (2 * eps)
+        assert log_scale[k] == pytest.approx(0.5 * np.log(abs(np.linalg.det(j))), abs=1e-6)
+        assert rotation[k] == pytest.approx(np.arctan2(j[1, 0] - j[0, 1], j[0, 0] + j[1, 1]), abs=1e-6)
+
+
+def test_few_inliers_among_many_outliers_are_found_by_their_shapes():
+    """20 true correspondences among 300 matches (6 %): four-point samples of them are all
+    inliers once in 10^5 draws, but one correspondence with its scale and orientation is a
+    hypothesis; the random ones, whose shapes disagree, do not count."""
+    rng = np.random.default_rng(9)
+    xy = rng.random((20, 2)) * [600, 440] + 20
+    q, d = _pair(rng, xy, _apply(TRUE_H, xy) + rng.normal(0, 0.3, (20, 2)), n_out=280, h=TRUE_H)
+    v = verify_pair(q, d, VerifyConfig())
+    assert v.verified and v.model == "homography" and 18 <= v.inliers <= 22
+    assert corner_error(v.matrix, TRUE_H, 640, 480) < 3.0
+
+
+def test_contrast_asks_candidates_to_stand_out_from_the_others():
+    def ver(n):
+        return Verification(n >= 12, n, "homography", np.eye(3), 1.0, 100, np.zeros((0, 2), np.int64))
+
+    photos = contrast({i: ver(n) for i, n in enumerate([40, 13, 3, 4, 2, 5, 3, 4])}, VerifyConfig())
+    assert [v.verified for v in photos.values()] == [True, True] + [False] * 6
+    # a corridor whose places all look alike: 12-16 inliers everywhere, none stands out
+    corridor = contrast({i: ver(n) for i, n in enumerate([16, 14, 12, 13, 15, 12, 14, 13])}, VerifyConfig())
+    assert not any(v.verified for v in corridor.values())
+    # near-duplicates all verify: the bar never exceeds contrast_cap
+    dupes = contrast({i: ver(n) for i, n in enumerate([300, 280, 310, 290])}, VerifyConfig())
+    assert all(v.verified for v in dupes.values())
+    few = {0: ver(16), 1: ver(14)}
+    assert contrast(few, VerifyConfig()) == few
 
 
 def test_unrelated_images_are_not_verified():

@@ -159,12 +159,19 @@ class VerifyConfig:
     match_levels: int = 4
     threshold: float = 4.0
     threshold_fundamental: float = 2.0
-    min_inliers: int = 20
-    min_inliers_fundamental: int = 30
+    min_inliers: int = 12
+    min_inliers_fundamental: int = 15
     min_share_fundamental: float = 0.2
     planar_ratio: float = 0.7
     max_iters: int = 500
     confidence: float = 0.999
+    shape_rotation: float = 30.0
+    shape_scale: float = 2.0
+    hypothesis_tolerance: float = 32.0
+    max_hypotheses: int = 300
+    min_consensus: int = 6
+    contrast: float = 2.0
+    contrast_cap: int = 30
 
     def __post_init__(self) -> None:
         _need(0 < self.planar_ratio <= 1, f"planar_ratio must be in (0, 1] (got {self.planar_ratio})")
@@ -193,9 +200,10 @@ class QueryConfig:
     stop_words: int = 0
     min_score: float | None = None
     max_id: int | None = None
-    verify: bool = False
+    verify: bool = True
     verify_top: int = 20
     verify_config: VerifyConfig = field(default_factory=VerifyConfig)
+    expand: int = 5
 
     def __post_init__(self) -> None:
         _need(self.top >= 1, f"top must be >= 1 (got {self.top})")
@@ -203,6 +211,7 @@ class QueryConfig:
             _choice("score", self.score, SCORES)
         _need(self.stop_words >= 0, f"stop_words must be >= 0 (got {self.stop_words})")
         _need(self.verify_top >= 1, f"verify_top must be >= 1 (got {self.verify_top})")
+        _need(self.expand >= 0, f"expand must be >= 0 (got {self.expand})")
 
 
 @dataclass(frozen=True)
@@ -229,7 +238,8 @@ class PairsConfig:
 
     top: int = 20
     directed: bool = False
-    query: QueryConfig = field(default_factory=QueryConfig)
+    #: verification is asked for (``--verify``): a pair list feeds a matcher that verifies anyway
+    query: QueryConfig = field(default_factory=lambda: QueryConfig(verify=False))
 
     def __post_init__(self) -> None:
         _need(self.top >= 1, f"top must be >= 1 (got {self.top})")

@@ -24,7 +24,7 @@ from .index import InvertedFile, Segment, bag_of_words, top_k
 from .progress import progress
 from .storage import ImageRow, Store
 from .storage.store import VOCABULARY, Exists, kind_of, now
-from .verify import Side, Verification, rerank, verify_pair
+from .verify import Side, Verification, contrast, rerank, verify_pair
 from .vocab import Vocabulary
 
 log = logging.getLogger(__name__)
@@ -101,6 +101,10 @@ class ImageIndex(ABC):
                config: VerifyConfig | None = None) -> dict[int, Verification]:
         """Verify a query against images by id."""
 
+    @abstractmethod
+    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
+        """The word ids of the features of each image (as indexed), in ``ids`` order."""
+
     def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
               timings: dict[str, float] | None = None, **changes) -> list[Hit]:
         """The ``top`` most similar database images, best first (:class:`QueryConfig`; keyword
@@ -126,11 +130,21 @@ class ImageIndex(ABC):
             return hits
         hits = self.query_words(words, config, top=max(config.top, config.verify_top))
         clock.done("score")
-        results = self.verify(feats, words, [h.id for h in hits[: config.verify_top]],
-                              config.verify_config)
+        results = contrast(self.verify(feats, words, [h.id for h in hits[: config.verify_top]],
+                                       config.verify_config), config.verify_config)
         clock.done("verify")
         by_id = {h.id: h for h in hits}
         order = rerank([h.id for h in hits], results)
+        verified = [i for i in order if results.get(i) is not None and results[i].verified]
+        if config.expand and verified:
+            # average query expansion (Chum et al. 2007): the query's words and those of its
+            # best verified results score the database again; the verified stay first
+            more = self.query_words(np.concatenate([words, *self.words(verified[: config.expand])]),
+                                    config, top=config.top + len(verified))
+            chosen = set(verified)
+            by_id = {**{h.id: h for h in more}, **{i: by_id[i] for i in verified}}
+            order = verified + [h.id for h in more if h.id not in chosen]
+            clock.done("expand")
         return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
 
 
@@ -572,13 +586,35 @@ class Database(ImageIndex):
         with self._keypoint_lock:
             arrays = cache.get(row.keypoints)
             if arrays is None:
-                arrays = cache[row.keypoints] = self._st.files.read(row.keypoints)
+                self._check_vocabulary()  # the row's words may be those of a newer vocabulary
+                try:
+                    arrays = self._st.files.read(row.keypoints)
+                except Error:
+                    self._check_vocabulary()  # the update that moved on deleted the file
+                    raise
+                cache[row.keypoints] = arrays
                 if len(cache) > KEYPOINT_CACHE:
                     cache.popitem(last=False)
             else:
                 cache.move_to_end(row.keypoints)
         n, off = row.n_features, row.kp_offset
         return {k: v[off: off + n] for k, v in arrays.items()}
+
+    def _check_vocabulary(self) -> None:
+        """Raise :class:`_VocabularyMoved` when another process updated the vocabulary since this
+        one read: its stored word ids are no longer this reader's."""
+        if not self._st.writable and self._st.catalog.generation().get("vocabulary") != self._vocabulary_name:
+            raise _VocabularyMoved
+
+    def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
+              timings: dict[str, float] | None = None, **changes) -> list[Hit]:
+        try:
+            return super().query(image, config, timings, **changes)
+        except _VocabularyMoved:  # an update committed during this query: answer from it
+            self.refresh()
+            return super().query(image, config, timings, **changes)
+
+    query.__doc__ = ImageIndex.query.__doc__
 
     def hashes(self) -> dict[str, int]:
         """sha256 -> id of every image (the content :meth:`add` recognises as already indexed)."""
@@ -654,10 +690,14 @@ class Database(ImageIndex):
         voc = self.vocabulary
         q = Side(features.xy, extractor(voc.feature.kind).storable(features.descriptors),
                  voc.nodes_at(words, cfg.match_levels),
-                 work_scale(features.width, features.height, voc.feature))
+                 work_scale(features.width, features.height, voc.feature), features.size, features.angle)
         sides = [self.side(i, cfg) for i in ids]  # SQLite: this thread only
         done = self._executor().map(lambda d: verify_pair(q, d, cfg, voc.binary), sides)
         return dict(zip([int(i) for i in ids], done, strict=True))
+
+    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
+        """The word ids of each image's features (as indexed), in ``ids`` order."""
+        return [self.keypoints(int(i))["words"] for i in ids]
 
     def side(self, image_id: int, cfg: VerifyConfig | None = None) -> Side:
         """The stored data verification needs of one database image (no image is read)."""
@@ -668,7 +708,7 @@ class Database(ImageIndex):
                                                   "rebuild it to verify"))
         row = self._row(image_id)
         return Side(kp["xy"], kp["desc"], self.vocabulary.nodes_at(kp["words"], cfg.match_levels),
-                    work_scale(row.width, row.height, self.vocabulary.feature))
+                    work_scale(row.width, row.height, self.vocabulary.feature), kp["size"], kp["angle"])
 
     def set_idf(self, idf: np.ndarray | None) -> None:
         """Score with this idf (one weight per tree node) instead of the one this database's own
@@ -703,6 +743,10 @@ class Database(ImageIndex):
             "vocabulary": {**self.vocabulary.info(vocab_file), "sha256": self.vocabulary_digest,
                            "updated": bool(st.generation.get("vocabulary"))},
         }
+
+
+class _VocabularyMoved(Exception):
+    """A reader found stored words of a vocabulary newer than its own (see ``_check_vocabulary``)."""
 
 
 def _current_vocabulary(st: Store) -> Vocabulary:

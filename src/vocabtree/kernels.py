@@ -707,3 +707,33 @@ def chow_liu_tree(both, count, total, a, root):
                     parent[v] = u
     parent[root] = -1
     return parent
+
+
+@nb.njit(cache=True, nogil=True)
+def similarity_votes(p, r, log_scale, rotation, hypotheses, tol_sq, tol_rotation, tol_log_scale):
+    """Philbin et al.'s hypotheses from single correspondences: for each match ``m`` of
+    ``hypotheses``, the similarity it defines (scale ``exp(log_scale[m])``, ``rotation[m]``
+    radians, ``p[m] -> r[m]``) and how many matches it maps within ``sqrt(tol_sq)`` pixels whose
+    own rotation and log scale are within ``tol_rotation`` and ``tol_log_scale`` of its own."""
+    n = p.shape[0]
+    out = np.zeros(len(hypotheses), np.int64)
+    for k in range(len(hypotheses)):
+        m = hypotheses[k]
+        s = np.exp(log_scale[m])
+        c = s * np.cos(rotation[m])
+        sn = s * np.sin(rotation[m])
+        votes = 0
+        for j in range(n):
+            da = rotation[j] - rotation[m]
+            da = (da + np.pi) % (2 * np.pi) - np.pi
+            if abs(da) > tol_rotation or abs(log_scale[j] - log_scale[m]) > tol_log_scale:
+                continue
+            dx = p[j, 0] - p[m, 0]
+            dy = p[j, 1] - p[m, 1]
+            ex = c * dx - sn * dy + r[m, 0] - r[j, 0]
+            ey = sn * dx + c * dy + r[m, 1] - r[j, 1]
+            if ex * ex + ey * ey <= tol_sq:
+                votes += 1
+        out[k] = votes
+    return out
+

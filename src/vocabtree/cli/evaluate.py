@@ -7,7 +7,7 @@ import json
 from contextlib import ExitStack
 
 from .. import eval as ev
-from ..config import SCORES, FeatureConfig, IndexConfig, QueryConfig, TreeConfig
+from ..config import SCORES, FeatureConfig, IndexConfig, QueryConfig, TreeConfig, default
 from ..errors import ParameterError
 from ..viz import plot_evaluation
 from ..vocab import Vocabulary
@@ -28,6 +28,14 @@ def register(sub, common) -> None:
     eu.add_argument("root", metavar="ROOT", help="folder of ukbenchNNNNN.jpg images")
     eu.add_argument("--distractors", action="append", default=[], metavar="DIR",
                     help="images added to the database only (repeatable)")
+    eg_ = esub.add_parser("groups", parents=layouts,
+                          help="images in groups (e.g. the shared landmarks set): mAP, recall@1")
+    eg_.add_argument("root", metavar="ROOT", help="folder of the grouped images")
+    eg_.add_argument("--gt", required=True, metavar="FILE.json",
+                     help='JSON {"file name": "group", ...}; each named image queries, its group mates '
+                          "are relevant")
+    eg_.add_argument("--distractors", action="append", default=[], metavar="DIR",
+                     help="images added to the database only (repeatable)")
     eh = esub.add_parser("holidays", parents=layouts, help="INRIA Holidays: mAP")
     eh.add_argument("root", metavar="ROOT", help="folder of NNNNNN.jpg images")
     eo = esub.add_parser("oxford", parents=layouts, help="Oxford5k / Paris6k: mAP")
@@ -54,9 +62,13 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
     option(common, "--score-levels", IndexConfig, "score_levels", "tree levels scored, deepest first",
            metavar="N")
     option(common, "--beam", IndexConfig, "beam", "tree descent beam width", metavar="W")
-    common.add_argument("--verify", action="store_true",
-                        help="verify the top candidates geometrically and re-rank (see query)")
+    verify = default(QueryConfig, "verify")
+    common.add_argument("--verify", action=argparse.BooleanOptionalAction, default=verify,
+                        help="verify the top candidates geometrically and re-rank, as query does "
+                             f"(default {verify})")
     option(common, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
+    option(common, "--expand", QueryConfig, "expand", "average query expansion over the best N verified "
+           "results (see query)", metavar="N")
     common.add_argument("--workdir", metavar="DIR",
                         help="keep the vocabulary and database here (default: a temporary directory)")
     common.add_argument("--json", action="store_true", help="print one JSON object")
@@ -74,6 +86,8 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
 def _protocol(args: argparse.Namespace) -> ev.Protocol:
     if args.layout == "ukbench":
         return ev.ukbench(args.root, args.distractors)
+    if args.layout == "groups":
+        return ev.groups(args.root, args.gt, args.distractors)
     if args.layout == "holidays":
         return ev.holidays(args.root)
     if args.layout == "oxford":
@@ -95,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
                         seed=vocabulary.meta.get("seed", args.seed)) if vocabulary else
         TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed),
         index=IndexConfig(score=args.score, score_levels=args.score_levels, beam=args.beam),
-        query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top))
+        query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top, expand=args.expand))
     if args.shards is not None and args.shards < 1:
         raise ParameterError(f"--shards must be >= 1 (got {args.shards})")
     with ExitStack() as stack:

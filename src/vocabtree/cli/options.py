@@ -46,14 +46,17 @@ def tree_options(p: argparse.ArgumentParser) -> None:
            metavar="S")
 
 
-def verify_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--verify", action="store_true",
+def verify_options(p: argparse.ArgumentParser, verify: bool = default(QueryConfig, "verify")) -> None:
+    """--verify/--no-verify (default ``verify``), how many candidates, acceptance, expansion."""
+    p.add_argument("--verify", action=argparse.BooleanOptionalAction, default=verify,
                    help="verify the top candidates geometrically (homography or fundamental "
-                        "matrix) and re-rank: verified first, by inliers")
+                        f"matrix) and re-rank: verified first, by inliers (default {shown(verify)})")
     option(p, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
     option(p, "--min-inliers", VerifyConfig, "min_inliers", "inliers of a verified homography", metavar="N")
     option(p, "--min-inliers-fundamental", VerifyConfig, "min_inliers_fundamental",
            "inliers of a verified fundamental matrix", metavar="N")
+    option(p, "--expand", QueryConfig, "expand", "average query expansion: the query's words and those of "
+           "its best N verified results score the database again (0: off)", metavar="N")
 
 
 def verify_config(args: argparse.Namespace) -> VerifyConfig:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..config import PairsConfig, QueryConfig
+from ..config import PairsConfig, QueryConfig, default
 from ..errors import Error, ParameterError
 from ..io import colmap, image_pairs, pair_results, write_pairs
 from ..sharding import open_database
@@ -23,7 +23,7 @@ def register(sub, common) -> None:
                    help="K lines per image, in rank order (default: each unordered pair once)")
     option(p, "--min-score", QueryConfig, "min_score", "leave out neighbours scoring less",
            type=float, metavar="S")
-    verify_options(p)
+    verify_options(p, default(PairsConfig, "query").verify)
     p.add_argument("--colmap", metavar="DATABASE.db",
                    help="the COLMAP database the images came from (add --colmap): with --write-matches")
     p.add_argument("--write-matches", action="store_true",

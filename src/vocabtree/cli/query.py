@@ -35,7 +35,8 @@ def run(args: argparse.Namespace) -> int:
     if not paths:
         raise Error(f"{' '.join(args.images)}: no image files found")
     config = QueryConfig(top=args.top, score=args.score, stop_words=args.stop_words, min_score=args.min_score,
-                         verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args))
+                         verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args),
+                         expand=args.expand)
     with ExitStack() as stack:
         if args.dask:
             from ..distributed import DaskDatabase, connect

@@ -45,6 +45,9 @@ class ShardActor:
                config: VerifyConfig | None) -> dict[int, Verification]:
         return self.db.verify(features, words, ids, config)
 
+    def words(self, ids: list[int]) -> list[np.ndarray]:
+        return self.db.words(ids)
+
     def close(self) -> None:
         self.db.close()
 
@@ -113,4 +116,10 @@ class DaskDatabase(ImageIndex):
                    for k, local in split_ids(ids, self.n_shards).items()}
         out = {i * self.n_shards + k: v for k, f in futures.items() for i, v in f.result().items()}
         return {int(i): out[int(i)] for i in ids}
+
+    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
+        futures = {k: self.actors[k].words(local) for k, local in split_ids(ids, self.n_shards).items()}
+        out = {i * self.n_shards + k: w for k, f in futures.items()
+               for i, w in zip(split_ids(ids, self.n_shards)[k], f.result(), strict=True)}
+        return [out[int(i)] for i in ids]
 

@@ -1,5 +1,6 @@
-"""Dataset layouts for evaluation: UKBench, INRIA Holidays, Oxford/Paris, two-traversal VPR and
-homography sequences (Oxford-affine, HPatches), each turned into a :class:`Protocol`."""
+"""Dataset layouts for evaluation: UKBench, images in named groups (the shared ``landmarks``),
+INRIA Holidays, Oxford/Paris, two-traversal VPR and homography sequences (Oxford-affine,
+HPatches), each turned into a :class:`Protocol`."""
 
 from __future__ import annotations
 
@@ -44,6 +45,27 @@ def ukbench(root: str | os.PathLike, distractors: Sequence[str | os.PathLike] = 
     for i, g in enumerate(group):
         members.setdefault(g, set()).add(i)
     return Protocol("ukbench", ukb + extra, ukb, [members[g] for g in group])
+
+
+def groups(root: str | os.PathLike, gt_file: str | os.PathLike,
+           distractors: Sequence[str | os.PathLike] = ()) -> Protocol:
+    """Images in groups: ``gt_file`` maps each file name under ``root`` to its group (JSON
+    ``{"name.jpg": "group", ...}``); every such image queries, the others of its group are
+    relevant, the query itself is junk (it is in the database). ``distractors`` join the
+    database only."""
+    try:
+        gt = json.loads(Path(gt_file).read_text())
+        if not isinstance(gt, dict):
+            raise ValueError("not an object of file name -> group")
+    except (OSError, ValueError) as e:
+        raise FormatError(describe(gt_file, f"cannot read ground truth ({e})")) from None
+    imgs = [p for p in list_images([root]) if Path(p).name in gt]
+    if not imgs:
+        raise FormatError(describe(root, f"none of the images {gt_file} names is here"))
+    extra = list_images(distractors)
+    group = [str(gt[Path(p).name]) for p in imgs]
+    relevant = [{j for j, h in enumerate(group) if h == g and j != i} for i, g in enumerate(group)]
+    return Protocol("groups", imgs + extra, imgs, relevant, [{i} for i in range(len(imgs))])
 
 
 def holidays(root: str | os.PathLike) -> Protocol:

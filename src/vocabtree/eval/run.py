@@ -43,7 +43,8 @@ class Settings:
         return {"feature": self.feature.kind, "max_features": self.feature.max_features,
                 "branching": self.tree.branching, "depth": self.tree.depth, "seed": self.tree.seed,
                 "top": self.query.top, "score": self.index.score, "score_levels": self.index.score_levels,
-                "beam": self.index.beam, "verify": self.query.verify, "verify_top": self.query.verify_top}
+                "beam": self.index.beam, "verify": self.query.verify, "verify_top": self.query.verify_top,
+                "expand": self.query.expand}
 
 
 class Cluster(Interface):
@@ -136,7 +137,8 @@ def _answer(db: Database | ShardedDatabase, protocol: Protocol, settings: Settin
         slot.setdefault(r["path"], r["id"])
     index_of = {slot[p]: i for i, p in enumerate(protocol.database) if p in slot}
     query = QueryConfig(top=max(len(protocol.database), 1), verify=settings.query.verify,
-                        verify_top=settings.query.verify_top, verify_config=settings.query.verify_config)
+                        verify_top=settings.query.verify_top, verify_config=settings.query.verify_config,
+                        expand=settings.query.expand)
     a = _Answers()
     for qi, q in enumerate(protocol.queries):
         t = time.perf_counter()

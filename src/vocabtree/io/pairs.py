@@ -19,7 +19,7 @@ from ..database import ImageIndex
 from ..errors import ParameterError
 from ..features import Features
 from ..progress import progress
-from ..verify import Verification, rerank
+from ..verify import Verification, contrast, rerank
 
 
 def _neighbours(db: ImageIndex, image_id: int, config: PairsConfig) -> list[tuple[int, Verification | None]]:
@@ -35,7 +35,7 @@ def _neighbours(db: ImageIndex, image_id: int, config: PairsConfig) -> list[tupl
     if q.verify and order:
         row = db.entry(image_id)
         feats = Features(kp["xy"], kp["size"], kp["angle"], kp["desc"], row["width"], row["height"])
-        checked = db.verify(feats, words, order[: q.verify_top], q.verify_config)
+        checked = contrast(db.verify(feats, words, order[: q.verify_top], q.verify_config), q.verify_config)
         order = rerank(order, checked)
     return [(i, checked.get(i)) for i in order[: config.top]]
 

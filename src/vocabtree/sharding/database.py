@@ -297,6 +297,9 @@ class ShardedDatabase(ImageIndex):
         shard, local = self._shard_of(image_id)
         return shard.keypoints(local)
 
+    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
+        return [self.keypoints(int(i))["words"] for i in ids]
+
     def entry(self, image_id: int) -> dict:
         shard, local = self._shard_of(image_id)
         return {**shard.entry(local), "id": int(image_id)}

@@ -3,6 +3,6 @@
 from ..config import VerifyConfig
 from .matches import Side, tentative_matches
 from .models import Verification, verify_pair
-from .rerank import rerank
+from .rerank import contrast, rerank
 
-__all__ = ["Side", "Verification", "VerifyConfig", "rerank", "tentative_matches", "verify_pair"]
+__all__ = ["Side", "Verification", "VerifyConfig", "contrast", "rerank", "tentative_matches", "verify_pair"]

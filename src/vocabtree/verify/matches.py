@@ -13,13 +13,16 @@ from .. import kernels
 @dataclass(frozen=True, repr=False)
 class Side:
     """What verification needs of one image: keypoints (original pixels), descriptors (uint8, as
-    stored: :meth:`Extractor.storable`), the node of each feature in the direct index, and the
-    factor to detection resolution."""
+    stored: :meth:`Extractor.storable`), the node of each feature in the direct index, the
+    factor to detection resolution, and each feature's size (diameter, original pixels) and
+    angle (degrees; negative when the detector gives none)."""
 
     xy: np.ndarray
     descriptors: np.ndarray
     nodes: np.ndarray
     scale: float
+    size: np.ndarray
+    angle: np.ndarray
 
     def __repr__(self) -> str:
         return f"Side({len(self.xy)} features, scale {self.scale:g})"

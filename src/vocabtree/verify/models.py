@@ -23,12 +23,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from ..config import VerifyConfig
+from . import shape
+from .geometry import homography_sq, sampson_sq, to_detection, to_work
 from .matches import Side, tentative_matches
 
 
@@ -50,42 +52,6 @@ class Verification:
         return f"Verification({state}, {self.model}, {self.inliers} of {self.matches} matches)"
 
 
-def _to_work(xy: np.ndarray, s: float) -> np.ndarray:
-    return ((xy.astype(np.float64) + 0.5) * s - 0.5).astype(np.float32)
-
-
-def _affine(s: float) -> np.ndarray:
-    """Original pixel -> detection pixel (pixel centres at integer + 0.5 scale alike)."""
-    return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
-
-
-def _transfer_sq(h: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    ph = np.c_[p, np.ones(len(p))] @ h.T
-    w = ph[:, 2:3]
-    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    return ((ph[:, :2] / w - r) ** 2).sum(axis=1)
-
-
-def _homography_sq(h: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Squared distance of each correspondence to the homography, in the joint 4-D space (about
-    a quarter of the two squared transfer errors), comparable with the Sampson distance."""
-    try:
-        back = _transfer_sq(np.linalg.inv(h), r, p)
-    except np.linalg.LinAlgError:
-        back = np.full(len(p), np.inf)
-    return (_transfer_sq(h, p, r) + back) / 4
-
-
-def _sampson_sq(f: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    ph = np.c_[p, np.ones(len(p))]
-    rh = np.c_[r, np.ones(len(r))]
-    fp = ph @ f.T
-    ftr = rh @ f
-    num = (rh * fp).sum(axis=1) ** 2
-    den = fp[:, 0] ** 2 + fp[:, 1] ** 2 + ftr[:, 0] ** 2 + ftr[:, 1] ** 2
-    return num / np.maximum(den, 1e-12)
-
-
 def _fit(kind: str, p: np.ndarray, r: np.ndarray, cfg: VerifyConfig):
     try:
         if kind == "homography":
@@ -105,7 +71,7 @@ def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, limit: float
     """Least squares (OpenCV: DLT, then Levenberg-Marquardt) on the correspondences within half
     the threshold, repeated: the model is counted at the threshold but fitted on the most precise
     correspondences."""
-    e2 = _homography_sq(h, p, r)
+    e2 = homography_sq(h, p, r)
     for _ in range(rounds):
         sel = e2 <= limit / 4
         if sel.sum() < 8:
@@ -113,48 +79,58 @@ def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, limit: float
         refined, _ = cv2.findHomography(p[sel], r[sel], 0)
         if refined is None:
             break
-        h, e2 = refined, _homography_sq(refined, p, r)
+        h, e2 = refined, homography_sq(refined, p, r)
     return h, e2
 
 
 def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Verification:
-    """Match ``q`` against ``d``, fit both models, choose one, decide acceptance."""
+    """Match ``q`` against ``d``, find the best single-correspondence hypothesis, fit both
+    models, choose one, decide acceptance."""
     qi, di = tentative_matches(q, d, cfg.ratio, binary)
     none = Verification(False, 0, None, None, float("inf"), len(qi), np.zeros((0, 2), np.int64))
     if len(qi) < cfg.min_inliers:
         return none  # no model could be verified
-    p, r = _to_work(q.xy[qi], q.scale), _to_work(d.xy[di], d.scale)
+    p, r = to_work(q.xy[qi], q.scale), to_work(d.xy[di], d.scale)
+    sh = shape.shapes(q.size[qi].astype(np.float64) * q.scale, q.angle[qi].astype(np.float64),
+                      d.size[di].astype(np.float64) * d.scale, d.angle[di].astype(np.float64))
+    seed, rotation = shape.hypothesis(p, r, sh, cfg)
+    # rejected before any model: the best hypothesis's consensus is what the pair reached
+    unfit = replace(none, inliers=int(seed.sum()), pairs=np.c_[qi[seed], di[seed]])
+    if seed.sum() < cfg.min_consensus:  # nothing agrees with any correspondence: unrelated
+        return unfit
     # both error measures are squared 4-D distances: a transfer error of t pixels, or an epipolar
     # distance of t, is a 4-D distance of t / sqrt(2)
     limits = {"homography": cfg.threshold**2 / 2, "fundamental": cfg.threshold_fundamental**2 / 2}
+    turn = shape.turned(sh, rotation, cfg)  # matches turned as the best hypothesis turns them
     fits = {}
-    for kind, error in (("homography", _homography_sq), ("fundamental", _sampson_sq)):
-        if kind == "fundamental" and "homography" in fits and (
-            fits["homography"][1].sum() >= cfg.planar_ratio * len(qi)
-            or len(qi) < cfg.min_inliers_fundamental
-        ):
-            break  # the homography wins whatever the fundamental matrix finds, or F cannot verify
-        m, mask = _fit(kind, p, r, cfg)
+    # the hypothesis refined (LO), and minimal samples of the matches turned alike, which have
+    # far fewer outliers than all matches: the homography with more inliers is kept
+    for h in (shape.refine(p, r, sh, seed, cfg), _fit("homography", p[turn], r[turn], cfg)[0]):
+        if h is not None:
+            e2 = homography_sq(h, p, r)
+            inl = (e2 <= limits["homography"]) & shape.agrees(h, p, sh, cfg)
+            if "homography" not in fits or inl.sum() > fits["homography"][1].sum():
+                fits["homography"] = (h, inl, e2)
+    n_h = int(fits["homography"][1].sum()) if fits else 0
+    if n_h < cfg.planar_ratio * len(qi) and turn.sum() >= cfg.min_inliers_fundamental:
+        m, _ = _fit("fundamental", p[turn], r[turn], cfg)
         if m is not None:
-            e2 = error(m, p, r)
-            fits[kind] = (m, mask & (e2 <= limits[kind]), e2)
-    if not fits:
-        return none
-    n_h = int(fits["homography"][1].sum()) if "homography" in fits else -1
+            e2 = sampson_sq(m, p, r)
+            fits["fundamental"] = (m, (e2 <= limits["fundamental"]) & turn, e2)
     n_f = int(fits["fundamental"][1].sum()) if "fundamental" in fits else -1
     kind = "homography" if n_h >= 4 and n_h >= cfg.planar_ratio * n_f else "fundamental"
     if kind not in fits:
-        return none
+        return unfit
     m, inl, e2 = fits[kind]
     if kind == "homography":
         m, e2 = _refine_homography(m, p, r, limits[kind])
-        inl = e2 <= limits[kind]
+        inl = (e2 <= limits[kind]) & shape.agrees(m, p, sh, cfg)
     n = int(inl.sum())
     if kind == "homography":
         verified = n >= cfg.min_inliers
     else:
         verified = n >= cfg.min_inliers_fundamental and n >= cfg.min_share_fundamental * len(qi)
-    aq, ad = _affine(q.scale), _affine(d.scale)
+    aq, ad = to_detection(q.scale), to_detection(d.scale)
     if kind == "homography":
         m = np.linalg.inv(ad) @ m @ aq
         m = m / m[2, 2] if abs(m[2, 2]) > 1e-12 else m
