@@ -250,6 +250,11 @@ class PairsConfig:
 #: required. On the 160x120 corridor frames true revisits give fundamental matrices of 11-25
 #: inliers, short of what a retrieval query needs to be verified (docs/loops.md).
 LOOP_VERIFY = VerifyConfig(min_inliers=12, min_inliers_fundamental=12, min_share_fundamental=0.0)
+#: The same for binary descriptors (ORB, BRISK, AKAZE), whose chance matches are more frequent: a
+#: fundamental matrix needs 15 inliers. On the corridor, ORB's wrong loops (to the second
+#: traversal's own frames 45-49 back) had fundamental matrices of 13-14 inliers, SIFT's true
+#: revisits 12 and more; at 15 for both, SIFT's recall fell from 0.40 to 0.24 (docs/loops.md).
+LOOP_VERIFY_BINARY = VerifyConfig(min_inliers=12, min_inliers_fundamental=15, min_share_fundamental=0.0)
 #: Loop detectors: the sequence/consistency stages of docs/loops.md, or FAB-MAP's probabilities.
 LOOP_METHODS = ("default", "fabmap")
 #: FAB-MAP's likelihood of a new place: the average place, or training frames as sampled places.
@@ -305,7 +310,8 @@ class LoopConfig:
     frames in a row whose matches must advance together, each within ``island_gap`` frames of
     the last plus one. train_frames: frames read ahead to train a vocabulary (when none is given)
     and to fix the idf weights. every: only every such frame of the source is used (a video's
-    frame rate thinned). verify: the geometric check of the accepted pair. method: ``"default"``
+    frame rate thinned). verify: the geometric check of the accepted pair (None:
+    :data:`LOOP_VERIFY`, or :data:`LOOP_VERIFY_BINARY` for binary descriptors). method: ``"default"``
     (the stages above) or ``"fabmap"`` (:class:`FabMapConfig`: FAB-MAP's posterior replaces the
     similarity, sequence and consistency stages; verification still gates the loops).
     """
@@ -319,7 +325,7 @@ class LoopConfig:
     island_gap: int = 3
     train_frames: int = 100
     every: int = 1
-    verify: VerifyConfig = field(default_factory=lambda: LOOP_VERIFY)
+    verify: VerifyConfig | None = None
     method: str = "default"
     fabmap: FabMapConfig = field(default_factory=FabMapConfig)
 

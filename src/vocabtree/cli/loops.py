@@ -13,6 +13,8 @@ import numpy as np
 from ..config import (
     FEATURE_KINDS,
     LOOP_METHODS,
+    LOOP_VERIFY,
+    LOOP_VERIFY_BINARY,
     NEW_PLACE,
     FabMapConfig,
     FeatureConfig,
@@ -52,9 +54,10 @@ def register(sub, common) -> None:
     option(p, "--min-ratio", LoopConfig, "min_ratio", "least normalised score with --sequence 1", metavar="R")
     option(p, "--consistency", LoopConfig, "consistency", "frames in a row whose matches must agree",
            metavar="K")
-    verify = default(LoopConfig, "verify")
-    p.add_argument("--min-inliers", type=int, default=verify.min_inliers, metavar="N",
-                   help=f"inliers of the geometric check, either model (default {verify.min_inliers})")
+    p.add_argument("--min-inliers", type=int, metavar="N",
+                   help=f"inliers of the geometric check, either model (default {LOOP_VERIFY.min_inliers}; "
+                        "a fundamental matrix of binary features "
+                        f"{LOOP_VERIFY_BINARY.min_inliers_fundamental})")
     option(p, "--seed", TreeConfig, "seed", "seed of the vocabulary trained without --vocab", metavar="S")
     option(p, "--method", LoopConfig, "method", "the detector: the sequence stages, or FAB-MAP's probability "
            "of a new place (docs/loops.md)", choices=LOOP_METHODS)
@@ -79,8 +82,8 @@ def _config(args: argparse.Namespace) -> LoopConfig:
         velocities = tuple(float(v) for v in args.velocities.split(","))
     except ValueError:
         raise Error(f"--velocities: not a comma-separated list of numbers: {args.velocities!r}") from None
-    verify = dataclasses.replace(default(LoopConfig, "verify"), min_inliers=args.min_inliers,
-                                 min_inliers_fundamental=args.min_inliers)
+    verify = None if args.min_inliers is None else dataclasses.replace(
+        LOOP_VERIFY, min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers)
     return LoopConfig(exclude_recent=frames_for(args.exclude_recent, args.source, args.every),
                       sequence=args.sequence, velocities=velocities, min_score=args.min_score,
                       min_ratio=args.min_ratio, consistency=args.consistency,

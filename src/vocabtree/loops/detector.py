@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import IndexConfig, LoopConfig
+from ..config import LOOP_VERIFY, LOOP_VERIFY_BINARY, IndexConfig, LoopConfig
 from ..database import Database
 from ..errors import ParameterError
 from ..features import Features
@@ -93,6 +93,7 @@ class LoopDetector:
         frames FAB-MAP learns its model from (needed with ``method="fabmap"``)."""
         self.vocabulary = vocabulary
         self.config = config or LoopConfig()
+        self.verify_config = self.config.verify or (LOOP_VERIFY_BINARY if vocabulary.binary else LOOP_VERIFY)
         self.keep_scores = keep_scores
         self.db = Database.memory(vocabulary, index, idf=idf)
         self.fabmap: FabMap | None = None
@@ -128,7 +129,7 @@ class LoopDetector:
                 if not self._consistent(match):
                     reason = "not temporally consistent"
                 else:
-                    v = self.db.verify(features, words, [match], self.config.verify)[match]
+                    v = self.db.verify(features, words, [match], self.verify_config)[match]
                     if v.verified:
                         loop, reason = Loop(frame, self.positions[match], value, v), "accepted"
                     else:
@@ -157,7 +158,7 @@ class LoopDetector:
             elif not self._consistent(match):
                 reason = "not temporally consistent"
             else:
-                v = self.db.verify(features, words, [match], self.config.verify)[match]
+                v = self.db.verify(features, words, [match], self.verify_config)[match]
                 if v.verified:
                     loop, reason = Loop(frame, self.positions[match], p_match, v), "accepted"
                 else:
