@@ -209,3 +209,20 @@ def test_verify_refuses_a_database_without_descriptors(vocab, image_dir, tmp_pat
         db.keypoints = lambda _id: {k: v for k, v in stored.items() if k != "desc"}  # format 1
         with pytest.raises(Error, match="without stored descriptors; rebuild it to verify"):
             db.query(img, verify=True)
+
+
+def test_query_expansion_keeps_the_verified_first(ukb56d):
+    """Average query expansion re-scores with the verified results' words: the verified prefix
+    is the one verification gives, the rest follows the expanded query's scores, and a query
+    without a verified result is the unexpanded one."""
+    with Database.open(ukb56d["db"]) as db:
+        for img in ukb56d["images"][:8:3]:
+            plain = db.query(str(img), top=12, expand=0)
+            expanded = db.query(str(img), top=12, expand=5)
+            n = sum(h.verification is not None and h.verification.verified for h in plain)
+            assert n >= 2
+            assert [h.id for h in expanded[:n]] == [h.id for h in plain[:n]]
+            rest = [h.score for h in expanded[n:]]
+            assert rest == sorted(rest, reverse=True) and len(expanded) == 12
+        dis = sorted(ukb56d["distractors"].rglob("*.jpg"))[0]
+        assert [h.id for h in db.query(str(dis), expand=5)] == [h.id for h in db.query(str(dis), expand=0)]

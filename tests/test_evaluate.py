@@ -61,6 +61,27 @@ def test_ukbench_layout(tmp_path):
         ev.ukbench(tmp_path / "d")
 
 
+def test_groups_layout(tmp_path):
+    for name in ("a1.jpg", "a2.jpg", "b1.png", "a3.jpg", "loose.jpg"):
+        touch(tmp_path / "g" / name)
+    touch(tmp_path / "d" / "x.png")
+    gt = tmp_path / "gt.json"
+    gt.write_text(json.dumps({"a1.jpg": "a", "a2.jpg": "a", "a3.jpg": "a", "b1.png": "b"}))
+    p = ev.groups(tmp_path / "g", gt, [tmp_path / "d"])
+    names = [n.rsplit("/", 1)[-1] for n in p.database]
+    assert names[:4] == sorted(["a1.jpg", "a2.jpg", "a3.jpg", "b1.png"]) and names[4] == "x.png"
+    assert len(p.queries) == 4 and p.junk == [{0}, {1}, {2}, {3}]  # the image not in gt: ignored
+    a1 = names.index("a1.jpg")
+    assert p.relevant[a1] == {names.index("a2.jpg"), names.index("a3.jpg")}
+    assert p.relevant[names.index("b1.png")] == set()
+    gt.write_text("[1, 2]")
+    with pytest.raises(FormatError, match="gt.json: cannot read ground truth"):
+        ev.groups(tmp_path / "g", gt)
+    gt.write_text(json.dumps({"other.jpg": "a"}))
+    with pytest.raises(FormatError, match="none of the images"):
+        ev.groups(tmp_path / "g", gt)
+
+
 def test_holidays_layout(tmp_path):
     for n in (100000, 100001, 100002, 100100, 100101):
         touch(tmp_path / f"{n}.jpg")
