@@ -74,9 +74,9 @@ def main() -> None:
         t_alone = add_only(tmp / "alone", listed, tmp / "v.vtv", None)
         t_warm = add_only(tmp / "warm", listed, tmp / "v.vtv", args.workers)
         vocabtree("add", str(tmp / "sharded"), *sources, *voc, "--shards", str(args.shards))
-        q_plain, _ = vocabtree("query", str(tmp / "local"), *ukb, "--json")
-        q_sharded, _ = vocabtree("query", str(tmp / "sharded"), *ukb, "--json")
-        q_dask, _ = vocabtree("query", str(tmp / "sharded"), *ukb, "--json", "--dask", dask)
+        q_plain, _ = vocabtree("query", str(tmp / "local"), *ukb, "--json", "--no-verify")
+        q_sharded, _ = vocabtree("query", str(tmp / "sharded"), *ukb, "--json", "--no-verify")
+        q_dask, _ = vocabtree("query", str(tmp / "sharded"), *ukb, "--json", "--no-verify", "--dask", dask)
     figures = {
         "images": images, "workers": args.workers, "shards": args.shards, "cores": os.cpu_count(),
         "add_local_images_per_s": round(images / t_local, 2),

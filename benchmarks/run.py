@@ -24,7 +24,7 @@ sys.path.insert(0, str(HERE))
 
 from vocabtree import __version__  # noqa: E402
 from vocabtree import eval as ev  # noqa: E402
-from vocabtree.config import IndexConfig, TreeConfig, default  # noqa: E402
+from vocabtree.config import IndexConfig, QueryConfig, TreeConfig, default  # noqa: E402
 
 DEFAULT_BEAM = default(IndexConfig, "beam")
 
@@ -49,7 +49,8 @@ def summarise(name: str, system: str, settings: dict, runs: list[dict], seeds) -
 
 
 def run_vocabtree(name, protocol, seeds) -> dict:
-    runs = [ev.run(protocol, ev.Settings(tree=TreeConfig(seed=s))) for s in seeds]
+    plain = QueryConfig(verify=False)  # the peers do not verify either
+    runs = [ev.run(protocol, ev.Settings(tree=TreeConfig(seed=s), query=plain)) for s in seeds]
     row = summarise(name, "vocabtree", runs[0]["settings"], runs, seeds)
     row["version"] = __version__
     return row

@@ -32,14 +32,15 @@ def vocabtree(*args: str) -> str:
 
 
 def ns(db: str, ukb: str) -> float:
-    return ns_score(vocabtree("query", db, ukb, "--top", "4", "--json").splitlines())
+    return ns_score(vocabtree("query", db, ukb, "--top", "4", "--json", "--no-verify").splitlines())
 
 
 def during(update: subprocess.Popen, db: str, probe: str) -> tuple[int, int]:
     """Queries issued while ``update`` runs: (answered, failed)."""
     ok = failed = 0
     while update.poll() is None:
-        r = subprocess.run([*CLI, "query", db, probe, "--top", "4", "--json"], capture_output=True, text=True)
+        r = subprocess.run([*CLI, "query", db, probe, "--top", "4", "--json", "--no-verify"],
+                           capture_output=True, text=True)
         ok, failed = (ok + 1, failed) if r.returncode == 0 and r.stdout.strip() else (ok, failed + 1)
     return ok, failed
 
