@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from vocabtree import config
+from vocabtree.cli import loops as loops_cli
 from vocabtree.cli.main import parser
 from vocabtree.config import (
     AddConfig,
@@ -164,7 +165,11 @@ def test_loop_cli_defaults_that_are_not_plain_values():
     d = LoopConfig()
     assert int(args.exclude_recent) == d.exclude_recent
     assert tuple(float(v) for v in args.velocities.split(",")) == d.velocities
-    assert args.min_inliers == d.verify.min_inliers
+    # no --min-inliers: the detector picks LOOP_VERIFY or, for binary features, LOOP_VERIFY_BINARY
+    assert args.min_inliers is None and d.verify is None
+    assert loops_cli._config(args).verify is None
+    given = loops_cli._config(parser().parse_args(["loops", "s", "--min-inliers", "9"])).verify
+    assert (given.min_inliers, given.min_inliers_fundamental) == (9, 9)
 
 
 def test_every_help_states_the_default():
