@@ -152,7 +152,13 @@ class VerifyConfig:
     verified homography; min_inliers_fundamental: of a verified fundamental matrix, which must
     also explain ``min_share_fundamental`` of the tentative matches. planar_ratio: share of the
     fundamental matrix's inliers a homography must explain to be the model. max_iters,
-    confidence: USAC.
+    confidence: USAC. shape_rotation (degrees), shape_scale (factor): how far a match's own
+    rotation and scale change may be from a hypothesis's, or from what a homography predicts
+    where it is. hypothesis_tolerance: transfer error (detection pixels) of a match counted by
+    a single-correspondence hypothesis; max_hypotheses: correspondences tried as hypotheses;
+    min_consensus: matches the best hypothesis must gather, else the pair is rejected unfitted.
+    contrast, contrast_cap: a verified candidate needs ``contrast`` times the lower quartile of
+    the inliers of the query's candidates, at most ``contrast_cap`` (0: no such rule).
     """
 
     ratio: float = 0.9
@@ -182,6 +188,11 @@ class VerifyConfig:
               "need min_inliers >= 4 and min_inliers_fundamental >= 8")
         _need(0 <= self.min_share_fundamental <= 1, "min_share_fundamental must be in [0, 1]")
         _need(self.max_iters >= 1 and 0 < self.confidence < 1, "need max_iters >= 1, 0 < confidence < 1")
+        _need(0 < self.shape_rotation <= 180 and self.shape_scale > 1,
+              "need 0 < shape_rotation <= 180 and shape_scale > 1")
+        _need(self.hypothesis_tolerance > 0 and self.max_hypotheses >= 1 and self.min_consensus >= 1,
+              "need hypothesis_tolerance > 0, max_hypotheses >= 1 and min_consensus >= 1")
+        _need(self.contrast >= 0 and self.contrast_cap >= 0, "need contrast >= 0 and contrast_cap >= 0")
 
 
 @dataclass(frozen=True)
@@ -192,7 +203,9 @@ class QueryConfig:
     many of the most frequent terms (faster, no longer exact). min_score: results scoring less
     are dropped (None: keep all). max_id: only images with ids up to this one are candidates
     (DBoW2's ``max_id``; None: all). verify: verify the ``verify_top`` best candidates
-    geometrically and re-rank, verified first. verify_config: how.
+    geometrically and re-rank, verified first. verify_config: how. expand: the words of the best
+    this many verified results join the query's to rank the rest (average query expansion; 0:
+    off).
     """
 
     top: int = 10

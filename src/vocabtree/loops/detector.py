@@ -126,18 +126,21 @@ class LoopDetector:
             kept = scores.copy() if self.keep_scores else None
             match, value, reason = self._candidate(scores, i)
             if match is not None:
-                if not self._consistent(match):
-                    reason = "not temporally consistent"
-                else:
-                    v = self.db.verify(features, words, [match], self.verify_config)[match]
-                    if v.verified:
-                        loop, reason = Loop(frame, self.positions[match], value, v), "accepted"
-                    else:
-                        reason = f"geometry rejected ({v.inliers} inliers)"
+                loop, reason = self._checked(features, words, frame, match, value)
             self._matches.append(match)
         self.db.add_features([features], [str(frame)], words=[words])
         self.positions.append(frame)
         return FrameResult(frame, loop, reason, value, (time.perf_counter() - t0) * 1e3, kept)
+
+    def _checked(self, features: Features, words: np.ndarray, frame: int, match: int,
+                 score: float) -> tuple[Loop | None, str]:
+        """The last stages for a candidate: temporal consistency, then geometric verification."""
+        if not self._consistent(match):
+            return None, "not temporally consistent"
+        v = self.db.verify(features, words, [match], self.verify_config)[match]
+        if not v.verified:
+            return None, f"geometry rejected ({v.inliers} inliers)"
+        return Loop(frame, self.positions[match], score, v), "accepted"
 
     def _fabmap_step(self, features: Features, words: np.ndarray, frame: int, t0: float) -> FrameResult:
         """FAB-MAP's decision for one frame, then the frame is added as a place."""
@@ -155,14 +158,8 @@ class LoopDetector:
             match = int(round(float((np.arange(lo, hi) * w).sum() / w.sum()))) if w.sum() > 0 else best
             if p_match < self.config.fabmap.min_p:
                 reason = f"p_match {p_match:.3f} below min_p (p_new {p_new:.3f})"
-            elif not self._consistent(match):
-                reason = "not temporally consistent"
             else:
-                v = self.db.verify(features, words, [match], self.verify_config)[match]
-                if v.verified:
-                    loop, reason = Loop(frame, self.positions[match], p_match, v), "accepted"
-                else:
-                    reason = f"geometry rejected ({v.inliers} inliers)"
+                loop, reason = self._checked(features, words, frame, match, p_match)
         self._matches.append(match)
         if self.keep_scores and i:
             kept = np.full(i, -np.inf)

@@ -44,7 +44,7 @@ def shapes(size_q: np.ndarray, angle_q: np.ndarray, size_d: np.ndarray, angle_d:
         ls = np.log(np.where((size_q > 0) & (size_d > 0), size_d / size_q, np.nan))
     ok = (angle_q >= 0) & (angle_d >= 0)
     rot = np.where(ok, np.radians(angle_d.astype(np.float64) - angle_q), np.nan)
-    return Shapes(ls.astype(np.float64), (rot + np.pi) % (2 * np.pi) - np.pi)
+    return Shapes(ls.astype(np.float64), _wrap(rot))
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -70,10 +70,10 @@ def local_similarity(h: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def agrees(h: np.ndarray, p: np.ndarray, s: Shapes, cfg: VerifyConfig) -> np.ndarray:
     """Whether each match's own rotation and scale agree with what ``h`` predicts at its query
     point (True where its shape is unknown)."""
+    _, tr, ts = _tolerances(cfg)
     ls, rot = local_similarity(h, p)
     with np.errstate(invalid="ignore"):
-        ok = (np.abs(_wrap(s.rotation - rot)) <= np.radians(cfg.shape_rotation)) \
-            & (np.abs(s.log_scale - ls) <= np.log(cfg.shape_scale))
+        ok = (np.abs(_wrap(s.rotation - rot)) <= tr) & (np.abs(s.log_scale - ls) <= ts)
     return ok | ~s.known
 
 
@@ -106,7 +106,7 @@ def turned(s: Shapes, rotation: float, cfg: VerifyConfig) -> np.ndarray:
     if not np.isfinite(rotation):
         return np.ones(len(s.rotation), bool)
     with np.errstate(invalid="ignore"):
-        return (np.abs(_wrap(s.rotation - rotation)) <= np.radians(cfg.shape_rotation)) | ~s.known
+        return (np.abs(_wrap(s.rotation - rotation)) <= _tolerances(cfg)[1]) | ~s.known
 
 
 def refine(p: np.ndarray, r: np.ndarray, s: Shapes, seed: np.ndarray, cfg: VerifyConfig,
