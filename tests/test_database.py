@@ -18,6 +18,7 @@ from conftest import textured
 from vocabtree import Busy, Database, Error, FormatError, ParameterError, Vocabulary
 from vocabtree.eval import corner_error
 from vocabtree.features import extract
+from vocabtree.verify.rerank import spatial_score
 
 
 def test_add_query_remove_reopen(vocab, image_dir, tmp_path):
@@ -213,8 +214,9 @@ def test_verify_refuses_a_database_without_descriptors(vocab, image_dir, tmp_pat
 
 def test_query_expansion_keeps_the_verified_first(ukb56d):
     """Average query expansion re-scores with the verified results' words: the verified prefix
-    is the one verification gives, the rest follows the expanded query's scores, and a query
-    without a verified result is the unexpanded one."""
+    is the one verification gives, the other tried candidates follow by their expanded scores
+    weighted by their consensus, then the untried ones by expanded score, and a query without a
+    verified result is the unexpanded one."""
     with Database.open(ukb56d["db"]) as db:
         for img in ukb56d["images"][:8:3]:
             plain = db.query(str(img), top=12, expand=0)
@@ -222,7 +224,11 @@ def test_query_expansion_keeps_the_verified_first(ukb56d):
             n = sum(h.verification is not None and h.verification.verified for h in plain)
             assert n >= 2
             assert [h.id for h in expanded[:n]] == [h.id for h in plain[:n]]
-            rest = [h.score for h in expanded[n:]]
+            tried = [h for h in expanded[n:] if h.verification is not None]
+            keys = [spatial_score(h.score, h.verification.consensus) for h in tried]
+            assert keys == sorted(keys, reverse=True)
+            rest = [h.score for h in expanded[n + len(tried):]]
+            assert all(h.verification is None for h in expanded[n + len(tried):])
             assert rest == sorted(rest, reverse=True) and len(expanded) == 12
         dis = sorted(ukb56d["distractors"].rglob("*.jpg"))[0]
         assert [h.id for h in db.query(str(dis), expand=5)] == [h.id for h in db.query(str(dis), expand=0)]

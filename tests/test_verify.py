@@ -11,6 +11,7 @@ from vocabtree.errors import ParameterError
 from vocabtree.eval import corner_error
 from vocabtree.features import extractor
 from vocabtree.verify import Side, Verification, VerifyConfig, contrast, rerank, verify_pair
+from vocabtree.verify.rerank import spatial_score
 from vocabtree.verify.shape import local_similarity
 
 
@@ -174,6 +175,8 @@ def test_few_inliers_among_many_outliers_are_found_by_their_shapes():
     v = verify_pair(q, d, VerifyConfig())
     assert v.verified and v.model == "homography" and 18 <= v.inliers <= 22
     assert corner_error(v.matrix, TRUE_H, 640, 480) < 3.0
+    # the best similarity hypothesis gathered most of them (a homography is not a similarity)
+    assert VerifyConfig().min_consensus <= v.consensus <= v.inliers
 
 
 def test_contrast_asks_candidates_to_stand_out_from_the_others():
@@ -196,7 +199,7 @@ def test_unrelated_images_are_not_verified():
     rng = np.random.default_rng(4)
     q, d = _pair(rng, np.zeros((0, 2)), np.zeros((0, 2)), n_out=400)
     v = verify_pair(q, d, VerifyConfig())
-    assert not v.verified
+    assert not v.verified and v.consensus < VerifyConfig().min_consensus
 
 
 def test_too_few_matches_fit_nothing():
@@ -207,13 +210,22 @@ def test_too_few_matches_fit_nothing():
     assert not v.verified and v.model is None and v.matches == 10 and v.inliers == 0
 
 
-def test_rerank_verified_first_by_inliers_then_error_then_score_order():
-    def ver(ok, n, err):
-        return Verification(ok, n, "homography", np.eye(3), err, n, np.zeros((0, 2), np.int64))
+def test_rerank_verified_first_by_inliers_then_error_then_spatial_score_then_order():
+    def ver(ok, n, err, consensus=0):
+        return Verification(ok, n, "homography", np.eye(3), err, n, np.zeros((0, 2), np.int64), consensus)
 
-    results = {1: ver(False, 5, 1.0), 2: ver(True, 30, 1.0), 3: ver(True, 30, 0.5), 4: ver(True, 80, 2)}
-    assert rerank([1, 2, 3, 4, 5], results) == [4, 3, 2, 1, 5]
-    assert rerank([7, 8], {}) == [7, 8]
+    results = {1: ver(False, 5, 1.0, 5), 2: ver(True, 30, 1.0), 3: ver(True, 30, 0.5), 4: ver(True, 80, 2),
+               6: ver(False, 9, 1.0, 29), 7: ver(False, 0, 1.0, 0)}
+    scores = {1: 0.5, 6: 0.3, 7: 0.9}
+    # 6 has less score but more consensus: 0.3 ln 30 > 0.5 ln 6; 7 has no consensus at all
+    assert rerank([7, 1, 2, 3, 4, 5, 6], results, scores) == [4, 3, 2, 6, 1, 7, 5]
+    assert rerank([7, 8], {}, {}) == [7, 8]
+
+
+def test_spatial_score_orders_similarities_and_dissimilarities_alike():
+    assert spatial_score(0.5, 9) > spatial_score(0.5, 3) > spatial_score(0.5, 0) == 0
+    assert spatial_score(-2.0, 9) > spatial_score(-2.0, 3) > spatial_score(-2.0, 0)
+    assert spatial_score(-2.0, 0) == float("-inf")
 
 
 def test_storable_descriptors():

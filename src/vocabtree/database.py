@@ -111,9 +111,10 @@ class ImageIndex(ABC):
         ``changes`` such as ``top=5, verify=True`` are applied to it).
 
         With ``verify``, the ``verify_top`` best candidates are verified geometrically
-        (:mod:`vocabtree.verify`) and re-ranked: verified ones first, by inliers, then the rest in
-        score order. Each verified-or-tried hit carries its ``verification``. ``timings``, when
-        given, receives the milliseconds of each stage (extract, quantize, score, verify).
+        (:mod:`vocabtree.verify`) and re-ranked: verified ones first, by inliers, then the other
+        tried ones by score and spatial consensus, then the rest in score order. Each tried hit
+        carries its ``verification``. ``timings``, when given, receives the milliseconds of each
+        stage (extract, quantize, score, verify, expand).
         """
         config = updated(config, QueryConfig, changes)
         clock = _Stages(timings)
@@ -134,16 +135,16 @@ class ImageIndex(ABC):
                                        config.verify_config), config.verify_config)
         clock.done("verify")
         by_id = {h.id: h for h in hits}
-        order = rerank([h.id for h in hits], results)
+        order = rerank([h.id for h in hits], results, {h.id: h.score for h in hits})
         verified = [i for i in order if results.get(i) is not None and results[i].verified]
         if config.expand and verified:
             # average query expansion (Chum et al. 2007): the query's words and those of its
-            # best verified results score the database again; the verified stay first
+            # best verified results score the database again; the verified stay first, the
+            # rest are re-ranked by the expanded scores
             more = self.query_words(np.concatenate([words, *self.words(verified[: config.expand])]),
-                                    config, top=config.top + len(verified))
-            chosen = set(verified)
-            by_id = {**{h.id: h for h in more}, **{i: by_id[i] for i in verified}}
-            order = verified + [h.id for h in more if h.id not in chosen]
+                                    config, top=max(config.top, config.verify_top) + len(verified))
+            by_id = {**by_id, **{h.id: h for h in more if h.id not in results or not results[h.id].verified}}
+            order = rerank([h.id for h in more], results, {h.id: h.score for h in more})
             clock.done("expand")
         return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
 

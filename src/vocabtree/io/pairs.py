@@ -36,7 +36,7 @@ def _neighbours(db: ImageIndex, image_id: int, config: PairsConfig) -> list[tupl
         row = db.entry(image_id)
         feats = Features(kp["xy"], kp["size"], kp["angle"], kp["desc"], row["width"], row["height"])
         checked = contrast(db.verify(feats, words, order[: q.verify_top], q.verify_config), q.verify_config)
-        order = rerank(order, checked)
+        order = rerank(order, checked, {h.id: h.score for h in hits})
     return [(i, checked.get(i)) for i in order[: config.top]]
 
 

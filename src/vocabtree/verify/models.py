@@ -37,7 +37,9 @@ from .matches import Side, tentative_matches
 @dataclass(frozen=True, repr=False)
 class Verification:
     """The outcome for one candidate. ``matrix`` maps query pixels (original resolution) to the
-    candidate's; ``pairs`` are (query feature, candidate feature) index pairs of the inliers."""
+    candidate's; ``pairs`` are (query feature, candidate feature) index pairs of the inliers;
+    ``consensus`` is how many matches the best single-correspondence hypothesis gathered (all
+    matches when no feature shape is known), the spatial evidence of an unverified candidate."""
 
     verified: bool
     inliers: int
@@ -46,6 +48,7 @@ class Verification:
     error: float
     matches: int
     pairs: np.ndarray
+    consensus: int = 0
 
     def __repr__(self) -> str:
         state = "verified" if self.verified else "rejected"
@@ -95,7 +98,8 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
                       d.size[di].astype(np.float64) * d.scale, d.angle[di].astype(np.float64))
     seed, rotation = shape.hypothesis(p, r, sh, cfg)
     # rejected before any model: the best hypothesis's consensus is what the pair reached
-    unfit = replace(none, inliers=int(seed.sum()), pairs=np.c_[qi[seed], di[seed]])
+    consensus = int(seed.sum())
+    unfit = replace(none, inliers=consensus, pairs=np.c_[qi[seed], di[seed]], consensus=consensus)
     if seed.sum() < cfg.min_consensus:  # nothing agrees with any correspondence: unrelated
         return unfit
     # both error measures are squared 4-D distances: a transfer error of t pixels, or an epipolar
@@ -138,4 +142,4 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         m = ad.T @ m @ aq
         m = m / np.linalg.norm(m)
     err = float(np.sqrt(e2[inl]).mean()) if n else float("inf")
-    return Verification(verified, n, kind, m, err, len(qi), np.c_[qi[inl], di[inl]])
+    return Verification(verified, n, kind, m, err, len(qi), np.c_[qi[inl], di[inl]], consensus)

@@ -1,4 +1,5 @@
-"""Re-ranking by verification: verified candidates first."""
+"""Re-ranking by verification: verified candidates first, then the tried ones by their spatial
+evidence."""
 
 from __future__ import annotations
 
@@ -24,9 +25,25 @@ def contrast(results: dict[int, Verification], cfg: VerifyConfig) -> dict[int, V
             for i, v in results.items()}
 
 
-def rerank(order: list[int], results: dict[int, Verification]) -> list[int]:
-    """Verified candidates first (most inliers, then smallest error), then the rest in ``order``."""
-    verified = [i for i in order if i in results and results[i].verified]
+def spatial_score(score: float, consensus: int) -> float:
+    """A tried candidate's score weighted by its spatial evidence ``w = ln(1 + consensus)``:
+    ``score * w``; a negative score (``kl``) is divided by ``w`` instead, which moves it towards
+    0 just as the product moves a positive one up; no consensus ranks last."""
+    w = float(np.log1p(consensus))
+    if score >= 0:
+        return score * w
+    return score / w if w > 0 else float("-inf")
+
+
+def rerank(order: list[int], results: dict[int, Verification], scores: dict[int, float]) -> list[int]:
+    """Verified candidates first (most inliers, then smallest error); then the other tried
+    candidates by :func:`spatial_score` (``scores``: each tried candidate's score, 0 when
+    missing); then the untried rest in ``order``. Philbin et al. (2007) re-rank by the inlier
+    count alone; keeping the score as a factor ranks look-alike places, which reach similar
+    counts, better (corridor recall@1 0.66 against 0.55 by the count, docs/tuning.md)."""
+    verified = [i for i in results if results[i].verified]
     verified.sort(key=lambda i: (-results[i].inliers, results[i].error))
-    chosen = set(verified)
-    return verified + [i for i in order if i not in chosen]
+    tried = [i for i in results if not results[i].verified]
+    tried.sort(key=lambda i: -spatial_score(scores.get(i, 0.0), results[i].consensus))
+    chosen = set(verified) | set(tried)
+    return verified + tried + [i for i in order if i not in chosen]
