@@ -90,6 +90,22 @@ def test_terms_of_shallow_leaves_never_reach_the_root():
         assert np.all(voc.level[inner] >= lowest) and np.all(voc.word_of[inner] == -1)
 
 
+def test_nodes_at_climbs_each_word_to_its_level():
+    voc = Vocabulary.train([blobs(n=300)], branching=4, depth=6, seed=0)
+    node_of = {int(w): n for n, w in enumerate(voc.word_of) if w >= 0}
+    words = np.random.default_rng(1).integers(0, voc.n_words, 200)
+    for up in range(0, 8):
+        target = max(1, voc.depth - up)
+        expected = []
+        for w in words:
+            n = node_of[int(w)]
+            while voc.level[n] > target:
+                n = voc.parent[n]
+            expected.append(n)
+        np.testing.assert_array_equal(voc.nodes_at(words, up), expected)
+        np.testing.assert_array_equal(voc.nodes_at(words[:0], up), [])
+
+
 def test_identical_rows_make_one_leaf():
     x = np.ones((100, 8), np.float32)
     voc = Vocabulary.train([x], branching=4, depth=3)

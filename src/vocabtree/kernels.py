@@ -714,26 +714,30 @@ def similarity_votes(p, r, log_scale, rotation, hypotheses, tol_sq, tol_rotation
     """Philbin et al.'s hypotheses from single correspondences: for each match ``m`` of
     ``hypotheses``, the similarity it defines (scale ``exp(log_scale[m])``, ``rotation[m]``
     radians, ``p[m] -> r[m]``) and how many matches it maps within ``sqrt(tol_sq)`` pixels whose
-    own rotation and log scale are within ``tol_rotation`` and ``tol_log_scale`` of its own."""
+    own rotation and log scale are within ``tol_rotation`` and ``tol_log_scale`` of its own.
+    Two rotations are within ``t`` (at most pi) when the cosine of their difference is at least
+    ``cos(t)``: no angle is wrapped in the inner loop, which has no branch."""
     n = p.shape[0]
     out = np.zeros(len(hypotheses), np.int64)
+    cr = np.cos(rotation)
+    sr = np.sin(rotation)
+    cos_tol = np.cos(min(tol_rotation, np.pi))
     for k in range(len(hypotheses)):
         m = hypotheses[k]
         s = np.exp(log_scale[m])
-        c = s * np.cos(rotation[m])
-        sn = s * np.sin(rotation[m])
+        c = s * cr[m]
+        sn = s * sr[m]
+        ox = r[m, 0] - (c * p[m, 0] - sn * p[m, 1])
+        oy = r[m, 1] - (sn * p[m, 0] + c * p[m, 1])
+        lm, cm, sm = log_scale[m], cr[m], sr[m]
         votes = 0
         for j in range(n):
-            da = rotation[j] - rotation[m]
-            da = (da + np.pi) % (2 * np.pi) - np.pi
-            if abs(da) > tol_rotation or abs(log_scale[j] - log_scale[m]) > tol_log_scale:
-                continue
-            dx = p[j, 0] - p[m, 0]
-            dy = p[j, 1] - p[m, 1]
-            ex = c * dx - sn * dy + r[m, 0] - r[j, 0]
-            ey = sn * dx + c * dy + r[m, 1] - r[j, 1]
-            if ex * ex + ey * ey <= tol_sq:
-                votes += 1
+            ex = c * p[j, 0] - sn * p[j, 1] + ox - r[j, 0]
+            ey = sn * p[j, 0] + c * p[j, 1] + oy - r[j, 1]
+            near = ex * ex + ey * ey <= tol_sq
+            turned = cr[j] * cm + sr[j] * sm >= cos_tol
+            scaled = abs(log_scale[j] - lm) <= tol_log_scale
+            votes += near & turned & scaled
         out[k] = votes
     return out
 

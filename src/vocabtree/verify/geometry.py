@@ -15,11 +15,17 @@ def to_detection(s: float) -> np.ndarray:
     return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
 
 
+def homogeneous(m: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The three homogeneous coordinates of ``m @ (x, y, 1)`` for each row of ``p``."""
+    x, y = p[:, 0].astype(np.float64), p[:, 1].astype(np.float64)
+    return (m[0, 0] * x + m[0, 1] * y + m[0, 2], m[1, 0] * x + m[1, 1] * y + m[1, 2],
+            m[2, 0] * x + m[2, 1] * y + m[2, 2])
+
+
 def transfer_sq(h: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    ph = np.c_[p, np.ones(len(p))] @ h.T
-    w = ph[:, 2:3]
+    u, v, w = homogeneous(h, p)
     w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    return ((ph[:, :2] / w - r) ** 2).sum(axis=1)
+    return (u / w - r[:, 0]) ** 2 + (v / w - r[:, 1]) ** 2
 
 
 def homography_sq(h: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -33,10 +39,8 @@ def homography_sq(h: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
 
 
 def sampson_sq(f: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    ph = np.c_[p, np.ones(len(p))]
-    rh = np.c_[r, np.ones(len(r))]
-    fp = ph @ f.T
-    ftr = rh @ f
-    num = (rh * fp).sum(axis=1) ** 2
-    den = fp[:, 0] ** 2 + fp[:, 1] ** 2 + ftr[:, 0] ** 2 + ftr[:, 1] ** 2
+    a, b, c = homogeneous(f, p)  # epipolar lines of p in the second image
+    at, bt, _ = homogeneous(f.T, r)  # and of r in the first
+    num = (r[:, 0] * a + r[:, 1] * b + c) ** 2
+    den = a**2 + b**2 + at**2 + bt**2
     return num / np.maximum(den, 1e-12)

@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import kernels
 from ..config import VerifyConfig
-from .geometry import homography_sq
+from .geometry import homogeneous, homography_sq
 
 
 @dataclass(frozen=True)
@@ -53,14 +53,14 @@ def _wrap(a: np.ndarray) -> np.ndarray:
 
 def local_similarity(h: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Log scale and rotation of homography ``h`` at points ``p`` (from its Jacobian)."""
-    x = np.c_[p, np.ones(len(p))] @ h.T
-    w = np.where(np.abs(x[:, 2]) < 1e-12, 1e-12, x[:, 2])
-    u = x[:, :2] / w[:, None]
+    x, y, w = homogeneous(h, p)
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    u, v = x / w, y / w
     # J = (H[:2, :2] - u h3[:2]) / w
-    j00 = (h[0, 0] - u[:, 0] * h[2, 0]) / w
-    j01 = (h[0, 1] - u[:, 0] * h[2, 1]) / w
-    j10 = (h[1, 0] - u[:, 1] * h[2, 0]) / w
-    j11 = (h[1, 1] - u[:, 1] * h[2, 1]) / w
+    j00 = (h[0, 0] - u * h[2, 0]) / w
+    j01 = (h[0, 1] - u * h[2, 1]) / w
+    j10 = (h[1, 0] - v * h[2, 0]) / w
+    j11 = (h[1, 1] - v * h[2, 1]) / w
     det = np.abs(j00 * j11 - j01 * j10)
     with np.errstate(divide="ignore"):
         ls = 0.5 * np.log(np.maximum(det, 1e-300))
@@ -121,7 +121,8 @@ def refine(p: np.ndarray, r: np.ndarray, s: Shapes, seed: np.ndarray, cfg: Verif
         a = np.linalg.lstsq(np.c_[p[seed], np.ones(seed.sum())], r[seed], rcond=None)[0].T
     h = np.vstack([a, [0, 0, 1]]).astype(np.float64)
     tol = _tolerances(cfg)[0]
-    inl = (((np.c_[p, np.ones(len(p))] @ a.T - r) ** 2).sum(axis=1) <= (tol / 2) ** 2) & agrees(h, p, s, cfg)
+    u, v, _ = homogeneous(h, p)  # the affine map: w = 1
+    inl = ((u - r[:, 0]) ** 2 + (v - r[:, 1]) ** 2 <= (tol / 2) ** 2) & agrees(h, p, s, cfg)
     for _ in range(rounds):
         if inl.sum() < 4:
             break

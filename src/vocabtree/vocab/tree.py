@@ -58,6 +58,7 @@ class Vocabulary:
         self.depth = int(meta["depth"])
         self.n_words = int(meta["n_words"])
         self._leaf_node: np.ndarray | None = None
+        self._node_at: dict[int, np.ndarray] = {}  # per target level: node of each word
         self._digest: str | None = None
 
     @property
@@ -195,13 +196,14 @@ class Vocabulary:
     def nodes_at(self, words: np.ndarray, levels_up: int) -> np.ndarray:
         """Node of each leaf word at tree level ``max(1, depth - levels_up)`` (the leaf itself when
         it is shallower): the direct index that verification matches features within."""
-        node = self._leaves()[np.asarray(words)]
         target = max(1, self.depth - levels_up)
-        while True:
-            up = self.level[node] > target
-            if not up.any():
-                return node.astype(np.int32)
-            node = np.where(up, self.parent[node], node)
+        table = self._node_at.get(target)
+        if table is None:  # once per level: every word's node, climbed in at most depth steps
+            table = self._leaves().copy()
+            while (up := self.level[table] > target).any():
+                table = np.where(up, self.parent[table], table).astype(np.int32)
+            self._node_at[target] = table
+        return table[np.asarray(words)]
 
     # ------------------------------------------------------------------ files
 
