@@ -220,6 +220,9 @@ def test_rerank_verified_first_by_inliers_then_error_then_spatial_score_then_ord
     # 6 has less score but more consensus: 0.3 ln 30 > 0.5 ln 6; 7 has no consensus at all
     assert rerank([7, 1, 2, 3, 4, 5, 6], results, scores) == [4, 3, 2, 6, 1, 7, 5]
     assert rerank([7, 8], {}, {}) == [7, 8]
+    # expansion: a tried candidate the expanded query no longer scores ranks last of the tried
+    kl = {1: ver(False, 5, 1.0, 5), 6: ver(False, 9, 1.0, 9)}
+    assert rerank([9, 1], kl, {1: -3.0}) == [1, 6, 9]
 
 
 def test_spatial_score_orders_similarities_and_dissimilarities_alike():

@@ -37,13 +37,15 @@ def spatial_score(score: float, consensus: int) -> float:
 
 def rerank(order: list[int], results: dict[int, Verification], scores: dict[int, float]) -> list[int]:
     """Verified candidates first (most inliers, then smallest error); then the other tried
-    candidates by :func:`spatial_score` (``scores``: each tried candidate's score, 0 when
-    missing); then the untried rest in ``order``. Philbin et al. (2007) re-rank by the inlier
-    count alone; keeping the score as a factor ranks look-alike places, which reach similar
-    counts, better (corridor recall@1 0.66 against 0.55 by the count, docs/tuning.md)."""
+    candidates by :func:`spatial_score` (``scores``: the tried candidates' scores; one without
+    a score ranks last among them); then the untried rest in ``order``. Philbin et al. (2007)
+    re-rank by the inlier count alone; keeping the score as a factor ranks look-alike places,
+    which reach similar counts, better (corridor recall@1 0.66 against 0.55 by the count,
+    docs/tuning.md)."""
     verified = [i for i in results if results[i].verified]
     verified.sort(key=lambda i: (-results[i].inliers, results[i].error))
     tried = [i for i in results if not results[i].verified]
-    tried.sort(key=lambda i: -spatial_score(scores.get(i, 0.0), results[i].consensus))
+    tried.sort(key=lambda i: -spatial_score(scores[i], results[i].consensus) if i in scores
+               else float("inf"))
     chosen = set(verified) | set(tried)
     return verified + tried + [i for i in order if i not in chosen]
