@@ -179,9 +179,14 @@ def test_few_inliers_among_many_outliers_are_found_by_their_shapes():
     assert VerifyConfig().min_consensus <= v.consensus <= v.inliers
 
 
+def _outcome(ok: bool, inliers: int, err: float = 1.0, consensus: int = 0) -> Verification:
+    """A homography outcome as verify_pair reports it, for the ranking rules."""
+    return Verification(ok, inliers, "homography", np.eye(3), err, 100, np.zeros((0, 2), np.int64), consensus)
+
+
 def test_contrast_asks_candidates_to_stand_out_from_the_others():
     def ver(n):
-        return Verification(n >= 12, n, "homography", np.eye(3), 1.0, 100, np.zeros((0, 2), np.int64))
+        return _outcome(n >= 12, n)
 
     photos = contrast({i: ver(n) for i, n in enumerate([40, 13, 3, 4, 2, 5, 3, 4])}, VerifyConfig())
     assert [v.verified for v in photos.values()] == [True, True] + [False] * 6
@@ -211,8 +216,7 @@ def test_too_few_matches_fit_nothing():
 
 
 def test_rerank_verified_first_by_inliers_then_error_then_spatial_score_then_order():
-    def ver(ok, n, err, consensus=0):
-        return Verification(ok, n, "homography", np.eye(3), err, n, np.zeros((0, 2), np.int64), consensus)
+    ver = _outcome
 
     results = {1: ver(False, 5, 1.0, 5), 2: ver(True, 30, 1.0), 3: ver(True, 30, 0.5), 4: ver(True, 80, 2),
                6: ver(False, 9, 1.0, 29), 7: ver(False, 0, 1.0, 0)}

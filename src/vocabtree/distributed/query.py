@@ -118,8 +118,9 @@ class DaskDatabase(ImageIndex):
         return {int(i): out[int(i)] for i in ids}
 
     def words(self, ids: Sequence[int]) -> list[np.ndarray]:
-        futures = {k: self.actors[k].words(local) for k, local in split_ids(ids, self.n_shards).items()}
+        local = split_ids(ids, self.n_shards)
+        futures = {k: self.actors[k].words(ls) for k, ls in local.items()}
         out = {i * self.n_shards + k: w for k, f in futures.items()
-               for i, w in zip(split_ids(ids, self.n_shards)[k], f.result(), strict=True)}
+               for i, w in zip(local[k], f.result(), strict=True)}
         return [out[int(i)] for i in ids]
 

@@ -100,7 +100,7 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
     # rejected before any model: the best hypothesis's consensus is what the pair reached
     consensus = int(seed.sum())
     unfit = replace(none, inliers=consensus, pairs=np.c_[qi[seed], di[seed]], consensus=consensus)
-    if seed.sum() < cfg.min_consensus:  # nothing agrees with any correspondence: unrelated
+    if consensus < cfg.min_consensus:  # nothing agrees with any correspondence: unrelated
         return unfit
     # both error measures are squared 4-D distances: a transfer error of t pixels, or an epipolar
     # distance of t, is a 4-D distance of t / sqrt(2)

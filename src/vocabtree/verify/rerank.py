@@ -47,5 +47,4 @@ def rerank(order: list[int], results: dict[int, Verification], scores: dict[int,
     tried = [i for i in results if not results[i].verified]
     tried.sort(key=lambda i: -spatial_score(scores[i], results[i].consensus) if i in scores
                else float("inf"))
-    chosen = set(verified) | set(tried)
-    return verified + tried + [i for i in order if i not in chosen]
+    return verified + tried + [i for i in order if i not in results]
