@@ -4,8 +4,10 @@
 
 - **cost**: database = the 56 UKBench images + the distractors (1,000 SIFT features an image);
   every UKBench image queries, features extracted beforehand. Reported: median ms of ``query``
-  without verification, with it (top 20, no expansion) and with it and the default expansion,
-  and the median per-query differences: the verification's own cost, and the expansion's.
+  by the bag-of-words alone, with the Hamming embedding's re-scoring (the default) but without
+  verification, with verification (top 20, no expansion) and with it and the default expansion,
+  and the median per-query differences: the embedding's, the verification's own cost, and the
+  expansion's.
 - **false verifications** through the real CLI: database = the 56 UKBench images + the landmarks;
   each distractor queries with ``query --json`` (verified, the default); every verified result
   is a false one.
@@ -42,8 +44,11 @@ def cost(ukb: list[str], dis: list[str], seed: int, tmp: str) -> dict:
         db.add(images, show_progress=False)
         feats = {s: r.features for s, r in extract_many(ukb, db.vocabulary.feature)}
         db.query(feats[ukb[0]], verify=True)  # compile the kernels first
-        plain, verified, expanded, diff, more = [], [], [], [], []
+        bags, plain, verified, expanded, diff, more = [], [], [], [], [], []
         for q in ukb:
+            t = time.perf_counter()
+            db.query(feats[q], top=DEFAULT_VERIFY_TOP, verify=False, embed_top=0)
+            bags.append(time.perf_counter() - t)
             t = time.perf_counter()
             db.query(feats[q], top=DEFAULT_VERIFY_TOP, verify=False)
             a = time.perf_counter() - t
@@ -61,7 +66,10 @@ def cost(ukb: list[str], dis: list[str], seed: int, tmp: str) -> dict:
     n_feat = statistics.median(len(f) for f in feats.values())
     return {"queries": len(ukb), "features_per_image_median": n_feat,
             "verify_top": DEFAULT_VERIFY_TOP,
+            "query_bags_ms_median": round(statistics.median(bags) * 1e3, 2),
             "query_ms_median": round(statistics.median(plain) * 1e3, 2),
+            "embed_ms_median": round(statistics.median(a - b for a, b in zip(plain, bags, strict=True)) * 1e3,
+                                     2),
             "query_verify_ms_median": round(statistics.median(verified) * 1e3, 2),
             "query_verify_expand_ms_median": round(statistics.median(expanded) * 1e3, 2),
             "verify_ms_median": round(statistics.median(diff) * 1e3, 2),

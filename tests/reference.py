@@ -217,6 +217,20 @@ def match(qd, qnode, dd, dnode, ratio, binary):
     return (np.array([p[1] for p in pairs], np.int64), np.array([p[2] for p in pairs], np.int64))
 
 
+def hamming_votes(qnode, qbits, images, weight, max_distance, sigma):
+    """Definition of the Hamming embedding similarity sums (:func:`vocabtree.kernels.hamming_votes`)
+    by dense distances: ``images`` is a list of (nodes, bits) in any order."""
+    out = []
+    qb = np.unpackbits(qbits.view(np.uint8).reshape(-1, 8), axis=1)
+    for dnode, dbits in images:
+        db = np.unpackbits(dbits.view(np.uint8).reshape(-1, 8), axis=1)
+        h = (qb[:, None, :] != db[None, :, :]).sum(axis=2)
+        ok = (qnode[:, None] == dnode[None, :]) & (h <= max_distance)
+        w = weight[qnode][:, None] * np.exp(-(h.astype(np.float64) ** 2) / sigma**2)
+        out.append(float(np.where(ok, w, 0.0).sum()))
+    return np.array(out)
+
+
 # --------------------------------------------------------------------------- DBoW2 / DBoW3
 
 def dbow_word(tree: dict, desc: np.ndarray) -> int:

@@ -84,11 +84,12 @@ def test_errors_are_one_line(args, message):
 
 def test_ukb56_protocol_ns_score(ukb56d):
     """ukb56+d through train/add/query (one seed): the N-S score stays above 3.88, and
-    verification never lowers it. One `query --verify --top 20` run gives both rankings: its 20
-    candidates are the unverified top 20, so sorting them by score is the unverified ranking."""
+    verification never lowers it."""
     out = run("query", ukb56d["db"], ukb56d["ukb"], "--top", "20", "--verify", "--json")
     rows = [json.loads(line) for line in out.stdout.splitlines()]
     assert len(rows) == 56 and all(len(r["results"]) == 20 for r in rows)
+    out = run("query", ukb56d["db"], ukb56d["ukb"], "--top", "4", "--no-verify", "--json")
+    unverified = [json.loads(line)["results"] for line in out.stdout.splitlines()]
 
     def group(path):
         name = path.rsplit("/", 1)[-1]
@@ -99,7 +100,7 @@ def test_ukb56_protocol_ns_score(ukb56d):
                    for r, top in zip(rows, rankings, strict=True)) / 56
 
     verified = ns([r["results"] for r in rows])
-    plain = ns([sorted(r["results"], key=lambda h: (-h["score"], h["id"])) for r in rows])
+    plain = ns(unverified)
     assert plain >= 3.88 and verified >= plain
 
 

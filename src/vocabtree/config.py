@@ -196,6 +196,32 @@ class VerifyConfig:
 
 
 @dataclass(frozen=True)
+class EmbeddingConfig:
+    """Hamming embedding of float descriptors (Jégou, Douze & Schmid 2008; docs/tuning.md).
+
+    Fixed by the vocabulary, not by a database: a database stores each feature's signature,
+    computed with these. bits: signature length, the first ``bits`` rows of a random orthogonal
+    projection drawn from ``seed``. level_nodes: signatures are compared within the nodes of the
+    deepest tree level that has at most this many nodes at full branching (level 4 of a 10-way
+    tree, or its leaves when it is shallower), each bit thresholded at the node centre's
+    projection. max_distance, sigma: two features of one node match when their
+    signatures differ in at most ``max_distance`` bits, weighted ``exp(-h^2 / sigma^2)``.
+    """
+
+    bits: int = 64
+    level_nodes: int = 10_000
+    seed: int = 20080
+    max_distance: int = 28
+    sigma: float = 16.0
+
+    def __post_init__(self) -> None:
+        _need(self.bits == 64, f"bits must be 64 (got {self.bits})")
+        _need(self.level_nodes >= 2, f"level_nodes must be >= 2 (got {self.level_nodes})")
+        _need(0 <= self.max_distance <= self.bits and self.sigma > 0,
+              "need 0 <= max_distance <= bits and sigma > 0")
+
+
+@dataclass(frozen=True)
 class QueryConfig:
     """One query.
 
@@ -205,7 +231,11 @@ class QueryConfig:
     (DBoW2's ``max_id``; None: all). verify: verify the ``verify_top`` best candidates
     geometrically and re-rank, verified first. verify_config: how. expand: the words of the best
     this many verified results join the query's to rank the rest (average query expansion; 0:
-    off).
+    off). embed_top: the best this many candidates (at least ``verify_top`` when verifying)
+    are scored again with Hamming embedding when the vocabulary's descriptors are float ones
+    (0: off): ``(h + embed_weight * s) / (1 + embed_weight)`` (h: embedding similarity, s:
+    bag-of-words score; 1 for the same image under l1); the others score as if h were 0. Hits
+    then carry, are ordered by, and ``min_score`` applies to that score.
     """
 
     top: int = 10
@@ -217,8 +247,11 @@ class QueryConfig:
     verify_top: int = 20
     verify_config: VerifyConfig = field(default_factory=VerifyConfig)
     expand: int = 5
+    embed_top: int = 100
+    embed_weight: float = 0.25
 
     def __post_init__(self) -> None:
+        _need(self.embed_top >= 0 and self.embed_weight >= 0, "need embed_top >= 0 and embed_weight >= 0")
         _need(self.top >= 1, f"top must be >= 1 (got {self.top})")
         if self.score is not None:
             _choice("score", self.score, SCORES)

@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -26,12 +26,13 @@ from .storage import ImageRow, Store
 from .storage.store import VOCABULARY, Exists, kind_of, now
 from .verify import Side, Verification, contrast, rerank, verify_pair
 from .vocab import Vocabulary
+from .vocab.embedding import HammingEmbedding, Signatures, blend
 
 log = logging.getLogger(__name__)
 
 #: Bytes stored per feature besides its descriptor, for geometric verification: x, y (float32),
 #: size and angle (float16), word id (int32). The descriptor adds its own size as uint8 (SIFT and
-#: RootSIFT 128, ORB 32, BRISK 64, AKAZE 61).
+#: RootSIFT 128, ORB 32, BRISK 64, AKAZE 61), and float descriptors 8 for their embedding signature.
 KEYPOINT_BYTES = 16
 #: Keypoint files kept mapped at once (least recently used ones are dropped).
 KEYPOINT_CACHE = 64
@@ -105,16 +106,28 @@ class ImageIndex(ABC):
     def words(self, ids: Sequence[int]) -> list[np.ndarray]:
         """The word ids of the features of each image (as indexed), in ``ids`` order."""
 
+    @abstractmethod
+    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
+        """The Hamming embedding signatures of each image's features, in ``ids`` order."""
+
+    @abstractmethod
+    def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
+        """Hamming embedding similarity of a query's signatures to images by id."""
+
     def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
               timings: dict[str, float] | None = None, **changes) -> list[Hit]:
         """The ``top`` most similar database images, best first (:class:`QueryConfig`; keyword
         ``changes`` such as ``top=5, verify=True`` are applied to it).
 
-        With ``verify``, the ``verify_top`` best candidates are verified geometrically
+        With float descriptors the ``embed_top`` best candidates by bag-of-words score are
+        scored again with their Hamming embedding similarity (:mod:`vocabtree.vocab.embedding`,
+        :class:`QueryConfig`), and every hit's ``score`` is then the new one. With ``verify``,
+        the ``verify_top`` best candidates are then verified geometrically
         (:mod:`vocabtree.verify`) and re-ranked: verified ones first, by inliers, then the other
-        tried ones by score and spatial consensus, then the rest in score order. Each tried hit
-        carries its ``verification``. ``timings``, when given, receives the milliseconds of each
-        stage (extract, quantize, score, verify, expand).
+        tried ones by score and spatial consensus, then the rest in order. Each tried hit
+        carries its ``verification``. ``timings``,
+        when given, receives the milliseconds of each stage (extract, quantize, score, embed,
+        verify, expand).
         """
         config = updated(config, QueryConfig, changes)
         clock = _Stages(timings)
@@ -125,28 +138,58 @@ class ImageIndex(ABC):
             clock.done("extract")
         words = self.vocabulary.quantize(feats.descriptors, self.config.beam)
         clock.done("quantize")
-        if not config.verify:
-            hits = self.query_words(words, config)
-            clock.done("score")
-            return hits
-        hits = self.query_words(words, config, top=max(config.top, config.verify_top))
+        embedded = self._embeds(config)
+        shortlist = max(config.embed_top if embedded else 0, config.verify_top if config.verify else 0)
+        # with the embedding, min_score applies to the new scores (in _ranked)
+        bags = replace(config, min_score=None) if embedded else config
+        hits = self.query_words(words, bags, top=max(config.top, shortlist))
         clock.done("score")
+        sig = self.vocabulary.embedding.signatures(feats.descriptors, words) if embedded else None
+        hits, ranks = self._ranked(sig, hits, shortlist, config)
+        if embedded:
+            clock.done("embed")
+        if not config.verify:
+            return hits[: config.top]
         results = contrast(self.verify(feats, words, [h.id for h in hits[: config.verify_top]],
                                        config.verify_config), config.verify_config)
         clock.done("verify")
         by_id = {h.id: h for h in hits}
-        order = rerank([h.id for h in hits], results, {h.id: h.score for h in hits})
+        order = rerank([h.id for h in hits], results, ranks)
         verified = [i for i in order if results.get(i) is not None and results[i].verified]
         if config.expand and verified:
-            # average query expansion (Chum et al. 2007): the query's words and those of its
-            # best verified results score the database again; the verified stay first, the
-            # rest are re-ranked by the expanded scores
-            more = self.query_words(np.concatenate([words, *self.words(verified[: config.expand])]),
-                                    config, top=max(config.top, config.verify_top) + len(verified))
+            # average query expansion (Chum et al. 2007): the query's words (and signatures) and
+            # those of its best verified results score the database again; the verified stay
+            # first, the rest are re-ranked by the expanded scores
+            best = verified[: config.expand]
+            more = self.query_words(np.concatenate([words, *self.words(best)]), bags,
+                                    top=max(config.top, shortlist) + len(verified))
+            if sig is not None:
+                sig = Signatures.joined([sig, *self.signatures(best)])
+            more, ranks = self._ranked(sig, more, shortlist, config)
             by_id = {**by_id, **{h.id: h for h in more if h.id not in results or not results[h.id].verified}}
-            order = rerank([h.id for h in more], results, {h.id: h.score for h in more})
+            order = rerank([h.id for h in more], results, ranks)
             clock.done("expand")
         return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
+
+    def _embeds(self, config: QueryConfig) -> bool:
+        return bool(config.embed_top) and self.vocabulary.embedding is not None
+
+    def _ranked(self, sig: Signatures | None, hits: list[Hit], shortlist: int,
+                config: QueryConfig) -> tuple[list[Hit], dict[int, float]]:
+        """``hits`` scored again, given the query's signatures ``sig``: the first ``shortlist``
+        by :func:`blend`, the rest as if no signature matched (``w * s / (1 + w)``, below every
+        blended score), in score order, without those under ``min_score``; and the score of
+        each hit (what verification re-ranks by)."""
+        if sig is None or not hits:
+            return hits, {h.id: h.score for h in hits}
+        w = config.embed_weight
+        ids = [h.id for h in hits[:shortlist]]
+        new = {h.id: w * h.score / (1.0 + w) for h in hits}
+        new |= blend(self.embedding_scores(sig, ids), {h.id: h.score for h in hits}, w)
+        out = sorted((Hit(h.id, h.path, new[h.id]) for h in hits), key=lambda h: (-h.score, h.id))
+        if config.min_score is not None:
+            out = [h for h in out if h.score >= config.min_score]
+        return out, {h.id: h.score for h in out}
 
 
 class Database(ImageIndex):
@@ -450,7 +493,7 @@ class Database(ImageIndex):
                 names = [st.write_arrays("seg", inv.segments[0].arrays())]
             else:
                 names = self._segment_names + [st.write_arrays("seg", inv.segments[-1].arrays())]
-            kp_name = st.write_arrays("kp", _keypoint_arrays(feats, words, voc.feature.kind))
+            kp_name = st.write_arrays("kp", _keypoint_arrays(feats, words, voc))
             state = st.write_arrays("state", inv.state_arrays())
             offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])[:-1]])
             added = now()
@@ -534,6 +577,7 @@ class Database(ImageIndex):
             for r, kp, w in zip(part, kps, words, strict=True):
                 kp["words"] = np.asarray(w, np.int32)
                 bows[r.id] = bag_of_words(voc.terms(kp["words"], self.config.score_levels))
+            kps = [_with_signatures(kp, voc) for kp in kps]
             name = st.write_arrays("kp", {k: np.concatenate([kp[k] for kp in kps]) for k in kps[0]})
             offsets = np.concatenate([[0], np.cumsum([len(kp["words"]) for kp in kps])[:-1]])
             moved += [(r.id, name, int(o)) for r, o in zip(part, offsets, strict=True)]
@@ -700,15 +744,44 @@ class Database(ImageIndex):
         """The word ids of each image's features (as indexed), in ``ids`` order."""
         return [self.keypoints(int(i))["words"] for i in ids]
 
+    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
+        """The embedding signatures of each image's features (stored, or computed from the stored
+        descriptors in databases made before signatures were stored)."""
+        emb = self._embedding()
+        out = []
+        for i in ids:
+            kp = self.keypoints(int(i))
+            if "sig" in kp:
+                out.append(emb.signatures(None, kp["words"], kp["sig"]))
+            else:
+                out.append(emb.signatures(extractor(self.vocabulary.feature.kind).restored(self._desc(kp)),
+                                          kp["words"]))
+        return out
+
+    def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
+        """Hamming embedding similarity of a query's signatures to images by id."""
+        sims = self._embedding().similarities(query, self.signatures(ids), self.index.g)
+        return {int(i): float(v) for i, v in zip(ids, sims, strict=True)}
+
+    def _embedding(self) -> HammingEmbedding:
+        emb = self.vocabulary.embedding
+        if emb is None:
+            raise ParameterError(f"{self.path}: binary descriptors have no Hamming embedding")
+        return emb
+
+    def _desc(self, kp: dict[str, np.ndarray]) -> np.ndarray:
+        if "desc" not in kp:
+            raise FormatError(describe(self.path, "made by an older vocabtree without stored descriptors; "
+                                                  "rebuild it to verify"))
+        return kp["desc"]
+
     def side(self, image_id: int, cfg: VerifyConfig | None = None) -> Side:
         """The stored data verification needs of one database image (no image is read)."""
         cfg = cfg or VerifyConfig()
         kp = self.keypoints(image_id)
-        if "desc" not in kp:
-            raise FormatError(describe(self.path, "made by an older vocabtree without stored descriptors; "
-                                                  "rebuild it to verify"))
+        desc = self._desc(kp)
         row = self._row(image_id)
-        return Side(kp["xy"], kp["desc"], self.vocabulary.nodes_at(kp["words"], cfg.match_levels),
+        return Side(kp["xy"], desc, self.vocabulary.nodes_at(kp["words"], cfg.match_levels),
                     work_scale(row.width, row.height, self.vocabulary.feature), kp["size"], kp["angle"])
 
     def set_idf(self, idf: np.ndarray | None) -> None:
@@ -802,16 +875,25 @@ class _Stages:
             self.t = t
 
 
-def _keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], kind: str) -> dict:
-    """What a batch stores per feature for verification (see docs/formats.md)."""
-    ex = extractor(kind)
-    return {
+def _keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], voc: Vocabulary) -> dict:
+    """What a batch stores per feature for verification and the embedding (docs/formats.md)."""
+    ex = extractor(voc.feature.kind)
+    out = {
         "xy": np.concatenate([f.xy for f in feats]).astype(np.float32),
         "size": np.concatenate([f.size for f in feats]).astype(np.float16),
         "angle": np.concatenate([f.angle for f in feats]).astype(np.float16),
         "words": np.concatenate(words).astype(np.int32),
         "desc": np.concatenate([ex.storable(f.descriptors) for f in feats]),
     }
+    return _with_signatures(out, voc)
+
+
+def _with_signatures(kp: dict, voc: Vocabulary) -> dict:
+    """``kp`` with the signatures (``sig``) of its stored descriptors, when ``voc`` embeds them:
+    computed from the stored descriptors, so a database that lacks them computes the same ones."""
+    if voc.embedding is None:
+        return kp
+    return {**kp, "sig": voc.embedding.bits(extractor(voc.feature.kind).restored(kp["desc"]), kp["words"])}
 
 
 def _header(vocabulary: Vocabulary, config: IndexConfig) -> dict:

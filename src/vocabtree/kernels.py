@@ -43,17 +43,21 @@ _H01 = np.uint64(0x0101010101010101)
 
 
 @nb.njit(cache=True)
+def _popcount64(x):
+    """Set bits of a uint64: a SWAR popcount, 8x fewer steps than the byte table. uint64
+    constants throughout (numba promotes uint64 mixed with int64 to float)."""
+    x = x - ((x >> np.uint64(1)) & _M1)
+    x = (x & _M2) + ((x >> np.uint64(2)) & _M2)
+    x = (x + (x >> np.uint64(4))) & _M4
+    return int((x * _H01) >> np.uint64(56))
+
+
+@nb.njit(cache=True)
 def _hamming64(a, i, b, j):
-    """Hamming distance of rows of uint64 words (binary descriptors viewed 8 bytes at a time):
-    a SWAR popcount, 8x fewer steps than the byte table. uint64 constants throughout (numba
-    promotes uint64 mixed with int64 to float)."""
+    """Hamming distance of rows of uint64 words (binary descriptors viewed 8 bytes at a time)."""
     s = 0
     for t in range(a.shape[1]):
-        x = a[i, t] ^ b[j, t]
-        x = x - ((x >> np.uint64(1)) & _M1)
-        x = (x & _M2) + ((x >> np.uint64(2)) & _M2)
-        x = (x + (x >> np.uint64(4))) & _M4
-        s += int((x * _H01) >> np.uint64(56))
+        s += _popcount64(a[i, t] ^ b[j, t])
     return s
 
 
@@ -741,3 +745,41 @@ def similarity_votes(p, r, log_scale, rotation, hypotheses, tol_sq, tol_rotation
         out[k] = votes
     return out
 
+
+
+@nb.njit(cache=True, nogil=True)
+def hamming_votes(qnode, qbits, dnode, dbits, doffsets, weight, by_distance):
+    """Hamming embedding votes of a query into images: features ``doffsets[k]:doffsets[k + 1]``
+    of ``dnode``/``dbits`` are image k's, the query's and each image's sorted by node. Every pair
+    of a query and an image feature in one node adds ``weight[node] * by_distance[h]`` (h: the
+    Hamming distance of their 64-bit signatures; ``by_distance`` holds 0 beyond the largest
+    distance that matches). Returns the sum of each image (float64)."""
+    out = np.zeros(len(doffsets) - 1, np.float64)
+    nq = len(qnode)
+    for k in range(len(doffsets) - 1):
+        i = 0
+        j = doffsets[k]
+        end = doffsets[k + 1]
+        total = 0.0
+        while i < nq and j < end:
+            if qnode[i] < dnode[j]:
+                i += 1
+            elif qnode[i] > dnode[j]:
+                j += 1
+            else:
+                node = qnode[i]
+                i2 = i
+                while i2 < nq and qnode[i2] == node:
+                    i2 += 1
+                j2 = j
+                while j2 < end and dnode[j2] == node:
+                    j2 += 1
+                s = 0.0
+                for a in range(i, i2):
+                    for b in range(j, j2):
+                        s += by_distance[_popcount64(qbits[a] ^ dbits[b])]
+                total += weight[node] * s
+                i = i2
+                j = j2
+        out[k] = total
+    return out

@@ -11,7 +11,16 @@ from ..config import SCORES, FeatureConfig, IndexConfig, QueryConfig, TreeConfig
 from ..errors import ParameterError
 from ..viz import plot_evaluation
 from ..vocab import Vocabulary
-from .options import PICTURES, check_output, dask_option, feature_options, option, tree_options
+from .options import (
+    PICTURES,
+    check_output,
+    dask_option,
+    embed_config,
+    embed_options,
+    feature_options,
+    option,
+    tree_options,
+)
 
 #: Figures printed, in order, when present.
 KEYS = ("ns_score", "map", "recall@1", "recall@5", "recall@10", "pr_auc", "recall@100%precision",
@@ -69,6 +78,7 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
     option(common, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
     option(common, "--expand", QueryConfig, "expand", "average query expansion over the best N verified "
            "results (see query)", metavar="N")
+    embed_options(common)
     common.add_argument("--workdir", metavar="DIR",
                         help="keep the vocabulary and database here (default: a temporary directory)")
     common.add_argument("--json", action="store_true", help="print one JSON object")
@@ -109,7 +119,8 @@ def run(args: argparse.Namespace) -> int:
                         seed=vocabulary.meta.get("seed", args.seed)) if vocabulary else
         TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed),
         index=IndexConfig(score=args.score, score_levels=args.score_levels, beam=args.beam),
-        query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top, expand=args.expand))
+        query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top, expand=args.expand,
+                          **embed_config(args)))
     if args.shards is not None and args.shards < 1:
         raise ParameterError(f"--shards must be >= 1 (got {args.shards})")
     with ExitStack() as stack:

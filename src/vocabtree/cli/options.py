@@ -59,6 +59,19 @@ def verify_options(p: argparse.ArgumentParser, verify: bool = default(QueryConfi
            "its best N verified results score the database again (0: off)", metavar="N")
 
 
+def embed_options(p: argparse.ArgumentParser) -> None:
+    """--embed-top and --embed-weight: the Hamming embedding's re-ranking of the shortlist."""
+    option(p, "--embed-top", QueryConfig, "embed_top", "candidates ranked again by Hamming embedding "
+           "(float descriptors; 0: off)", metavar="N")
+    option(p, "--embed-weight", QueryConfig, "embed_weight", "share of the bag-of-words score in the "
+           "embedding's ranking", metavar="W")
+
+
+def embed_config(args: argparse.Namespace) -> dict:
+    """The QueryConfig fields that :func:`embed_options` parsed."""
+    return {"embed_top": args.embed_top, "embed_weight": args.embed_weight}
+
+
 def verify_config(args: argparse.Namespace) -> VerifyConfig:
     """The verification settings that :func:`verify_options` parsed."""
     return VerifyConfig(min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers_fundamental)

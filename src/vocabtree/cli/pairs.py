@@ -8,7 +8,7 @@ from ..config import PairsConfig, QueryConfig, default
 from ..errors import Error, ParameterError
 from ..io import colmap, image_pairs, pair_results, write_pairs
 from ..sharding import open_database
-from .options import option, verify_config, verify_options
+from .options import embed_config, embed_options, option, verify_config, verify_options
 from .render import plural
 
 
@@ -23,6 +23,7 @@ def register(sub, common) -> None:
                    help="K lines per image, in rank order (default: each unordered pair once)")
     option(p, "--min-score", QueryConfig, "min_score", "leave out neighbours scoring less",
            type=float, metavar="S")
+    embed_options(p)
     verify_options(p, default(PairsConfig, "query").verify)
     p.add_argument("--colmap", metavar="DATABASE.db",
                    help="the COLMAP database the images came from (add --colmap): with --write-matches")
@@ -41,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     verify = args.verify or args.write_matches
     config = PairsConfig(top=args.top, directed=args.directed,
                          query=QueryConfig(min_score=args.min_score, verify=verify,
-                                           verify_top=args.verify_top, verify_config=verify_config(args)))
+                                           verify_top=args.verify_top, verify_config=verify_config(args),
+                                           **embed_config(args)))
     with open_database(args.db) as db:
         if len(db) == 0:
             raise Error(f"{args.db}: the database holds no images; add some first")

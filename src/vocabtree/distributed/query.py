@@ -22,6 +22,7 @@ from ..sharding.database import local_max_id, split_ids
 from ..storage.manifest import read_manifest
 from ..storage.store import kind_of, not_a
 from ..verify import Verification
+from ..vocab.embedding import Signatures
 
 
 class ShardActor:
@@ -47,6 +48,12 @@ class ShardActor:
 
     def words(self, ids: list[int]) -> list[np.ndarray]:
         return self.db.words(ids)
+
+    def signatures(self, ids: list[int]) -> list[Signatures]:
+        return self.db.signatures(ids)
+
+    def embedding_scores(self, query: Signatures, ids: list[int]) -> dict[int, float]:
+        return self.db.embedding_scores(query, ids)
 
     def close(self) -> None:
         self.db.close()
@@ -118,9 +125,22 @@ class DaskDatabase(ImageIndex):
         return {int(i): out[int(i)] for i in ids}
 
     def words(self, ids: Sequence[int]) -> list[np.ndarray]:
+        return self._per_image(ids, "words")
+
+    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
+        return self._per_image(ids, "signatures")
+
+    def _per_image(self, ids: Sequence[int], method: str) -> list:
+        """``method`` of the actors holding ``ids`` (a list in their order), in ``ids`` order."""
         local = split_ids(ids, self.n_shards)
-        futures = {k: self.actors[k].words(ls) for k, ls in local.items()}
+        futures = {k: getattr(self.actors[k], method)(ls) for k, ls in local.items()}
         out = {i * self.n_shards + k: w for k, f in futures.items()
                for i, w in zip(local[k], f.result(), strict=True)}
         return [out[int(i)] for i in ids]
+
+    def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
+        futures = {k: self.actors[k].embedding_scores(query, local)
+                   for k, local in split_ids(ids, self.n_shards).items()}
+        out = {i * self.n_shards + k: v for k, f in futures.items() for i, v in f.result().items()}
+        return {int(i): out[int(i)] for i in ids}
 

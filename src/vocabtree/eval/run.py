@@ -12,7 +12,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterable
 from contextlib import AbstractContextManager, nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol as Interface
 
@@ -44,7 +44,8 @@ class Settings:
                 "branching": self.tree.branching, "depth": self.tree.depth, "seed": self.tree.seed,
                 "top": self.query.top, "score": self.index.score, "score_levels": self.index.score_levels,
                 "beam": self.index.beam, "verify": self.query.verify, "verify_top": self.query.verify_top,
-                "expand": self.query.expand}
+                "expand": self.query.expand, "embed_top": self.query.embed_top,
+                "embed_weight": self.query.embed_weight}
 
 
 class Cluster(Interface):
@@ -136,9 +137,7 @@ def _answer(db: Database | ShardedDatabase, protocol: Protocol, settings: Settin
     for r in db.list():
         slot.setdefault(r["path"], r["id"])
     index_of = {slot[p]: i for i, p in enumerate(protocol.database) if p in slot}
-    query = QueryConfig(top=max(len(protocol.database), 1), verify=settings.query.verify,
-                        verify_top=settings.query.verify_top, verify_config=settings.query.verify_config,
-                        expand=settings.query.expand)
+    query = replace(settings.query, top=max(len(protocol.database), 1))
     a = _Answers()
     for qi, q in enumerate(protocol.queries):
         t = time.perf_counter()

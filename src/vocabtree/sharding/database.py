@@ -32,6 +32,7 @@ from ..storage.manifest import read_manifest, shard_name, share_file, write_mani
 from ..storage.store import VOCABULARY, Exists, now
 from ..verify import Verification
 from ..vocab import Vocabulary
+from ..vocab.embedding import Signatures
 
 
 def split_ids(ids: Iterable[int], n_shards: int) -> dict[int, list[int]]:
@@ -299,6 +300,19 @@ class ShardedDatabase(ImageIndex):
 
     def words(self, ids: Sequence[int]) -> list[np.ndarray]:
         return [self.keypoints(int(i))["words"] for i in ids]
+
+    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
+        out: dict[int, Signatures] = {}
+        for s, local in split_ids(ids, self.n_shards).items():
+            out.update(zip((self._gid(s, i) for i in local), self.shards[s].signatures(local), strict=True))
+        return [out[int(i)] for i in ids]
+
+    def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
+        """By the shard that holds each image (every shard scores with the global idf)."""
+        out: dict[int, float] = {}
+        for s, local in split_ids(ids, self.n_shards).items():
+            out.update((self._gid(s, i), v) for i, v in self.shards[s].embedding_scores(query, local).items())
+        return {int(i): out[int(i)] for i in ids}
 
     def entry(self, image_id: int) -> dict:
         shard, local = self._shard_of(image_id)

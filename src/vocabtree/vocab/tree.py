@@ -22,6 +22,7 @@ from ..storage import container
 from ..storage.store import kind_of, not_a
 from . import dbow, dbow_files
 from . import train as training
+from .embedding import HammingEmbedding
 
 MAGIC = container.VOCABULARY_MAGIC
 
@@ -60,6 +61,7 @@ class Vocabulary:
         self._leaf_node: np.ndarray | None = None
         self._node_at: dict[int, np.ndarray] = {}  # per target level: node of each word
         self._digest: str | None = None
+        self._embedding: HammingEmbedding | None = None
 
     @property
     def binary(self) -> bool:
@@ -172,6 +174,13 @@ class Vocabulary:
             leaf[self.word_of[nodes]] = nodes
             self._leaf_node = leaf
         return self._leaf_node
+
+    @property
+    def embedding(self) -> HammingEmbedding | None:
+        """The Hamming embedding of this vocabulary's float descriptors (None for binary ones)."""
+        if self._embedding is None and HammingEmbedding.supports(self):
+            self._embedding = HammingEmbedding(self)
+        return self._embedding
 
     @property
     def n_nodes(self) -> int:

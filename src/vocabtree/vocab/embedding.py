@@ -1,0 +1,121 @@
+"""Hamming embedding (Jégou, Douze & Schmid 2008): a 64-bit signature of each float descriptor
+inside its tree node, so that two features of one node count as a match by how close they are.
+
+A word of the default tree (10^6 leaves) splits near matches between neighbouring leaves; a node
+of level 4 (10^4 of them) keeps them together but also gathers unrelated descriptors. The
+signature tells them apart: the descriptor is projected by the first 64 rows of a random
+orthogonal matrix, and each bit says whether a coordinate lies above the node centre's
+projection (the centre stands in for the median Jégou et al. learn; docs/tuning.md measures both).
+Two images are compared by the sum ``K``, over their feature pairs in one node, of ``g(node)^2 *
+exp(-h^2 / sigma^2)`` for Hamming distances ``h <= max_distance`` (g: the index's word factor,
+the idf), divided by ``sqrt(K(q, q) K(d, d))`` as a cosine is (an image whose features crowd into
+few nodes, burstiness, is discounted).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .. import kernels
+from ..config import EmbeddingConfig
+
+if TYPE_CHECKING:
+    from .tree import Vocabulary
+
+
+@dataclass(frozen=True)
+class Signatures:
+    """Features as the embedding compares them: ``nodes`` (int32, ascending) and ``bits``
+    (uint64), one of each per feature."""
+
+    nodes: np.ndarray
+    bits: np.ndarray
+
+    @classmethod
+    def of(cls, nodes: np.ndarray, bits: np.ndarray) -> Signatures:
+        """Signatures in node order (stable: ties keep feature order)."""
+        order = np.argsort(nodes, kind="stable")
+        return cls(np.ascontiguousarray(nodes[order], np.int32), np.ascontiguousarray(bits[order], np.uint64))
+
+    @classmethod
+    def joined(cls, parts: Iterable[Signatures]) -> Signatures:
+        """The features of all ``parts`` together (average query expansion)."""
+        parts = list(parts)
+        return cls.of(np.concatenate([p.nodes for p in parts]), np.concatenate([p.bits for p in parts]))
+
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+
+class HammingEmbedding:
+    """The signatures of one vocabulary's float descriptors (:class:`EmbeddingConfig`)."""
+
+    def __init__(self, vocabulary: Vocabulary, config: EmbeddingConfig | None = None) -> None:
+        self.config = config or EmbeddingConfig()
+        self.vocabulary = vocabulary
+        dim = vocabulary.centres.shape[1]
+        rng = np.random.default_rng(self.config.seed)
+        q, _ = np.linalg.qr(rng.standard_normal((dim, dim)))
+        #: (bits, dim) float32: rows of a random orthogonal matrix
+        self.projection = np.ascontiguousarray(q[: self.config.bits], np.float32)
+        level = int(np.floor(np.log(self.config.level_nodes) / np.log(vocabulary.branching) + 1e-9))
+        self._levels_up = max(vocabulary.depth - max(level, 1), 0)
+        nodes = np.unique(vocabulary.nodes_at(np.arange(vocabulary.n_words), self._levels_up))
+        self._row = np.full(vocabulary.n_nodes, -1, np.int64)
+        self._row[nodes] = np.arange(len(nodes))
+        self._thresholds = vocabulary.centres[nodes].astype(np.float32) @ self.projection.T
+        self._by_distance = np.where(
+            np.arange(self.config.bits + 1) <= self.config.max_distance,
+            np.exp(-(np.arange(self.config.bits + 1, dtype=np.float64) ** 2) / self.config.sigma**2), 0.0)
+
+    @staticmethod
+    def supports(vocabulary: Vocabulary) -> bool:
+        """Float descriptors of at least 64 dimensions (SIFT, RootSIFT); binary ones have none."""
+        return not vocabulary.binary and vocabulary.centres.shape[1] >= EmbeddingConfig().bits
+
+    def nodes(self, words: np.ndarray) -> np.ndarray:
+        """The node each leaf word's signature is compared in."""
+        return self.vocabulary.nodes_at(words, self._levels_up)
+
+    def bits(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
+        """Signature (uint64) of each descriptor, quantised to leaf ``words``."""
+        if not len(words):
+            return np.zeros(0, np.uint64)
+        proj = np.asarray(descriptors, np.float32) @ self.projection.T
+        above = proj > self._thresholds[self._row[self.nodes(words)]]
+        return np.packbits(above, axis=1, bitorder="little").view("<u8").ravel().astype(np.uint64)
+
+    def signatures(self, descriptors: np.ndarray, words: np.ndarray,
+                   bits: np.ndarray | None = None) -> Signatures:
+        """The :class:`Signatures` of an image's features (``bits`` as stored, else computed)."""
+        words = np.asarray(words)
+        return Signatures.of(self.nodes(words), self.bits(descriptors, words) if bits is None else bits)
+
+    def similarities(self, query: Signatures, images: list[Signatures], factor: np.ndarray) -> np.ndarray:
+        """Embedding similarity of ``query`` to each of ``images``: the kernel sum ``K(q, d)``
+        over their feature pairs divided by ``sqrt(K(q, q) K(d, d))``, 1 for the same features
+        (``factor``: the index's word factor per node, the idf, squared as the weight)."""
+        weight = np.asarray(factor, np.float64) ** 2
+        if not images:
+            return np.zeros(0)
+        sums = self._sums(query, images, weight)
+        own = np.array([self._sums(s, [s], weight)[0] for s in images])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = sums / np.sqrt(own * self._sums(query, [query], weight)[0])
+        return np.where(np.isfinite(out), out, 0.0)
+
+    def _sums(self, query: Signatures, images: list[Signatures], weight: np.ndarray) -> np.ndarray:
+        offsets = np.concatenate([[0], np.cumsum([len(s) for s in images])]).astype(np.int64)
+        return kernels.hamming_votes(query.nodes, query.bits, np.concatenate([s.nodes for s in images]),
+                                     np.concatenate([s.bits for s in images]), offsets, weight,
+                                     self._by_distance)
+
+
+def blend(embedded: Mapping[int, float], scores: Mapping[int, float], weight: float) -> dict[int, float]:
+    """``(h + weight * s) / (1 + weight)`` for each id of ``embedded`` (h: its embedding
+    similarity, s: its bag-of-words score): 1 for the same image under the l1 score."""
+    return {i: (h + weight * scores[i]) / (1.0 + weight) for i, h in embedded.items()}

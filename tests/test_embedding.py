@@ -1,0 +1,90 @@
+"""Hamming embedding: signatures are projections thresholded at the node centre, stored with each
+feature (and recomputed alike where they are missing), and re-rank a query's shortlist."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vocabtree import Database, FeatureConfig, QueryConfig, TreeConfig, Vocabulary
+from vocabtree.errors import ParameterError
+from vocabtree.features import extract
+from vocabtree.vocab.embedding import Signatures, blend
+
+
+def test_each_bit_says_whether_a_coordinate_lies_above_the_node_centres(vocab):
+    voc = Vocabulary.load(vocab)
+    emb = voc.embedding
+    word = np.array([3])
+    centre = voc.centres[emb.nodes(word)[0]].astype(np.float64)
+    p = emb.projection.astype(np.float64)
+    for k in (0, 17, 63):
+        desc = centre + 0.5 * p[k] - 0.01 * (p.sum(axis=0) - p[k])  # above in k, below elsewhere
+        assert int(emb.bits(desc[None].astype(np.float32), word)[0]) == 1 << k
+    assert emb.bits(np.zeros((0, 128), np.float32), np.zeros(0, np.int64)).shape == (0,)
+
+
+def test_binary_vocabularies_have_no_embedding(image_dir):
+    voc = Vocabulary.train(sorted(image_dir.glob("*.jpg"))[:2], TreeConfig(branching=4, depth=2),
+                           feature=FeatureConfig(kind="orb", max_features=200))
+    assert voc.embedding is None
+    db = Database.memory(voc)
+    db.add(sorted(image_dir.glob("*.jpg"))[:2], show_progress=False)
+    assert db.query(sorted(image_dir.glob("*.jpg"))[0], verify=False)[0].id == 0  # scored without it
+    with pytest.raises(ParameterError, match="no Hamming embedding"):
+        db.signatures([0])
+
+
+def test_stored_signatures_are_those_of_the_stored_descriptors(ukb56d, monkeypatch):
+    with Database.open(ukb56d["db"]) as db:
+        ids = [0, 5, 60]
+        stored = db.signatures(ids)
+        keypoints = db.keypoints
+        assert all("sig" in keypoints(i) for i in ids)
+        # a database written before signatures were stored computes the same ones
+        monkeypatch.setattr(db, "keypoints", lambda i: {k: v for k, v in keypoints(i).items() if k != "sig"})
+        for a, b in zip(stored, db.signatures(ids), strict=True):
+            np.testing.assert_array_equal(a.nodes, b.nodes)
+            np.testing.assert_array_equal(a.bits, b.bits)
+            assert np.all(np.diff(a.nodes) >= 0)
+
+
+def test_an_image_is_closest_to_itself_then_to_its_group(ukb56d):
+    with Database.open(ukb56d["db"]) as db:
+        ids = [r["id"] for r in db.list()]
+        for i in (0, 9, 22):  # UKBench groups of 4 consecutive images
+            sims = db.embedding_scores(db.signatures([i])[0], ids)
+            assert sims[i] == pytest.approx(1.0)
+            assert max(v for j, v in sims.items() if j != i) < 1.0
+            mates = [j for j in range(4 * (i // 4), 4 * (i // 4) + 4) if j != i]
+            assert np.median([sims[j] for j in mates]) > np.percentile(list(sims.values()), 90)
+
+
+def test_the_shortlist_is_scored_by_the_blend_and_the_rest_below_it(ukb56d):
+    with Database.open(ukb56d["db"]) as db:
+        feats = extract(ukb56d["images"][13], db.vocabulary.feature)
+        plain = db.query(feats, QueryConfig(top=60, verify=False, embed_top=0))
+        assert [h.score for h in plain] == sorted((h.score for h in plain), reverse=True)
+        hits = db.query(feats, QueryConfig(top=60, verify=False, embed_top=30))
+        assert [h.score for h in hits] == sorted((h.score for h in hits), reverse=True)
+        assert {h.id for h in hits[:30]} == {h.id for h in plain[:30]}
+        assert [h.id for h in hits[30:]] == [h.id for h in plain[30:]]
+        words = db.vocabulary.quantize(feats.descriptors, db.config.beam)
+        sig = db.vocabulary.embedding.signatures(feats.descriptors, words)
+        scores = {h.id: h.score for h in plain}
+        want = blend(db.embedding_scores(sig, [h.id for h in plain[:30]]), scores, 0.25)
+        assert {h.id: h.score for h in hits[:30]} == pytest.approx(want)
+        assert {h.id: h.score for h in hits[30:]} == pytest.approx({i: 0.2 * scores[i] for i in scores
+                                                                   if i not in want})
+        assert hits[0].path.endswith(ukb56d["images"][13].name) and hits[0].score == pytest.approx(1.0)
+        # min_score applies to the scores the hits carry
+        kept = db.query(feats, QueryConfig(top=60, verify=False, embed_top=30, min_score=hits[5].score))
+        assert [h.id for h in kept] == [h.id for h in hits[:6]]
+
+
+def test_blend_and_joined_signatures():
+    out = blend({1: 1.0, 2: 0.5, 3: 0.0}, {1: 1.0, 2: 0.4, 3: -0.2}, 0.25)
+    assert out == pytest.approx({1: 1.0, 2: 0.6 / 1.25, 3: -0.05 / 1.25})
+    j = Signatures.joined([Signatures.of(np.array([5, 1]), np.array([7, 8], np.uint64)),
+                           Signatures.of(np.array([3]), np.array([9], np.uint64))])
+    assert j.nodes.tolist() == [1, 3, 5] and j.bits.tolist() == [8, 9, 7] and len(j) == 3
