@@ -9,7 +9,7 @@ import pytest
 from vocabtree import Database, FeatureConfig, QueryConfig, TreeConfig, Vocabulary
 from vocabtree.errors import ParameterError
 from vocabtree.features import extract
-from vocabtree.vocab.embedding import Signatures, blend
+from vocabtree.vocab.embedding import blend
 
 
 def test_each_bit_says_whether_a_coordinate_lies_above_the_node_centres(vocab):
@@ -39,14 +39,14 @@ def test_stored_signatures_are_those_of_the_stored_descriptors(ukb56d, monkeypat
     with Database.open(ukb56d["db"]) as db:
         ids = [0, 5, 60]
         stored = db.signatures(ids)
-        keypoints = db.keypoints
-        assert all("sig" in keypoints(i) for i in ids)
+        many = db._keypoints_many
+        assert all({"sig", "twins"} <= set(db.keypoints(i)) for i in ids)
         # a database written before signatures were stored computes the same ones
-        monkeypatch.setattr(db, "keypoints", lambda i: {k: v for k, v in keypoints(i).items() if k != "sig"})
+        monkeypatch.setattr(db, "_keypoints_many", lambda ids: [
+            {k: v for k, v in kp.items() if k not in ("sig", "twins")} for kp in many(ids)])
         for a, b in zip(stored, db.signatures(ids), strict=True):
-            np.testing.assert_array_equal(a.nodes, b.nodes)
-            np.testing.assert_array_equal(a.bits, b.bits)
-            assert np.all(np.diff(a.nodes) >= 0)
+            for x, y in zip((a.nodes, a.bits, a.twins), (b.nodes, b.bits, b.twins), strict=True):
+                np.testing.assert_array_equal(x, y)
 
 
 def test_an_image_is_closest_to_itself_then_to_its_group(ukb56d):
@@ -82,9 +82,19 @@ def test_the_shortlist_is_scored_by_the_blend_and_the_rest_below_it(ukb56d):
         assert [h.id for h in kept] == [h.id for h in hits[:6]]
 
 
-def test_blend_and_joined_signatures():
+def test_blend():
     out = blend({1: 1.0, 2: 0.5, 3: 0.0}, {1: 1.0, 2: 0.4, 3: -0.2}, 0.25)
     assert out == pytest.approx({1: 1.0, 2: 0.6 / 1.25, 3: -0.05 / 1.25})
-    j = Signatures.joined([Signatures.of(np.array([5, 1]), np.array([7, 8], np.uint64)),
-                           Signatures.of(np.array([3]), np.array([9], np.uint64))])
-    assert j.nodes.tolist() == [1, 3, 5] and j.bits.tolist() == [8, 9, 7] and len(j) == 3
+
+
+def test_joined_signatures_are_one_image(vocab):
+    emb = Vocabulary.load(vocab).embedding
+    rng = np.random.default_rng(5)
+    a, b = (rng.integers(0, 200, (n, 128)).astype(np.float32) for n in (30, 20))
+    wa, wb = rng.integers(0, 50, 30), rng.integers(0, 50, 20)
+    joined = emb.joined([emb.signatures(a, wa), emb.signatures(b, wb)])
+    whole = emb.signatures(np.concatenate([a, b]), np.concatenate([wa, wb]))
+    for got, want in zip((joined.nodes, joined.bits, joined.twins), (whole.nodes, whole.bits, whole.twins),
+                         strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert len(joined) == 50 and joined.twins.min() >= 1.0  # each feature matches itself

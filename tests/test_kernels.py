@@ -206,24 +206,32 @@ def test_distance_by_dtype_matches_reference():
     assert kernels.dist2(b, 0, b, 2) == kernels.dist(b, 0, b, 2) ** 2
 
 
-def test_hamming_votes_match_reference():
+def test_hamming_votes_and_twins_match_reference():
     rng = np.random.default_rng(14)
     n_nodes = 12
     weight = rng.random(n_nodes)
     by_distance = np.where(np.arange(65) <= 28, np.exp(-(np.arange(65.0) ** 2) / 16.0**2), 0.0)
 
     def side(n):  # few nodes, so that many pairs share one; bits near each other, so that h <= 28 occurs
-        nodes = np.sort(rng.integers(0, n_nodes, n)).astype(np.int32)
+        nodes = rng.integers(0, n_nodes, n).astype(np.int32)
         base = rng.integers(0, 2**63, dtype=np.uint64)
         flips = rng.integers(0, 2**63, n, dtype=np.uint64) & rng.integers(0, 2**63, n, dtype=np.uint64) \
             & rng.integers(0, 2**63, n, dtype=np.uint64)
         return nodes, base ^ flips
 
     qn, qb = side(60)
-    images = [side(n) for n in (0, 1, 40, 75)]
+    order = np.argsort(qn, kind="stable")
+    qstart = np.searchsorted(qn[order], np.arange(n_nodes + 1)).astype(np.int64)  # rows: the nodes
+    images = [side(n) for n in (0, 1, 40, 75)]  # image features in any order
     offsets = np.concatenate([[0], np.cumsum([len(n) for n, _ in images])]).astype(np.int64)
-    got = kernels.hamming_votes(qn, qb, np.concatenate([n for n, _ in images]),
+    got = kernels.hamming_votes(qstart, qb[order], np.concatenate([n for n, _ in images]),
                                 np.concatenate([b for _, b in images]), offsets, weight, by_distance)
     want = reference.hamming_votes(qn, qb, images, weight, 28, 16.0)
     assert want[2:].min() > 0  # pairs matched
     np.testing.assert_allclose(got, want, rtol=1e-12)
+    twins = kernels.hamming_twins(qn[order], qb[order], by_distance)
+    sn, sb = qn[order], qb[order]
+    ones = np.ones(n_nodes)
+    per_feature = [reference.hamming_votes(sn[i:i + 1], sb[i:i + 1], [(qn, qb)], ones, 28, 16.0)[0]
+                   for i in range(len(qn))]
+    np.testing.assert_allclose(twins, per_feature, rtol=1e-6)

@@ -11,7 +11,7 @@ from conftest import ROUTE_FRAMES as N
 from conftest import run
 
 from vocabtree import Vocabulary
-from vocabtree.config import FeatureConfig, LoopConfig
+from vocabtree.config import FeatureConfig, LoopConfig, TreeConfig
 from vocabtree.errors import ParameterError
 from vocabtree.features import extract_gray, frames, frames_for
 from vocabtree.index import InvertedFile
@@ -34,6 +34,24 @@ def test_detector_finds_the_second_traversal(route):
     assert all(abs(lo.match - (lo.frame - N)) <= 1 for lo in loops)
     assert all(lo.verification.verified for lo in loops)
     assert {r.reason for r in results[:40]} <= {"first frame", "no frame old enough"}
+    assert voc.embedding is None
+
+
+def test_float_frames_are_compared_by_score_and_embedding(route):
+    """SIFT frames: the similarity stage blends each old frame's score with its Hamming embedding
+    similarity, (h + w s) / (1 + w); with ``embed_weight=None`` it is the score alone."""
+    cfg = FeatureConfig(kind="sift", max_features=300)
+    feats = [extract_gray(fr.image, cfg, fr.name) for fr in frames(str(route), 1)][:10]
+    voc = Vocabulary.train([f.descriptors for f in feats], TreeConfig(branching=6, depth=3), feature=cfg)
+    kept = {}
+    for w in (None, 0.5):
+        det = LoopDetector(voc, LoopConfig(exclude_recent=3, sequence=2, embed_weight=w), keep_scores=True,
+                           idf=sample_idf(voc, feats))
+        kept[w] = [det.process(f).scores for f in feats][-1][:6]
+    words = voc.quantize(feats[-1].descriptors, det.db.config.beam)
+    h = det.db.embedding_scores(voc.embedding.signatures(feats[-1].descriptors, words), range(6))
+    np.testing.assert_allclose(kept[0.5], [(h[j] + 0.5 * kept[None][j]) / 1.5 for j in range(6)], rtol=1e-6)
+    assert not np.allclose(kept[0.5], kept[None])
 
 
 def test_fixed_idf_gives_the_scores_of_the_final_idf():
@@ -57,7 +75,8 @@ def test_fixed_idf_gives_the_scores_of_the_final_idf():
 
 
 def test_bad_configs():
-    for kw in ({"exclude_recent": 0}, {"sequence": 0}, {"velocities": ()}, {"velocities": (0.0,)}):
+    for kw in ({"exclude_recent": 0}, {"sequence": 0}, {"velocities": ()}, {"velocities": (0.0,)},
+               {"embed_weight": -1.0}):
         with pytest.raises(ParameterError):
             LoopConfig(**kw)
 
@@ -128,4 +147,4 @@ def test_corridor_sequence_precision_and_recall(shared_data, tmp_path):
     correct = [r for r in loops
                if r["frame"] >= n and r["match"] < n and r["match"] in gt[r["frame"] - n]]
     assert loops and len(correct) == len(loops)  # precision 1.00
-    assert len(correct) / len(queries) >= 0.35
+    assert len(correct) / len(queries) >= 0.45  # 0.396 before the Hamming embedding

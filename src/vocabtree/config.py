@@ -360,6 +360,9 @@ class LoopConfig:
     :data:`LOOP_VERIFY`, or :data:`LOOP_VERIFY_BINARY` for binary descriptors). method: ``"default"``
     (the stages above) or ``"fabmap"`` (:class:`FabMapConfig`: FAB-MAP's posterior replaces the
     similarity, sequence and consistency stages; verification still gates the loops).
+    embed_weight: with float descriptors, frames are compared by ``(h + w s) / (1 + w)`` of their
+    Hamming embedding similarity h and bag-of-words score s (:class:`QueryConfig`), w this
+    weight; None: by the score alone.
     """
 
     exclude_recent: int = 40
@@ -374,9 +377,12 @@ class LoopConfig:
     verify: VerifyConfig | None = None
     method: str = "default"
     fabmap: FabMapConfig = field(default_factory=FabMapConfig)
+    embed_weight: float | None = 1.0
 
     def __post_init__(self) -> None:
         _choice("loop method", self.method, LOOP_METHODS)
+        _need(self.embed_weight is None or self.embed_weight >= 0,
+              f"embed_weight must be >= 0 (got {self.embed_weight})")
         _need(self.exclude_recent >= 1, f"exclude_recent must be >= 1 (got {self.exclude_recent})")
         _need(self.sequence >= 1 and self.consistency >= 1 and self.island_gap >= 0,
               "need sequence >= 1, consistency >= 1 and island_gap >= 0")

@@ -32,7 +32,8 @@ log = logging.getLogger(__name__)
 
 #: Bytes stored per feature besides its descriptor, for geometric verification: x, y (float32),
 #: size and angle (float16), word id (int32). The descriptor adds its own size as uint8 (SIFT and
-#: RootSIFT 128, ORB 32, BRISK 64, AKAZE 61), and float descriptors 8 for their embedding signature.
+#: RootSIFT 128, ORB 32, BRISK 64, AKAZE 61), and float descriptors 12 for their embedding signature
+#: (8) and its twins (4).
 KEYPOINT_BYTES = 16
 #: Keypoint files kept mapped at once (least recently used ones are dropped).
 KEYPOINT_CACHE = 64
@@ -164,7 +165,7 @@ class ImageIndex(ABC):
             more = self.query_words(np.concatenate([words, *self.words(best)]), bags,
                                     top=max(config.top, shortlist) + len(verified))
             if sig is not None:
-                sig = Signatures.joined([sig, *self.signatures(best)])
+                sig = self.vocabulary.embedding.joined([sig, *self.signatures(best)])
             more, ranks = self._ranked(sig, more, shortlist, config)
             by_id = {**by_id, **{h.id: h for h in more if h.id not in results or not results[h.id].verified}}
             order = rerank([h.id for h in more], results, ranks)
@@ -625,8 +626,19 @@ class Database(ImageIndex):
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         """Stored ``xy``, ``size``, ``angle``, ``words`` and ``desc`` (uint8) of an image's
-        features (``desc`` is missing in databases of format version 1)."""
-        row = self._row(image_id)
+        features (``desc`` is missing in databases of format version 1), and for float
+        descriptors their embedding signatures ``sig`` and ``twins`` (docs/formats.md)."""
+        return self._keypoints_of(self._row(image_id))
+
+    def _keypoints_many(self, ids: Sequence[int]) -> list[dict[str, np.ndarray]]:
+        """:meth:`keypoints` of many images, their rows read in one catalogue query."""
+        rows = {r.id: r for r in self._st.catalog.rows(ids)}
+        missing = [int(i) for i in ids if int(i) not in rows]
+        if missing:
+            raise NotFound(f"{self.path}: no image with id {missing[0]}")
+        return [self._keypoints_of(rows[int(i)]) for i in ids]
+
+    def _keypoints_of(self, row: ImageRow) -> dict[str, np.ndarray]:
         cache = self._keypoint_files
         with self._keypoint_lock:
             arrays = cache.get(row.keypoints)
@@ -747,16 +759,10 @@ class Database(ImageIndex):
     def signatures(self, ids: Sequence[int]) -> list[Signatures]:
         """The embedding signatures of each image's features (stored, or computed from the stored
         descriptors in databases made before signatures were stored)."""
-        emb = self._embedding()
-        out = []
-        for i in ids:
-            kp = self.keypoints(int(i))
-            if "sig" in kp:
-                out.append(emb.signatures(None, kp["words"], kp["sig"]))
-            else:
-                out.append(emb.signatures(extractor(self.vocabulary.feature.kind).restored(self._desc(kp)),
-                                          kp["words"]))
-        return out
+        emb, ex = self._embedding(), extractor(self.vocabulary.feature.kind)
+        return [emb.signatures(None, kp["words"], kp["sig"], kp["twins"]) if "twins" in kp
+                else emb.signatures(ex.restored(self._desc(kp)), kp["words"])
+                for kp in self._keypoints_many(ids)]
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
         """Hamming embedding similarity of a query's signatures to images by id."""
@@ -878,22 +884,21 @@ class _Stages:
 def _keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], voc: Vocabulary) -> dict:
     """What a batch stores per feature for verification and the embedding (docs/formats.md)."""
     ex = extractor(voc.feature.kind)
-    out = {
-        "xy": np.concatenate([f.xy for f in feats]).astype(np.float32),
-        "size": np.concatenate([f.size for f in feats]).astype(np.float16),
-        "angle": np.concatenate([f.angle for f in feats]).astype(np.float16),
-        "words": np.concatenate(words).astype(np.int32),
-        "desc": np.concatenate([ex.storable(f.descriptors) for f in feats]),
-    }
-    return _with_signatures(out, voc)
+    images = [_with_signatures({
+        "xy": f.xy.astype(np.float32), "size": f.size.astype(np.float16),
+        "angle": f.angle.astype(np.float16), "words": np.asarray(w, np.int32),
+        "desc": ex.storable(f.descriptors)}, voc) for f, w in zip(feats, words, strict=True)]
+    return {k: np.concatenate([kp[k] for kp in images]) for k in images[0]}
 
 
 def _with_signatures(kp: dict, voc: Vocabulary) -> dict:
-    """``kp`` with the signatures (``sig``) of its stored descriptors, when ``voc`` embeds them:
-    computed from the stored descriptors, so a database that lacks them computes the same ones."""
+    """One image's ``kp`` with the signatures (``sig``) of its stored descriptors and their
+    ``twins``, when ``voc`` embeds them: computed from the stored descriptors, so a database
+    that lacks them computes the same ones."""
     if voc.embedding is None:
         return kp
-    return {**kp, "sig": voc.embedding.bits(extractor(voc.feature.kind).restored(kp["desc"]), kp["words"])}
+    sig = voc.embedding.signatures(extractor(voc.feature.kind).restored(kp["desc"]), kp["words"])
+    return {**kp, "sig": sig.bits, "twins": sig.twins}
 
 
 def _header(vocabulary: Vocabulary, config: IndexConfig) -> dict:

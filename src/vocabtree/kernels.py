@@ -748,38 +748,41 @@ def similarity_votes(p, r, log_scale, rotation, hypotheses, tol_sq, tol_rotation
 
 
 @nb.njit(cache=True, nogil=True)
-def hamming_votes(qnode, qbits, dnode, dbits, doffsets, weight, by_distance):
-    """Hamming embedding votes of a query into images: features ``doffsets[k]:doffsets[k + 1]``
-    of ``dnode``/``dbits`` are image k's, the query's and each image's sorted by node. Every pair
-    of a query and an image feature in one node adds ``weight[node] * by_distance[h]`` (h: the
-    Hamming distance of their 64-bit signatures; ``by_distance`` holds 0 beyond the largest
-    distance that matches). Returns the sum of each image (float64)."""
+def hamming_votes(qstart, qbits, drow, dbits, doffsets, weight, by_distance):
+    """Hamming embedding votes of a query into images. The query's features are grouped by
+    node row (``qbits[qstart[r]:qstart[r + 1]]`` are row r's); features ``doffsets[k]:doffsets[k
+    + 1]`` of ``drow``/``dbits`` are image k's, in any order. Every pair of a query and an image
+    feature in one row adds ``weight[row] * by_distance[h]`` (h: the Hamming distance of their
+    64-bit signatures; ``by_distance`` holds 0 beyond the largest distance that matches).
+    Returns the sum of each image (float64)."""
     out = np.zeros(len(doffsets) - 1, np.float64)
-    nq = len(qnode)
     for k in range(len(doffsets) - 1):
-        i = 0
-        j = doffsets[k]
-        end = doffsets[k + 1]
         total = 0.0
-        while i < nq and j < end:
-            if qnode[i] < dnode[j]:
-                i += 1
-            elif qnode[i] > dnode[j]:
-                j += 1
-            else:
-                node = qnode[i]
-                i2 = i
-                while i2 < nq and qnode[i2] == node:
-                    i2 += 1
-                j2 = j
-                while j2 < end and dnode[j2] == node:
-                    j2 += 1
-                s = 0.0
-                for a in range(i, i2):
-                    for b in range(j, j2):
-                        s += by_distance[_popcount64(qbits[a] ^ dbits[b])]
-                total += weight[node] * s
-                i = i2
-                j = j2
+        for b in range(doffsets[k], doffsets[k + 1]):
+            r = drow[b]
+            s = 0.0
+            for a in range(qstart[r], qstart[r + 1]):
+                s += by_distance[_popcount64(qbits[a] ^ dbits[b])]
+            total += weight[r] * s
         out[k] = total
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def hamming_twins(nodes, bits, by_distance):
+    """For features sorted by node, each one's ``by_distance`` sum over the features of its node,
+    itself included (float32)."""
+    n = len(nodes)
+    out = np.zeros(n, np.float32)
+    i = 0
+    while i < n:
+        j = i
+        while j < n and nodes[j] == nodes[i]:
+            j += 1
+        for a in range(i, j):
+            s = 0.0
+            for b in range(i, j):
+                s += by_distance[_popcount64(bits[a] ^ bits[b])]
+            out[a] = s
+        i = j
     return out

@@ -54,6 +54,9 @@ def register(sub, common) -> None:
     option(p, "--min-ratio", LoopConfig, "min_ratio", "least normalised score with --sequence 1", metavar="R")
     option(p, "--consistency", LoopConfig, "consistency", "frames in a row whose matches must agree",
            metavar="K")
+    option(p, "--embed-weight", LoopConfig, "embed_weight", "float descriptors: frames compared by "
+           "(h + W s) / (1 + W) of their Hamming embedding similarity h and score s; 'none': by s alone",
+           type=_weight, metavar="W")
     p.add_argument("--min-inliers", type=int, metavar="N",
                    help=f"inliers of the geometric check, either model (default {LOOP_VERIFY.min_inliers}; "
                         "a fundamental matrix of binary features "
@@ -77,6 +80,16 @@ def register(sub, common) -> None:
     p.set_defaults(run=run)
 
 
+def _weight(text: str) -> float | None:
+    """``--embed-weight``: a number, or none."""
+    if text.lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number nor 'none': {text!r}") from None
+
+
 def _config(args: argparse.Namespace) -> LoopConfig:
     try:
         velocities = tuple(float(v) for v in args.velocities.split(","))
@@ -88,7 +101,7 @@ def _config(args: argparse.Namespace) -> LoopConfig:
                       sequence=args.sequence, velocities=velocities, min_score=args.min_score,
                       min_ratio=args.min_ratio, consistency=args.consistency,
                       train_frames=args.train_frames, every=args.every, verify=verify,
-                      method=args.method,
+                      method=args.method, embed_weight=args.embed_weight,
                       fabmap=FabMapConfig(min_p=args.min_p, new_place=args.new_place))
 
 

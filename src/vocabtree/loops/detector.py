@@ -37,6 +37,7 @@ from ..errors import ParameterError
 from ..features import Features
 from ..verify import Verification
 from ..vocab import Vocabulary
+from ..vocab.embedding import blend
 from .fabmap import FabMap, FabMapWords
 from .sequence import best_island, sequence_scores
 
@@ -122,7 +123,7 @@ class LoopDetector:
             return self._fabmap_step(features, words, frame, t0)
         loop, reason, value, kept = None, "first frame", None, None
         if i >= 1:
-            scores = self._similarity(words, i)
+            scores = self._similarity(features, words, i)
             kept = scores.copy() if self.keep_scores else None
             match, value, reason = self._candidate(scores, i)
             if match is not None:
@@ -170,15 +171,30 @@ class LoopDetector:
         return FrameResult(frame, loop, reason, p_match, (time.perf_counter() - t0) * 1e3, kept,
                            p_new=p_new, p_match=p_match)
 
-    def _similarity(self, words: np.ndarray, i: int) -> np.ndarray:
+    def _similarity(self, features: Features, words: np.ndarray, i: int) -> np.ndarray:
         """Stage 1: scores against the candidate frames (the previous frame too with
-        ``sequence=1``, whose ratio needs it); the old frames' z-scores join the history."""
+        ``sequence=1``, whose ratio needs it), blended with their embedding similarity; the old
+        frames' z-scores join the history."""
         n_old = i - self.config.exclude_recent
-        scores = self.db.scores(words, max_id=i - 1 if self.config.sequence == 1 else n_old - 1)
+        last = i - 1 if self.config.sequence == 1 else n_old - 1
+        scores = self._embedded(features, words, self.db.scores(words, max_id=last), last)
         old = scores[: max(n_old, 0)].astype(np.float64)
         spread = old.std() if len(old) >= 2 else 0.0
         self._z.appendleft((old - old.mean()) / spread if spread > 0 else np.zeros(len(old)))
         return scores
+
+    def _embedded(self, features: Features, words: np.ndarray, scores: np.ndarray, last: int) -> np.ndarray:
+        """``scores`` of frames ``0..last`` blended with their Hamming embedding similarity
+        (float descriptors, ``embed_weight`` set), as a query's shortlist is."""
+        emb, w = self.vocabulary.embedding, self.config.embed_weight
+        if emb is None or w is None or last < 0:
+            return scores
+        ids = list(range(last + 1))
+        h = self.db.embedding_scores(emb.signatures(features.descriptors, words), ids)
+        mixed = blend(h, dict(zip(ids, scores[: last + 1].astype(np.float64), strict=True)), w)
+        out = scores.astype(np.float64)
+        out[: last + 1] = [mixed[j] for j in ids]
+        return out
 
     def _candidate(self, scores: np.ndarray, i: int) -> tuple[int | None, float | None, str]:
         """Stage 2: the match, its decision value, and the reason when there is none."""

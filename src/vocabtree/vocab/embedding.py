@@ -14,7 +14,7 @@ few nodes, burstiness, is discounted).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -29,23 +29,13 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class Signatures:
-    """Features as the embedding compares them: ``nodes`` (int32, ascending) and ``bits``
-    (uint64), one of each per feature."""
+    """Features as the embedding compares them, in feature order: ``nodes`` (int32), ``bits``
+    (uint64) and ``twins`` (float32: each feature's kernel sum with the features of its own image
+    in its node, itself included, without the node weight; ``K(d, d)`` is then a dot product)."""
 
     nodes: np.ndarray
     bits: np.ndarray
-
-    @classmethod
-    def of(cls, nodes: np.ndarray, bits: np.ndarray) -> Signatures:
-        """Signatures in node order (stable: ties keep feature order)."""
-        order = np.argsort(nodes, kind="stable")
-        return cls(np.ascontiguousarray(nodes[order], np.int32), np.ascontiguousarray(bits[order], np.uint64))
-
-    @classmethod
-    def joined(cls, parts: Iterable[Signatures]) -> Signatures:
-        """The features of all ``parts`` together (average query expansion)."""
-        parts = list(parts)
-        return cls.of(np.concatenate([p.nodes for p in parts]), np.concatenate([p.bits for p in parts]))
+    twins: np.ndarray
 
     def __len__(self) -> int:
         return len(self.nodes)
@@ -65,6 +55,7 @@ class HammingEmbedding:
         level = int(np.floor(np.log(self.config.level_nodes) / np.log(vocabulary.branching) + 1e-9))
         self._levels_up = max(vocabulary.depth - max(level, 1), 0)
         nodes = np.unique(vocabulary.nodes_at(np.arange(vocabulary.n_words), self._levels_up))
+        self._nodes = nodes  # the nodes signatures are compared in; row r is node nodes[r]
         self._row = np.full(vocabulary.n_nodes, -1, np.int64)
         self._row[nodes] = np.arange(len(nodes))
         self._thresholds = vocabulary.centres[nodes].astype(np.float32) @ self.projection.T
@@ -89,11 +80,27 @@ class HammingEmbedding:
         above = proj > self._thresholds[self._row[self.nodes(words)]]
         return np.packbits(above, axis=1, bitorder="little").view("<u8").ravel().astype(np.uint64)
 
-    def signatures(self, descriptors: np.ndarray, words: np.ndarray,
-                   bits: np.ndarray | None = None) -> Signatures:
-        """The :class:`Signatures` of an image's features (``bits`` as stored, else computed)."""
-        words = np.asarray(words)
-        return Signatures.of(self.nodes(words), self.bits(descriptors, words) if bits is None else bits)
+    def signatures(self, descriptors: np.ndarray | None, words: np.ndarray, bits: np.ndarray | None = None,
+                   twins: np.ndarray | None = None) -> Signatures:
+        """The :class:`Signatures` of one image's features (``bits``, ``twins`` as stored, else
+        computed from ``descriptors``)."""
+        nodes = np.ascontiguousarray(self.nodes(np.asarray(words)), np.int32)
+        bits = np.ascontiguousarray(self.bits(descriptors, words) if bits is None else bits, np.uint64)
+        if twins is None:
+            twins = self._twins(nodes, bits)
+        return Signatures(nodes, bits, np.asarray(twins, np.float32))
+
+    def joined(self, parts: list[Signatures]) -> Signatures:
+        """The features of all ``parts`` as one image's (average query expansion)."""
+        nodes = np.concatenate([p.nodes for p in parts])
+        bits = np.concatenate([p.bits for p in parts])
+        return Signatures(nodes, bits, self._twins(nodes, bits))
+
+    def _twins(self, nodes: np.ndarray, bits: np.ndarray) -> np.ndarray:
+        order = np.argsort(nodes, kind="stable")
+        twins = np.empty(len(nodes), np.float32)
+        twins[order] = kernels.hamming_twins(nodes[order], bits[order], self._by_distance)
+        return twins
 
     def similarities(self, query: Signatures, images: list[Signatures], factor: np.ndarray) -> np.ndarray:
         """Embedding similarity of ``query`` to each of ``images``: the kernel sum ``K(q, d)``
@@ -102,17 +109,20 @@ class HammingEmbedding:
         weight = np.asarray(factor, np.float64) ** 2
         if not images:
             return np.zeros(0)
-        sums = self._sums(query, images, weight)
-        own = np.array([self._sums(s, [s], weight)[0] for s in images])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            out = sums / np.sqrt(own * self._sums(query, [query], weight)[0])
-        return np.where(np.isfinite(out), out, 0.0)
-
-    def _sums(self, query: Signatures, images: list[Signatures], weight: np.ndarray) -> np.ndarray:
+        qrow = self._row[query.nodes]
+        order = np.argsort(qrow, kind="stable")
+        qstart = np.searchsorted(qrow[order], np.arange(len(self._nodes) + 1)).astype(np.int64)
         offsets = np.concatenate([[0], np.cumsum([len(s) for s in images])]).astype(np.int64)
-        return kernels.hamming_votes(query.nodes, query.bits, np.concatenate([s.nodes for s in images]),
-                                     np.concatenate([s.bits for s in images]), offsets, weight,
-                                     self._by_distance)
+        nodes = np.concatenate([s.nodes for s in images])
+        sums = kernels.hamming_votes(qstart, query.bits[order], self._row[nodes],
+                                     np.concatenate([s.bits for s in images]), offsets,
+                                     weight[self._nodes], self._by_distance)
+        owner = np.repeat(np.arange(len(images)), np.diff(offsets))
+        own = np.bincount(owner, weights=weight[nodes] * np.concatenate([s.twins for s in images]),
+                          minlength=len(images))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = sums / np.sqrt(own * float(weight[query.nodes] @ query.twins))
+        return np.where(np.isfinite(out), out, 0.0)
 
 
 def blend(embedded: Mapping[int, float], scores: Mapping[int, float], weight: float) -> dict[int, float]:
