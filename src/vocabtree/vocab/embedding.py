@@ -106,22 +106,22 @@ class HammingEmbedding:
         """Embedding similarity of ``query`` to each of ``images``: the kernel sum ``K(q, d)``
         over their feature pairs divided by ``sqrt(K(q, q) K(d, d))``, 1 for the same features
         (``factor``: the index's word factor per node, the idf, squared as the weight)."""
-        weight = np.asarray(factor, np.float64) ** 2
         if not images:
             return np.zeros(0)
+        weight = np.asarray(factor, np.float64)[self._nodes] ** 2  # per row: only these nodes
         qrow = self._row[query.nodes]
         order = np.argsort(qrow, kind="stable")
         qstart = np.searchsorted(qrow[order], np.arange(len(self._nodes) + 1)).astype(np.int64)
         offsets = np.concatenate([[0], np.cumsum([len(s) for s in images])]).astype(np.int64)
-        nodes = np.concatenate([s.nodes for s in images])
-        sums = kernels.hamming_votes(qstart, query.bits[order], self._row[nodes],
-                                     np.concatenate([s.bits for s in images]), offsets,
-                                     weight[self._nodes], self._by_distance)
+        rows = self._row[np.concatenate([s.nodes for s in images])]
+        bits = np.concatenate([s.bits for s in images])
+        sums = kernels.hamming_votes(qstart, query.bits[order], rows, bits, offsets, weight,
+                                     self._by_distance)
         owner = np.repeat(np.arange(len(images)), np.diff(offsets))
-        own = np.bincount(owner, weights=weight[nodes] * np.concatenate([s.twins for s in images]),
+        own = np.bincount(owner, weights=weight[rows] * np.concatenate([s.twins for s in images]),
                           minlength=len(images))
         with np.errstate(divide="ignore", invalid="ignore"):
-            out = sums / np.sqrt(own * float(weight[query.nodes] @ query.twins))
+            out = sums / np.sqrt(own * float(weight[qrow] @ query.twins))
         return np.where(np.isfinite(out), out, 0.0)
 
 
