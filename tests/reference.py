@@ -357,3 +357,70 @@ def similarity_votes(p, r, log_scale, rotation, hypotheses, tol_sq, tol_rotation
         ok = (e.sum(axis=1) <= tol_sq) & (da <= tol_rotation) & same
         out.append(int(ok.sum()))
     return np.array(out, np.int64)
+
+
+def best_similarity(p, r, log_scale, rotation, max_hypotheses, tol_sq, tol_rotation, tol_log_scale):
+    """Definition of :func:`vocabtree.kernels.best_similarity`: hypotheses spread over the matches
+    of known shape by ``np.linspace``, the first with most votes, and its consensus."""
+    known = np.flatnonzero(np.isfinite(log_scale) & np.isfinite(rotation))
+    if len(known) == 0:
+        return np.ones(len(p), bool), -1
+    spread = np.linspace(0, len(known) - 1, min(len(known), max_hypotheses)).astype(np.int64)
+    hyps = known[np.unique(spread)]
+    ok = np.isfinite(log_scale) & np.isfinite(rotation)
+    votes = similarity_votes(p, r, np.where(ok, log_scale, 1e9), np.where(ok, rotation, 0.0), hyps,
+                             tol_sq, tol_rotation, tol_log_scale)
+    m = int(hyps[np.argmax(votes)])
+    s, t = np.exp(log_scale[m]), rotation[m]
+    e = (p - p[m]) @ (s * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])).T + r[m] - r
+    with np.errstate(invalid="ignore"):
+        turned = np.abs((rotation - t + np.pi) % (2 * np.pi) - np.pi) <= tol_rotation
+        scaled = np.abs(log_scale - log_scale[m]) <= tol_log_scale
+    return ((e**2).sum(axis=1) <= tol_sq) & turned & scaled, m
+
+
+# --------------------------------------------------------------------------- homographies
+
+
+def _transfer_sq(h, p, r):
+    q = np.c_[p, np.ones(len(p))] @ h.T
+    return ((q[:, :2] / q[:, 2:] - r) ** 2).sum(axis=1)
+
+
+def local_similarity(h, p):
+    """Log scale change and rotation of homography ``h`` at points ``p``: its Jacobian
+    J = (H[:2, :2] - x' h3[:2]) / w, as sqrt|det J| and the angle of its rotation part."""
+    q = np.c_[p, np.ones(len(p))] @ h.T
+    w = q[:, 2]
+    u, v = q[:, 0] / w, q[:, 1] / w
+    j00, j01 = (h[0, 0] - u * h[2, 0]) / w, (h[0, 1] - u * h[2, 1]) / w
+    j10, j11 = (h[1, 0] - v * h[2, 0]) / w, (h[1, 1] - v * h[2, 1]) / w
+    return 0.5 * np.log(np.abs(j00 * j11 - j01 * j10)), np.arctan2(j10 - j01, j00 + j11)
+
+
+def homography_check(h, p, r, log_scale, rotation, tol_rotation, tol_log_scale):
+    """Definition of :func:`vocabtree.kernels.homography_check`: a quarter of the forward and
+    backward squared transfer errors, and the agreement of each match's shape with the local
+    similarity of ``h`` (unknown shapes agree)."""
+    e2 = (_transfer_sq(h, p, r) + _transfer_sq(np.linalg.inv(h), r, p)) / 4
+    ls, rot = local_similarity(h, p)
+    with np.errstate(invalid="ignore"):
+        ok = (np.abs((rotation - rot + np.pi) % (2 * np.pi) - np.pi) <= tol_rotation) \
+            & (np.abs(log_scale - ls) <= tol_log_scale)
+    return e2, ok | ~(np.isfinite(log_scale) & np.isfinite(rotation))
+
+
+def fit_homography(p, r):
+    """Definition of :func:`vocabtree.kernels.fit_homography`: the homography minimising the
+    algebraic error of Hartley-normalised points, by a singular value decomposition."""
+    def normaliser(x):
+        c = x.mean(axis=0)
+        s = np.sqrt(2) / np.sqrt(((x - c) ** 2).sum(axis=1)).mean()
+        return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1]])
+    tp, tr = normaliser(p), normaliser(r)
+    x = np.c_[p, np.ones(len(p))] @ tp.T
+    u = np.c_[r, np.ones(len(r))] @ tr.T
+    zero = np.zeros((len(p), 3))
+    a = np.r_[np.c_[-x, zero, u[:, :1] * x], np.c_[zero, -x, u[:, 1:2] * x]]
+    h = np.linalg.inv(tr) @ np.linalg.svd(a)[2][-1].reshape(3, 3) @ tp
+    return h / h[2, 2]

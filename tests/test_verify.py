@@ -12,7 +12,6 @@ from vocabtree.eval import corner_error
 from vocabtree.features import extractor
 from vocabtree.verify import Side, Verification, VerifyConfig, contrast, rerank, verify_pair
 from vocabtree.verify.rerank import spatial_score
-from vocabtree.verify.shape import local_similarity
 
 
 @pytest.mark.parametrize("binary", [False, True])
@@ -76,7 +75,7 @@ def _pair(rng, xy_q, xy_d, n_out, q_scale=1.0, d_scale=1.0, size=(640, 480), h=N
     if h is None:
         q_angle[:n] = d_angle[:n] = -1
     else:
-        log_scale, rotation = local_similarity(h, xy_q.astype(np.float64))
+        log_scale, rotation = reference.local_similarity(h, xy_q.astype(np.float64))
         d_size[:n] = q_size[:n] * np.exp(log_scale) * rng.uniform(0.9, 1.1, n)
         d_angle[:n] = (q_angle[:n] + np.degrees(rotation) + rng.normal(0, 5, n)) % 360
     return (Side(q_xy, extractor("sift").storable(q_desc), nodes, q_scale, q_size, q_angle),
@@ -153,10 +152,53 @@ def test_similarity_votes_match_reference():
         np.testing.assert_array_equal(kernels.similarity_votes(*args), reference.similarity_votes(*args))
 
 
+def test_best_similarity_matches_reference():
+    rng = np.random.default_rng(11)
+    for n, cap in ((1, 300), (40, 300), (300, 300), (500, 120)):
+        p, r = rng.random((n, 2)) * 600, rng.random((n, 2)) * 600
+        r[: n // 3] = p[: n // 3] * 1.3 + 20  # a third of them agree on one similarity
+        log_scale, rotation = rng.normal(0, 0.5, n), rng.uniform(-np.pi, np.pi, n)
+        log_scale[: n // 3], rotation[: n // 3] = np.log(1.3), 0.1
+        log_scale[n // 2:: 7] = np.nan  # unknown shapes neither vote nor count
+        args = (p, r, log_scale, rotation, cap, 30.0**2, np.radians(30), np.log(2))
+        inl, m = kernels.best_similarity(*args)
+        ref_inl, ref_m = reference.best_similarity(*args)
+        assert m == ref_m
+        np.testing.assert_array_equal(inl, ref_inl)
+    inl, m = kernels.best_similarity(p, r, np.full(len(p), np.nan), rotation, 300, 900.0, 0.5, 0.7)
+    assert m == -1 and inl.all()
+
+
+def test_homography_kernels_match_reference():
+    rng = np.random.default_rng(12)
+    for _ in range(5):
+        h = TRUE_H + rng.normal(0, 1e-3, (3, 3)) * [[1, 1, 100], [1, 1, 100], [1e-3, 1e-3, 0]]
+        p = (rng.random((200, 2)) * 600).astype(np.float32)
+        r = (_apply(h, p) + rng.normal(0, 2, (200, 2))).astype(np.float32)
+        log_scale, rotation = rng.normal(0, 0.3, 200), rng.uniform(-np.pi, np.pi, 200)
+        rotation[::9] = np.nan
+        e2, ok = kernels.homography_check(h, p, r, log_scale, rotation, 0.5, 0.7)
+        ref_e2, ref_ok = reference.homography_check(h, p.astype(np.float64), r.astype(np.float64),
+                                                    log_scale, rotation, 0.5, 0.7)
+        np.testing.assert_allclose(e2, ref_e2, rtol=1e-9, atol=1e-9)
+        np.testing.assert_array_equal(ok, ref_ok)
+        mask = rng.random(200) < 0.6
+        fit, good = kernels.fit_homography(p, r, mask)
+        ref = reference.fit_homography(p[mask].astype(np.float64), r[mask].astype(np.float64))
+        assert good
+        np.testing.assert_allclose(_apply(fit, p), _apply(ref, p), atol=1e-6)
+    exact = _apply(TRUE_H, p[:4].astype(np.float64))
+    np.testing.assert_allclose(kernels.fit_homography(p[:4], exact, np.ones(4, bool))[0], TRUE_H, rtol=1e-6)
+    for degenerate in (np.zeros((6, 2)), np.c_[np.arange(6.0), 2 * np.arange(6.0)], p[:3]):
+        assert not kernels.fit_homography(degenerate, r[: len(degenerate)], np.ones(len(degenerate), bool))[1]
+    # a singular model has no backward transfer: no match is within any distance of it
+    assert np.isinf(kernels.homography_check(np.zeros((3, 3)), p, r, log_scale, rotation, 0.5, 0.7)[0]).all()
+
+
 def test_local_similarity_is_the_homographys_jacobian():
     rng = np.random.default_rng(8)
     xy = rng.random((20, 2)) * 600
-    log_scale, rotation = local_similarity(TRUE_H, xy)
+    log_scale, rotation = reference.local_similarity(TRUE_H, xy)
     eps = 1e-4
     for k, (x, y) in enumerate(xy):
         j = np.c_[(_apply(TRUE_H, [[x + eps, y]]) - _apply(TRUE_H, [[x - eps, y]]))[0],

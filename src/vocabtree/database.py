@@ -632,11 +632,15 @@ class Database(ImageIndex):
 
     def _keypoints_many(self, ids: Sequence[int]) -> list[dict[str, np.ndarray]]:
         """:meth:`keypoints` of many images, their rows read in one catalogue query."""
+        return [self._keypoints_of(row) for row in self._rows(ids)]
+
+    def _rows(self, ids: Sequence[int]) -> list[ImageRow]:
+        """The catalogue rows of ``ids``, in that order, read in one query."""
         rows = {r.id: r for r in self._st.catalog.rows(ids)}
         missing = [int(i) for i in ids if int(i) not in rows]
         if missing:
             raise NotFound(f"{self.path}: no image with id {missing[0]}")
-        return [self._keypoints_of(rows[int(i)]) for i in ids]
+        return [rows[int(i)] for i in ids]
 
     def _keypoints_of(self, row: ImageRow) -> dict[str, np.ndarray]:
         cache = self._keypoint_files
@@ -748,7 +752,7 @@ class Database(ImageIndex):
         q = Side(features.xy, extractor(voc.feature.kind).storable(features.descriptors),
                  voc.nodes_at(words, cfg.match_levels),
                  work_scale(features.width, features.height, voc.feature), features.size, features.angle)
-        sides = [self.side(i, cfg) for i in ids]  # SQLite: this thread only
+        sides = self.sides(ids, cfg)  # SQLite: this thread only
         done = self._executor().map(lambda d: verify_pair(q, d, cfg, voc.binary), sides)
         return dict(zip([int(i) for i in ids], done, strict=True))
 
@@ -781,14 +785,16 @@ class Database(ImageIndex):
                                                   "rebuild it to verify"))
         return kp["desc"]
 
-    def side(self, image_id: int, cfg: VerifyConfig | None = None) -> Side:
-        """The stored data verification needs of one database image (no image is read)."""
+    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> list[Side]:
+        """The stored data verification needs of database images (no image is read), their rows
+        read in one catalogue query."""
         cfg = cfg or VerifyConfig()
-        kp = self.keypoints(image_id)
-        desc = self._desc(kp)
-        row = self._row(image_id)
-        return Side(kp["xy"], desc, self.vocabulary.nodes_at(kp["words"], cfg.match_levels),
-                    work_scale(row.width, row.height, self.vocabulary.feature), kp["size"], kp["angle"])
+        voc, out = self.vocabulary, []
+        for row in self._rows(ids):
+            kp = self._keypoints_of(row)
+            out.append(Side(kp["xy"], self._desc(kp), voc.nodes_at(kp["words"], cfg.match_levels),
+                            work_scale(row.width, row.height, voc.feature), kp["size"], kp["angle"]))
+        return out
 
     def set_idf(self, idf: np.ndarray | None) -> None:
         """Score with this idf (one weight per tree node) instead of the one this database's own

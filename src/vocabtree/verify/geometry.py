@@ -1,5 +1,5 @@
-"""Geometry of verification: coordinates at detection resolution, and the squared 4-D distances
-of correspondences to a homography and to a fundamental matrix."""
+"""Geometry of verification: coordinates at detection resolution, and the squared 4-D distance
+of correspondences to a fundamental matrix (to a homography: :func:`kernels.homography_check`)."""
 
 from __future__ import annotations
 
@@ -20,22 +20,6 @@ def homogeneous(m: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     x, y = p[:, 0].astype(np.float64), p[:, 1].astype(np.float64)
     return (m[0, 0] * x + m[0, 1] * y + m[0, 2], m[1, 0] * x + m[1, 1] * y + m[1, 2],
             m[2, 0] * x + m[2, 1] * y + m[2, 2])
-
-
-def transfer_sq(h: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    u, v, w = homogeneous(h, p)
-    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    return (u / w - r[:, 0]) ** 2 + (v / w - r[:, 1]) ** 2
-
-
-def homography_sq(h: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Squared distance of each correspondence to the homography, in the joint 4-D space (about
-    a quarter of the two squared transfer errors), comparable with the Sampson distance."""
-    try:
-        back = transfer_sq(np.linalg.inv(h), r, p)
-    except np.linalg.LinAlgError:
-        back = np.full(len(p), np.inf)
-    return (transfer_sq(h, p, r) + back) / 4
 
 
 def sampson_sq(f: np.ndarray, p: np.ndarray, r: np.ndarray) -> np.ndarray:

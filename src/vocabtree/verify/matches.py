@@ -4,6 +4,7 @@ Lowe's ratio test, compared only within the same tree node."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -27,16 +28,24 @@ class Side:
     def __repr__(self) -> str:
         return f"Side({len(self.xy)} features, scale {self.scale:g})"
 
+    @cached_property
+    def by_node(self) -> tuple[np.ndarray, np.ndarray]:
+        """The features' order by node, and their nodes in that order (a query's once, for all
+        its candidates)."""
+        order = np.argsort(self.nodes, kind="stable")
+        return order, self.nodes[order]
+
+    @cached_property
+    def float_descriptors(self) -> np.ndarray:
+        """The descriptors as contiguous float32 rows, which the match kernel compares."""
+        return np.ascontiguousarray(self.descriptors, dtype=np.float32)
+
 
 def tentative_matches(q: Side, d: Side, ratio: float, binary: bool) -> tuple[np.ndarray, np.ndarray]:
     """Indices (query, candidate) of mutual nearest neighbours within shared nodes (``binary``:
     Hamming distance, else Euclidean)."""
-    qo = np.argsort(q.nodes, kind="stable")
-    do = np.argsort(d.nodes, kind="stable")
     if binary:  # Hamming distance
         r, qd, dd = ratio, q.descriptors, d.descriptors
     else:  # squared distance: the ratio squared
-        r = ratio * ratio
-        qd = np.ascontiguousarray(q.descriptors, dtype=np.float32)
-        dd = np.ascontiguousarray(d.descriptors, dtype=np.float32)
-    return kernels.match(qd, qo, q.nodes[qo], dd, do, d.nodes[do], np.float32(r))
+        r, qd, dd = ratio * ratio, q.float_descriptors, d.float_descriptors
+    return kernels.match(qd, *q.by_node, dd, *d.by_node, np.float32(r))

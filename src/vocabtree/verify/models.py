@@ -13,8 +13,9 @@
    as well (7 points fix it, and its constraint is 1-D), so a planar scene's homography explains
    most but not all of them; Torr's GRIC, tried first, chose the fundamental matrix for graf
    img1-img4 for that reason (docs/verification.md). The fundamental matrix is not fitted when it
-   cannot change the outcome: when the homography already explains ``planar_ratio`` of all
-   tentative matches, or when there are fewer tentative matches than it would need to be verified.
+   cannot change the outcome: when the homography already explains ``planar_ratio`` of the
+   matches turned alike (the only ones its inliers can be), or when there are fewer of them than
+   it would need to be verified.
 4. **Acceptance.** A candidate is *verified* when its chosen model has at least ``min_inliers``
    inliers. A fundamental matrix fits random correspondences far more easily than a homography,
    and more of them the more tentative matches there are, so it needs
@@ -28,9 +29,10 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from .. import kernels
 from ..config import VerifyConfig
 from . import shape
-from .geometry import homography_sq, sampson_sq, to_detection, to_work
+from .geometry import sampson_sq, to_detection, to_work
 from .matches import Side, tentative_matches
 
 
@@ -70,20 +72,29 @@ def _fit(kind: str, p: np.ndarray, r: np.ndarray, cfg: VerifyConfig):
     return m.astype(np.float64), mask.ravel().astype(bool)
 
 
-def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, limit: float, rounds: int = 3):
-    """Least squares (OpenCV: DLT, then Levenberg-Marquardt) on the correspondences within half
-    the threshold, repeated: the model is counted at the threshold but fitted on the most precise
-    correspondences."""
-    e2 = homography_sq(h, p, r)
+def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, s: shape.Shapes, limit: float,
+                       cfg: VerifyConfig, rounds: int = 3):
+    """Least squares (normalised DLT) on the correspondences within half the threshold, repeated
+    until they no longer change, then once more with OpenCV's Levenberg-Marquardt polish of the
+    transfer error: the model is counted at the threshold but fitted on the most precise
+    correspondences. Returns the model, its squared distances and shape agreement."""
+    e2, agree = shape.check(h, p, r, s, cfg)
+    sel = e2 <= limit / 4
     for _ in range(rounds):
-        sel = e2 <= limit / 4
         if sel.sum() < 8:
             break
-        refined, _ = cv2.findHomography(p[sel], r[sel], 0)
-        if refined is None:
+        refined, ok = kernels.fit_homography(p, r, sel)
+        if not ok:
             break
-        h, e2 = refined, homography_sq(refined, p, r)
-    return h, e2
+        h, (e2, agree) = refined, shape.check(refined, p, r, s, cfg)
+        new = e2 <= limit / 4
+        if (new == sel).all():
+            break
+        sel = new
+    polished = cv2.findHomography(p[sel], r[sel], 0)[0] if sel.sum() >= 8 else None
+    if polished is not None:
+        h, (e2, agree) = polished, shape.check(polished, p, r, s, cfg)
+    return h, e2, agree
 
 
 def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Verification:
@@ -99,7 +110,8 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
     seed, rotation = shape.hypothesis(p, r, sh, cfg)
     # rejected before any model: the best hypothesis's consensus is what the pair reached
     consensus = int(seed.sum())
-    unfit = replace(none, inliers=consensus, pairs=np.c_[qi[seed], di[seed]], consensus=consensus)
+    unfit = replace(none, inliers=consensus, pairs=np.stack((qi[seed], di[seed]), axis=1),
+                    consensus=consensus)
     if consensus < cfg.min_consensus:  # nothing agrees with any correspondence: unrelated
         return unfit
     # both error measures are squared 4-D distances: a transfer error of t pixels, or an epipolar
@@ -111,12 +123,12 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
     # far fewer outliers than all matches: the homography with more inliers is kept
     for h in (shape.refine(p, r, sh, seed, cfg), _fit("homography", p[turn], r[turn], cfg)[0]):
         if h is not None:
-            e2 = homography_sq(h, p, r)
-            inl = (e2 <= limits["homography"]) & shape.agrees(h, p, sh, cfg)
+            e2, agree = shape.check(h, p, r, sh, cfg)
+            inl = (e2 <= limits["homography"]) & agree
             if "homography" not in fits or inl.sum() > fits["homography"][1].sum():
                 fits["homography"] = (h, inl, e2)
     n_h = int(fits["homography"][1].sum()) if fits else 0
-    if n_h < cfg.planar_ratio * len(qi) and turn.sum() >= cfg.min_inliers_fundamental:
+    if n_h < cfg.planar_ratio * turn.sum() and turn.sum() >= cfg.min_inliers_fundamental:
         m, _ = _fit("fundamental", p[turn], r[turn], cfg)
         if m is not None:
             e2 = sampson_sq(m, p, r)
@@ -127,8 +139,8 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         return unfit
     m, inl, e2 = fits[kind]
     if kind == "homography":
-        m, e2 = _refine_homography(m, p, r, limits[kind])
-        inl = (e2 <= limits[kind]) & shape.agrees(m, p, sh, cfg)
+        m, e2, agree = _refine_homography(m, p, r, sh, limits[kind], cfg)
+        inl = (e2 <= limits[kind]) & agree
     n = int(inl.sum())
     if kind == "homography":
         verified = n >= cfg.min_inliers
@@ -142,4 +154,4 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         m = ad.T @ m @ aq
         m = m / np.linalg.norm(m)
     err = float(np.sqrt(e2[inl]).mean()) if n else float("inf")
-    return Verification(verified, n, kind, m, err, len(qi), np.c_[qi[inl], di[inl]], consensus)
+    return Verification(verified, n, kind, m, err, len(qi), np.stack((qi[inl], di[inl]), axis=1), consensus)

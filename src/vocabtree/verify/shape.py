@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import kernels
 from ..config import VerifyConfig
-from .geometry import homogeneous, homography_sq
+from .geometry import homogeneous
 
 
 @dataclass(frozen=True)
@@ -51,52 +51,23 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def local_similarity(h: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Log scale and rotation of homography ``h`` at points ``p`` (from its Jacobian)."""
-    x, y, w = homogeneous(h, p)
-    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    u, v = x / w, y / w
-    # J = (H[:2, :2] - u h3[:2]) / w
-    j00 = (h[0, 0] - u * h[2, 0]) / w
-    j01 = (h[0, 1] - u * h[2, 1]) / w
-    j10 = (h[1, 0] - v * h[2, 0]) / w
-    j11 = (h[1, 1] - v * h[2, 1]) / w
-    det = np.abs(j00 * j11 - j01 * j10)
-    with np.errstate(divide="ignore"):
-        ls = 0.5 * np.log(np.maximum(det, 1e-300))
-    return ls, np.arctan2(j10 - j01, j00 + j11)
-
-
-def agrees(h: np.ndarray, p: np.ndarray, s: Shapes, cfg: VerifyConfig) -> np.ndarray:
-    """Whether each match's own rotation and scale agree with what ``h`` predicts at its query
-    point (True where its shape is unknown)."""
+def check(h: np.ndarray, p: np.ndarray, r: np.ndarray, s: Shapes,
+          cfg: VerifyConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Each match's squared 4-D distance to homography ``h``, and whether its own rotation and
+    scale change agree with what ``h`` predicts at its query point (its Jacobian; True where
+    its shape is unknown)."""
     _, tr, ts = _tolerances(cfg)
-    ls, rot = local_similarity(h, p)
-    with np.errstate(invalid="ignore"):
-        ok = (np.abs(_wrap(s.rotation - rot)) <= tr) & (np.abs(s.log_scale - ls) <= ts)
-    return ok | ~s.known
+    return kernels.homography_check(np.asarray(h, np.float64), p, r, s.log_scale, s.rotation, tr, ts)
 
 
 def hypothesis(p: np.ndarray, r: np.ndarray, s: Shapes, cfg: VerifyConfig) -> tuple[np.ndarray, float]:
     """Consensus (boolean mask) and rotation of the best similarity that a single correspondence
     defines (every match, and rotation NaN, when no shape is known). Up to ``max_hypotheses``
-    correspondences are tried, evenly spread over the matches."""
-    known = np.flatnonzero(s.known)
-    if len(known) == 0:
-        return np.ones(len(p), bool), float("nan")
-    spread = np.linspace(0, len(known) - 1, min(len(known), cfg.max_hypotheses)).astype(np.int64)
-    hyps = known[np.unique(spread)]
+    correspondences are tried, evenly spread over the matches (:func:`kernels.best_similarity`)."""
     tol, tr, ts = _tolerances(cfg)
-    ls = np.where(s.known, s.log_scale, 1e9)  # unknown shapes never vote
-    rot = np.where(s.known, s.rotation, 0.0)
-    p, r = np.ascontiguousarray(p, np.float64), np.ascontiguousarray(r, np.float64)
-    m = int(hyps[np.argmax(kernels.similarity_votes(p, r, ls, rot, hyps, tol * tol, tr, ts))])
-    sc, t = np.exp(s.log_scale[m]), s.rotation[m]
-    e = (p - p[m]) @ (sc * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])).T + r[m] - r
-    with np.errstate(invalid="ignore"):
-        inl = ((e**2).sum(axis=1) <= tol * tol) & (np.abs(_wrap(s.rotation - t)) <= tr) \
-            & (np.abs(s.log_scale - s.log_scale[m]) <= ts)
-    return inl, float(t)
+    inl, m = kernels.best_similarity(np.ascontiguousarray(p, np.float64), np.ascontiguousarray(r, np.float64),
+                                     s.log_scale, s.rotation, cfg.max_hypotheses, tol * tol, tr, ts)
+    return inl, float(s.rotation[m]) if m >= 0 else float("nan")
 
 
 def turned(s: Shapes, rotation: float, cfg: VerifyConfig) -> np.ndarray:
@@ -122,15 +93,14 @@ def refine(p: np.ndarray, r: np.ndarray, s: Shapes, seed: np.ndarray, cfg: Verif
     h = np.vstack([a, [0, 0, 1]]).astype(np.float64)
     tol = _tolerances(cfg)[0]
     u, v, _ = homogeneous(h, p)  # the affine map: w = 1
-    inl = ((u - r[:, 0]) ** 2 + (v - r[:, 1]) ** 2 <= (tol / 2) ** 2) & agrees(h, p, s, cfg)
+    inl = ((u - r[:, 0]) ** 2 + (v - r[:, 1]) ** 2 <= (tol / 2) ** 2) & check(h, p, r, s, cfg)[1]
     for _ in range(rounds):
-        if inl.sum() < 4:
-            break
-        fit, _ = cv2.findHomography(p[inl], r[inl], 0)
-        if fit is None:
+        fit, ok = kernels.fit_homography(p, r, inl)
+        if not ok:
             break
         h = fit
-        new = (homography_sq(h, p, r) <= cfg.threshold**2 / 2) & agrees(h, p, s, cfg)
+        e2, agree = check(h, p, r, s, cfg)
+        new = (e2 <= cfg.threshold**2 / 2) & agree
         if (new == inl).all():
             break
         inl = new
