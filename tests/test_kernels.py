@@ -235,3 +235,12 @@ def test_hamming_votes_and_twins_match_reference():
     per_feature = [reference.hamming_votes(sn[i:i + 1], sb[i:i + 1], [(qn, qb)], ones, 28, 16.0)[0]
                    for i in range(len(qn))]
     np.testing.assert_allclose(twins, per_feature, rtol=1e-6)
+
+
+def test_project_is_the_matrix_product():
+    rng = np.random.default_rng(21)
+    x = rng.integers(0, 256, (300, 128)).astype(np.float32)
+    m = rng.standard_normal((64, 128)).astype(np.float32)
+    np.testing.assert_allclose(kernels.project(x, m), x.astype(np.float64) @ m.T.astype(np.float64),
+                               rtol=1e-5, atol=1e-2)
+    assert kernels.project(x[:0], m).shape == (0, 64)

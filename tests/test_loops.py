@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from itertools import islice
 
 import cv2
 import numpy as np
@@ -41,7 +42,7 @@ def test_float_frames_are_compared_by_score_and_embedding(route):
     """SIFT frames: the similarity stage blends each old frame's score with its Hamming embedding
     similarity, (h + w s) / (1 + w); with ``embed_weight=None`` it is the score alone."""
     cfg = FeatureConfig(kind="sift", max_features=300)
-    feats = [extract_gray(fr.image, cfg, fr.name) for fr in frames(str(route), 1)][:10]
+    feats = [extract_gray(fr.image, cfg, fr.name) for fr in islice(frames(str(route), 1), 10)]
     voc = Vocabulary.train([f.descriptors for f in feats], TreeConfig(branching=6, depth=3), feature=cfg)
     kept = {}
     for w in (None, 0.5):

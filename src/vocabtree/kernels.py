@@ -7,7 +7,15 @@ binary descriptors (``uint8`` rows) Hamming distance. Ties always go to the lowe
 
 from __future__ import annotations
 
-import numba as nb
+import os
+
+# The parallel kernels run on numba's OpenMP threads, which GNU OpenMP keeps spinning for a
+# while after each kernel; on a small machine they then take the cores from whatever runs next
+# (scoring after quantisation: 18.5 ms instead of 5.9 on 2 cores, docs/tuning.md). Idle
+# threads sleep instead, unless the environment says otherwise.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numba as nb  # noqa: E402 (after the wait policy, which OpenMP reads when it starts)
 import numpy as np
 from numba.extending import overload
 from numba.np.numpy_support import as_dtype
@@ -792,6 +800,22 @@ def best_similarity(p, r, log_scale, rotation, max_hypotheses, tol_sq, tol_rotat
         inl[j] = ex * ex + ey * ey <= tol_sq and abs(turn) <= tol_rotation \
             and abs(log_scale[j] - log_scale[m]) <= tol_log_scale
     return inl, m
+
+
+@nb.njit(cache=True, nogil=True, fastmath=True)
+def project(x, m):
+    """``x @ m.T`` (float32 rows) on the calling thread. NumPy's matrix product would run on
+    OpenBLAS's threads, which then keep spinning for about 0.1 s and take the cores from the
+    next stage: on 2 cores the verification after the Hamming embedding took 70 ms instead of 33
+    (docs/tuning.md)."""
+    out = np.empty((x.shape[0], m.shape[0]), np.float32)
+    for i in range(x.shape[0]):
+        for k in range(m.shape[0]):
+            s = np.float32(0.0)
+            for j in range(x.shape[1]):
+                s += x[i, j] * m[k, j]
+            out[i, k] = s
+    return out
 
 
 @nb.njit(cache=True, nogil=True)

@@ -58,7 +58,8 @@ class HammingEmbedding:
         self._nodes = nodes  # the nodes signatures are compared in; row r is node nodes[r]
         self._row = np.full(vocabulary.n_nodes, -1, np.int64)
         self._row[nodes] = np.arange(len(nodes))
-        self._thresholds = vocabulary.centres[nodes].astype(np.float32) @ self.projection.T
+        self._thresholds = kernels.project(np.ascontiguousarray(vocabulary.centres[nodes], np.float32),
+                                           self.projection)
         self._by_distance = np.where(
             np.arange(self.config.bits + 1) <= self.config.max_distance,
             np.exp(-(np.arange(self.config.bits + 1, dtype=np.float64) ** 2) / self.config.sigma**2), 0.0)
@@ -76,7 +77,7 @@ class HammingEmbedding:
         """Signature (uint64) of each descriptor, quantised to leaf ``words``."""
         if not len(words):
             return np.zeros(0, np.uint64)
-        proj = np.asarray(descriptors, np.float32) @ self.projection.T
+        proj = kernels.project(np.ascontiguousarray(descriptors, np.float32), self.projection)
         above = proj > self._thresholds[self._row[self.nodes(words)]]
         return np.packbits(above, axis=1, bitorder="little").view("<u8").ravel().astype(np.uint64)
 
