@@ -765,9 +765,14 @@ def best_similarity(p, r, log_scale, rotation, max_hypotheses, tol_sq, tol_rotat
     no shape is known)."""
     n = len(p)
     known = np.empty(n, np.int64)
+    ls = np.empty(n)
+    rot = np.empty(n)
     k = 0
-    for i in range(n):
-        if np.isfinite(log_scale[i]) and np.isfinite(rotation[i]):
+    for i in range(n):  # unknown shapes never vote
+        ok = np.isfinite(log_scale[i]) and np.isfinite(rotation[i])
+        ls[i] = log_scale[i] if ok else 1e9
+        rot[i] = rotation[i] if ok else 0.0
+        if ok:
             known[k] = i
             k += 1
     if k == 0:
@@ -781,12 +786,6 @@ def best_similarity(p, r, log_scale, rotation, max_hypotheses, tol_sq, tol_rotat
         if h == 0 or known[at] != hyps[h - 1]:
             hyps[h] = known[at]
             h += 1
-    ls = np.empty(n)
-    rot = np.empty(n)
-    for i in range(n):  # unknown shapes never vote
-        ok = np.isfinite(log_scale[i]) and np.isfinite(rotation[i])
-        ls[i] = log_scale[i] if ok else 1e9
-        rot[i] = rotation[i] if ok else 0.0
     votes = similarity_votes(p, r, ls, rot, hyps[:h], tol_sq, tol_rotation, tol_log_scale)
     m = hyps[np.argmax(votes)]
     sc, t = np.exp(log_scale[m]), rotation[m]
@@ -888,9 +887,10 @@ def _normaliser(p, mask):
 @nb.njit(cache=True, nogil=True)
 def fit_homography(p, r, mask):
     """Least-squares homography mapping the rows of ``p`` to those of ``r`` where ``mask`` (at
-    least 4): Hartley's normalised DLT, the smallest right singular vector of the 2n x 9 system.
-    Returns (h with h[2, 2] = 1, ok); not ok when the points are degenerate (coincident,
-    collinear: a second null direction)."""
+    least 4): Hartley's normalised DLT, the smallest right singular vector of the 2n x 9 system,
+    taken as the eigenvector of its 9 x 9 normal matrix (a tenth of a decomposition's cost; the
+    normalisation keeps it well conditioned). Returns (h with h[2, 2] = 1, ok); not ok when the
+    points are degenerate (coincident, collinear: a second null direction)."""
     h = np.zeros((3, 3))
     n = 0
     for i in range(len(p)):

@@ -75,10 +75,14 @@ class HammingEmbedding:
 
     def bits(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
         """Signature (uint64) of each descriptor, quantised to leaf ``words``."""
-        if not len(words):
+        return self._bits(descriptors, self.nodes(np.asarray(words)))
+
+    def _bits(self, descriptors: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        """:meth:`bits` of descriptors whose comparison ``nodes`` are known."""
+        if not len(nodes):
             return np.zeros(0, np.uint64)
         proj = kernels.project(np.ascontiguousarray(descriptors, np.float32), self.projection)
-        above = proj > self._thresholds[self._row[self.nodes(words)]]
+        above = proj > self._thresholds[self._row[nodes]]
         return np.packbits(above, axis=1, bitorder="little").view("<u8").ravel().astype(np.uint64)
 
     def signatures(self, descriptors: np.ndarray | None, words: np.ndarray, bits: np.ndarray | None = None,
@@ -86,7 +90,7 @@ class HammingEmbedding:
         """The :class:`Signatures` of one image's features (``bits``, ``twins`` as stored, else
         computed from ``descriptors``)."""
         nodes = np.ascontiguousarray(self.nodes(np.asarray(words)), np.int32)
-        bits = np.ascontiguousarray(self.bits(descriptors, words) if bits is None else bits, np.uint64)
+        bits = np.ascontiguousarray(self._bits(descriptors, nodes) if bits is None else bits, np.uint64)
         if twins is None:
             twins = self._twins(nodes, bits)
         return Signatures(nodes, bits, np.asarray(twins, np.float32))
