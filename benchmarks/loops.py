@@ -30,8 +30,9 @@ from pathlib import Path
 
 from vocabtree import Vocabulary
 from vocabtree.config import FeatureConfig, LoopConfig, default
-from vocabtree.features import extract_gray, frames, list_images
+from vocabtree.features import Features, frames, list_images
 from vocabtree.loops import LoopDetector, sample_idf
+from vocabtree.loops.pipeline import extracted
 
 TRAIN_FRAMES = default(LoopConfig, "train_frames")
 
@@ -93,11 +94,8 @@ def main() -> None:
         out["orb"] = {**score([(r["frame"], r["match"]) for r in rows if "frame" in r],
                               len(refs), len(queries), gt), **rows[-1]["summary"]}
         # the sweep: features once, the detector once per threshold
-        cfg = FeatureConfig()
-        feats, start = [], None
-        for fr in frames(f"@{lst}", 1):  # as `vocabtree loops` does: each frame starts its
-            feats.append(extract_gray(fr.image, cfg, fr.name, start=start))  # detector where the last settled
-            start = feats[-1].threshold
+        cfg = FeatureConfig()  # extracted as `vocabtree loops` extracts them
+        feats = [f for _, f, _ in extracted(frames(f"@{lst}", 1), cfg) if isinstance(f, Features)]
         voc = Vocabulary.train([f.descriptors for f in feats[:TRAIN_FRAMES]], feature=cfg,
                                show_progress=False)
         idf = sample_idf(voc, feats[:TRAIN_FRAMES])
@@ -118,11 +116,11 @@ def main() -> None:
                 **score(found, len(refs), len(queries), gt),
                 "first_traversal_p_new_0.9": round(sum(first) / len(first), 3), **rows[-1]["summary"]}
         fab = []
-        det_cfg = dataclasses.replace(LoopConfig(), method="fabmap",
-                                      fabmap=dataclasses.replace(LoopConfig().fabmap, min_p=1e-9))
-        results = list(map(LoopDetector(voc, det_cfg, idf=idf, training=feats[:TRAIN_FRAMES]).process, feats))
-        for t in (0.04, 0.06, 0.08, 0.1, 0.12, 0.14, 0.2):
-            found = [(r.loop.frame, r.loop.match) for r in results if r.loop and r.p_match >= t]
+        for t in (0.04, 0.06, 0.08, 0.1, 0.12, 0.14, 0.2):  # a run each: an accepted loop steers
+            det_cfg = dataclasses.replace(  # the continuity stage of the frames after it
+                LoopConfig(), method="fabmap", fabmap=dataclasses.replace(LoopConfig().fabmap, min_p=t))
+            det = LoopDetector(voc, det_cfg, idf=idf, training=feats[:TRAIN_FRAMES])
+            found = [(r.loop.frame, r.loop.match) for r in map(det.process, feats) if r.loop]
             fab.append({"min_p": t, **score(found, len(refs), len(queries), gt)})
         out["fabmap_sweep"] = fab
         if args.pr_plot:

@@ -32,9 +32,12 @@ PROTOCOLS = {
     "ukb56+d": lambda d: ev.ukbench(d / "ukbench56" / "images", [d / "distractors"]),
     "corridor": lambda d: ev.vpr(d / "corridor" / "ref", d / "corridor" / "query",
                                  d / "corridor" / "ground_truth.json"),
+    "landmarks+d": lambda d: ev.groups(d / "landmarks" / "images", d / "landmarks" / "gt.json",
+                                       [d / "ukbench56" / "images", d / "distractors"]),
 }
 METRICS = {"ukb56+d": ["ns_score", "map", "recall@1"],
-           "corridor": ["recall@1", "recall@5", "recall@10", "pr_auc", "recall@100%precision"]}
+           "corridor": ["recall@1", "recall@5", "recall@10", "pr_auc", "recall@100%precision"],
+           "landmarks+d": ["map", "recall@1", "recall@5"]}
 
 
 def summarise(name: str, system: str, settings: dict, runs: list[dict], seeds) -> dict:
@@ -48,10 +51,11 @@ def summarise(name: str, system: str, settings: dict, runs: list[dict], seeds) -
     return row
 
 
-def run_vocabtree(name, protocol, seeds) -> dict:
-    plain = QueryConfig(verify=False)  # the peers do not verify either
-    runs = [ev.run(protocol, ev.Settings(tree=TreeConfig(seed=s), query=plain)) for s in seeds]
-    row = summarise(name, "vocabtree", runs[0]["settings"], runs, seeds)
+def run_vocabtree(name, protocol, seeds, verify: bool) -> dict:
+    """vocabtree's row: without verification (as the peers), or with its default verification."""
+    query = QueryConfig(verify=verify)
+    runs = [ev.run(protocol, ev.Settings(tree=TreeConfig(seed=s), query=query)) for s in seeds]
+    row = summarise(name, "vocabtree, verified" if verify else "vocabtree", runs[0]["settings"], runs, seeds)
     row["version"] = __version__
     return row
 
@@ -114,9 +118,12 @@ def write_docs(rows: list[dict], out: Path, command: str, elapsed: float) -> Non
               "queries, N-S = mean of the query's group in the top 4. **corridor** (Milford 2013): "
               "database ref/, queries query/, recall@N against ground_truth.json; PR over the top-1 "
               "scores. add_ms is per database image, query_ms per query without feature extraction "
-              "(but with word assignment), feat_ms per image. Every system's figures are means over "
-              "the seeds listed (each seeds its k-means); per-seed figures are in the JSON. No "
-              "system verifies geometrically here.", ""]
+              "(but with word assignment), feat_ms per image. **landmarks+d**: the real photos of "
+              "landmarks/ (groups in gt.json) with ukb56 and the distractors as clutter; every "
+              "landmark image queries, its group mates are relevant, itself is junk. Every system's "
+              "figures are means over the seeds listed (each seeds its k-means); per-seed figures "
+              "are in the JSON. Only the row \"vocabtree, verified\" verifies geometrically (its "
+              "default query); the peers have no verification.", ""]
     for r in rows:
         if r["protocol"] == "vocabulary":
             lines += ["## Vocabulary", "", "| figure | value |", "| --- | --- |",
@@ -156,8 +163,9 @@ def main() -> None:
     rows = []
     for name, layout in PROTOCOLS.items():
         protocol = layout(args.data)
-        print(f"{name}: vocabtree", file=sys.stderr)
-        rows.append(run_vocabtree(name, protocol, args.seeds))
+        for verify in (False, True):
+            print(f"{name}: vocabtree{', verified' if verify else ''}", file=sys.stderr)
+            rows.append(run_vocabtree(name, protocol, args.seeds, verify))
         if not args.no_peers:
             for peer in ("opencv_bow", "pycolmap_vt"):
                 print(f"{name}: {peer}", file=sys.stderr)

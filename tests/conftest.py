@@ -22,12 +22,17 @@ DATA = Path(os.environ.get("VOCABTREE_DATA", Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="session", autouse=True)
 def feature_cache(tmp_path_factory):
-    """One feature cache for the session (``VOCABTREE_FEATURE_CACHE``, inherited by the CLI's
-    processes): each image is extracted once per setting however many tests index or query it."""
+    """One feature cache for the run (``VOCABTREE_FEATURE_CACHE``, inherited by the CLI's
+    processes, shared by pytest-xdist's workers): each image is extracted once per setting
+    however many tests index or query it."""
     from vocabtree.features.cache import ENV
 
     before = os.environ.get(ENV)
-    os.environ[ENV] = str(tmp_path_factory.mktemp("feature-cache"))
+    base = tmp_path_factory.getbasetemp()
+    # pytest-xdist's workers each have a base under the run's: they share the run's cache
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "feature-cache"
+    root.mkdir(exist_ok=True)
+    os.environ[ENV] = str(root)
     yield Path(os.environ[ENV])
     if before is None:
         del os.environ[ENV]

@@ -13,11 +13,12 @@ from conftest import run
 
 from vocabtree import Vocabulary
 from vocabtree.config import FeatureConfig, LoopConfig, TreeConfig
-from vocabtree.errors import ParameterError
-from vocabtree.features import extract_gray, frames, frames_for
+from vocabtree.errors import ImageError, ParameterError
+from vocabtree.features import Features, Frame, extract_gray, frames, frames_for
 from vocabtree.index import InvertedFile
 from vocabtree.index import idf as idf_of
 from vocabtree.loops import LoopDetector, sample_idf
+from vocabtree.loops.pipeline import extracted
 
 
 def test_detector_finds_the_second_traversal(route):
@@ -53,6 +54,43 @@ def test_float_frames_are_compared_by_score_and_embedding(route):
     h = det.db.embedding_scores(voc.embedding.signatures(feats[-1].descriptors, words), range(6))
     np.testing.assert_allclose(kept[0.5], [(h[j] + 0.5 * kept[None][j]) / 1.5 for j in range(6)], rtol=1e-6)
     assert not np.allclose(kept[0.5], kept[None])
+
+
+def test_frames_are_extracted_ahead_in_order_and_alike_on_any_number_of_threads(route):
+    """Each frame's detector starts where the frame ``LOOKAHEAD`` before it settled, so one thread
+    and four give the same features; unreadable and featureless frames pass through in place."""
+    cfg = FeatureConfig(kind="orb", max_features=200)
+    seq = list(islice(frames(str(route), 1), 9))
+    seq[3] = Frame(3, "broken", ImageError("broken: not an image"))
+    seq[5] = Frame(5, "blank", np.zeros((60, 80), np.uint8))
+    runs = [list(extracted(iter(seq), cfg, workers)) for workers in (1, 4)]
+    for out in runs:
+        assert [fr.name for fr, _, _ in out] == [fr.name for fr in seq]
+        assert out[3][1] is seq[3].image and "no features" in str(out[5][1])
+    for (_, a, _), (_, b, _) in zip(*runs, strict=True):
+        assert type(a) is type(b)
+        if isinstance(a, Features):
+            np.testing.assert_array_equal(a.descriptors, b.descriptors)
+            assert a.threshold == b.threshold
+    # the first LOOKAHEAD frames start at the top of the ladder, as a lone frame does
+    lone = extract_gray(seq[0].image, cfg, seq[0].name)
+    np.testing.assert_array_equal(runs[0][0][1].descriptors, lone.descriptors)
+
+
+def test_a_loop_must_continue_the_last_one_for_a_while():
+    """Within ``continuity`` frames of the last loop (frame 100 -> 50), a match must lie within
+    ``island_gap`` + half the frames since of where that match, advancing at one of the
+    velocities, would be; later, or with ``continuity=0``, any match may follow."""
+    voc = Vocabulary.train([np.random.default_rng(0).integers(0, 256, (200, 32), np.uint8)],
+                           TreeConfig(branching=4, depth=2), feature=FeatureConfig(kind="orb"))
+    det = LoopDetector(voc, LoopConfig(velocities=(1.0, 0.5), island_gap=3, continuity=20))
+    det._last = (100, 50)
+    assert det._continues(104, 54) and det._continues(104, 52) and det._continues(104, 59)
+    assert not det._continues(104, 60) and not det._continues(104, 45)
+    assert det._continues(120, 70) and not det._continues(120, 90) and det._continues(121, 90)
+    det = LoopDetector(voc, LoopConfig(continuity=0))
+    det._last = (100, 50)
+    assert det._continues(101, 10)
 
 
 def test_fixed_idf_gives_the_scores_of_the_final_idf():
@@ -142,10 +180,14 @@ def test_corridor_sequence_precision_and_recall(shared_data, tmp_path):
     gt = {int(k): set(v) for k, v in json.loads((c / "ground_truth.json").read_text()).items()}
     lst = tmp_path / "sequence.txt"
     lst.write_text("\n".join(map(str, refs + queries)) + "\n")
-    rows = [json.loads(line) for line in run("loops", f"@{lst}", "--json").stdout.splitlines()]
-    loops = rows[:-1]
+    out = run("loops", f"@{lst}", "--json", "--all-frames").stdout.splitlines()
+    rows = [json.loads(line) for line in out[:-1]]
+    loops = [r for r in rows if "match" in r]
     n = len(refs)
     correct = [r for r in loops
                if r["frame"] >= n and r["match"] < n and r["match"] in gt[r["frame"] - n]]
     assert loops and len(correct) == len(loops)  # precision 1.00
-    assert len(correct) / len(queries) >= 0.45  # 0.396 before the Hamming embedding
+    assert len(correct) / len(queries) >= 0.55  # 0.486 before the continuity stage
+    # the wrong candidates it turned down jumped from the place just found into the revisit itself
+    jumps = [r for r in rows if r["reason"].startswith("does not continue the loop of frame")]
+    assert jumps and all(r["frame"] >= n for r in jumps)

@@ -301,6 +301,10 @@ LOOP_VERIFY = VerifyConfig(min_inliers=12, min_inliers_fundamental=12, min_share
 #: traversal's own frames 45-49 back) had fundamental matrices of 13-14 inliers, SIFT's true
 #: revisits 12 and more; at 15 for both, SIFT's recall fell from 0.40 to 0.24 (docs/loops.md).
 LOOP_VERIFY_BINARY = VerifyConfig(min_inliers=12, min_inliers_fundamental=15, min_share_fundamental=0.0)
+#: Frames a sequence's extraction runs ahead of the detector, on all cores. Frame i's detector
+#: starts at the threshold frame i - LOOKAHEAD settled on: a fixed distance, so that the features
+#: are the same on any machine, however many cores extract them.
+LOOKAHEAD = 4
 #: Loop detectors: the sequence/consistency stages of docs/loops.md, or FAB-MAP's probabilities.
 LOOP_METHODS = ("default", "fabmap")
 #: FAB-MAP's likelihood of a new place: the average place, or training frames as sampled places.
@@ -349,29 +353,33 @@ class LoopConfig:
 
     exclude_recent: the latest frames never match (a corridor still looks alike 40 frames on).
     sequence: frames of sequence evidence (1: single-frame decisions with ``min_ratio``).
-    velocities: speed ratios of the revisit to the first visit that paths may follow.
-    min_score: least mean z-score along the best path. min_ratio: with ``sequence=1``, least
-    score against a candidate over the score against the previous frame (DBoW2). island_gap:
-    most frames between members of an island, and between consecutive matches. consistency:
-    frames in a row whose matches must advance together, each within ``island_gap`` frames of
-    the last plus one. train_frames: frames read ahead to train a vocabulary (when none is given)
-    and to fix the idf weights. every: only every such frame of the source is used (a video's
-    frame rate thinned). verify: the geometric check of the accepted pair (None:
-    :data:`LOOP_VERIFY`, or :data:`LOOP_VERIFY_BINARY` for binary descriptors). method: ``"default"``
-    (the stages above) or ``"fabmap"`` (:class:`FabMapConfig`: FAB-MAP's posterior replaces the
-    similarity, sequence and consistency stages; verification still gates the loops).
+    velocities: speed ratios of the revisit to the first visit that paths may follow. min_score:
+    least mean z-score along the best path. min_ratio: with ``sequence=1``, least score against a
+    candidate over the score against the previous frame (DBoW2). island_gap: most frames between
+    members of an island, and between consecutive matches. consistency: frames in a row whose
+    matches must advance together, each within ``island_gap`` frames of the last plus one.
+    continuity: frames after an accepted loop during which a new loop must continue it (0: off): its
+    match within ``island_gap`` plus half the frames since of where the last match, advancing at one
+    of the ``velocities``, would be. train_frames: frames read ahead to train a vocabulary (when
+    none is given) and to fix the idf weights. every: only every such frame of the source is used (a
+    video's frame rate thinned). verify: the geometric check of the accepted pair (None:
+    :data:`LOOP_VERIFY`, or :data:`LOOP_VERIFY_BINARY` for binary descriptors). method:
+    ``"default"`` (the stages above) or ``"fabmap"`` (:class:`FabMapConfig`: FAB-MAP's posterior
+    replaces the similarity, sequence and consistency stages; continuity and verification still gate
+    the loops).
     embed_weight: with float descriptors, frames are compared by ``(h + w s) / (1 + w)`` of their
-    Hamming embedding similarity h and bag-of-words score s (:class:`QueryConfig`), w this
-    weight; None: by the score alone.
+    Hamming embedding similarity h and bag-of-words score s (:class:`QueryConfig`), w this weight;
+    None: by the score alone.
     """
 
     exclude_recent: int = 40
     sequence: int = 20
     velocities: tuple[float, ...] = (1.0,)
-    min_score: float = 1.6
+    min_score: float = 1.4
     min_ratio: float = 0.5
     consistency: int = 3
     island_gap: int = 3
+    continuity: int = 20
     train_frames: int = 100
     every: int = 1
     verify: VerifyConfig | None = None
@@ -386,6 +394,7 @@ class LoopConfig:
         _need(self.exclude_recent >= 1, f"exclude_recent must be >= 1 (got {self.exclude_recent})")
         _need(self.sequence >= 1 and self.consistency >= 1 and self.island_gap >= 0,
               "need sequence >= 1, consistency >= 1 and island_gap >= 0")
+        _need(self.continuity >= 0, f"continuity must be >= 0 (got {self.continuity})")
         _need(bool(self.velocities) and all(v > 0 for v in self.velocities),
               f"velocities must be positive (got {self.velocities})")
         _need(self.train_frames >= 1, f"train_frames must be >= 1 (got {self.train_frames})")

@@ -54,6 +54,8 @@ def register(sub, common) -> None:
     option(p, "--min-ratio", LoopConfig, "min_ratio", "least normalised score with --sequence 1", metavar="R")
     option(p, "--consistency", LoopConfig, "consistency", "frames in a row whose matches must agree",
            metavar="K")
+    option(p, "--continuity", LoopConfig, "continuity", "frames after a loop during which a new loop must "
+           "continue it (0: off)", metavar="N")
     option(p, "--embed-weight", LoopConfig, "embed_weight", "float descriptors: frames compared by "
            "(h + W s) / (1 + W) of their Hamming embedding similarity h and score s; 'none': by s alone",
            type=_weight, metavar="W")
@@ -99,7 +101,7 @@ def _config(args: argparse.Namespace) -> LoopConfig:
         LOOP_VERIFY, min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers)
     return LoopConfig(exclude_recent=frames_for(args.exclude_recent, args.source, args.every),
                       sequence=args.sequence, velocities=velocities, min_score=args.min_score,
-                      min_ratio=args.min_ratio, consistency=args.consistency,
+                      min_ratio=args.min_ratio, consistency=args.consistency, continuity=args.continuity,
                       train_frames=args.train_frames, every=args.every, verify=verify,
                       method=args.method, embed_weight=args.embed_weight,
                       fabmap=FabMapConfig(min_p=args.min_p, new_place=args.new_place))

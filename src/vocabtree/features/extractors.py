@@ -225,7 +225,7 @@ def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image
 
     The detector threshold is lowered along the extractor's ``thresholds`` until
     ``max_features`` are found. ``start`` begins the ladder at that threshold instead of the
-    first: a sequence's frames resemble each other, so the threshold the previous frame settled
+    first: a sequence's frames resemble each other, so the threshold an earlier frame settled
     on saves failed passes. With a feature cache (:mod:`vocabtree.features.cache`), features
     extracted before are returned from it.
     """

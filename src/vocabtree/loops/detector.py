@@ -15,10 +15,15 @@
    Qualifying candidates are grouped into islands (DBoW2); the best island's best frame is the match.
 3. **Temporal consistency** (DBoW2). The matches of the last ``consistency`` frames must advance
    together: each within ``island_gap`` frames of its predecessor's match plus one.
-4. **Geometric verification** of ``frame`` against ``match``, which must yield a verified model.
+4. **Continuity.** For ``continuity`` frames after an accepted loop, a new loop must continue
+   it: its match within ``island_gap`` plus half the frames since of where the last loop's match,
+   advancing at one of the ``velocities``, would be. A robot that has just found where it is does
+   not jump to another place of the map a few frames on: on the corridor every wrong SIFT loop
+   at ``min_score`` 1.2-1.5 was such a jump, into the revisit's own earlier frames.
+5. **Geometric verification** of ``frame`` against ``match``, which must yield a verified model.
 
 With ``method="fabmap"`` (:mod:`.fabmap`) FAB-MAP's posterior replaces stages 1-3: the best
-earlier place must reach ``fabmap.min_p``, and stage 4 still gates it. Each frame's result then
+earlier place must reach ``fabmap.min_p``, and stages 4 and 5 still gate it. Each frame's result then
 carries ``p_new`` (the probability of a new place) and ``p_match`` (the best place's).
 """
 
@@ -108,6 +113,7 @@ class LoopDetector:
         self.positions: list[int] = []  # input position of each processed frame (database id)
         self._z: deque[np.ndarray] = deque(maxlen=self.config.sequence)  # newest first
         self._matches: deque[int | None] = deque(maxlen=self.config.consistency)
+        self._last: tuple[int, int] | None = None  # (frame id, match id) of the last accepted loop
 
     def __len__(self) -> int:
         return len(self.db)
@@ -127,20 +133,25 @@ class LoopDetector:
             kept = scores.copy() if self.keep_scores else None
             match, value, reason = self._candidate(scores, i)
             if match is not None:
-                loop, reason = self._checked(features, words, frame, match, value)
+                loop, reason = self._checked(features, words, (i, frame), match, value)
             self._matches.append(match)
         self.db.add_features([features], [str(frame)], words=[words])
         self.positions.append(frame)
         return FrameResult(frame, loop, reason, value, (time.perf_counter() - t0) * 1e3, kept)
 
-    def _checked(self, features: Features, words: np.ndarray, frame: int, match: int,
+    def _checked(self, features: Features, words: np.ndarray, at: tuple[int, int], match: int,
                  score: float) -> tuple[Loop | None, str]:
-        """The last stages for a candidate: temporal consistency, then geometric verification."""
+        """The last stages for a candidate of the frame ``at`` = (its id, its input position):
+        temporal consistency, continuity, then geometric verification."""
+        i, frame = at
         if not self._consistent(match):
             return None, "not temporally consistent"
+        if not self._continues(i, match):
+            return None, f"does not continue the loop of frame {self.positions[self._last[0]]}"
         v = self.db.verify(features, words, [match], self.verify_config)[match]
         if not v.verified:
             return None, f"geometry rejected ({v.inliers} inliers)"
+        self._last = (i, match)
         return Loop(frame, self.positions[match], score, v), "accepted"
 
     def _fabmap_step(self, features: Features, words: np.ndarray, frame: int, t0: float) -> FrameResult:
@@ -160,7 +171,7 @@ class LoopDetector:
             if p_match < self.config.fabmap.min_p:
                 reason = f"p_match {p_match:.3f} below min_p (p_new {p_new:.3f})"
             else:
-                loop, reason = self._checked(features, words, frame, match, p_match)
+                loop, reason = self._checked(features, words, (i, frame), match, p_match)
         self._matches.append(match)
         if self.keep_scores and i:
             kept = np.full(i, -np.inf)
@@ -212,6 +223,14 @@ class LoopDetector:
             need, what = cfg.min_ratio, "score ratio below min_ratio"
         match, value = best_island(values, need, cfg.island_gap)
         return match, value, "" if match is not None else what
+
+    def _continues(self, i: int, match: int) -> bool:
+        """Stage 4: within ``continuity`` frames of the last loop, ``match`` continues it."""
+        if self._last is None or i - self._last[0] > self.config.continuity:
+            return True
+        d = i - self._last[0]
+        expected = [self._last[1] + v * d for v in self.config.velocities]
+        return min(abs(match - e) for e in expected) <= self.config.island_gap + d / 2
 
     def _consistent(self, match: int) -> bool:
         """Stage 3: the last ``consistency`` matches advance together."""

@@ -4,12 +4,15 @@ first frames when none is given, idf fixed from them, every frame processed in o
 from __future__ import annotations
 
 import itertools
+import os
 import time
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from ..config import FeatureConfig, IndexConfig, LoopConfig, TreeConfig
+from ..config import LOOKAHEAD, FeatureConfig, IndexConfig, LoopConfig, TreeConfig
 from ..errors import ImageError, describe
 from ..features import Features, Frame, extract_gray, frames
 from ..index import bag_of_words, idf
@@ -46,23 +49,13 @@ def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig
     """
     config = config or LoopConfig()
     cfg_feature = vocabulary.feature if vocabulary is not None else feature or FeatureConfig()
-    stream = frames(source, config.every)
-    last = {"threshold": None}  # a frame's detector starts where the previous one settled
-
-    def extracted(fr: Frame) -> tuple[Frame, Features | ImageError, float]:
-        if isinstance(fr.image, ImageError):
-            return fr, fr.image, 0.0
-        t = time.perf_counter()
-        try:
-            f = extract_gray(fr.image, cfg_feature, fr.name, start=last["threshold"])
-        except ImageError as e:
-            return fr, e, 0.0
-        last["threshold"] = f.threshold
-        return fr, f, (time.perf_counter() - t) * 1e3
-
-    warm = [extracted(fr) for fr in itertools.islice(stream, config.train_frames)]
-    trained_on = warm if train_source is None else [
-        extracted(fr) for fr in itertools.islice(frames(train_source, config.every), config.train_frames)]
+    stream = extracted(frames(source, config.every), cfg_feature)
+    warm = list(itertools.islice(stream, config.train_frames))
+    trained_on = warm
+    if train_source is not None:
+        other = extracted(frames(train_source, config.every), cfg_feature)
+        trained_on = list(itertools.islice(other, config.train_frames))
+        other.close()
     sample = [f for _, f, _ in trained_on if isinstance(f, Features)]
     if not sample:
         raise ImageError(describe(train_source or source,
@@ -72,7 +65,7 @@ def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig
                                       show_progress=False)
     det = LoopDetector(vocabulary, config, keep_scores=keep_scores, idf=sample_idf(vocabulary, sample),
                        training=sample)
-    for fr, f, ms in itertools.chain(warm, map(extracted, stream)):
+    for fr, f, ms in itertools.chain(warm, stream):
         if isinstance(f, ImageError):
             yield fr.name, FrameResult(fr.position, None, f"skipped: {f}", None, 0.0, skipped=True,
                                        time_s=fr.time_s)
@@ -81,3 +74,41 @@ def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig
         r.ms += ms
         r.time_s = fr.time_s
         yield fr.name, r
+
+
+def extracted(stream: Iterable[Frame], config: FeatureConfig, workers: int | None = None
+              ) -> Iterator[tuple[Frame, Features | ImageError, float]]:
+    """``(frame, features or the error, extraction ms)`` of every frame, in input order, extracted
+    :data:`~vocabtree.config.LOOKAHEAD` frames ahead on ``workers`` threads (default: all cores;
+    OpenCV releases the GIL). A frame's detector starts at the threshold the frame ``LOOKAHEAD``
+    before it settled on (sequence frames resemble each other: that saves failed passes)."""
+    pending: deque = deque()
+    start: list[float | None] = [None]
+    with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
+        for fr in stream:
+            if len(pending) == LOOKAHEAD:
+                yield _settled(pending.popleft().result(), start)
+            pending.append(pool.submit(_extract_frame, fr, config, start[0]))
+        while pending:
+            yield _settled(pending.popleft().result(), start)
+
+
+def _extract_frame(fr: Frame, config: FeatureConfig, start: float | None
+                   ) -> tuple[Frame, Features | ImageError, float]:
+    """One frame's features (or the error it gave) and the milliseconds they took."""
+    if isinstance(fr.image, ImageError):
+        return fr, fr.image, 0.0
+    t = time.perf_counter()
+    try:
+        f = extract_gray(fr.image, config, fr.name, start=start)
+    except ImageError as e:
+        return fr, e, 0.0
+    return fr, f, (time.perf_counter() - t) * 1e3
+
+
+def _settled(item: tuple[Frame, Features | ImageError, float], start: list[float | None]
+             ) -> tuple[Frame, Features | ImageError, float]:
+    """``item``, after noting the threshold its features settled on as the next start."""
+    if isinstance(item[1], Features):
+        start[0] = item[1].threshold
+    return item
