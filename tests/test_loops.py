@@ -189,5 +189,5 @@ def test_corridor_sequence_precision_and_recall(shared_data, tmp_path):
     assert loops and len(correct) == len(loops)  # precision 1.00
     assert len(correct) / len(queries) >= 0.55  # 0.486 before the continuity stage
     # the wrong candidates it turned down jumped from the place just found into the revisit itself
-    jumps = [r for r in rows if r["reason"].startswith("does not continue the loop of frame")]
+    jumps = [r for r in rows if r.get("reason", "").startswith("does not continue the loop of frame")]
     assert jumps and all(r["frame"] >= n for r in jumps)
