@@ -83,14 +83,17 @@ def extracted(stream: Iterable[Frame], config: FeatureConfig, workers: int | Non
     OpenCV releases the GIL). A frame's detector starts at the threshold the frame ``LOOKAHEAD``
     before it settled on (sequence frames resemble each other: that saves failed passes)."""
     pending: deque = deque()
-    start: list[float | None] = [None]
+    start = None
     with ThreadPoolExecutor(max_workers=workers or os.cpu_count() or 1) as pool:
         for fr in stream:
             if len(pending) == LOOKAHEAD:
-                yield _settled(pending.popleft().result(), start)
-            pending.append(pool.submit(_extract_frame, fr, config, start[0]))
-        while pending:
-            yield _settled(pending.popleft().result(), start)
+                item = pending.popleft().result()
+                if isinstance(item[1], Features):
+                    start = item[1].threshold
+                yield item
+            pending.append(pool.submit(_extract_frame, fr, config, start))
+        for future in pending:  # nothing is submitted after these: no start to note
+            yield future.result()
 
 
 def _extract_frame(fr: Frame, config: FeatureConfig, start: float | None
@@ -104,11 +107,3 @@ def _extract_frame(fr: Frame, config: FeatureConfig, start: float | None
     except ImageError as e:
         return fr, e, 0.0
     return fr, f, (time.perf_counter() - t) * 1e3
-
-
-def _settled(item: tuple[Frame, Features | ImageError, float], start: list[float | None]
-             ) -> tuple[Frame, Features | ImageError, float]:
-    """``item``, after noting the threshold its features settled on as the next start."""
-    if isinstance(item[1], Features):
-        start[0] = item[1].threshold
-    return item
