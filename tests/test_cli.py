@@ -106,7 +106,8 @@ def test_ukb56_protocol_ns_score(ukb56d):
 
 def test_graf_verified_homographies(shared_data, tmp_path):
     """graf img1-img6 + the distractors; img1 queries with --verify: img2-img4 are verified and
-    their homographies are within 3 px (mean corner error) of the ground truth."""
+    their homographies are within 3 px (mean corner error) of the ground truth; with
+    --affine-views img5 and img6 too."""
     import numpy as np
 
     from vocabtree.eval import corner_error
@@ -128,12 +129,22 @@ def test_graf_verified_homographies(shared_data, tmp_path):
     assert ver == sorted(ver, reverse=True)
     assert all(not r["verified"] for r in out["results"][len(ver):])
     assert not any(r["verified"] for r in out["results"] if "graf" not in r["path"])
+    # img5 (60 degrees) and img6 (70) verify only through the query's affine views
+    assert not by_name["img5.ppm"]["verified"] and not by_name["img6.ppm"]["verified"]
+    tilted = json.loads(run("query", tmp_path / "db", imgs[0], "--affine-views", "4", "--json").stdout)
+    by_name = {r["path"].rsplit("/", 1)[-1]: r for r in tilted["results"]}
+    for k in range(2, 7):
+        r = by_name[f"img{k}.ppm"]
+        assert r["verified"] and r["model"]["type"] == "homography", r
+        truth = np.loadtxt(graf / f"H1to{k}p")
+        assert corner_error(np.array(r["model"]["matrix"]), truth, 800, 640) < 3.0
+    assert not any(r["verified"] for r in tilted["results"] if "graf" not in r["path"])
     png = tmp_path / "show.png"
-    run("show", tmp_path / "db", imgs[0], "--top", "3", "-o", png)
+    run("show", tmp_path / "db", imgs[0], "--top", "6", "--affine-views", "4", "-o", png)
     import cv2
 
     drawn = cv2.imread(str(png))
-    assert drawn is not None and drawn.shape[0] >= 3 * 360
+    assert drawn is not None and drawn.shape[0] >= 6 * 360
     for bad in (tmp_path / "out.xyz", tmp_path / "no" / "dir.png"):
         out = run("show", tmp_path / "db", imgs[0], "-o", bad, ok=False)
         assert out.returncode == 1 and "cannot write the image" in out.stderr

@@ -20,6 +20,9 @@ WEIGHTINGS = ("tf-idf", "tf", "idf", "binary")
 SCORES = ("l1", "l2", "chi2", "kl", "bhattacharyya", "dot")
 #: How a vocabulary keeps float centres (see :class:`TreeConfig`).
 CENTRES = ("exact", "float16", "uint8")
+#: Tilt of a query's affine views (QueryConfig.affine_views): a camera turned by 60° = arccos(1/2);
+#: with SIFT's own tolerance of about 45° either way, this covers views 45–70° off the axis.
+AFFINE_TILT = 2.0
 
 C = TypeVar("C")
 
@@ -235,7 +238,10 @@ class QueryConfig:
     are scored again with Hamming embedding when the vocabulary's descriptors are float ones
     (0: off): ``(h + embed_weight * s) / (1 + embed_weight)`` (h: embedding similarity, s:
     bag-of-words score; 1 for the same image under l1); the others score as if h were 0. Hits
-    then carry, are ordered by, and ``min_score`` applies to that score.
+    then carry, are ordered by, and ``min_score`` applies to that score. affine_views: the
+    candidates the query does not verify are verified again against this many affine views of
+    it (ASIFT's tilts, :mod:`vocabtree.features.views`: photos 45–70° off the query's axis; 0:
+    off); the query must then be an image, not :class:`Features` without views.
     """
 
     top: int = 10
@@ -249,9 +255,11 @@ class QueryConfig:
     expand: int = 5
     embed_top: int = 100
     embed_weight: float = 0.25
+    affine_views: int = 0
 
     def __post_init__(self) -> None:
         _need(self.embed_top >= 0 and self.embed_weight >= 0, "need embed_top >= 0 and embed_weight >= 0")
+        _need(self.affine_views >= 0, f"affine_views must be >= 0 (got {self.affine_views})")
         _need(self.top >= 1, f"top must be >= 1 (got {self.top})")
         if self.score is not None:
             _choice("score", self.score, SCORES)

@@ -20,11 +20,13 @@ from .config import AddConfig, IndexConfig, QueryConfig, TreeConfig, VerifyConfi
 from .errors import Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly, describe
 from .features import Extracted, Features, extract, extract_many, extractor, work_scale
 from .features.decode import Upload, is_file, read_bytes, source_name
+from .features.views import View, extract_views
 from .index import InvertedFile, Segment, bag_of_words, top_k
 from .progress import progress
 from .storage import ImageRow, Store
 from .storage.store import VOCABULARY, Exists, kind_of, now
 from .verify import Side, Verification, contrast, rerank, verify_pair
+from .verify.views import better, through_view
 from .vocab import Vocabulary
 from .vocab.embedding import HammingEmbedding, Signatures, blend
 
@@ -132,10 +134,8 @@ class ImageIndex(ABC):
         """
         config = updated(config, QueryConfig, changes)
         clock = _Stages(timings)
-        if isinstance(image, Features):
-            feats = image
-        else:
-            feats = extract(image, self.vocabulary.feature)
+        feats = self._features(image, config)
+        if not isinstance(image, Features):
             clock.done("extract")
         words = self.vocabulary.quantize(feats.descriptors, self.config.beam)
         clock.done("quantize")
@@ -151,8 +151,10 @@ class ImageIndex(ABC):
             clock.done("embed")
         if not config.verify:
             return hits[: config.top]
-        results = contrast(self.verify(feats, words, [h.id for h in hits[: config.verify_top]],
-                                       config.verify_config), config.verify_config)
+        results = self.verify(feats, words, [h.id for h in hits[: config.verify_top]], config.verify_config)
+        if feats.views and config.affine_views:
+            results = self._verify_views(feats.views[: config.affine_views], results, config.verify_config)
+        results = contrast(results, config.verify_config)
         clock.done("verify")
         by_id = {h.id: h for h in hits}
         order = rerank([h.id for h in hits], results, ranks)
@@ -171,6 +173,34 @@ class ImageIndex(ABC):
             order = rerank([h.id for h in more], results, ranks)
             clock.done("expand")
         return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
+
+    def _features(self, image: str | os.PathLike | bytes | Features, config: QueryConfig) -> Features:
+        """The query's features, with its affine views when verification asks for them."""
+        views = config.affine_views if config.verify else 0
+        if isinstance(image, Features):
+            if views and not image.views:
+                raise ParameterError("affine_views needs the query image, or its features from "
+                                     "features.views.extract_views")
+            return image
+        if views:
+            return extract_views(image, self.vocabulary.feature, views)
+        return extract(image, self.vocabulary.feature)
+
+    def _verify_views(self, views: Sequence[View], results: dict[int, Verification],
+                      cfg: VerifyConfig) -> dict[int, Verification]:
+        """The candidates the query itself did not verify, verified against each affine view in
+        turn until verified; each keeps its best outcome (:func:`~vocabtree.verify.views.better`)."""
+        out = dict(results)
+        for k, view in enumerate(views, 1):
+            todo = [i for i, v in out.items() if not v.verified]
+            if not todo:
+                break
+            words = self.vocabulary.quantize(view.features.descriptors, self.config.beam)
+            for i, v in self.verify(view.features, words, todo, cfg).items():
+                v = through_view(v, view, k)
+                if better(v, out[i]):
+                    out[i] = v
+        return out
 
     def _embeds(self, config: QueryConfig) -> bool:
         return bool(config.embed_top) and self.vocabulary.embedding is not None

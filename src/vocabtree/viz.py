@@ -61,7 +61,7 @@ def draw_results(query: str, hits: Sequence, out: str | os.PathLike, query_xy: n
         label = f"#{rank}  id {h.id}  score {h.score:.3f}"
         if v is not None:
             label += (f"  {'verified' if v.verified else 'rejected'}: {v.inliers} inliers"
-                      + (f" ({v.model})" if v.model else ""))
+                      + (f" ({v.model})" if v.model else "") + (f", affine view {v.view}" if v.view else ""))
         _caption(row, label)
         _caption(row[:, qimg.shape[1]:], os.path.basename(h.path), ROW_HEIGHT - 10)
         rows.append(row)
@@ -81,8 +81,8 @@ def _draw_pairs(row: np.ndarray, v, query_xy: np.ndarray, rxy: np.ndarray, qs: f
     """Inlier correspondences as lines from the query (left) to the result (right, at ``offset``)."""
     colour = (0, 200, 0) if v.verified else (0, 0, 230)
     step = max(1, len(v.pairs) // MAX_LINES)
-    for i, j in v.pairs[::step]:
-        a = tuple(int(round(c)) for c in (query_xy[i] + 0.5) * qs - 0.5)
+    for q, j in zip(v.query_points(query_xy)[::step], v.pairs[::step, 1], strict=True):
+        a = tuple(int(round(c)) for c in (q + 0.5) * qs - 0.5)
         b = (rxy[j] + 0.5) * rs - 0.5
         b = (int(round(b[0])) + offset, int(round(b[1])))
         cv2.line(row, a, b, colour, 1, cv2.LINE_AA)

@@ -20,6 +20,7 @@ from .options import (
     feature_options,
     option,
     tree_options,
+    views_option,
 )
 
 #: Figures printed, in order, when present.
@@ -79,6 +80,7 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
     option(common, "--expand", QueryConfig, "expand", "average query expansion over the best N verified "
            "results (see query)", metavar="N")
     embed_options(common)
+    views_option(common)
     common.add_argument("--workdir", metavar="DIR",
                         help="keep the vocabulary and database here (default: a temporary directory)")
     common.add_argument("--json", action="store_true", help="print one JSON object")
@@ -120,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
         TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed),
         index=IndexConfig(score=args.score, score_levels=args.score_levels, beam=args.beam),
         query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top, expand=args.expand,
-                          **embed_config(args)))
+                          affine_views=args.affine_views, **embed_config(args)))
     if args.shards is not None and args.shards < 1:
         raise ParameterError(f"--shards must be >= 1 (got {args.shards})")
     with ExitStack() as stack:

@@ -67,6 +67,13 @@ def embed_options(p: argparse.ArgumentParser) -> None:
            "embedding's ranking", metavar="W")
 
 
+def views_option(p: argparse.ArgumentParser) -> None:
+    """--affine-views: verification against tilted views of the query (ASIFT)."""
+    option(p, "--affine-views", QueryConfig, "affine_views", "verify the candidates the query does not "
+           "verify against N views of it tilted by 2 (ASIFT: photos 45-70 degrees off its axis), "
+           "180/N degrees apart; costs N extractions a query (0: off)", metavar="N")
+
+
 def embed_config(args: argparse.Namespace) -> dict:
     """The QueryConfig fields that :func:`embed_options` parsed."""
     return {"embed_top": args.embed_top, "embed_weight": args.embed_weight}

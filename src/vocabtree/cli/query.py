@@ -10,7 +10,15 @@ from ..database import ImageIndex
 from ..errors import Error, ImageError
 from ..features import list_images
 from ..sharding import open_database
-from .options import dask_option, embed_config, embed_options, option, verify_config, verify_options
+from .options import (
+    dask_option,
+    embed_config,
+    embed_options,
+    option,
+    verify_config,
+    verify_options,
+    views_option,
+)
 from .render import error, hit_line, json_line
 
 
@@ -27,6 +35,7 @@ def register(sub, common) -> None:
            "shares no word with the query is never a result", type=float, metavar="S")
     embed_options(p)
     verify_options(p)
+    views_option(p)
     dask_option(p, "score on shards each opened once on a worker (verification where the keypoints are)")
     p.set_defaults(run=run)
 
@@ -37,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         raise Error(f"{' '.join(args.images)}: no image files found")
     config = QueryConfig(top=args.top, score=args.score, stop_words=args.stop_words, min_score=args.min_score,
                          verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args),
-                         expand=args.expand, **embed_config(args))
+                         expand=args.expand, affine_views=args.affine_views, **embed_config(args))
     with ExitStack() as stack:
         if args.dask:
             from ..distributed import DaskDatabase, connect

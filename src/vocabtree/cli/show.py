@@ -7,9 +7,10 @@ import argparse
 from ..config import QueryConfig, VerifyConfig
 from ..errors import Error
 from ..features import extract
+from ..features.views import extract_views
 from ..sharding import open_database
 from ..viz import draw_results
-from .options import PICTURES, check_output, option
+from .options import PICTURES, check_output, option, views_option
 
 
 def register(sub, common) -> None:
@@ -21,6 +22,7 @@ def register(sub, common) -> None:
     p.add_argument("-o", "--output", required=True, metavar="OUT.png", help="picture to write (PNG, JPEG)")
     option(p, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
     option(p, "--min-inliers", VerifyConfig, "min_inliers", "inliers of a verified homography", metavar="N")
+    views_option(p)
     p.add_argument("--image-root", metavar="DIR",
                    help="where the database's images are now, when they moved (default: their paths "
                         "as given to add, relative ones from the directory add ran in)")
@@ -32,9 +34,11 @@ def run(args: argparse.Namespace) -> int:
     if args.top < 1:
         raise Error(f"--top must be >= 1 (got {args.top})")
     config = QueryConfig(top=args.top, verify=True, verify_top=max(args.verify_top, args.top),
-                         verify_config=VerifyConfig(min_inliers=args.min_inliers))
+                         verify_config=VerifyConfig(min_inliers=args.min_inliers),
+                         affine_views=args.affine_views)
     with open_database(args.db) as db:
-        feats = extract(args.query, db.vocabulary.feature)
+        feats = (extract_views(args.query, db.vocabulary.feature, args.affine_views) if args.affine_views
+                 else extract(args.query, db.vocabulary.feature))
         hits = db.query(feats, config)
         files = [db.locate(h.id, args.image_root) for h in hits]
         unreadable = draw_results(args.query, hits, args.output, feats.xy,

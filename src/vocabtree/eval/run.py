@@ -22,6 +22,7 @@ from ..config import FeatureConfig, IndexConfig, QueryConfig, TreeConfig
 from ..database import Database, ImageIndex
 from ..errors import Error, describe
 from ..features import Features, extract
+from ..features.views import extract_views
 from ..sharding import ShardedDatabase
 from ..vocab import Vocabulary
 from .datasets import Protocol
@@ -142,7 +143,8 @@ def _answer(db: Database | ShardedDatabase, protocol: Protocol, settings: Settin
     for qi, q in enumerate(protocol.queries):
         t = time.perf_counter()
         try:
-            feats = extract(q, settings.feature)
+            feats = (extract_views(q, settings.feature, query.affine_views)
+                     if query.verify and query.affine_views else extract(q, settings.feature))
             a.feature_s.append(time.perf_counter() - t)
             box = protocol.boxes[qi] if protocol.boxes else None
             if box is not None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -20,6 +21,9 @@ from ..config import FeatureConfig
 from ..errors import ImageError, describe
 from . import cache
 from .decode import decode, read_bytes, source_name
+
+if TYPE_CHECKING:
+    from .views import View
 
 #: The arrays a feature cache keeps per image.
 _CACHED = ("xy", "size", "angle", "descriptors", "width", "height", "threshold")
@@ -139,7 +143,8 @@ class Features:
 
     xy (n, 2) float32 pixel coordinates in the original image; size (n,) and angle (n,) float32
     (diameter in original pixels, degrees); descriptors (n, 128) float32 or (n, B) uint8;
-    width, height of the original image; threshold: the detector threshold they were found at.
+    width, height of the original image; threshold: the detector threshold they were found at;
+    views: affine views of the image (:mod:`vocabtree.features.views`), when extracted with them.
     """
 
     xy: np.ndarray
@@ -149,6 +154,7 @@ class Features:
     width: int
     height: int
     threshold: float | None = None
+    views: tuple[View, ...] = ()
 
     def __len__(self) -> int:
         return len(self.xy)
@@ -159,7 +165,7 @@ class Features:
                 f"image {self.width}x{self.height})")
 
     def subset(self, keep: np.ndarray) -> Features:
-        """The features selected by a boolean mask or index array."""
+        """The features selected by a boolean mask or index array (without views)."""
         return Features(self.xy[keep], self.size[keep], self.angle[keep], self.descriptors[keep],
                         self.width, self.height, self.threshold)
 
@@ -243,15 +249,20 @@ def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image
     return f
 
 
+def to_work(gray: np.ndarray, config: FeatureConfig) -> tuple[np.ndarray, float]:
+    """A gray image at the resolution features are detected at, and its :func:`work_scale`."""
+    h, w = gray.shape[:2]
+    scale = work_scale(w, h, config)
+    if scale == 1.0:
+        return gray, scale
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(gray, size, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR), scale
+
+
 def _extract_gray(gray: np.ndarray, config: FeatureConfig, name: object, start: float | None) -> Features:
     ex = extractor(config.kind)
     h, w = gray.shape[:2]
-    scale = work_scale(w, h, config)
-    work = gray
-    if scale != 1.0:
-        size = (max(1, round(w * scale)), max(1, round(h * scale)))
-        interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-        work = cv2.resize(gray, size, interpolation=interp)
+    work, scale = to_work(gray, config)
     kps, desc = (), None
     ladder = ex.thresholds
     if start is not None:

@@ -111,7 +111,7 @@ class Service:
             out["matches"] = []
             if v is not None and len(v.pairs):
                 theirs = db.keypoints(h.id)["xy"][v.pairs[:, 1]]
-                both = np.c_[feats.xy[v.pairs[:, 0]], theirs]
+                both = np.c_[v.query_points(feats.xy), theirs]
                 out["matches"] = np.round(both.astype(np.float64), COORD_DECIMALS).tolist()
             if v is not None and v.verified and v.model == "homography":
                 out["polygon"] = _corners_through(v.matrix, feats.width, feats.height)

@@ -41,7 +41,10 @@ class Verification:
     """The outcome for one candidate. ``matrix`` maps query pixels (original resolution) to the
     candidate's; ``pairs`` are (query feature, candidate feature) index pairs of the inliers;
     ``consensus`` is how many matches the best single-correspondence hypothesis gathered (all
-    matches when no feature shape is known), the spatial evidence of an unverified candidate."""
+    matches when no feature shape is known), the spatial evidence of an unverified candidate;
+    ``view``: 0 when the query itself was matched, k when its k-th affine view was
+    (:mod:`vocabtree.verify.views`), whose features ``pairs[:, 0]`` then index; ``query_xy``:
+    the inliers' query points in the query's pixels (:meth:`query_points`)."""
 
     verified: bool
     inliers: int
@@ -51,6 +54,12 @@ class Verification:
     matches: int
     pairs: np.ndarray
     consensus: int = 0
+    view: int = 0
+    query_xy: np.ndarray | None = None
+
+    def query_points(self, xy: np.ndarray) -> np.ndarray:
+        """The inliers' points in the query (``xy``: the query's own feature coordinates)."""
+        return self.query_xy if self.query_xy is not None else xy[self.pairs[:, 0]]
 
     def __repr__(self) -> str:
         state = "verified" if self.verified else "rejected"
