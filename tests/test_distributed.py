@@ -42,7 +42,8 @@ def sharded(ukb56d, tmp_path_factory):
 
 def test_sharded_queries_are_the_one_database_queries(ukb56d, sharded):
     images = ukb56d["images"]
-    same_rankings(results(sharded, images), results(ukb56d["db"], images), verify=False)
+    flag = "--no-verify"
+    same_rankings(results(sharded, images, flag), results(ukb56d["db"], images, flag), verify=False)
     few = images[::7]
     same_rankings(results(sharded, few, "--verify"), results(ukb56d["db"], few, "--verify"), verify=True)
     with vt.ShardedDatabase.open(sharded) as db, vt.Database.open(ukb56d["db"]) as one:
