@@ -18,7 +18,7 @@ import numpy as np
 
 from .config import AddConfig, IndexConfig, QueryConfig, TreeConfig, VerifyConfig, default, from_dict, updated
 from .errors import Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly, describe
-from .features import Extracted, Features, extract, extract_many, extractor, work_scale
+from .features import Extracted, Features, extract_many, extractor, work_scale
 from .features.decode import Upload, is_file, read_bytes, source_name
 from .features.views import View, extract_views
 from .index import InvertedFile, Segment, bag_of_words, top_k
@@ -182,9 +182,7 @@ class ImageIndex(ABC):
                 raise ParameterError("affine_views needs the query image, or its features from "
                                      "features.views.extract_views")
             return image
-        if views:
-            return extract_views(image, self.vocabulary.feature, views)
-        return extract(image, self.vocabulary.feature)
+        return extract_views(image, self.vocabulary.feature, views)
 
     def _verify_views(self, views: Sequence[View], results: dict[int, Verification],
                       cfg: VerifyConfig) -> dict[int, Verification]:

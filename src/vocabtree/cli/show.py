@@ -6,7 +6,6 @@ import argparse
 
 from ..config import QueryConfig, VerifyConfig
 from ..errors import Error
-from ..features import extract
 from ..features.views import extract_views
 from ..sharding import open_database
 from ..viz import draw_results
@@ -37,8 +36,7 @@ def run(args: argparse.Namespace) -> int:
                          verify_config=VerifyConfig(min_inliers=args.min_inliers),
                          affine_views=args.affine_views)
     with open_database(args.db) as db:
-        feats = (extract_views(args.query, db.vocabulary.feature, args.affine_views) if args.affine_views
-                 else extract(args.query, db.vocabulary.feature))
+        feats = extract_views(args.query, db.vocabulary.feature, args.affine_views)
         hits = db.query(feats, config)
         files = [db.locate(h.id, args.image_root) for h in hits]
         unreadable = draw_results(args.query, hits, args.output, feats.xy,

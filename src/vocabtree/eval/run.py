@@ -21,7 +21,7 @@ import numpy as np
 from ..config import FeatureConfig, IndexConfig, QueryConfig, TreeConfig
 from ..database import Database, ImageIndex
 from ..errors import Error, describe
-from ..features import Features, extract
+from ..features import Features
 from ..features.views import extract_views
 from ..sharding import ShardedDatabase
 from ..vocab import Vocabulary
@@ -143,8 +143,7 @@ def _answer(db: Database | ShardedDatabase, protocol: Protocol, settings: Settin
     for qi, q in enumerate(protocol.queries):
         t = time.perf_counter()
         try:
-            feats = (extract_views(q, settings.feature, query.affine_views)
-                     if query.verify and query.affine_views else extract(q, settings.feature))
+            feats = extract_views(q, settings.feature, query.affine_views if query.verify else 0)
             a.feature_s.append(time.perf_counter() - t)
             box = protocol.boxes[qi] if protocol.boxes else None
             if box is not None:

@@ -249,7 +249,13 @@ def extract_gray(gray: np.ndarray, config: FeatureConfig, name: object = "<image
     return f
 
 
-def to_work(gray: np.ndarray, config: FeatureConfig) -> tuple[np.ndarray, float]:
+def to_detection(s: float) -> np.ndarray:
+    """Original pixel -> detection pixel at scale ``s`` (pixel centres at integer + 0.5 scale
+    alike), as a 3×3 map."""
+    return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
+
+
+def work_image(gray: np.ndarray, config: FeatureConfig) -> tuple[np.ndarray, float]:
     """A gray image at the resolution features are detected at, and its :func:`work_scale`."""
     h, w = gray.shape[:2]
     scale = work_scale(w, h, config)
@@ -262,7 +268,7 @@ def to_work(gray: np.ndarray, config: FeatureConfig) -> tuple[np.ndarray, float]
 def _extract_gray(gray: np.ndarray, config: FeatureConfig, name: object, start: float | None) -> Features:
     ex = extractor(config.kind)
     h, w = gray.shape[:2]
-    work, scale = to_work(gray, config)
+    work, scale = work_image(gray, config)
     kps, desc = (), None
     ladder = ex.thresholds
     if start is not None:

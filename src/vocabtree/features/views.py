@@ -21,7 +21,7 @@ import numpy as np
 from ..config import AFFINE_TILT, FeatureConfig
 from ..errors import ImageError
 from .decode import decode, read_bytes, source_name
-from .extractors import Features, extract_gray, to_work
+from .extractors import Features, extract_gray, to_detection, work_image
 
 #: ASIFT's anti-aliasing: a Gaussian of 0.8·sqrt(t² − 1) pixels along the squeezed axis.
 ALIAS_SIGMA = 0.8
@@ -38,11 +38,6 @@ class View:
 
     def __repr__(self) -> str:
         return f"View({len(self.features)} features)"
-
-
-def _pixel_scale(s: float) -> np.ndarray:
-    """Original pixels -> pixels scaled by ``s`` (pixel centres at integers scale alike)."""
-    return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
 
 
 def view_warp(width: int, height: int, phi: float, tilt: float) -> tuple[np.ndarray, np.ndarray,
@@ -76,18 +71,20 @@ def _view(work: np.ndarray, s: float, phi: float, tilt: float, config: FeatureCo
     inside = ((pts[:, 0] >= r) & (pts[:, 0] <= work.shape[1] - 1 - r)
               & (pts[:, 1] >= r) & (pts[:, 1] <= work.shape[0] - 1 - r))
     f = f.subset(inside)  # not the corners the rotation left at the view's border
-    unscale = np.linalg.inv(_pixel_scale(s))
+    unscale = np.linalg.inv(to_detection(s))
     xy = (np.c_[f.xy, np.ones(len(f))] @ unscale.T)[:, :2].astype(np.float32)
     feats = Features(xy, (f.size / s).astype(np.float32), f.angle, f.descriptors, width, height, f.threshold)
-    return View(unscale @ squeeze @ rot @ _pixel_scale(s), feats)
+    return View(unscale @ squeeze @ rot @ to_detection(s), feats)
 
 
 def affine_views(gray: np.ndarray, config: FeatureConfig, count: int, tilt: float = AFFINE_TILT,
                  name: object = "<image>") -> tuple[View, ...]:
     """``count`` views of an 8-bit gray image, tilted by ``tilt`` at rotations 180°/``count``
     apart (the first unrotated); a view without features is left out."""
+    if count == 0:
+        return ()
     h, w = gray.shape[:2]
-    work, s = to_work(gray, config)
+    work, s = work_image(gray, config)
 
     def view(k: int) -> View | None:
         try:
@@ -101,7 +98,8 @@ def affine_views(gray: np.ndarray, config: FeatureConfig, count: int, tilt: floa
 
 
 def extract_views(source: str | os.PathLike | bytes, config: FeatureConfig, count: int) -> Features:
-    """Features of one image given as a path or as encoded bytes, with ``count`` affine views."""
+    """Features of one image given as a path or as encoded bytes, with ``count`` affine views
+    (0: none, as :func:`~vocabtree.features.extract`)."""
     name = source_name(source)
     gray = decode(read_bytes(source), name, config.max_pixels)
     return replace(extract_gray(gray, config, name), views=affine_views(gray, config, count, name=name))

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..features.extractors import to_detection
+
+__all__ = ["homogeneous", "sampson_sq", "to_detection", "to_work"]
+
 
 def to_work(xy: np.ndarray, s: float) -> np.ndarray:
     return ((xy.astype(np.float64) + 0.5) * s - 0.5).astype(np.float32)
-
-
-def to_detection(s: float) -> np.ndarray:
-    """Original pixel -> detection pixel (pixel centres at integer + 0.5 scale alike)."""
-    return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
 
 
 def homogeneous(m: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
