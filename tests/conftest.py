@@ -40,12 +40,39 @@ def feature_cache(tmp_path_factory):
         os.environ[ENV] = before
 
 
+#: The reason of the skips for missing data (counted in the summary).
+NO_DATA = "evaluation data not found at"
+
+
+def data_required() -> bool:
+    """Whether missing data fails the tests that need it: in CI (``CI`` set, as CI services and
+    ``.ci/run`` set it, or ``VOCABTREE_REQUIRE_DATA=1``); elsewhere they skip, counted loudly."""
+    return any(os.environ.get(k, "").lower() not in ("", "0", "false")
+               for k in ("CI", "VOCABTREE_REQUIRE_DATA"))
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """``../shared/data``; the tests that need it skip when it is absent."""
+    """``../shared/data`` (or ``VOCABTREE_DATA``): the tests that need it fail in CI without it,
+    and skip elsewhere (the summary says how many, and why)."""
     if not (DATA / "ukbench56" / "images").is_dir():
-        pytest.skip(f"evaluation data not found at {DATA}")
+        message = f"{NO_DATA} {DATA} (set VOCABTREE_DATA to the folder of ../shared/data)"
+        if data_required():
+            pytest.fail(message, pytrace=False)
+        pytest.skip(message)
     return DATA
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """Say once, loudly, how many tests skipped for want of the evaluation data."""
+    skipped = [r for r in terminalreporter.stats.get("skipped", [])
+               if NO_DATA in str(getattr(r, "longrepr", ""))]
+    if skipped:
+        n = len(skipped)
+        terminalreporter.write_line(
+            f"{n} test{'s' if n != 1 else ''} skipped: the evaluation data is not at {DATA}; set "
+            "VOCABTREE_DATA to ../shared/data's path to run them (under CI they fail instead)",
+            red=True, bold=True)
 
 
 def run(*args, ok=True, process=False) -> subprocess.CompletedProcess:

@@ -146,7 +146,7 @@ def test_imported_trees_quantise_transform_and_score_as_dbow(tmp_path, fmt, bina
     assert voc.feature.kind == ("orb" if binary else "sift") and voc.n_words == len(nodes.words)
     ref = as_dbow(nodes)
     x = queries(nodes, 400, rng)
-    assert voc.quantize(x).tolist() == [dbow_word(ref, row) for row in x]
+    assert voc.quantize(x, beam=1).tolist() == [dbow_word(ref, row) for row in x]
     for weighting in range(4):
         for scoring in range(6):
             voc.meta["dbow"].update(weighting=weighting, scoring=scoring)

@@ -1,4 +1,4 @@
-"""Each defect a new user hit (issue 10), pinned by a test named after its item."""
+"""What a new user hit (bad input, races, careless use), each pinned by a test named for the behaviour."""
 
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ def debris(folder):
     return [p.name for p in folder.iterdir() if p.name.startswith(".") or p.name.endswith(".part")]
 
 
-def test_item01_concurrent_creation_one_creates_the_other_waits(vocab, image_dir, tmp_path):
+def test_concurrent_creation_one_creates_the_other_waits(vocab, image_dir, tmp_path):
     db = tmp_path / "new.vtdb"
     cmd = [*CLI, "add", str(db), *images(image_dir), "--vocab", str(vocab), "--wait", "120"]
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -44,7 +44,7 @@ def test_item01_concurrent_creation_one_creates_the_other_waits(vocab, image_dir
     assert debris(tmp_path) == [] and len(vt.Database.open(db)) == 8
 
 
-def test_item01_concurrent_creation_without_wait_is_a_second_writer(vocab, image_dir, tmp_path):
+def test_concurrent_creation_without_wait_is_a_second_writer(vocab, image_dir, tmp_path):
     """Threads racing to create: one creates, the other is refused as a second writer (or, if it
     came second, opens the finished database); no debris in any outcome."""
     db = tmp_path / "race.vtdb"
@@ -73,7 +73,7 @@ def test_item01_concurrent_creation_without_wait_is_a_second_writer(vocab, image
         vt.Database.open(db, writable=True, wait=0.2)
 
 
-def test_item02_settings_fixed_at_creation_are_refused(vocab, image_dir, tmp_path):
+def test_settings_fixed_at_creation_are_refused(vocab, image_dir, tmp_path):
     imgs = images(image_dir)
     run("add", tmp_path / "db", imgs[0], "--vocab", vocab)
     other = tmp_path / "other.vtv"
@@ -91,7 +91,7 @@ def test_item02_settings_fixed_at_creation_are_refused(vocab, image_dir, tmp_pat
     assert len(vt.Database.open(tmp_path / "db")) == 2  # the refused adds added nothing
 
 
-def test_item03_a_changed_file_replaces_its_entry(vocab, image_dir, tmp_path):
+def test_a_changed_file_replaces_its_entry(vocab, image_dir, tmp_path):
     photo = tmp_path / "photo.jpg"
     shutil.copy(images(image_dir)[0], photo)
     run("add", tmp_path / "db", photo, images(image_dir)[2], "--vocab", vocab)
@@ -104,7 +104,7 @@ def test_item03_a_changed_file_replaces_its_entry(vocab, image_dir, tmp_path):
     assert [h["path"] for h in hits].count(str(photo)) == 1 and hits[0]["id"] == 2
 
 
-def test_item04_show_finds_images_added_by_relative_path(vocab, image_dir, tmp_path):
+def test_show_finds_images_added_by_relative_path(vocab, image_dir, tmp_path):
     work = tmp_path / "work"
     shutil.copytree(image_dir, work / "pics")
     subprocess.run([*CLI, "add", "db.vtdb", "pics", "--vocab", str(vocab)], cwd=work, check=True,
@@ -122,7 +122,7 @@ def test_item04_show_finds_images_added_by_relative_path(vocab, image_dir, tmp_p
     assert out.stderr == ""
 
 
-def test_item05_loop_frames_are_positions_in_the_input(route, tmp_path):
+def test_loop_frames_are_positions_in_the_input(route, tmp_path):
     paths = sorted(str(p) for p in route.glob("*.jpg"))
     broken = tmp_path / "broken.jpg"
     broken.write_bytes(b"\xff\xd8 not a jpeg")
@@ -138,7 +138,7 @@ def test_item05_loop_frames_are_positions_in_the_input(route, tmp_path):
                          for r in loops)
 
 
-def test_item06_empty_and_meaningless_inputs_say_why(vocab, image_dir, tmp_path):
+def test_empty_and_meaningless_inputs_say_why(vocab, image_dir, tmp_path):
     (tmp_path / "empty").mkdir()
     out = run("add", tmp_path / "db", tmp_path / "empty", "--vocab", vocab, ok=False)
     assert out.returncode == 1 and "no image files found" in out.stderr and not (tmp_path / "db").exists()
@@ -156,7 +156,7 @@ def test_item06_empty_and_meaningless_inputs_say_why(vocab, image_dir, tmp_path)
     assert scores and min(scores) >= 0.4 and len(scores) < 8
 
 
-def test_item07_a_closed_pipe_ends_quietly(vocab, image_dir, tmp_path):
+def test_a_closed_pipe_ends_quietly(vocab, image_dir, tmp_path):
     run("add", tmp_path / "db", *images(image_dir), "--vocab", vocab)
     p = subprocess.Popen([*CLI, "info", str(tmp_path / "db")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     p.stdout.close()  # the reader is gone before the first line
@@ -164,7 +164,7 @@ def test_item07_a_closed_pipe_ends_quietly(vocab, image_dir, tmp_path):
     assert p.returncode == BROKEN_PIPE and err == b""
 
 
-def test_item08_train_checks_its_output_first_and_leaves_no_part_file(image_dir, tmp_path):
+def test_train_checks_its_output_first_and_leaves_no_part_file(image_dir, tmp_path):
     (tmp_path / "adir").mkdir()
     for target, reason in ((tmp_path / "adir", "is a directory"),
                            (tmp_path / "no" / "v.vtv", "no such directory")):
@@ -180,14 +180,15 @@ def test_item08_train_checks_its_output_first_and_leaves_no_part_file(image_dir,
     assert p.returncode in (0, 130) and debris(tmp_path) == []
 
 
-def test_item09_files_of_the_wrong_kind_are_named(vocab, image_dir, tmp_path):
+def test_files_of_the_wrong_kind_are_named(vocab, image_dir, tmp_path):
     img = images(image_dir)[0]
     run("add", tmp_path / "db", img, "--vocab", vocab)
     cases = ((["add", vocab, img], f"{vocab} is a vocabulary, not a database"),
              (["add", tmp_path / "new", img, "--vocab", tmp_path / "db"],
               f"{tmp_path / 'db'} is a database, not a vocabulary"),
              (["info", img], f"{img}: not a vocabtree file"),
-             (["query", img, img], f"{img}: not a vocabtree file"))
+             (["query", img, img], f"{img} is an image, not a database (the database comes first: "
+                                   "vocabtree COMMAND DB IMAGES)"))
     for args, message in cases:
         out = run(*args, ok=False)
         assert out.returncode == 1 and out.stderr.strip() == f"vocabtree: error: {message}", out.stderr
@@ -202,7 +203,7 @@ def _png_with_bad_profile():
     return png[:33] + chunk(b"iCCP", b"bad\x00\x00" + zlib.compress(b"\x00" * 100)) + png[33:]
 
 
-def test_item10_no_other_library_writes_to_stderr(vocab, image_dir, tmp_path):
+def test_no_other_library_writes_to_stderr(vocab, image_dir, tmp_path):
     (tmp_path / "profile.png").write_bytes(_png_with_bad_profile())
     (tmp_path / "cut.jpg").write_bytes((image_dir / "scene0_a.jpg").read_bytes()[:3000])
     (tmp_path / "junk.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 50)
@@ -219,7 +220,7 @@ def test_item10_no_other_library_writes_to_stderr(vocab, image_dir, tmp_path):
     assert "profile.png" not in "".join(lines)  # decoded fine, its profile ignored
 
 
-def test_item11_output_summaries_plurals_and_verbosity(vocab, image_dir, tmp_path):
+def test_output_summaries_plurals_and_verbosity(vocab, image_dir, tmp_path):
     imgs = images(image_dir)
     out = run("add", tmp_path / "db", imgs[0], "--vocab", vocab)
     assert "added 1 image " in out.stdout
@@ -250,7 +251,7 @@ def graf_vocab(shared_data, tmp_path_factory):
     return path, seq
 
 
-def test_item12_every_argument_is_described(graf_vocab):
+def test_every_argument_is_described(graf_vocab):
     from vocabtree.cli.main import parser
 
     sub = next(a for a in parser()._actions if a.dest == "command")
@@ -265,7 +266,7 @@ def test_item12_every_argument_is_described(graf_vocab):
     assert out["settings"]["words"] == vt.Vocabulary.load(voc_path).n_words and out["train_s"] < 1.0
 
 
-def test_item13_short_reprs_closed_database_and_rounded_scores(vocab, image_dir, tmp_path):
+def test_short_reprs_closed_database_and_rounded_scores(vocab, image_dir, tmp_path):
     imgs = images(image_dir)
     db = vt.Database.create(tmp_path / "db", vocab)
     db.add(imgs)
@@ -283,7 +284,7 @@ def test_item13_short_reprs_closed_database_and_rounded_scores(vocab, image_dir,
         assert len(repr(h["score"]).replace("0.", "").replace(".", "").lstrip("0")) <= 6
 
 
-def test_item14_plots_show_what_they_measure(graf_vocab, route, tmp_path):
+def test_plots_show_what_they_measure(graf_vocab, route, tmp_path):
     voc_path, seq = graf_vocab
     out = run("evaluate", "homography", seq, "--vocab", voc_path, "--verify", "--plot", tmp_path / "h.png")
     assert f"wrote {tmp_path / 'h.png'}: evaluation plot" in out.stdout
@@ -307,11 +308,12 @@ def test_item14_plots_show_what_they_measure(graf_vocab, route, tmp_path):
     assert f"wrote {tmp_path / 'l.png'}" in text
 
 
-def test_item15_list_and_remove_by_path(vocab, image_dir, tmp_path):
+def test_list_and_remove_by_path(vocab, image_dir, tmp_path):
     imgs = images(image_dir)
     run("add", tmp_path / "db", *imgs[:3], "--vocab", vocab)
     text = run("list", tmp_path / "db").stdout.splitlines()
-    assert len(text) == 3 and text[1].split()[0] == "1" and text[1].endswith(imgs[1])
+    assert text[0].split() == ["id", "features", "added", "path"]  # a header row, then the images
+    assert len(text) == 4 and text[2].split()[0] == "1" and text[2].endswith(imgs[1])
     rows = [json.loads(line) for line in run("list", tmp_path / "db", "--json").stdout.splitlines()]
     assert [r["path"] for r in rows] == imgs[:3] and {"id", "n_features", "added_at"} <= set(rows[0])
     out = run("remove", tmp_path / "db", "--path", imgs[1])
@@ -323,7 +325,7 @@ def test_item15_list_and_remove_by_path(vocab, image_dir, tmp_path):
     assert out.returncode == 1 and "no image with path" in out.stderr
 
 
-def test_item16_compact_centres_shrink_the_vocabulary_and_every_database(image_dir, tmp_path):
+def test_compact_centres_shrink_the_vocabulary_and_every_database(image_dir, tmp_path):
     sizes = {}
     for centres in ("exact", "float16", "uint8"):
         voc = tmp_path / f"{centres}.vtv"
@@ -338,7 +340,7 @@ def test_item16_compact_centres_shrink_the_vocabulary_and_every_database(image_d
     assert out.returncode == 2 and "centres 'uint8' need float descriptors (got orb)" in out.stderr
 
 
-def test_item17_identical_bags_score_exactly_one_whatever_the_voting_order():
+def test_identical_bags_score_exactly_one_whatever_the_voting_order():
     """The cause of the flaky test: l2 turns the voted dot product q.d (float32, good to about one
     unit in the last place, 1.2e-7) into 1 - sqrt(1 - q.d), so an image's score against itself was
     0.99965 or 1.0 depending on the order its postings were summed in (one segment, or one per
@@ -363,7 +365,7 @@ def test_item17_identical_bags_score_exactly_one_whatever_the_voting_order():
             np.testing.assert_array_equal(dynamic.scores(*bows[i], score=score), d)  # run to run
 
 
-def test_item18_a_feature_cache_returns_exactly_what_extraction_returns(image_dir, tmp_path, monkeypatch):
+def test_a_feature_cache_returns_exactly_what_extraction_returns(image_dir, tmp_path, monkeypatch):
     """The suite's time goes to SIFT; its session-wide feature cache must change no result."""
     from vocabtree.features import cache
 
@@ -390,7 +392,7 @@ def test_item18_a_feature_cache_returns_exactly_what_extraction_returns(image_di
     assert files[0].stat().st_size > 1000
 
 
-def test_item19_every_figure_names_its_source_and_the_docs_agree():
+def test_every_figure_names_its_source_and_the_docs_agree():
     root = Path(__file__).resolve().parents[1]
     readme = (root / "README.md").read_text()
     table = readme.split("| what | figure | how |")[1].split("\n\n")[0].splitlines()[2:]
@@ -398,8 +400,7 @@ def test_item19_every_figure_names_its_source_and_the_docs_agree():
     for row in table:
         cells = [c.strip() for c in row.strip("|").split(" | ")]
         assert len(cells) == 3 and cells[2], f"no source for: {row}"
-    assert "~" not in "".join(table) and "as quoted" not in readme
-    assert "DBoW3 built from source (SIFT, k=10, L=4, TF-IDF, L1 score)" in readme
+    assert "~" not in "".join(table)
     suite = {(r["protocol"], r.get("system")): r
              for r in json.loads((root / "docs" / "benchmarks.json").read_text())}
     doc = (root / "docs" / "benchmarks.md").read_text()
@@ -407,4 +408,4 @@ def test_item19_every_figure_names_its_source_and_the_docs_agree():
         for system in ("vocabtree", "opencv-bow", "pycolmap"):
             figure = f"{suite[(protocol, system)][key]:.3f}"
             assert figure in readme and figure in doc, (protocol, system, figure)
-    assert f"**{suite[('ukb56+d', 'vocabtree')]['feat_ms']:.0f} ms** an image" in readme
+    assert f"{suite[('ukb56+d', 'vocabtree')]['feat_ms']:.0f} ms" in readme

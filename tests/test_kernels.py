@@ -67,7 +67,7 @@ def _random_tree(width: int, seed: int):
 def test_descend_matches_reference(width):
     x, voc = _random_tree(width, 2)
     q = x[:200]
-    got = voc.quantize(q)
+    got = voc.quantize(q, beam=1)
     want = reference.descend(q, voc.centres, voc.first_child, voc.n_children, voc.word_of)
     np.testing.assert_array_equal(got, want)
     assert got.min() >= 0 and got.max() < voc.n_words
@@ -174,8 +174,9 @@ def test_vote_matches_reference(kind, use_count):
 def test_beam_descent_matches_reference(width):
     x, voc = _random_tree(width, 4)
     q = x[:150]
-    np.testing.assert_array_equal(voc.quantize(q, beam=1), voc.quantize(q))  # beam 1 is greedy
-    for beam in (2, 5):
+    greedy = reference.descend(q, voc.centres, voc.first_child, voc.n_children, voc.word_of)
+    np.testing.assert_array_equal(voc.quantize(q, beam=1), greedy)  # beam 1 is greedy
+    for beam in (2, 3, 5):
         want = reference.descend_beam(q, voc.centres, voc.first_child, voc.n_children, voc.word_of, beam)
         np.testing.assert_array_equal(voc.quantize(q, beam=beam), want)
     # a beam as wide as the tree finds the nearest leaf centre exactly

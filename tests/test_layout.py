@@ -29,7 +29,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "vocabtree"
 LAYERS = [
     {"errors"},
     {"config"},
-    {"kernels", "progress"},
+    {"kernels", "progress", "versions"},
     {"features", "storage", "index"},
     {"vocab", "verify"},
     {"database"},

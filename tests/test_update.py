@@ -80,19 +80,35 @@ def _update(db_path) -> subprocess.Popen:
                              str(db_path), "--depth", "4"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
+def _answers(db_path, probe) -> tuple[str, list]:
+    with Database.open(db_path) as db:
+        return db.vocabulary_digest, [(h.id, round(h.score, 6)) for h in db.query(probe, top=5)]
+
+
 def test_queries_succeed_during_the_update_and_kill_9_keeps_the_database(foreign_db, shared_data, tmp_path):
+    """Killed at any point, an update leaves the old answers, or (once it committed) the new ones
+    of an update run to its end: never a mixture."""
     db_path = tmp_path / "db"
     shutil.copytree(foreign_db / "db", db_path)
     probe = shared_data / "ukbench56" / "images" / UKB[9]
-    with Database.open(db_path) as db:
-        expected = [(h.id, round(h.score, 6)) for h in db.query(probe, top=5)]
-    for delay in (0.4, 1.2, 2.0):  # into the sampling, the training, the re-quantisation
+    old = _answers(db_path, probe)
+    done = tmp_path / "done"
+    shutil.copytree(foreign_db / "db", done)
+    t0 = time.monotonic()
+    assert _update(done).wait() == 0
+    took = time.monotonic() - t0
+    new = _answers(done, probe)
+    assert new[0] != old[0]
+    for share in (0.15, 0.45, 0.75):  # into the sampling, the training, the re-quantisation
         proc = _update(db_path)
-        time.sleep(delay)
+        time.sleep(share * took)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-        with Database.open(db_path) as db:
-            assert [(h.id, round(h.score, 6)) for h in db.query(probe, top=5)] == expected, delay
+        got = _answers(db_path, probe)
+        assert got in (old, new), share
+        if got == new:  # it had committed: start again from the old state
+            shutil.rmtree(db_path)
+            shutil.copytree(foreign_db / "db", db_path)
     with Database.open(db_path, writable=True) as db:  # a writer clears what the kills left
         gen = db._st.generation
         named = set(gen["segments"]) | {gen["state"]} | db._st.catalog.keypoint_files()

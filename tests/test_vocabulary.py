@@ -162,8 +162,8 @@ def test_compact_centres_descend_as_their_reference(centres, tmp_path):
     again = Vocabulary.load(tmp_path / "v.vtv")
     assert again.info()["centres"] == centres and again.digest == voc.digest
     want = reference.descend(x, voc.centres.astype(np.float32), voc.first_child, voc.n_children, voc.word_of)
-    np.testing.assert_array_equal(voc.quantize(x), want)
-    np.testing.assert_array_equal(again.quantize(x), want)
+    np.testing.assert_array_equal(voc.quantize(x, beam=1), want)
+    np.testing.assert_array_equal(again.quantize(x, beam=1), want)
     exact = (tmp_path / "v.vtv").stat().st_size
     Vocabulary.train([x], TreeConfig(branching=4, depth=3)).save(tmp_path / "e.vtv")
     assert exact < (tmp_path / "e.vtv").stat().st_size

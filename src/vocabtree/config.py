@@ -8,6 +8,11 @@ new object (``dataclasses.replace(config, top=5)``), which validates again.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
+import numbers
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -24,12 +29,101 @@ CENTRES = ("exact", "float16", "uint8")
 #: with SIFT's own tolerance of about 45° either way, this covers views 45–70° off the axis.
 AFFINE_TILT = 2.0
 
+#: Largest image id, seed or count: SQLite's and NumPy's int64.
+INT64_MAX = 2**63 - 1
+#: Largest random seed (NumPy's legacy generators and numba take 32 bits).
+SEED_MAX = 2**32 - 1
+#: Most images in one page of the service's catalogue.
+PAGE_MAX = 1000
+#: Most affine views of a query (ASIFT's tilt 2 needs about 5; each view is one more extraction).
+AFFINE_VIEWS_MAX = 32
+
 C = TypeVar("C")
+T = TypeVar("T")
 
 
 def _need(ok: bool, message: str) -> None:
     if not ok:
         raise ParameterError(message)
+
+
+def rule(default: T, lo: float | None = None, hi: float | None = None) -> T:
+    """A config field with default ``default`` whose values must lie in ``[lo, hi]`` (None: no
+    bound): the one range rule of that setting, checked at construction and by the CLI's parser
+    (:func:`check`)."""
+    return field(default=default, metadata={"range": (lo, hi)})  # type: ignore[return-value]
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _kinds(hint: Any) -> tuple[Any, ...]:
+    """The alternatives of a type hint (``int | None`` -> int, NoneType)."""
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        return typing.get_args(hint)
+    return (hint,)
+
+
+def _of_kind(value: Any, kind: Any) -> bool:
+    if kind is type(None):
+        return value is None
+    if kind is bool:
+        return isinstance(value, bool) or type(value).__name__ == "bool_"  # NumPy's too
+    if kind is int:
+        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if kind is float:
+        return isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if typing.get_origin(kind) is tuple:
+        inner = typing.get_args(kind)[0]
+        return isinstance(value, tuple) and all(_of_kind(v, inner) for v in value)
+    return isinstance(value, kind)
+
+
+def _kind_name(kinds: tuple[Any, ...]) -> str:
+    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
+             type(None): "none"}
+    return " or ".join(names.get(k, getattr(k, "__name__", str(k))) for k in kinds)
+
+
+def check(cls: type, name: str, value: Any) -> None:
+    """Raise :class:`ParameterError` unless ``value`` is of field ``name``'s type and within its
+    :func:`rule` (floats must also be finite)."""
+    kinds = _kinds(_hints(cls)[name])
+    if not any(_of_kind(value, k) for k in kinds):
+        raise ParameterError(f"{name} must be {_kind_name(kinds)} (got {value!r})")
+    if value is None or not isinstance(value, numbers.Real):
+        return
+    if not math.isfinite(value):
+        raise ParameterError(f"{name} must be a finite number (got {value})")
+    lo, hi = cls.__dataclass_fields__[name].metadata.get("range", (None, None))
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        hi = None if hi == INT64_MAX else hi  # "in 1..9223372036854775807" says nothing more
+        want = f"in {_shown(lo)}..{_shown(hi)}" if lo is not None and hi is not None else \
+            f">= {_shown(lo)}" if lo is not None else f"<= {_shown(hi)}"
+        raise ParameterError(f"{name} must be {want} (got {_shown(value)})")
+
+
+def _shown(x: float) -> str:
+    return str(int(x)) if isinstance(x, numbers.Integral) else f"{x:g}"
+
+
+def kind_of_field(cls: type, name: str) -> Any:
+    """The type of field ``name`` without its ``None`` (``int | None`` -> int)."""
+    kinds = [k for k in _kinds(_hints(cls)[name]) if k is not type(None)]
+    return kinds[0] if len(kinds) == 1 else None
+
+
+def rule_of(cls: type, name: str) -> tuple[float | None, float | None]:
+    """The ``(lo, hi)`` range of field ``name`` (None: unbounded), e.g. for HTTP parameters."""
+    return cls.__dataclass_fields__[name].metadata.get("range", (None, None))
+
+
+def _checked(config: object) -> None:
+    """Check every field of a config object against its type and rule."""
+    for f in dataclasses.fields(config):  # type: ignore[arg-type]
+        check(type(config), f.name, getattr(config, f.name))
 
 
 def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -68,18 +162,17 @@ class FeatureConfig:
     """
 
     kind: str = "sift"
-    max_features: int = 1000
-    max_side: int = 1024
-    min_side: int = 640
-    max_pixels: int = 100_000_000
-    grid: int = 4
+    max_features: int = rule(1000, 1, 1_000_000)
+    max_side: int = rule(1024, 1, 65_536)
+    min_side: int = rule(640, 1, 65_536)
+    max_pixels: int = rule(100_000_000, 1, INT64_MAX)
+    grid: int = rule(4, 0, 64)
 
     def __post_init__(self) -> None:
+        _checked(self)
         _choice("feature", self.kind, FEATURE_KINDS)
-        _need(self.max_features >= 1 and 1 <= self.min_side <= self.max_side,
-              "need max_features >= 1 and 1 <= min_side <= max_side "
-              f"(got {self.max_features}, {self.min_side}, {self.max_side})")
-        _need(self.max_pixels >= 1 and self.grid >= 0, "need max_pixels >= 1 and grid >= 0")
+        _need(self.min_side <= self.max_side,
+              f"need min_side <= max_side (got {self.min_side}, {self.max_side})")
 
     @property
     def binary(self) -> bool:
@@ -104,19 +197,17 @@ class TreeConfig:
     rounding costs.
     """
 
-    branching: int = 10
-    depth: int = 6
-    sample: int = 1_000_000
-    max_iter: int = 25
-    tol: float = 1e-4
-    seed: int = 0
+    branching: int = rule(10, 2, 1024)
+    depth: int = rule(6, 1, 12)
+    sample: int = rule(1_000_000, 2, INT64_MAX)
+    max_iter: int = rule(25, 1, 10_000)
+    tol: float = rule(1e-4, 0)
+    seed: int = rule(0, 0, SEED_MAX)
     centres: str = "exact"
 
     def __post_init__(self) -> None:
-        _need(self.branching >= 2, f"branching must be >= 2 (got {self.branching})")
-        _need(1 <= self.depth <= 12, f"depth must be in 1..12 (got {self.depth})")
+        _checked(self)
         _need(self.sample >= self.branching, f"sample must be >= branching (got {self.sample})")
-        _need(self.max_iter >= 1 and self.tol >= 0, "need max_iter >= 1 and tol >= 0")
         _choice("centres", self.centres, CENTRES)
 
 
@@ -133,14 +224,13 @@ class IndexConfig:
 
     weighting: str = "tf-idf"
     score: str = "l1"
-    score_levels: int = 4
-    beam: int = 3
+    score_levels: int = rule(4, 1, 12)
+    beam: int = rule(3, 1, 64)
 
     def __post_init__(self) -> None:
+        _checked(self)
         _choice("weighting", self.weighting, WEIGHTINGS)
         _choice("score", self.score, SCORES)
-        _need(1 <= self.score_levels <= 12, f"score_levels must be in 1..12 (got {self.score_levels})")
-        _need(1 <= self.beam <= 64, f"beam must be in 1..64 (got {self.beam})")
 
 
 @dataclass(frozen=True)
@@ -164,38 +254,31 @@ class VerifyConfig:
     the inliers of the query's candidates, at most ``contrast_cap`` (0: no such rule).
     """
 
-    ratio: float = 0.9
-    match_levels: int = 4
-    threshold: float = 4.0
-    threshold_fundamental: float = 2.0
-    min_inliers: int = 12
-    min_inliers_fundamental: int = 15
-    min_share_fundamental: float = 0.2
-    planar_ratio: float = 0.7
-    max_iters: int = 500
-    confidence: float = 0.999
-    shape_rotation: float = 30.0
-    shape_scale: float = 2.0
-    hypothesis_tolerance: float = 32.0
-    max_hypotheses: int = 300
-    min_consensus: int = 6
-    contrast: float = 2.0
-    contrast_cap: int = 30
+    ratio: float = rule(0.9, 0, 1)
+    match_levels: int = rule(4, 0, 12)
+    threshold: float = rule(4.0, 0)
+    threshold_fundamental: float = rule(2.0, 0)
+    min_inliers: int = rule(12, 4, 1_000_000)
+    min_inliers_fundamental: int = rule(15, 8, 1_000_000)
+    min_share_fundamental: float = rule(0.2, 0, 1)
+    planar_ratio: float = rule(0.7, 0, 1)
+    max_iters: int = rule(500, 1, 1_000_000)
+    confidence: float = rule(0.999, 0, 1)
+    shape_rotation: float = rule(30.0, 0, 180)
+    shape_scale: float = rule(2.0, 1)
+    hypothesis_tolerance: float = rule(32.0, 0)
+    max_hypotheses: int = rule(300, 1, 1_000_000)
+    min_consensus: int = rule(6, 1, 1_000_000)
+    contrast: float = rule(2.0, 0)
+    contrast_cap: int = rule(30, 0, 1_000_000)
 
     def __post_init__(self) -> None:
-        _need(0 < self.planar_ratio <= 1, f"planar_ratio must be in (0, 1] (got {self.planar_ratio})")
-        _need(0 < self.ratio <= 1, f"ratio must be in (0, 1] (got {self.ratio})")
-        _need(self.match_levels >= 0, f"match_levels must be >= 0 (got {self.match_levels})")
+        _checked(self)
+        _need(self.planar_ratio > 0 and self.ratio > 0, "need planar_ratio > 0 and ratio > 0")
         _need(self.threshold > 0 and self.threshold_fundamental > 0, "thresholds must be > 0")
-        _need(self.min_inliers >= 4 and self.min_inliers_fundamental >= 8,
-              "need min_inliers >= 4 and min_inliers_fundamental >= 8")
-        _need(0 <= self.min_share_fundamental <= 1, "min_share_fundamental must be in [0, 1]")
-        _need(self.max_iters >= 1 and 0 < self.confidence < 1, "need max_iters >= 1, 0 < confidence < 1")
-        _need(0 < self.shape_rotation <= 180 and self.shape_scale > 1,
-              "need 0 < shape_rotation <= 180 and shape_scale > 1")
-        _need(self.hypothesis_tolerance > 0 and self.max_hypotheses >= 1 and self.min_consensus >= 1,
-              "need hypothesis_tolerance > 0, max_hypotheses >= 1 and min_consensus >= 1")
-        _need(self.contrast >= 0 and self.contrast_cap >= 0, "need contrast >= 0 and contrast_cap >= 0")
+        _need(0 < self.confidence < 1, f"confidence must be strictly between 0 and 1 (got {self.confidence})")
+        _need(self.shape_rotation > 0 and self.shape_scale > 1, "need shape_rotation > 0 and shape_scale > 1")
+        _need(self.hypothesis_tolerance > 0, "hypothesis_tolerance must be > 0")
 
 
 @dataclass(frozen=True)
@@ -211,17 +294,15 @@ class EmbeddingConfig:
     signatures differ in at most ``max_distance`` bits, weighted ``exp(-h^2 / sigma^2)``.
     """
 
-    bits: int = 64
-    level_nodes: int = 10_000
-    seed: int = 20080
-    max_distance: int = 28
-    sigma: float = 16.0
+    bits: int = rule(64, 64, 64)
+    level_nodes: int = rule(10_000, 2, INT64_MAX)
+    seed: int = rule(20080, 0, SEED_MAX)
+    max_distance: int = rule(28, 0, 64)
+    sigma: float = rule(16.0, 0)
 
     def __post_init__(self) -> None:
-        _need(self.bits == 64, f"bits must be 64 (got {self.bits})")
-        _need(self.level_nodes >= 2, f"level_nodes must be >= 2 (got {self.level_nodes})")
-        _need(0 <= self.max_distance <= self.bits and self.sigma > 0,
-              "need 0 <= max_distance <= bits and sigma > 0")
+        _checked(self)
+        _need(self.sigma > 0, f"sigma must be > 0 (got {self.sigma})")
 
 
 @dataclass(frozen=True)
@@ -244,44 +325,39 @@ class QueryConfig:
     off); the query must then be an image, not :class:`Features` without views.
     """
 
-    top: int = 10
+    top: int = rule(10, 1, INT64_MAX)
     score: str | None = None
-    stop_words: int = 0
+    stop_words: int = rule(0, 0, INT64_MAX)
     min_score: float | None = None
-    max_id: int | None = None
+    max_id: int | None = rule(None, None, INT64_MAX)
     verify: bool = True
-    verify_top: int = 20
+    verify_top: int = rule(20, 1, 100_000)
     verify_config: VerifyConfig = field(default_factory=VerifyConfig)
-    expand: int = 5
-    embed_top: int = 100
-    embed_weight: float = 0.25
-    affine_views: int = 0
+    expand: int = rule(5, 0, 1000)
+    embed_top: int = rule(100, 0, 1_000_000)
+    embed_weight: float = rule(0.25, 0)
+    affine_views: int = rule(0, 0, AFFINE_VIEWS_MAX)
 
     def __post_init__(self) -> None:
-        _need(self.embed_top >= 0 and self.embed_weight >= 0, "need embed_top >= 0 and embed_weight >= 0")
-        _need(self.affine_views >= 0, f"affine_views must be >= 0 (got {self.affine_views})")
-        _need(self.top >= 1, f"top must be >= 1 (got {self.top})")
+        _checked(self)
         if self.score is not None:
             _choice("score", self.score, SCORES)
-        _need(self.stop_words >= 0, f"stop_words must be >= 0 (got {self.stop_words})")
-        _need(self.verify_top >= 1, f"verify_top must be >= 1 (got {self.verify_top})")
-        _need(self.expand >= 0, f"expand must be >= 0 (got {self.expand})")
 
 
 @dataclass(frozen=True)
 class AddConfig:
     """Adding images. batch_size: images per atomic commit (a killed add keeps its finished
     batches). workers: threads that extract features (None: one per core). wait: seconds a writer
-    waits for another writer's lock before giving up (0: give up at once)."""
+    waits for another writer's lock before giving up (0: give up at once). shards: an add that
+    creates its database makes it of this many shards (None: one plain database)."""
 
-    batch_size: int = 256
-    workers: int | None = None
-    wait: float = 0.0
+    batch_size: int = rule(256, 1, 1_000_000)
+    workers: int | None = rule(None, 1, 4096)
+    wait: float = rule(0.0, 0)
+    shards: int | None = rule(None, 1, 1024)
 
     def __post_init__(self) -> None:
-        _need(self.batch_size >= 1, f"batch_size must be >= 1 (got {self.batch_size})")
-        _need(self.workers is None or self.workers >= 1, f"workers must be >= 1 (got {self.workers})")
-        _need(self.wait >= 0, f"wait must be >= 0 seconds (got {self.wait})")
+        _checked(self)
 
 
 @dataclass(frozen=True)
@@ -290,13 +366,13 @@ class PairsConfig:
     directed: one line per (image, neighbour), else each unordered pair once. query: how each
     image queries the others (its ``top`` is ``top`` + 1: the image itself is left out)."""
 
-    top: int = 20
+    top: int = rule(20, 1, 1_000_000)
     directed: bool = False
     #: verification is asked for (``--verify``): a pair list feeds a matcher that verifies anyway
     query: QueryConfig = field(default_factory=lambda: QueryConfig(verify=False))
 
     def __post_init__(self) -> None:
-        _need(self.top >= 1, f"top must be >= 1 (got {self.top})")
+        _checked(self)
 
 
 #: Verification of a loop candidate. The sequence evidence has already picked the place, so the
@@ -335,24 +411,22 @@ class FabMapConfig:
     swamps the motion prior (the corridor's measured choices: docs/loops.md).
     """
 
-    max_words: int = 12000
-    p_detect: float = 0.39
-    p_false: float = 0.05
-    p_new: float = 0.05
-    motion: float = 0.99
-    min_p: float = 0.06
+    max_words: int = rule(12000, 2, INT64_MAX)
+    p_detect: float = rule(0.39, 0, 1)
+    p_false: float = rule(0.05, 0, 1)
+    p_new: float = rule(0.05, 0, 1)
+    motion: float = rule(0.99, 0, 1)
+    min_p: float = rule(0.06, 0, 1)
     new_place: str = "sampling"
-    smoothing: float = 0.5
-    temperature: float = 70.0
+    smoothing: float = rule(0.5, 0)
+    temperature: float = rule(70.0, 0)
 
     def __post_init__(self) -> None:
-        _need(self.max_words >= 2, f"max_words must be >= 2 (got {self.max_words})")
+        _checked(self)
         _need(0 < self.p_false < self.p_detect < 1, "need 0 < p_false < p_detect < 1")
-        _need(0 < self.p_new < 1 and 0 <= self.motion <= 1 and 0 < self.min_p <= 1,
-              "need 0 < p_new < 1, 0 <= motion <= 1 and 0 < min_p <= 1")
+        _need(0 < self.p_new < 1 and self.min_p > 0, "need 0 < p_new < 1 and min_p > 0")
         _choice("new-place model", self.new_place, NEW_PLACE)
-        _need(self.smoothing > 0, f"smoothing must be > 0 (got {self.smoothing})")
-        _need(self.temperature > 0, f"temperature must be > 0 (got {self.temperature})")
+        _need(self.smoothing > 0 and self.temperature > 0, "need smoothing > 0 and temperature > 0")
 
 
 @dataclass(frozen=True)
@@ -380,33 +454,26 @@ class LoopConfig:
     None: by the score alone.
     """
 
-    exclude_recent: int = 40
-    sequence: int = 20
+    exclude_recent: int = rule(40, 1, INT64_MAX)
+    sequence: int = rule(20, 1, 100_000)
     velocities: tuple[float, ...] = (1.0,)
     min_score: float = 1.4
-    min_ratio: float = 0.5
-    consistency: int = 3
-    island_gap: int = 3
-    continuity: int = 20
-    train_frames: int = 100
-    every: int = 1
+    min_ratio: float = rule(0.5, 0)
+    consistency: int = rule(3, 1, 100_000)
+    island_gap: int = rule(3, 0, 100_000)
+    continuity: int = rule(20, 0, INT64_MAX)
+    train_frames: int = rule(100, 1, INT64_MAX)
+    every: int = rule(1, 1, INT64_MAX)
     verify: VerifyConfig | None = None
     method: str = "default"
     fabmap: FabMapConfig = field(default_factory=FabMapConfig)
-    embed_weight: float | None = 1.0
+    embed_weight: float | None = rule(1.0, 0)
 
     def __post_init__(self) -> None:
+        _checked(self)
         _choice("loop method", self.method, LOOP_METHODS)
-        _need(self.embed_weight is None or self.embed_weight >= 0,
-              f"embed_weight must be >= 0 (got {self.embed_weight})")
-        _need(self.exclude_recent >= 1, f"exclude_recent must be >= 1 (got {self.exclude_recent})")
-        _need(self.sequence >= 1 and self.consistency >= 1 and self.island_gap >= 0,
-              "need sequence >= 1, consistency >= 1 and island_gap >= 0")
-        _need(self.continuity >= 0, f"continuity must be >= 0 (got {self.continuity})")
-        _need(bool(self.velocities) and all(v > 0 for v in self.velocities),
+        _need(bool(self.velocities) and all(math.isfinite(v) and v > 0 for v in self.velocities),
               f"velocities must be positive (got {self.velocities})")
-        _need(self.train_frames >= 1, f"train_frames must be >= 1 (got {self.train_frames})")
-        _need(self.every >= 1, f"every must be >= 1 (got {self.every})")
 
 
 @dataclass(frozen=True)
@@ -423,19 +490,27 @@ class ServeConfig:
     """
 
     host: str = "127.0.0.1"
-    port: int = 8000
-    max_upload_mb: float = 20.0
-    write_wait: float = 2.0
-    retry_after: int = 5
-    thumbnail_side: int = 256
-    workers: int | None = None
-    page_size: int = 100
+    port: int = rule(8000, 0, 65535)
+    max_upload_mb: float = rule(20.0, 0, 1_000_000)
+    write_wait: float = rule(2.0, 0)
+    retry_after: int = rule(5, 1, 86_400)
+    thumbnail_side: int = rule(256, 16, 4096)
+    workers: int | None = rule(None, 1, 4096)
+    page_size: int = rule(100, 1, PAGE_MAX)
 
     def __post_init__(self) -> None:
-        _need(0 <= self.port <= 65535, f"port must be in 0..65535 (got {self.port})")
+        _checked(self)
         _need(self.max_upload_mb > 0, f"max_upload_mb must be > 0 (got {self.max_upload_mb})")
-        _need(self.write_wait >= 0 and self.retry_after >= 1, "need write_wait >= 0 and retry_after >= 1")
-        _need(16 <= self.thumbnail_side <= 4096,
-              f"thumbnail_side must be in 16..4096 (got {self.thumbnail_side})")
-        _need(self.workers is None or self.workers >= 1, f"workers must be >= 1 (got {self.workers})")
-        _need(1 <= self.page_size <= 1000, f"page_size must be in 1..1000 (got {self.page_size})")
+
+
+@dataclass(frozen=True)
+class ListConfig:
+    """A page of a database's catalogue, by id (``vocabtree list``, ``GET /api/images``).
+    offset: images skipped; limit: images listed at most (None: all; the service caps it at
+    :data:`PAGE_MAX`)."""
+
+    offset: int = rule(0, 0, INT64_MAX)
+    limit: int | None = rule(None, 1, INT64_MAX)
+
+    def __post_init__(self) -> None:
+        _checked(self)

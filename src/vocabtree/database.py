@@ -19,7 +19,7 @@ import numpy as np
 from .config import AddConfig, IndexConfig, QueryConfig, TreeConfig, VerifyConfig, default, from_dict, updated
 from .errors import Error, FormatError, ImageError, NotFound, ParameterError, ReadOnly, describe
 from .features import Extracted, Features, extract_many, extractor, work_scale
-from .features.decode import Upload, is_file, read_bytes, source_name
+from .features.decode import ImageSources, Upload, image_list, is_file, read_bytes, source_name
 from .features.views import View, extract_views
 from .index import InvertedFile, Segment, bag_of_words, top_k
 from .progress import progress
@@ -69,6 +69,19 @@ class Hit:
                         "model": None if v is None or v.model is None else
                         {"type": v.model, "matrix": np.asarray(v.matrix).tolist()}})
         return out
+
+
+def reranked(hits: Sequence[Hit]) -> list[str | None]:
+    """Why each hit ranks above a later one that scores more, or None where it does not:
+    ``"inliers"`` (verified: verified hits come first, by inliers) or ``"consensus"`` (tried and
+    not verified: ranked by score and spatial consensus, :mod:`vocabtree.verify.rerank`)."""
+    out: list[str | None] = []
+    best_after = -np.inf
+    for h in reversed(hits):
+        v = h.verification
+        out.append(None if h.score >= best_after or v is None else "inliers" if v.verified else "consensus")
+        best_after = max(best_after, h.score)
+    return out[::-1]
 
 
 @dataclass(repr=False)
@@ -343,6 +356,15 @@ class Database(ImageIndex):
             self._pool = None
         self._keypoint_files.clear()
 
+    def destroy(self) -> None:
+        """Delete this database from disk and close it (a writer only; an in-memory one is
+        just closed): what an ``add`` that created a database and indexed nothing does."""
+        if self._st.root is None:
+            self.close()
+            return
+        self._st.destroy()
+        self.close()
+
     def __enter__(self) -> Database:
         return self
 
@@ -449,7 +471,7 @@ class Database(ImageIndex):
 
     # ------------------------------------------------------------------ adding
 
-    def add(self, images: Iterable[str | os.PathLike | bytes | Upload], config: AddConfig | None = None, *,
+    def add(self, images: ImageSources, config: AddConfig | None = None, *,
             show_progress: bool | None = None, extract: Callable | None = None, **changes) -> AddReport:
         """Index images (paths or bytes). Bad files are skipped and reported, never fatal.
 
@@ -462,7 +484,7 @@ class Database(ImageIndex):
         """
         config = updated(config, AddConfig, changes)
         st = self._writable()
-        images = list(images)
+        images = image_list(images)
         report = AddReport()
         known: dict[str, int | str] = dict(st.catalog.hashes())
         # already indexed content is recognised by its hash before any decoding
@@ -936,7 +958,11 @@ def _with_signatures(kp: dict, voc: Vocabulary) -> dict:
 
 
 def _header(vocabulary: Vocabulary, config: IndexConfig) -> dict:
-    """A new database's header: its index settings, feature settings and vocabulary summary."""
+    """A new database's header: its index settings, feature settings and vocabulary summary.
+    Score levels beyond the tree's depth are refused (the default is capped on shallower trees)."""
+    if config.score_levels > max(vocabulary.depth, default(IndexConfig, "score_levels")):
+        raise ParameterError(f"score_levels {config.score_levels} is more than the vocabulary tree's "
+                             f"depth {vocabulary.depth}")
     return {
         "weighting": config.weighting,
         "score": config.score,

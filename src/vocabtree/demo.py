@@ -20,6 +20,7 @@ import numpy as np
 from .config import FeatureConfig, TreeConfig
 from .database import Database
 from .errors import Error
+from .features import decode, read_bytes
 from .vocab import Vocabulary
 
 PHOTOS = (
@@ -70,7 +71,7 @@ def make_views(work: Path, seed: int) -> tuple[list[str], list[tuple[str, str]]]
     rng = np.random.default_rng(seed)
     db_paths, queries = [], []
     for p in photos:
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        img = decode(read_bytes(p), p, colour=True)  # the package's decoder: libpng stays quiet
         dst = work / "database" / (p.stem + ".png")
         cv2.imwrite(str(dst), img)
         db_paths.append(str(dst))

@@ -90,6 +90,11 @@ def _draw_pairs(row: np.ndarray, v, query_xy: np.ndarray, rxy: np.ndarray, qs: f
         cv2.circle(row, b, 2, colour, -1)
 
 
+def check_plotting() -> None:
+    """Raise :class:`Error` now, before any work, when the plots could not be drawn (no matplotlib)."""
+    _pyplot()
+
+
 def _pyplot():
     try:
         import matplotlib

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 import time
-from contextlib import ExitStack
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 
 from ..config import SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
 from ..database import Database
@@ -32,15 +33,15 @@ def register(sub, common) -> None:
                    help="vocabulary file: required to create DB; an existing DB accepts only its own")
     for flag, name, what in FIXED:
         kw = {"choices": WEIGHTINGS if name == "weighting" else SCORES} if name in ("weighting", "score") \
-            else {"type": int, "metavar": "N"}
-        p.add_argument(flag, default=None, help=f"{what} of a new database (default "
-                       f"{shown(default(IndexConfig, name))}); fixed at creation, so an existing "
-                       "database refuses a different value", **kw)
+            else {"metavar": "N"}
+        option(p, flag, IndexConfig, name, f"{what} of a new database; fixed at creation, so an existing "
+               "database refuses a different value", default=None,
+               default_text=shown(default(IndexConfig, name)), **kw)
     option(p, "--batch-size", AddConfig, "batch_size", "images per atomic commit", metavar="N")
     option(p, "--wait", AddConfig, "wait", "seconds to wait for another process writing DB; 0: fail "
            "at once", metavar="SECONDS")
-    p.add_argument("--shards", type=int, metavar="K", help="create DB as K shards sharing the vocabulary "
-                   "(ids and scores stay global; fixed at creation) (default: one plain database)")
+    option(p, "--shards", AddConfig, "shards", "create DB as K shards sharing the vocabulary (ids and "
+           "scores stay global; fixed at creation)", default_text="one plain database", metavar="K")
     dask_option(p, "read, extract and quantise the images")
     p.set_defaults(run=run)
 
@@ -56,20 +57,32 @@ def _check_fixed(db: Database | ShardedDatabase, args: argparse.Namespace) -> No
                              f"{have}, which is fixed at creation")
 
 
+@contextmanager
+def _unless_empty(db: Database | ShardedDatabase, created: bool) -> Iterator[None]:
+    """Close ``db`` at the end; a database this run created is deleted when it holds no image
+    (every input skipped or refused): a run that indexed nothing leaves nothing behind."""
+    try:
+        yield
+    finally:
+        if created and len(db) == 0:
+            db.destroy()
+        else:
+            db.close()
+
+
 def run(args: argparse.Namespace) -> int:
     out = args.out
     paths = images_or_colmap(args, "add")
     if args.colmap:
         colmap.connect(args.colmap).close()  # a bad file is refused before a database is made
-    if kind_of(args.db) == "missing" and not args.vocab:
+    missing = kind_of(args.db) == "missing"
+    if missing and not args.vocab:
         raise Error(f"{args.db}: no such database; give --vocab VOCAB to create it")
     given = {name: getattr(args, name) for _, name, _ in FIXED if getattr(args, name) is not None}
-    if args.shards is not None and args.shards < 1:
-        raise ParameterError(f"--shards must be >= 1 (got {args.shards})")
     db = open_or_create(args.db, args.vocab, IndexConfig(**given), shards=args.shards, wait=args.wait)
     t0 = time.perf_counter()
     if args.colmap:
-        with db:
+        with _unless_empty(db, missing):
             _check_fixed(db, args)
             ids, known = colmap.add_from(db, args.colmap, AddConfig(batch_size=args.batch_size).batch_size,
                                          args.progress)
@@ -78,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
                  f"{time.perf_counter() - t0:.1f} s ({known} already indexed); {total} in all")
         return 0 if ids or known else 1
     with ExitStack() as stack:
-        stack.enter_context(db)
+        stack.enter_context(_unless_empty(db, missing))
         _check_fixed(db, args)
         extract = None
         if args.dask:
@@ -98,4 +111,6 @@ def run(args: argparse.Namespace) -> int:
         out.detail("\n".join(f"already indexed: {name} (image {i})" for name, i in rep.duplicates))
     for _name, reason in rep.skipped:
         out.warning(f"skipped: {reason}")
+    if missing and total == 0:
+        out.info(f"{args.db}: not created, since nothing was indexed")
     return 1 if rep.skipped or not (rep.ids or rep.duplicates) else 0

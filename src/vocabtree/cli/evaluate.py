@@ -7,13 +7,21 @@ import json
 from contextlib import ExitStack
 
 from .. import eval as ev
-from ..config import SCORES, FeatureConfig, IndexConfig, QueryConfig, TreeConfig, default
-from ..errors import ParameterError
+from ..config import (
+    CENTRES,
+    SCORES,
+    WEIGHTINGS,
+    AddConfig,
+    FeatureConfig,
+    IndexConfig,
+    QueryConfig,
+    TreeConfig,
+    default,
+)
 from ..viz import plot_evaluation
 from ..vocab import Vocabulary
 from .options import (
-    PICTURES,
-    check_output,
+    check_plot,
     dask_option,
     embed_config,
     embed_options,
@@ -66,6 +74,14 @@ def register(sub, common) -> None:
 def _shared_options(common: argparse.ArgumentParser) -> None:
     feature_options(common)
     tree_options(common)
+    option(common, "--sample", TreeConfig, "sample", "descriptors kept for training, sampled uniformly",
+           metavar="N")
+    option(common, "--max-iter", TreeConfig, "max_iter", "cap on Lloyd iterations per node", metavar="N")
+    option(common, "--centres", TreeConfig, "centres", "how float centres are stored (see train)",
+           choices=CENTRES)
+    option(common, "--weighting", IndexConfig, "weighting", "word weighting of the database",
+           choices=WEIGHTINGS)
+    option(common, "--batch-size", AddConfig, "batch_size", "images per atomic commit", metavar="N")
     option(common, "--top", QueryConfig, "top", "results listed per query in --json output (metrics use "
            "full rankings)", metavar="K")
     option(common, "--score", IndexConfig, "score", "score of the database", choices=SCORES)
@@ -87,8 +103,8 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
     common.add_argument("--plot", metavar="OUT.png",
                         help="plot: PR curve (vpr), rank and corner error per image (homography), "
                              "per-query AP (others); matplotlib")
-    common.add_argument("--shards", type=int, metavar="K",
-                        help="index the database images in K shards (default: one plain database)")
+    option(common, "--shards", AddConfig, "shards", "index the database images in K shards",
+           default_text="one plain database", metavar="K")
     dask_option(common, "extract the sample and the database images, and answer the queries,")
     common.add_argument("--vocab", metavar="VOCAB",
                         help="use this vocabulary instead of training one on the database images "
@@ -111,7 +127,7 @@ def _protocol(args: argparse.Namespace) -> ev.Protocol:
 
 def run(args: argparse.Namespace) -> int:
     if args.plot:
-        check_output(args.plot, "plot", PICTURES)
+        check_plot(args.plot)
     vocabulary = Vocabulary.load(args.vocab) if args.vocab else None
     protocol = _protocol(args)
     settings = ev.Settings(
@@ -119,12 +135,13 @@ def run(args: argparse.Namespace) -> int:
                                                                      max_features=args.max_features),
         tree=TreeConfig(branching=vocabulary.branching, depth=vocabulary.depth,
                         seed=vocabulary.meta.get("seed", args.seed)) if vocabulary else
-        TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed),
-        index=IndexConfig(score=args.score, score_levels=args.score_levels, beam=args.beam),
+        TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed, sample=args.sample,
+                   max_iter=args.max_iter, centres=args.centres),
+        index=IndexConfig(weighting=args.weighting, score=args.score, score_levels=args.score_levels,
+                          beam=args.beam),
+        add=AddConfig(batch_size=args.batch_size),
         query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top, expand=args.expand,
                           affine_views=args.affine_views, **embed_config(args)))
-    if args.shards is not None and args.shards < 1:
-        raise ParameterError(f"--shards must be >= 1 (got {args.shards})")
     with ExitStack() as stack:
         cluster = None
         if args.dask:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..errors import ParameterError
+from ..errors import Error, ParameterError
 from ..sharding import open_database
 from ..vocab import Vocabulary
 from .options import check_output
@@ -32,6 +32,9 @@ def run(args: argparse.Namespace) -> int:
         with open_database(args.database) as db:
             if db.vocabulary_digest != voc.digest:
                 raise ParameterError(f"{args.database} was built with another vocabulary than {args.vocab}")
+            if len(db) == 0:
+                raise Error(f"{args.database}: the database holds no images, so every word weight (idf) "
+                            "would be 0; add images first")
             weight = db.idf().astype("float64")
     voc.save_dbow(args.output, weight, args.compress)
     args.out.info(f"{args.output}: {voc.n_words} words, {voc.n_nodes - 1} nodes")

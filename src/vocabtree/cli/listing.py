@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from ..config import ListConfig
 from ..sharding import open_database
+from .options import option
 from .render import json_line
 
 
@@ -12,18 +14,24 @@ def register(sub, common) -> None:
     p = sub.add_parser("list", parents=[common], help="list a database's images (id, path, features, added)")
     p.add_argument("db", metavar="DB", help="database directory")
     p.add_argument("--json", action="store_true", help="one JSON object per image and line")
-    p.add_argument("--offset", type=int, default=0, metavar="N", help="skip the first N images (default 0)")
-    p.add_argument("--limit", type=int, default=None, metavar="N",
-                   help="list at most N images (default: all)")
+    option(p, "--offset", ListConfig, "offset", "skip the first N images", metavar="N")
+    option(p, "--limit", ListConfig, "limit", "list at most N images", default_text="all", metavar="N")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    page = ListConfig(offset=args.offset, limit=args.limit)
     with open_database(args.db) as db:
-        rows = db.list(offset=max(args.offset, 0), limit=args.limit)
+        total = len(db)
+        rows = db.list(offset=page.offset, limit=page.limit)
+    if total == 0:
+        args.out.warning(f"{args.db}: the database holds no images")
+        return 1
+    if not args.json and rows:
+        print(f"{'id':>7s}  {'features':>8s}  {'added':20s}  path")
     for r in rows:
         if args.json:
             json_line(r)
         else:
-            print(f"{r['id']:7d}  {r['n_features']:5d}  {r['added_at']}  {r['path']}")
+            print(f"{r['id']:7d}  {r['n_features']:8d}  {r['added_at']:20s}  {r['path']}")
     return 0

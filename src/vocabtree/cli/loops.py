@@ -20,6 +20,7 @@ from ..config import (
     FeatureConfig,
     LoopConfig,
     TreeConfig,
+    VerifyConfig,
     default,
 )
 from ..errors import Error, FormatError, describe
@@ -27,7 +28,7 @@ from ..features import frames_for
 from ..loops import FrameResult, detect
 from ..viz import plot_loops
 from ..vocab import Vocabulary
-from .options import PICTURES, check_output, option, shown
+from .options import check_plot, option, shown
 from .render import json_line, plural
 
 
@@ -59,10 +60,9 @@ def register(sub, common) -> None:
     option(p, "--embed-weight", LoopConfig, "embed_weight", "float descriptors: frames compared by "
            "(h + W s) / (1 + W) of their Hamming embedding similarity h and score s; 'none': by s alone",
            type=_weight, metavar="W")
-    p.add_argument("--min-inliers", type=int, metavar="N",
-                   help=f"inliers of the geometric check, either model (default {LOOP_VERIFY.min_inliers}; "
-                        "a fundamental matrix of binary features "
-                        f"{LOOP_VERIFY_BINARY.min_inliers_fundamental})")
+    option(p, "--min-inliers", VerifyConfig, "min_inliers", "inliers of the geometric check, either model",
+           default=None, default_text=f"{LOOP_VERIFY.min_inliers}; a fundamental matrix of binary features "
+           f"{LOOP_VERIFY_BINARY.min_inliers_fundamental}", metavar="N")
     option(p, "--seed", TreeConfig, "seed", "seed of the vocabulary trained without --vocab", metavar="S")
     option(p, "--method", LoopConfig, "method", "the detector: the sequence stages, or FAB-MAP's probability "
            "of a new place (docs/loops.md)", choices=LOOP_METHODS)
@@ -153,7 +153,7 @@ def _probabilities(r: FrameResult) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     if args.plot:
-        check_output(args.plot, "plot", PICTURES)
+        check_plot(args.plot)
     truth = read_truth(args.gt) if args.gt else None
     cfg = _config(args)
     voc = Vocabulary.load(args.vocab) if args.vocab else None

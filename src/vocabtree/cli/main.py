@@ -7,9 +7,11 @@ import argparse
 import logging
 import os
 import sys
+from typing import NoReturn
 
-from .. import __version__
 from ..errors import Error
+from ..progress import notify_compiling
+from ..versions import versions_line
 from . import (
     add,
     demo,
@@ -46,6 +48,16 @@ class _Lowercase(logging.Formatter):
         return super().format(record)
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (``vocabtree: error: train: argument --seed: ...``),
+    exit status 2, as every other refused argument."""
+
+    def error(self, message: str) -> NoReturn:
+        command = self.prog.partition(" ")[2]
+        where = f"{command}: " if command else ""
+        self.exit(2, f"vocabtree: error: {where}{message} (see '{self.prog} --help')\n")
+
+
 def _verbosity(p: argparse.ArgumentParser, default: object) -> None:
     p.add_argument("-q", "--quiet", action="store_true", default=default,
                    help="print only results and errors (default: off)")
@@ -55,17 +67,22 @@ def _verbosity(p: argparse.ArgumentParser, default: object) -> None:
                    help="show progress bars (default: when stderr is a terminal)")
 
 
+def _note(message: str) -> None:
+    print(f"vocabtree: note: {message}", file=sys.stderr, flush=True)
+
+
 def parser() -> argparse.ArgumentParser:
     """The whole command line; ``-q``, ``-v`` and ``--progress`` go before or after the command."""
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="vocabtree",
         description="Image retrieval and place recognition with a vocabulary tree.",
         epilog="IMAGES are files, directories (searched recursively for image files) or @listfiles "
                "(one path per line).",
     )
-    p.add_argument("--version", action="version", version=f"vocabtree {__version__}")
+    p.add_argument("--version", action="version", version=versions_line(),
+                   help="print vocabtree's version and those of Python, NumPy, OpenCV and numba")
     _verbosity(p, None)
-    common = argparse.ArgumentParser(add_help=False)
+    common = Parser(add_help=False)
     _verbosity(common, argparse.SUPPRESS)  # given after the command, they win; absent, they keep
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", help="what to do")
     for command in COMMANDS:
@@ -85,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     level = logging.ERROR if args.quiet else logging.INFO if args.verbose else logging.WARNING
     logging.basicConfig(level=level, handlers=[handler], force=True)  # the command owns its output
     try:
-        return args.run(args)
+        with notify_compiling(_note, not args.quiet and sys.stderr.isatty()):
+            return args.run(args)
     except BrokenPipeError:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
         return BROKEN_PIPE

@@ -5,11 +5,24 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections.abc import Callable
 from pathlib import Path
 
-from ..config import FEATURE_KINDS, FeatureConfig, QueryConfig, TreeConfig, VerifyConfig, default
-from ..errors import Error, ParameterError, describe
+from ..config import (
+    FEATURE_KINDS,
+    FeatureConfig,
+    QueryConfig,
+    TreeConfig,
+    VerifyConfig,
+    check,
+    default,
+    kind_of_field,
+)
+from ..errors import Error, FormatError, ParameterError, describe
 from ..features import list_images
+from ..features.decode import IMAGE_EXTENSIONS
+from ..storage.store import kind_of, not_a
+from ..viz import check_plotting
 
 #: Picture formats the commands write.
 PICTURES = (".png", ".jpg", ".jpeg")
@@ -22,13 +35,37 @@ def shown(value: object) -> str:
     return "none" if value is None else str(value)
 
 
+def checked(cls: type, name: str) -> Callable[[str], object]:
+    """An argparse ``type`` for field ``name`` of ``cls``: the text parsed as the field's number
+    kind, then held to the field's rule (:func:`vocabtree.config.check`), so a bad value is a
+    usage error (exit status 2) before any work."""
+    kind = kind_of_field(cls, name)
+
+    def parse(text: str) -> object:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"not {'an integer' if kind is int else 'a number'}: {text!r}") from None
+        try:
+            check(cls, name, value)
+        except ParameterError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
 def option(p: argparse.ArgumentParser, flag: str, cls: type, name: str, help: str, **kw) -> None:
-    """``flag`` whose default is field ``name`` of config class ``cls``, its help ending in it."""
+    """``flag`` whose default is field ``name`` of config class ``cls``, its help ending in it
+    (or in ``default_text``); numbers are checked against the field's rule as they are parsed."""
     value = kw.pop("default", default(cls, name))
-    if "type" not in kw and "choices" not in kw and isinstance(value, int | float) \
-            and not isinstance(value, bool):
-        kw["type"] = type(value)
-    p.add_argument(flag, default=value, help=f"{help} (default {shown(value)})", dest=kw.pop("dest", None)
+    text = kw.pop("default_text", shown(value))
+    numeric = kind_of_field(cls, name) in (int, float)
+    if "choices" not in kw and kw.get("type") in (None, int, float) and numeric:
+        kw["type"] = checked(cls, name)
+    p.add_argument(flag, default=value, help=f"{help} (default {text})", dest=kw.pop("dest", None)
                    or flag.lstrip("-").replace("-", "_"), **kw)
 
 
@@ -102,6 +139,23 @@ def images_or_colmap(args: argparse.Namespace, what: str) -> list[str]:
     if not paths:
         raise Error(f"{' '.join(args.images)}: no image files found")
     return paths
+
+
+def check_database(path: str | os.PathLike) -> None:
+    """Refuse, before any work, a DB argument that holds no database: an image (arguments
+    swapped) is named as one, anything else as :func:`~vocabtree.storage.store.not_a` says."""
+    if kind_of(path) in ("database", "sharded"):
+        return
+    if Path(path).is_file() and Path(path).suffix.lower() in IMAGE_EXTENSIONS:
+        raise FormatError(f"{path} is an image, not a database (the database comes first: "
+                          "vocabtree COMMAND DB IMAGES)")
+    raise FormatError(not_a(path, "database"))
+
+
+def check_plot(path: str | os.PathLike) -> None:
+    """Refuse a ``--plot`` before any work: a path that could not be written, or no matplotlib."""
+    check_output(path, "plot", PICTURES)
+    check_plotting()
 
 
 def check_output(path: str | os.PathLike, what: str, suffixes: tuple[str, ...] = ()) -> None:

@@ -11,6 +11,7 @@ from ..errors import Error, ImageError
 from ..features import list_images
 from ..sharding import open_database
 from .options import (
+    check_database,
     dask_option,
     embed_config,
     embed_options,
@@ -19,7 +20,7 @@ from .options import (
     verify_options,
     views_option,
 )
-from .render import error, hit_line, json_line
+from .render import error, hit_lines, json_line
 
 
 def register(sub, common) -> None:
@@ -41,6 +42,7 @@ def register(sub, common) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_database(args.db)
     paths = list_images(args.images)
     if not paths:
         raise Error(f"{' '.join(args.images)}: no image files found")
@@ -73,8 +75,8 @@ def _answer(db: ImageIndex, paths: list[str], config: QueryConfig, args: argpars
             json_line({"query": path, "results": [h.to_json(args.verify) for h in hits]})
         else:
             print(path)
-            for rank, h in enumerate(hits, 1):
-                print(hit_line(rank, h, args.verify))
+            if hits:
+                print("\n".join(hit_lines(hits, args.verify)))
         if not hits:
             args.out.warning(f"{path}: no match ({_why_none(args)})")
     return 1 if failed or not answered else 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 
 from ..config import AddConfig
 from ..errors import NotFound, ParameterError
@@ -25,7 +26,7 @@ def register(sub, common) -> None:
 def run(args: argparse.Namespace) -> int:
     if not args.ids and not args.path:
         raise ParameterError("remove: give image ids or --path")
-    bad = [i for i in args.ids if not i.lstrip("-").isdigit()]
+    bad = [i for i in args.ids if not re.fullmatch(r"-?[0-9]+", i)]
     if bad:
         raise ParameterError(f"{bad[0]}: not an image id; to remove by path: --path {bad[0]}")
     with open_database(args.db, writable=True, wait=args.wait) as db:

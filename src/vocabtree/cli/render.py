@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ..database import Hit
+from ..database import Hit, reranked
 
 
 def plural(n: int, noun: str) -> str:
@@ -16,13 +17,25 @@ def plural(n: int, noun: str) -> str:
     return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
-def hit_line(rank: int, h: Hit, verify: bool) -> str:
-    """A result as a text line: rank, score, id, path (and the verification outcome)."""
-    v = h.verification
-    mark = "" if not verify else (
-        "  (not verified)" if v is None else
-        f"  {'verified' if v.verified else 'rejected'}: {v.inliers} inliers, {v.model or 'no model'}")
-    return f"  {rank:3d}  {h.score:8.4f}  {h.id:7d}  {h.path}{mark}"
+#: The header row of :func:`hit_lines`' table.
+HIT_HEADER = f"  {'rank':>4s}  {'score':>8s}  {'id':>7s}  path"
+#: What a :func:`~vocabtree.database.reranked` reason says in the table.
+RERANKED = {"inliers": "ranked above higher scores by its inliers",
+            "consensus": "ranked above higher scores by its spatial consensus"}
+
+
+def hit_lines(hits: Sequence[Hit], verify: bool) -> list[str]:
+    """A query's results as a table: a header row, then rank, score, id, path (and the
+    verification outcome, and why a hit ranks above a higher score) per result."""
+    lines = [HIT_HEADER + ("  verification" if verify else "")]
+    for rank, (h, why) in enumerate(zip(hits, reranked(hits), strict=True), 1):
+        v = h.verification
+        mark = "" if not verify else (
+            "  (not verified)" if v is None else
+            f"  {'verified' if v.verified else 'rejected'}: {v.inliers} inliers, {v.model or 'no model'}")
+        note = f"  [{RERANKED[why]}]" if why else ""
+        lines.append(f"  {rank:4d}  {h.score:8.4f}  {h.id:7d}  {h.path}{mark}{note}")
+    return lines
 
 
 def json_line(obj: dict) -> None:

@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 
 from ..config import QueryConfig, VerifyConfig
-from ..errors import Error
 from ..features.views import extract_views
 from ..sharding import open_database
 from ..viz import draw_results
-from .options import PICTURES, check_output, option, views_option
+from .options import PICTURES, check_database, check_output, option, views_option
 
 
 def register(sub, common) -> None:
@@ -17,7 +16,7 @@ def register(sub, common) -> None:
                        help="draw a query beside its top results with inlier matches")
     p.add_argument("db", metavar="DB", help="database directory")
     p.add_argument("query", metavar="QUERY", help="query image")
-    p.add_argument("--top", type=int, default=5, metavar="K", help="results drawn (default 5)")
+    option(p, "--top", QueryConfig, "top", "results drawn", default=5, metavar="K")
     p.add_argument("-o", "--output", required=True, metavar="OUT.png", help="picture to write (PNG, JPEG)")
     option(p, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
     option(p, "--min-inliers", VerifyConfig, "min_inliers", "inliers of a verified homography", metavar="N")
@@ -30,8 +29,7 @@ def register(sub, common) -> None:
 
 def run(args: argparse.Namespace) -> int:
     check_output(args.output, "image", PICTURES)
-    if args.top < 1:
-        raise Error(f"--top must be >= 1 (got {args.top})")
+    check_database(args.db)
     config = QueryConfig(top=args.top, verify=True, verify_top=max(args.verify_top, args.top),
                          verify_config=VerifyConfig(min_inliers=args.min_inliers),
                          affine_views=args.affine_views)

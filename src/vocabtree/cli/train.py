@@ -35,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     check_output(args.output, "vocabulary")
     paths = images_or_colmap(args, "train on")
     t0 = time.perf_counter()
+    skipped: list[str] = []
     tree = TreeConfig(branching=args.branching, depth=args.depth, sample=args.sample,
                       max_iter=args.max_iter, seed=args.seed, centres=args.centres)
     feature = FeatureConfig(kind=args.feature, max_features=args.max_features)
@@ -48,14 +49,18 @@ def run(args: argparse.Namespace) -> int:
         from ..distributed import connect, descriptors_on
 
         with connect(args.dask) as client:
-            stream = progress(descriptors_on(client, paths, feature), total=len(paths), desc="features",
-                              enabled=args.progress)
+            stream = progress(descriptors_on(client, paths, feature, skipped), total=len(paths),
+                              desc="features", enabled=args.progress)
             voc = Vocabulary.train(stream, tree, feature=feature, show_progress=args.progress)
     else:
         voc = Vocabulary.train(paths, tree, feature=feature, show_progress=args.progress)
+        skipped = voc.meta["skipped"]
     size = voc.save(args.output)
     m = voc.meta
     args.out.info(f"{args.output}: {voc.n_words} words (branching {voc.branching}, depth {voc.depth}, "
           f"{voc.feature.kind}) from {m['n_train_descriptors']} descriptors of "
-          f"{m['n_train_items']} images, {size / 1e6:.1f} MB, {time.perf_counter() - t0:.1f} s")
-    return 0
+          f"{m['n_train_items']} images, {size / 1e6:.1f} MB, {time.perf_counter() - t0:.1f} s"
+          + (f" ({len(skipped)} skipped)" if skipped else ""))
+    for reason in skipped:
+        args.out.warning(f"skipped: {reason}")
+    return 1 if skipped else 0

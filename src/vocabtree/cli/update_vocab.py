@@ -17,9 +17,10 @@ def register(sub, common) -> None:
     option(p, "--sample", TreeConfig, "sample", "stored descriptors kept for training, sampled "
            "uniformly", metavar="N")
     option(p, "--seed", TreeConfig, "seed", "random seed of the k-means", metavar="S")
-    p.add_argument("--branching", type=int, metavar="B",
-                   help="children per node (default: the current tree's)")
-    p.add_argument("--depth", type=int, metavar="L", help="tree depth (default: the current tree's)")
+    option(p, "--branching", TreeConfig, "branching", "children per node", default=None,
+           default_text="the current tree's", metavar="B")
+    option(p, "--depth", TreeConfig, "depth", "tree depth", default=None, default_text="the current tree's",
+           metavar="L")
     option(p, "--wait", AddConfig, "wait", "seconds to wait for another process writing DB",
            metavar="SECONDS")
     dask_option(p, "re-quantise the stored features")

@@ -10,7 +10,6 @@ database a distributed ``add`` writes is the one a local ``add`` of the same ima
 from __future__ import annotations
 
 import hashlib
-import logging
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import replace
@@ -22,8 +21,6 @@ from ..config import FeatureConfig
 from ..errors import ImageError
 from ..features import Extracted, extract_one, read_bytes
 from ..vocab import Vocabulary
-
-log = logging.getLogger(__name__)
 
 #: Images per task: small, so that the last tasks keep every worker busy (a task costs Dask about a
 #: millisecond, an image a few hundred).
@@ -115,19 +112,17 @@ def dask_quantize(client, vocabulary: Vocabulary, beam: int) -> Callable:
     return quantize
 
 
-def descriptors_on(client, images: list, config: FeatureConfig) -> Iterator[np.ndarray]:
+def descriptors_on(client, images: list, config: FeatureConfig,
+                   skipped: list[str] | None = None) -> Iterator[np.ndarray]:
     """Descriptor arrays of ``images`` extracted on the workers, in input order (for
     :meth:`Vocabulary.train`: the same sample, hence the same tree, as a local run); bad images
-    are logged and skipped."""
+    are skipped, their one-line reasons appended to ``skipped``."""
     chunks = [images[i: i + CHUNK] for i in range(0, len(images), CHUNK)]
     window = _window(client)
-    skipped = 0
     for part in _in_order(client, chunks, _extract_chunk, window, config=config, vocabulary=None, beam=1):
         for res in part:
             if isinstance(res, ImageError):
-                skipped += 1
-                log.warning("skipped %s", res)
+                if skipped is not None:
+                    skipped.append(str(res))
             else:
                 yield res.features.descriptors
-    if skipped:
-        log.warning("%d of %d images skipped", skipped, len(images))

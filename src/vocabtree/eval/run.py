@@ -18,12 +18,13 @@ from typing import Protocol as Interface
 
 import numpy as np
 
-from ..config import FeatureConfig, IndexConfig, QueryConfig, TreeConfig
+from ..config import AddConfig, FeatureConfig, IndexConfig, QueryConfig, TreeConfig
 from ..database import Database, ImageIndex
 from ..errors import Error, describe
 from ..features import Features
 from ..features.views import extract_views
 from ..sharding import ShardedDatabase
+from ..versions import versions
 from ..vocab import Vocabulary
 from .datasets import Protocol
 from .metrics import corner_error, metrics
@@ -38,11 +39,14 @@ class Settings:
     tree: TreeConfig = field(default_factory=TreeConfig)
     index: IndexConfig = field(default_factory=IndexConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
+    add: AddConfig = field(default_factory=AddConfig)
 
     def summary(self) -> dict:
         """The flat, JSON-ready form that results report."""
         return {"feature": self.feature.kind, "max_features": self.feature.max_features,
                 "branching": self.tree.branching, "depth": self.tree.depth, "seed": self.tree.seed,
+                "sample": self.tree.sample, "max_iter": self.tree.max_iter, "centres": self.tree.centres,
+                "weighting": self.index.weighting, "batch_size": self.add.batch_size,
                 "top": self.query.top, "score": self.index.score, "score_levels": self.index.score_levels,
                 "beam": self.index.beam, "verify": self.query.verify, "verify_top": self.query.verify_top,
                 "expand": self.query.expand, "embed_top": self.query.embed_top,
@@ -101,7 +105,7 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
             ShardedDatabase.create(db_path, vocab_file, shards, settings.index)
         with made as db:
             extract = None if cluster is None else cluster.extract(db.vocabulary, db.config.beam)
-            report = db.add(protocol.database, show_progress=show_progress, extract=extract)
+            report = db.add(protocol.database, settings.add, show_progress=show_progress, extract=extract)
             add_ms = (time.perf_counter() - t0) / max(len(protocol.database), 1) * 1e3
             with nullcontext(db) if cluster is None else cluster.open(db_path) as searcher:
                 answers = _answer(db, protocol, settings, searcher)
@@ -119,6 +123,7 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
         "query_ms": round(float(np.median(answers.query_s)) * 1e3, 3) if answers.query_s else None,
         "feat_ms": round(float(np.median(answers.feature_s)) * 1e3, 2) if answers.feature_s else None,
         "skipped": [r for _, r in report.skipped] + answers.failed,
+        "versions": versions(),
     }
     if answers.corners:
         out["corner_error"] = dict(sorted(answers.corners.items()))

@@ -10,6 +10,8 @@ import io
 import os
 import struct
 import warnings
+import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import cv2
@@ -17,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 from ..config import FeatureConfig, default
-from ..errors import ImageError, NotAnImage, TooLarge, describe
+from ..errors import ImageError, NotAnImage, ParameterError, TooLarge, describe
 
 cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # we report bad files ourselves
 
@@ -39,9 +41,25 @@ class Upload:
         return f"Upload({self.name!r}, {len(self.data)} bytes)"
 
 
+#: One image or several: paths, bytes or :class:`Upload` objects (:func:`image_list`).
+ImageSources = str | os.PathLike | bytes | Upload | Iterable[str | os.PathLike | bytes | Upload]
+
+
 def is_file(source: object) -> bool:
     """Whether an image source is a path (not bytes or an :class:`Upload`)."""
     return not isinstance(source, Upload | bytes | bytearray | memoryview)
+
+
+def image_list(images: object) -> list:
+    """Image sources as a list: a path, bytes or an :class:`Upload` given alone is one image (not,
+    as a string would be, its characters); anything else is iterated."""
+    if isinstance(images, str | os.PathLike | bytes | bytearray | memoryview | Upload):
+        return [images]
+    try:
+        return list(images)  # type: ignore[call-overload]
+    except TypeError:
+        raise ParameterError(f"images must be a path, bytes, an Upload or a list of them (got "
+                             f"{type(images).__name__})") from None
 
 
 def source_name(source: object) -> object:
@@ -85,19 +103,27 @@ def signature(data: bytes) -> str | None:
     return None
 
 
-def _without_colour_profile(data: bytes) -> bytes:
-    """PNG bytes without their iCCP chunks: the colour profile means nothing to a gray image, and
-    libpng prints warnings about malformed ones straight to stderr."""
-    if data[:8] != b"\x89PNG\r\n\x1a\n" or b"iCCP" not in data:
+def _cleaned_png(data: bytes) -> bytes:
+    """PNG bytes without their iCCP chunks and without damaged ancillary chunks (a wrong CRC), as
+    libpng drops them: the colour profile means nothing to a gray image (and libpng prints
+    warnings about malformed ones straight to stderr), and an image whose only damage is in a
+    chunk it can do without still decodes. Critical chunks are kept as they are."""
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
         return data
-    out, pos = [data[:8]], 8
+    out, pos, dropped = [data[:8]], 8, False
     while pos + 12 <= len(data):
         (length,) = struct.unpack(">I", data[pos: pos + 4])
         end = pos + 12 + length
-        if data[pos + 4: pos + 8] != b"iCCP":
+        kind = data[pos + 4: pos + 8]
+        ancillary = kind[:1].islower()
+        damaged = end <= len(data) and ancillary and \
+            zlib.crc32(data[pos + 4: end - 4]) != struct.unpack(">I", data[end - 4: end])[0]
+        if kind == b"iCCP" or damaged:
+            dropped = True
+        else:
             out.append(data[pos:end])
         pos = end
-    return b"".join(out) + data[pos:]
+    return b"".join(out) + data[pos:] if dropped else data
 
 
 def _looks_truncated(data: bytes) -> bool:
@@ -108,14 +134,17 @@ def _looks_truncated(data: bytes) -> bool:
     return False
 
 
-def decode(data: bytes, name: object = "<bytes>", max_pixels: int | None = None) -> np.ndarray:
-    """Decode image bytes to an 8-bit gray array; ``name`` is used in error messages.
+def decode(data: bytes, name: object = "<bytes>", max_pixels: int | None = None,
+           colour: bool = False) -> np.ndarray:
+    """Decode image bytes to an 8-bit gray array (``colour``: 8-bit BGR); ``name`` is used in
+    error messages.
 
     Images of more than ``max_pixels`` (default: :class:`FeatureConfig`'s) are refused unread."""
     if max_pixels is None:
         max_pixels = default(FeatureConfig, "max_pixels")
     if len(data) == 0:
         raise ImageError(describe(name, "empty file (0 bytes)"))
+    data = _cleaned_png(data)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -134,10 +163,11 @@ def decode(data: bytes, name: object = "<bytes>", max_pixels: int | None = None)
         )
     if _looks_truncated(data):
         raise ImageError(describe(name, "truncated image file"))
-    img = cv2.imdecode(np.frombuffer(_without_colour_profile(data), dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    flags = cv2.IMREAD_COLOR if colour else cv2.IMREAD_UNCHANGED
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if img is None or img.size == 0:
         raise ImageError(describe(name, "cannot decode (corrupt or truncated image)"))
-    return to_gray8(img)
+    return img if colour else to_gray8(img)
 
 
 def to_gray8(img: np.ndarray) -> np.ndarray:

@@ -12,12 +12,12 @@ from __future__ import annotations
 import os
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
-from ..config import FeatureConfig
+from ..config import FeatureConfig, updated
 from ..errors import ImageError, describe
 from . import cache
 from .decode import decode, read_bytes, source_name
@@ -36,11 +36,13 @@ class Extractor(ABC):
 
     ``thresholds`` are tried in order until ``max_features`` are found; the last is the floor.
     ``describes_on_detect``: the detector describes while it detects (one pyramid) and takes a
-    feature cap; the others detect uncapped and describe only the chosen keypoints.
+    feature cap; the others detect uncapped and describe only the chosen keypoints. ``size``:
+    values in a descriptor (bytes for binary kinds).
     """
 
     name = ""
     binary = False
+    size = 128
     thresholds: tuple[float, ...] = ()
     describes_on_detect = False
 
@@ -99,6 +101,7 @@ class Orb(Extractor):
 
     name = "orb"
     binary = True
+    size = 32
     thresholds = (20, 10, 5)
     describes_on_detect = True
 
@@ -111,6 +114,7 @@ class Brisk(Extractor):
 
     name = "brisk"
     binary = True
+    size = 64
     thresholds = (30, 15, 8, 4)
 
     def detector(self, threshold: float, n: int):
@@ -122,6 +126,7 @@ class Akaze(Extractor):
 
     name = "akaze"
     binary = True
+    size = 61
     thresholds = (1e-3, 5e-4, 2.5e-4, 1e-4)
 
     def detector(self, threshold: float, n: int):
@@ -289,8 +294,12 @@ def _extract_gray(gray: np.ndarray, config: FeatureConfig, name: object, start: 
     return Features(xy, size, angle, ex.finish(desc), int(w), int(h), threshold)
 
 
-def extract(source: str | os.PathLike | bytes, config: FeatureConfig | None = None) -> Features:
-    """Features of one image given as a path or as encoded bytes."""
-    config = config or FeatureConfig()
+def extract(source: str | os.PathLike | bytes, feature: FeatureConfig | str | None = None,
+            **changes: Any) -> Features:
+    """Features of one image given as a path or as encoded bytes. ``feature``: a
+    :class:`FeatureConfig`, or a kind (``"orb"``) as :meth:`Vocabulary.train` takes it; keyword
+    ``changes`` (``max_features=500``) are applied to it, validated."""
+    base = FeatureConfig(kind=feature) if isinstance(feature, str) else feature
+    config = updated(base, FeatureConfig, changes)
     name = source_name(source)
     return extract_gray(decode(read_bytes(source), name, config.max_pixels), config, name)

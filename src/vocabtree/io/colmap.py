@@ -65,7 +65,7 @@ def connect(path: str | os.PathLike, writable: bool = False) -> sqlite3.Connecti
 def check_kind(kind: str) -> None:
     """Refuse a feature kind that COLMAP's SIFT cannot become."""
     if kind not in KINDS:
-        raise ParameterError(f"a COLMAP database holds SIFT; a {kind} vocabulary cannot index it "
+        raise ParameterError(f"a COLMAP database holds SIFT; a vocabulary of {kind} features cannot index it "
                              f"(use {' or '.join(KINDS)})")
 
 

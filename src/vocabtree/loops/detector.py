@@ -118,6 +118,12 @@ class LoopDetector:
     def __len__(self) -> int:
         return len(self.db)
 
+    def __repr__(self) -> str:
+        c = self.config
+        loops = "" if self._last is None else f", last loop {self._last[0]} -> {self._last[1]}"
+        return (f"LoopDetector({len(self)} frames, {self.vocabulary.feature.kind}, {c.method}, "
+                f"sequence {c.sequence}, exclude_recent {c.exclude_recent}{loops})")
+
     def process(self, features: Features, frame: int | None = None) -> FrameResult:
         """Query with one frame, decide, then add it; returns the frame's result. ``frame`` is its
         position in the input (default: the number of frames processed before it)."""

@@ -4,19 +4,22 @@ and the web page at ``/``. Every error is ``{"error": "one line"}`` with its sta
 from __future__ import annotations
 
 import json
+import logging
 from importlib.resources import files
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException
+from starlette.requests import ClientDisconnect
 
 from .. import __version__
-from ..config import QueryConfig, default
+from ..config import PAGE_MAX, ListConfig, QueryConfig, default, kind_of_field, rule_of
 from ..errors import Error, ParameterError, ReadOnly, TooLarge
 from ..features import Upload
 from .service import VIEW_SIDE, Service
@@ -40,6 +43,9 @@ UPLOAD_BODY = {"content": {"multipart/form-data": {"schema": {
     "required": True}
 
 
+log = logging.getLogger(__name__)
+
+
 class Unauthorized(Error):
     """A write without the right key."""
 
@@ -48,8 +54,9 @@ class Unauthorized(Error):
 
 def create_app(service: Service) -> FastAPI:
     """The application over ``service`` (limits from its :class:`~vocabtree.config.ServeConfig`)."""
-    app = FastAPI(title="vocabtree", version=__version__,
-                  description="Image retrieval and place recognition over one vocabtree database.")
+    # the API's pages (/docs, /redoc) from assets in fastapi-offline's package, not from a CDN
+    app = FastAPIOffline(title="vocabtree", version=__version__,
+                         description="Image retrieval and place recognition over one vocabtree database.")
     app.state.service = service
     app.add_middleware(BodyLimit, max_bytes=int(service.config.max_upload_mb * 1024 * 1024))
     _errors(app, service)
@@ -73,7 +80,14 @@ def _errors(app: FastAPI, service: Service) -> None:
         status = STATUS.get(e.code, 500)
         headers = {"Retry-After": str(service.config.retry_after)} if status == 503 else (
             {"WWW-Authenticate": "Bearer"} if status == 401 else None)
+        if status in (401, 403):
+            await _drain(request)  # a client still sending its body reads the answer, not a reset
         return answer(status, str(e), headers)
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, e: Exception) -> JSONResponse:
+        log.exception("%s %s failed", request.method, request.url.path)
+        return answer(500, f"{request.url.path}: internal error ({type(e).__name__}); see the server log")
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, e: RequestValidationError) -> JSONResponse:
@@ -98,22 +112,26 @@ def _reading(app: FastAPI, service: Service) -> None:
     @app.post("/api/query", summary="The database images most similar to one image",
               openapi_extra={"requestBody": IMAGE_BODY})
     async def query(request: Request,
-                    top: Annotated[int, Query(ge=1, le=1000)] = default(QueryConfig, "top"),
+                    top: Annotated[int, ranged(QueryConfig, "top", hi=PAGE_MAX)]
+                    = default(QueryConfig, "top"),
                     verify: bool = default(QueryConfig, "verify"),
-                    verify_top: Annotated[int, Query(ge=1, le=1000)] = default(QueryConfig, "verify_top"),
-                    min_score: float | None = default(QueryConfig, "min_score")) -> dict:
+                    verify_top: Annotated[int, ranged(QueryConfig, "verify_top", hi=PAGE_MAX)]
+                    = default(QueryConfig, "verify_top"),
+                    min_score: Annotated[float | None, ranged(QueryConfig, "min_score")]
+                    = default(QueryConfig, "min_score")) -> dict:
         """The image as multipart field ``image`` or as the raw body. The results are those of
         ``vocabtree query --json``, each with ``width``, ``height``, ``thumbnail`` and ``view``; with
         ``verify`` also ``matches`` (inlier pixel coordinates: query x, y, result x, y) and
-        ``polygon`` (the query's corners in the result, through a verified homography, else null)."""
+        ``polygon`` (the query's corners in the result, through a verified homography, else null) and
+        ``reranked`` (why it ranks above a result that scores more: "inliers", "consensus", or null)."""
         data, name = await _image_of(request)
         cfg = QueryConfig(top=top, verify=verify, verify_top=verify_top, min_score=min_score)
         return await run_in_threadpool(service.query, data, name, cfg)
 
     @app.get("/api/images", summary="The catalogue, by id")
-    def images(offset: Annotated[int, Query(ge=0)] = 0,
-               limit: Annotated[int | None, Query(ge=1, le=1000)] = None) -> dict:
-        return service.images(offset, limit)
+    def images(offset: Annotated[int, ranged(ListConfig, "offset")] = 0,
+               limit: Annotated[int | None, ranged(ListConfig, "limit", hi=PAGE_MAX)] = None) -> dict:
+        return service.images(ListConfig(offset=offset, limit=limit))
 
     @app.get("/api/images/{image_id}", summary="One image: catalogue row and metadata")
     def image(image_id: int) -> dict:
@@ -157,6 +175,25 @@ def _writing(app: FastAPI, service: Service) -> None:
                 dependencies=[Depends(key)])
     def remove(image_id: int) -> dict:
         return service.remove(image_id)
+
+
+def ranged(cls: type, name: str, hi: float | None = None) -> Any:
+    """The HTTP parameter of config field ``name``: its range from the field's rule (at most
+    ``hi`` when given); floats finite (the config checks them again when it is made)."""
+    lo, top = rule_of(cls, name)
+    top = hi if top is None or (hi is not None and hi < top) else top
+    return Query(ge=lo, le=top, allow_inf_nan=False) if kind_of_field(cls, name) is float \
+        else Query(ge=lo, le=top)
+
+
+async def _drain(request: Request) -> None:
+    """Read and discard what is left of a request's body (the limit middleware still refuses an
+    over-limit one)."""
+    try:
+        async for _ in request.stream():
+            pass
+    except (TooLarge, ClientDisconnect, RuntimeError):  # RuntimeError: already read
+        pass
 
 
 async def _image_of(request: Request) -> tuple[bytes, str]:

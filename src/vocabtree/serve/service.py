@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import QueryConfig, ServeConfig
-from ..database import Database, Hit
+from ..config import PAGE_MAX, ListConfig, QueryConfig, ServeConfig
+from ..database import Database, Hit, reranked
 from ..errors import Busy, ImageError, NotFound
 from ..features import Upload, decode, extract_gray
 from ..features.decode import read_bytes
@@ -96,7 +96,8 @@ class Service:
             feats = extract_gray(gray, db.vocabulary.feature, name)
             timings["extract"] = _ms(t)
             hits = db.query(feats, config, timings=timings)
-        results = [self._result(db, h, feats, config.verify) for h in hits]
+        results = [{**self._result(db, h, feats, config.verify), "reranked": why}
+                   for h, why in zip(hits, reranked(hits), strict=True)]
         timings["total"] = _ms(start)
         return {"query": name, "width": feats.width, "height": feats.height, "features": len(feats),
                 "results": results, "timing_ms": timings}
@@ -117,11 +118,12 @@ class Service:
                 out["polygon"] = _corners_through(v.matrix, feats.width, feats.height)
         return out
 
-    def images(self, offset: int, limit: int | None) -> dict:
-        """A page of the catalogue, and the total."""
+    def images(self, page: ListConfig) -> dict:
+        """A page of the catalogue (at most :data:`~vocabtree.config.PAGE_MAX` images), and the total."""
         db = self.current()
-        limit = self.config.page_size if limit is None else limit
-        return {"images": db.list(offset, limit), "total": len(db), "offset": offset, "limit": limit}
+        limit = self.config.page_size if page.limit is None else min(page.limit, PAGE_MAX)
+        return {"images": db.list(page.offset, limit), "total": len(db), "offset": page.offset,
+                "limit": limit}
 
     def image(self, image_id: int) -> dict:
         """One image's catalogue row with metadata (raises :class:`NotFound`)."""

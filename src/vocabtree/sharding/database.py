@@ -26,10 +26,10 @@ from ..config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, default,
 from ..database import AddReport, Database, Hit, ImageIndex, new_content
 from ..errors import Busy, FormatError, NotFound, ParameterError, ReadOnly, describe
 from ..features import Extracted, Features, extract_many
-from ..features.decode import Upload, is_file
+from ..features.decode import ImageSources, image_list, is_file
 from ..index import weights
 from ..storage.manifest import read_manifest, shard_name, share_file, write_manifest
-from ..storage.store import VOCABULARY, Exists, now
+from ..storage.store import VOCABULARY, Exists, discard_dir, disk_usage, now
 from ..verify import Verification
 from ..vocab import Vocabulary
 from ..vocab.embedding import Signatures
@@ -117,6 +117,13 @@ class ShardedDatabase(ImageIndex):
         """Close every shard; any later call raises :class:`vocabtree.Error`."""
         for s in self.shards:
             s.close()
+
+    def destroy(self) -> None:
+        """Delete the sharded database from disk and close it (a writer only)."""
+        self._need_writable()
+        aside = discard_dir(self.root)
+        self.close()
+        shutil.rmtree(aside, ignore_errors=True)
 
     def __enter__(self) -> ShardedDatabase:
         return self
@@ -211,12 +218,12 @@ class ShardedDatabase(ImageIndex):
         self._writer(writers, order[0], wait)
         return order[0]
 
-    def add(self, images: Iterable[str | os.PathLike | bytes | Upload], config: AddConfig | None = None, *,
+    def add(self, images: ImageSources, config: AddConfig | None = None, *,
             show_progress: bool | None = None, extract: Callable | None = None, **changes) -> AddReport:
         """As :meth:`Database.add`, over the shards (ids are global)."""
         config = updated(config, AddConfig, changes)
         self._need_writable()
-        images = list(images)
+        images = image_list(images)
         known: dict[str, int | str] = {}
         for s, shard in enumerate(self.shards):
             known.update((h, self._gid(s, i)) for h, i in shard.hashes().items())
@@ -356,7 +363,7 @@ class ShardedDatabase(ImageIndex):
             "images": sum(p["images"] for p in per), "words": first["words"],
             "score_levels": first["score_levels"], "beam": first["beam"],
             "postings": sum(p["postings"] for p in per), "segments": sum(p["segments"] for p in per),
-            "bytes_on_disk": sum(f.stat().st_size for f in self.root.rglob("*") if f.is_file()),
+            "bytes_on_disk": disk_usage(self.root),
             "weighting": first["weighting"], "score": first["score"], "vocabulary": first["vocabulary"],
             "per_shard": [{"name": shard_name(i), "images": p["images"], "postings": p["postings"],
                            "bytes_on_disk": p["bytes_on_disk"]} for i, p in enumerate(per)],

@@ -12,6 +12,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 
+from ..config import INT64_MAX
 from ..errors import FormatError, describe
 
 _SCHEMA = """
@@ -129,7 +130,7 @@ class Catalog:
         """The working directory each image was added from (relative paths resolve against it);
         images added by older versions have none."""
         try:
-            ids = [int(i) for i in ids]
+            ids = _stored_ids(ids)
             out: dict[int, str] = {}
             for start in range(0, len(ids), _CHUNK):
                 part = ids[start: start + _CHUNK]
@@ -142,7 +143,7 @@ class Catalog:
     def metadata(self, ids: Sequence[int]) -> dict[int, dict]:
         """The metadata stored with each image that has some (the service's uploads)."""
         try:
-            ids = [int(i) for i in ids]
+            ids = _stored_ids(ids)
             out: dict[int, dict] = {}
             for start in range(0, len(ids), _CHUNK):
                 part = ids[start: start + _CHUNK]
@@ -178,10 +179,11 @@ class Catalog:
         (unknown ids are left out)."""
         if ids is None:
             cur = self._conn.execute(f"SELECT {_COLUMNS} FROM images ORDER BY id LIMIT ? OFFSET ?",
-                                     (-1 if limit is None else int(limit), int(offset)))
+                                     (-1 if limit is None else min(int(limit), INT64_MAX),
+                                      min(max(int(offset), 0), INT64_MAX)))
             return [ImageRow(*r) for r in cur]
         out: list[ImageRow] = []
-        ids = [int(i) for i in ids]
+        ids = _stored_ids(ids)
         for start in range(0, len(ids), _CHUNK):
             part = ids[start: start + _CHUNK]
             out += [ImageRow(*r) for r in self._conn.execute(
@@ -223,3 +225,9 @@ class Catalog:
                 if cwd is not None:
                     self._conn.executemany("INSERT INTO origins VALUES (?, ?)", [(r.id, cwd) for r in insert])
             self._conn.execute("UPDATE meta SET value=? WHERE key='generation'", (json.dumps(generation),))
+
+
+
+def _stored_ids(ids: Iterable[int]) -> list[int]:
+    """``ids`` as ints, without those SQLite cannot hold (no image has them: they are not found)."""
+    return [i for i in map(int, ids) if -INT64_MAX - 1 <= i <= INT64_MAX]

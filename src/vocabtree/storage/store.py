@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import Busy, FormatError, describe
+from ..errors import Busy, FormatError, ReadOnly, describe
 from . import container
 from .catalog import Catalog, ImageRow
 from .container import VOCABULARY_MAGIC
@@ -175,6 +175,15 @@ class Store:
             store.collect_garbage()
         return store
 
+    def destroy(self) -> None:
+        """Delete the database directory (a writer's): moved aside by one rename while the lock
+        is held, so no other process opens it half deleted, then removed."""
+        if self.root is None or self._lock_fd is None:
+            raise ReadOnly(describe(self.where, "only the writer may delete a database"))
+        aside = discard_dir(self.root)
+        self.close()
+        shutil.rmtree(aside, ignore_errors=True)
+
     def close(self) -> None:
         self.catalog.close()
         if self._lock_fd is not None:
@@ -270,9 +279,30 @@ class Store:
             self.files.delete(name)
 
     def bytes_on_disk(self) -> int:
-        if self.root is None:
-            return 0
-        return sum(p.stat().st_size for p in self.root.rglob("*") if p.is_file())
+        return 0 if self.root is None else disk_usage(self.root)
+
+
+def disk_usage(root: Path) -> int:
+    """Bytes of the files under ``root``, each file counted once however many hard links it has
+    there (a sharded database's shards share one vocabulary file)."""
+    seen: set[tuple[int, int]] = set()
+    total = 0
+    for p in root.rglob("*"):
+        try:
+            st = p.stat()
+        except OSError:  # removed meanwhile (garbage collection)
+            continue
+        if p.is_file() and (st.st_dev, st.st_ino) not in seen:
+            seen.add((st.st_dev, st.st_ino))
+            total += st.st_size
+    return total
+
+
+def discard_dir(root: Path) -> Path:
+    """Rename ``root`` aside (hidden, unique) for deletion; returns the new name."""
+    aside = root.with_name(f".{root.name}.removing-{os.getpid()}-{os.urandom(4).hex()}")
+    os.rename(root, aside)
+    return aside
 
 
 def _locked(path: Path, wait: float) -> int:

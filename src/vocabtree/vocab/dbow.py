@@ -13,6 +13,7 @@ import math
 import numpy as np
 
 from ..errors import FormatError, ParameterError
+from ..features import EXTRACTORS
 from .dbow_files import Nodes
 
 SCORINGS = ("l1", "l2", "chi2", "kl", "bhattacharyya", "dot")
@@ -22,7 +23,7 @@ L1, L2, CHI2, KL, BHATTACHARYYA, DOT = range(6)
 #: log of double epsilon, DBoW's stand-in for log(0) in the KL score.
 LOG_EPS = math.log(np.finfo(np.float64).eps)
 #: Feature kind of binary descriptors by length in bytes (float ones of 128 values are SIFT).
-KIND_OF_BYTES = {32: "orb", 64: "brisk", 61: "akaze"}
+KIND_OF_BYTES = {e.size: e.name for e in EXTRACTORS.values() if e.binary}
 
 
 def feature_kind(descriptors: np.ndarray) -> str:

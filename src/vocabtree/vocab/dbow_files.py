@@ -206,8 +206,14 @@ def _parse_text(buf, starts, parents, leaf, desc, weights, wspan, status):
 
 
 def read_text(path: str | os.PathLike) -> Nodes:
-    """ORB-SLAM's text layout (binary descriptors as byte values; float ones as decimals)."""
+    """ORB-SLAM's text layout (binary descriptors as byte values; float ones as decimals), plain
+    or gzip-compressed (``ORBvoc.txt.gz``)."""
     data = Path(path).read_bytes()
+    if data[:2] == b"\x1f\x8b":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError) as e:
+            raise FormatError(f"damaged gzip file ({e})") from None
     buf = np.frombuffer(data, dtype=np.uint8)
     newlines = np.flatnonzero(buf == 10)
     starts = np.concatenate([[0], newlines + 1])

@@ -74,7 +74,8 @@ def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
     reservoir = Reservoir(config.sample, rng)
     t0 = time.perf_counter()
     n_images = 0
-    for item in _descriptor_stream(data, feature, show_progress):
+    skipped: list[str] = []
+    for item in _descriptor_stream(data, feature, show_progress, skipped):
         reservoir.add(item)
         n_images += 1
     x = reservoir.sample()
@@ -98,13 +99,16 @@ def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
         "n_train_descriptors": len(x),
         "n_seen_descriptors": reservoir.seen,
         "n_train_items": n_images,
+        "skipped": skipped,
     }
     log.info("sampled in %.1f s, clustered in %.1f s", t1 - t0, time.perf_counter() - t1)
     return arrays, meta
 
 
-def _descriptor_stream(data: Iterable, config: FeatureConfig, show_progress: bool | None):
-    """Yield descriptor arrays, from arrays as given or from images (bad images are skipped).
+def _descriptor_stream(data: Iterable, config: FeatureConfig, show_progress: bool | None,
+                       skipped: list[str]):
+    """Yield descriptor arrays, from arrays as given or from images (bad images are skipped, their
+    one-line reasons appended to ``skipped``).
 
     ``data`` is consumed lazily (a generator of arrays or paths is never held in memory at once);
     its first item decides whether it holds arrays or images.
@@ -129,17 +133,12 @@ def _descriptor_stream(data: Iterable, config: FeatureConfig, show_progress: boo
     if arrays:
         yield from checked()
         return
-    skipped = seen = 0
     for _src, res in progress(extract_many(checked(), config), total=total, desc="features",
                               enabled=show_progress):
-        seen += 1
         if isinstance(res, Error):
-            skipped += 1
-            log.warning("skipped %s", res)
+            skipped.append(str(res))
             continue
         yield res.features.descriptors
-    if skipped:
-        log.warning("%d of %d images skipped", skipped, seen)
 
 
 def _build_tree(x: np.ndarray, config: TreeConfig, rng: np.random.Generator,

@@ -16,13 +16,17 @@ from pathlib import Path
 import numpy as np
 
 from .. import kernels
-from ..config import FeatureConfig, TreeConfig, from_dict, updated
+from ..config import FeatureConfig, IndexConfig, TreeConfig, default, from_dict, updated
 from ..errors import FormatError, ParameterError, describe
+from ..features import extractor
 from ..storage import container
 from ..storage.store import kind_of, not_a
 from . import dbow, dbow_files
 from . import train as training
 from .embedding import HammingEmbedding
+
+#: The beam of :meth:`Vocabulary.quantize`: a database's (words quantised by hand match stored ones).
+BEAM = default(IndexConfig, "beam")
 
 MAGIC = container.VOCABULARY_MAGIC
 
@@ -92,7 +96,8 @@ class Vocabulary:
         applied to it) sets branching, depth, sample size, iterations and seed; ``feature`` (a
         kind such as ``"orb"`` or a :class:`FeatureConfig`, default SIFT) how images are read. ``data`` is
         streamed: at most ``sample`` descriptors are kept (a uniform random sample), so the image
-        collection need not fit in memory. Unreadable images are logged and skipped. Same data
+        collection need not fit in memory. Unreadable images are skipped, their one-line reasons
+        listed in ``meta["skipped"]``. Same data
         and seed give the same tree, bit for bit.
         """
         config = updated(config, TreeConfig, changes)
@@ -104,14 +109,17 @@ class Vocabulary:
 
     # ------------------------------------------------------------------ use
 
-    def quantize(self, descriptors: np.ndarray, beam: int = 1) -> np.ndarray:
-        """Word id (int32) of each descriptor row, by tree descent.
+    def quantize(self, descriptors: np.ndarray, beam: int = BEAM) -> np.ndarray:
+        """Word id (int32) of each descriptor row, by tree descent; ``descriptors`` ``(n, d)``
+        float32 or uint8 as the vocabulary's feature kind has them.
 
-        ``beam=1`` is greedy descent (b comparisons a level), the first of equally near children
-        winning, as in DBoW2 (an imported tree's word ids are DBoW's; float ones compare
-        DBoW3's integer-truncated distances). A wider beam expands the ``beam``
-        nearest nodes of every level and returns the nearest leaf reached: ``beam`` times the
-        work, fewer descent errors (on the corridor frames beam 3 lifted recall@1 by about 0.1).
+        The default beam is a database's (:class:`IndexConfig`), so words quantised by hand are
+        those a database stores. ``beam=1`` is greedy descent (b comparisons a level), the first
+        of equally near children winning, as in DBoW2 (an imported tree's word ids are DBoW's;
+        float ones compare DBoW3's integer-truncated distances). A wider beam expands the
+        ``beam`` nearest nodes of every level and returns the nearest leaf reached: ``beam``
+        times the work, fewer descent errors (on the corridor frames beam 3 lifted recall@1 by
+        about 0.1).
         """
         if beam < 1:
             raise ParameterError(f"beam must be >= 1 (got {beam})")
@@ -160,7 +168,7 @@ class Vocabulary:
                                  "database's idf (vocabtree export-vocab --database)")
         _, _, scoring, weighting = self._dbow_header()
         word_weight = self.node_weight[self._leaves()]
-        return dbow.bow_vector(self.quantize(descriptors), word_weight, weighting, scoring)
+        return dbow.bow_vector(self.quantize(descriptors, beam=1), word_weight, weighting, scoring)
 
     def score(self, a: dict[int, float], b: dict[int, float]) -> float:
         """DBoW2's score of two :meth:`transform` vectors, with this tree's scoring type."""
@@ -258,6 +266,11 @@ class Vocabulary:
         if feat.binary != (nodes.descriptors.dtype == np.uint8):
             raise FormatError(f"{kind} descriptors are {'binary' if feat.binary else 'float'}, the "
                               f"vocabulary's are {nodes.descriptors.dtype}")
+        size, have = extractor(kind).size, nodes.descriptors.shape[1]
+        if size != have:
+            unit = "bytes" if feat.binary else "values"
+            raise FormatError(f"--feature {kind}: {kind} descriptors are {size} {unit}, this vocabulary's "
+                              f"are {have}")
         meta = {"feature": feat.to_dict(), "branching": int(arrays["n_children"].max()),
                 "depth": int(arrays["level"].max()), "n_words": len(nodes.words),
                 "dbow": {"k": nodes.k, "L": nodes.L, "scoring": nodes.scoring,

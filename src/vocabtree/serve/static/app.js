@@ -80,9 +80,18 @@ function render(res, verify) {
       badge.textContent = r.verified ? `verified · ${r.inliers} inliers` : `${r.inliers} inliers`;
       line.append(badge);
     }
+    if (r.reranked) {
+      const why = document.createElement("span");
+      why.className = "badge reranked";
+      why.textContent = `↑ ${r.reranked}`;
+      why.title = r.reranked === "inliers"
+        ? "ranked above results that score more: verified results come first, by inliers"
+        : "ranked above results that score more: by its score and spatial consensus";
+      line.append(why);
+    }
     const path = document.createElement("div");
     path.className = "path";
-    path.textContent = r.path;
+    path.textContent = r.path.split(/[\\/]/).pop();  // the file name; the whole path on hover
     path.title = r.path;
     meta.append(line, path);
     card.append(img, meta);
