@@ -20,6 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from vocabtree.versions import versions
+
 ENV = {k: v for k, v in os.environ.items() if k != "VOCABTREE_FEATURE_CACHE"}
 
 
@@ -89,6 +91,7 @@ def main() -> None:
         "query_sharded_ms": round(q_sharded * 1000 / len(ukb), 1),
         "query_dask_ms": round(q_dask * 1000 / len(ukb), 1),
     }
+    figures["versions"] = versions()  # what the figures were measured with
     print(json.dumps(figures, indent=2))
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")

@@ -33,6 +33,7 @@ from vocabtree.config import FeatureConfig, LoopConfig, default
 from vocabtree.features import Features, frames, list_images
 from vocabtree.loops import LoopDetector, sample_idf
 from vocabtree.loops.pipeline import extracted
+from vocabtree.versions import versions
 
 TRAIN_FRAMES = default(LoopConfig, "train_frames")
 
@@ -125,6 +126,7 @@ def main() -> None:
         out["fabmap_sweep"] = fab
         if args.pr_plot:
             pr_plot(sweep, fab, args.pr_plot)
+    out["versions"] = versions()  # what the figures were measured with
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

@@ -20,6 +20,7 @@ import numpy as np
 from vocabtree import Vocabulary, extract_many
 from vocabtree.config import IndexConfig, default
 from vocabtree.features import list_images
+from vocabtree.versions import versions
 
 DEFAULT_BEAM = default(IndexConfig, "beam")
 
@@ -69,6 +70,7 @@ def main() -> None:
                     "real_quantize_1000_ms_median": time_quantize(real, descs[0][:1000]),
                     f"real_quantize_1000_ms_median_beam{DEFAULT_BEAM}":
                         time_quantize(real, descs[0][:1000], DEFAULT_BEAM)})
+    out["versions"] = versions()  # what the figures were measured with
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

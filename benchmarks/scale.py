@@ -32,6 +32,7 @@ from vocabtree.index import InvertedFile, Segment, bag_of_words, top_k
 from vocabtree.index.scores import SCORES
 from vocabtree.storage import container
 from vocabtree.storage.store import ARRAY_MAGIC
+from vocabtree.versions import versions
 
 
 def zipf_words(rng: np.random.Generator, cdf: np.ndarray, perm: np.ndarray, n: int) -> np.ndarray:
@@ -226,6 +227,7 @@ def main() -> None:
     args = p.parse_args()
     if args.shards:
         out = sharded(args)
+        out["versions"] = versions()  # what the figures were measured with
         print(json.dumps(out) if args.json else json.dumps(out, indent=2))
         return
     stop = args.stop_words if args.stop_words is not None else args.vocabulary // 100
@@ -280,6 +282,7 @@ def main() -> None:
         "query_over_scipy": round(exact / scipy_ms, 3),
         "bytes_per_posting": round(seg_bytes / max(n_post, 1), 3),
         "open_s": round(open_s, 4), "build_s": round(build_s, 2),
+        "versions": versions(),
     }
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import httpx
 
+from vocabtree.versions import versions
+
 KEY = "benchmark-key"
 ENV = {k: v for k, v in os.environ.items() if k != "VOCABTREE_FEATURE_CACHE"}
 
@@ -158,6 +160,7 @@ def main() -> None:
         "cli_batch_qps": round(cli_rate, 2), "cores": os.cpu_count(),
     }
     figures["throughput_vs_cli"] = round(figures["throughput_qps"] / figures["cli_batch_qps"], 3)
+    figures["versions"] = versions()  # what the figures were measured with
     print(json.dumps(figures, indent=2))
     for e in res["errors"][:5]:
         print("error:", e)

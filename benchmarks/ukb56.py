@@ -20,6 +20,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from vocabtree.versions import versions
+
 
 def vocabtree(*args: str) -> str:
     out = subprocess.run([sys.executable, "-m", "vocabtree.cli", "--no-progress", *args],
@@ -59,6 +61,7 @@ def main() -> None:
     if args.verify:
         out.update({"ns_scores_verified": runs["--verify"],
                     "ns_score_verified_mean": round(statistics.mean(runs["--verify"]), 4)})
+    out["versions"] = versions()  # what the figures were measured with
     print(json.dumps(out))
 
 

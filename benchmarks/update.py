@@ -24,6 +24,8 @@ from pathlib import Path
 
 from ukb56 import ns_score
 
+from vocabtree.versions import versions
+
 CLI = [sys.executable, "-m", "vocabtree.cli", "--no-progress"]
 
 
@@ -78,7 +80,7 @@ def main() -> None:
         runs.append(one_seed(s, a.depth, ukb, dis))
         print(json.dumps(runs[-1]), file=sys.stderr)
     out = {"runs": runs, **{f"mean_{k}": round(statistics.mean(r[k] for r in runs), 4)
-                            for k in ("ns_before", "ns_after", "ns_trained_on_db")}}
+                            for k in ("ns_before", "ns_after", "ns_trained_on_db")}, "versions": versions()}
     print(json.dumps(out, indent=2) if a.json else
           f"N-S before {out['mean_ns_before']:.3f}, after update-vocab {out['mean_ns_after']:.3f}, "
           f"trained on the database {out['mean_ns_trained_on_db']:.3f} (means over seeds {a.seeds})")

@@ -31,6 +31,7 @@ from vocabtree import Database, Vocabulary, extract_many
 from vocabtree.config import QueryConfig, default
 from vocabtree.features import list_images
 from vocabtree.features.views import extract_views
+from vocabtree.versions import versions
 
 DEFAULT_VERIFY_TOP = default(QueryConfig, "verify_top")
 
@@ -116,6 +117,7 @@ def main() -> None:
         out = {"cost": cost(ukb, dis, args.seed, tmp, args.affine_views),
                "false_verification": false_verifications(ukb + landmarks, dis, args.seed, tmp,
                                                          args.affine_views)}
+    out["versions"] = versions()  # what the figures were measured with
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vocabtree.versions import versions
+
 TIMED = """
 import sys, time
 t0 = time.perf_counter()
@@ -91,7 +93,7 @@ def main() -> None:
     subprocess.run([*cli, "import-vocab", str(txt), "-o", str(vtv)], check=True)
     subprocess.run([*cli, "export-vocab", str(vtv), "-o", str(bin3)], check=True)
     result = {"text_bytes": txt.stat().st_size, "text": timed(txt, a.runs), "vtv": timed(vtv, a.runs),
-              "dbow3_bytes": bin3.stat().st_size, "dbow3": timed(bin3, a.runs)}
+              "dbow3_bytes": bin3.stat().st_size, "dbow3": timed(bin3, a.runs), "versions": versions()}
     if a.json:
         print(json.dumps(result, indent=2))
         return
