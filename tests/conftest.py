@@ -63,6 +63,19 @@ def shared_data() -> Path:
     return DATA
 
 
+#: Fixtures that make a test slow: the real evaluation data, a real server process.
+SLOW_FIXTURES = {"shared_data", "server"}
+
+
+def pytest_collection_modifyitems(config, items):
+    """The tiers: a test is ``slow`` when it needs the evaluation data or a real server process
+    (directly or through its fixtures), or says so with ``@pytest.mark.slow`` (a Dask cluster, a
+    second Python process per step); ``pytest -m "not slow"`` is the quick tier."""
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     """Say once, loudly, how many tests skipped for want of the evaluation data."""
     skipped = [r for r in terminalreporter.stats.get("skipped", [])

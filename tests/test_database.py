@@ -114,6 +114,7 @@ def test_second_writer_is_refused(vocab, tmp_path):
         Database.open(tmp_path / "db", writable=True)
 
 
+@pytest.mark.slow  # kills a real add process
 def test_sigkill_during_add_leaves_a_consistent_database(vocab, tmp_path):
     src = tmp_path / "imgs"
     src.mkdir()
@@ -159,6 +160,7 @@ def test_add_features_api(vocab, tmp_path):
         assert db.query(feats[1], top=1)[0].path == "y"
 
 
+@pytest.mark.slow  # a second writer process
 def test_refresh_picks_up_another_writers_commits(vocab, image_dir, tmp_path):
     imgs = sorted(str(p) for p in image_dir.glob("*.jpg"))
     db = Database.create(tmp_path / "db", vocab)

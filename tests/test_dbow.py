@@ -129,13 +129,14 @@ def write(nodes, path):
         write_dbow3(nodes, path, compressed=name.startswith("packed"))
 
 
-@pytest.mark.parametrize("fmt", FORMATS)
-@pytest.mark.parametrize("binary", [True, False], ids=["orb", "sift"])
+#: (binary, format) pairs that exist: ORB-SLAM's text holds binary descriptors, and DBoW2's YAML
+#: strings are bytes (floats come with DBoW3's strings).
+KINDS_AND_FORMATS = [pytest.param(b, f, id=f"{'orb' if b else 'sift'}-{f}") for b in (True, False)
+                     for f in FORMATS if b or f not in ("orbslam.txt", "dbow2.yml")]
+
+
+@pytest.mark.parametrize("binary, fmt", KINDS_AND_FORMATS)
 def test_imported_trees_quantise_transform_and_score_as_dbow(tmp_path, fmt, binary):
-    if fmt.endswith(".txt") and not binary:
-        pytest.skip("ORB-SLAM's text holds binary descriptors")
-    if fmt == "dbow2.yml" and not binary:
-        pytest.skip("DBoW2's YAML strings are bytes; floats come with DBoW3's strings")
     rng = np.random.default_rng(1)
     nodes = dbow_tree(4, 3, 32 if binary else 128, binary, rng, shuffle=not fmt.endswith(".txt"))
     if fmt.endswith(".txt"):

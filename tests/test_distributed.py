@@ -158,6 +158,7 @@ def test_dask_addresses_are_checked(tmp_path, ukb56d):
     assert out.returncode == 2 and "local:N" in out.stderr
 
 
+@pytest.mark.slow  # a Dask cluster
 def test_local_workers_keep_the_fast_allocator():
     # Dask's nanny default MALLOC_TRIM_THRESHOLD_ slowed extraction in its workers by 30 %
     from vocabtree.distributed import connect

@@ -65,6 +65,7 @@ def test_inverted_likelihood_is_fabmap_s_sum_over_every_word():
         chow_liu(training[:1], n, 0.5)
 
 
+@pytest.mark.slow  # the whole route through FAB-MAP
 def test_fabmap_on_the_route_calls_the_first_traversal_new(route):
     """What holds here; precision and recall are measured on the corridor (docs/loops.md). On
     this synthetic wall, second-traversal frames also match earlier second-traversal frames."""

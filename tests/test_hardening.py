@@ -32,6 +32,7 @@ def debris(folder):
     return [p.name for p in folder.iterdir() if p.name.startswith(".") or p.name.endswith(".part")]
 
 
+@pytest.mark.slow  # two add processes
 def test_concurrent_creation_one_creates_the_other_waits(vocab, image_dir, tmp_path):
     db = tmp_path / "new.vtdb"
     cmd = [*CLI, "add", str(db), *images(image_dir), "--vocab", str(vocab), "--wait", "120"]
@@ -203,6 +204,7 @@ def _png_with_bad_profile():
     return png[:33] + chunk(b"iCCP", b"bad\x00\x00" + zlib.compress(b"\x00" * 100)) + png[33:]
 
 
+@pytest.mark.slow  # a process per command
 def test_no_other_library_writes_to_stderr(vocab, image_dir, tmp_path):
     (tmp_path / "profile.png").write_bytes(_png_with_bad_profile())
     (tmp_path / "cut.jpg").write_bytes((image_dir / "scene0_a.jpg").read_bytes()[:3000])

@@ -120,6 +120,7 @@ def test_bad_configs():
             LoopConfig(**kw)
 
 
+@pytest.mark.slow  # writes and reads a video
 def test_cli_on_a_video_and_a_plot(route, tmp_path):
     video = tmp_path / "route.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (320, 240))

@@ -262,6 +262,7 @@ def test_import_refuses_a_feature_whose_descriptors_differ_and_reads_gzip_text(t
     assert "cut.txt.gz" in line and "\\x" not in line and len(line) < 300
 
 
+@pytest.mark.slow  # two pytest runs
 def test_missing_data_fails_under_ci_and_is_counted_loudly_otherwise(tmp_path):
     """The data fixture: skipped (and counted in the summary) locally, a failure in CI."""
     test = "tests/test_cli.py::test_ukb56_protocol_ns_score"

@@ -201,6 +201,44 @@ def test_parameters_and_unknown_routes_are_one_line_errors(served, ukb56d):
     assert served.get("/docs").status_code == 200
 
 
+#: Hostile values for every path and query parameter.
+FUZZ = ["9223372036854775808", "99999999999999999999999", "-1", "-9223372036854775809", "abc", "",
+        "1e3", "nan", "inf", "0x10", "%00", "é", "١", "²", " 1", "1.5", "[1]", "true"]
+
+
+def test_every_route_answers_hostile_parameters_with_json_and_no_5xx(vocab, image_dir, tmp_path):
+    """The route fuzz: every route of the OpenAPI document, each path and query parameter given
+    each hostile value (the others left valid), with and without the key; the database unchanged."""
+    db = tmp_path / "db"
+    paths = sorted(image_dir.glob("*.jpg"))
+    run("add", db, *paths, "--vocab", vocab)
+    service = Service(db, ServeConfig(write_wait=0.2), api_key=KEY)
+    body = paths[0].read_bytes()
+    before = state(db)
+    with TestClient(create_app(service), raise_server_exceptions=False) as client:
+        spec = client.get("/openapi.json").json()
+        tried = 0
+        for route, methods in spec["paths"].items():
+            for method, op in methods.items():
+                params = op.get("parameters", [])
+                for p in params:
+                    for value in FUZZ:
+                        path = route.replace("{image_id}", value if p["in"] == "path" else "0")
+                        query = {p["name"]: value} if p["in"] == "query" else {}
+                        for headers in ({}, AUTH if method == "delete" else {"Authorization": "Bearer no"}):
+                            kw = {"content": body, "headers": {**headers, "Content-Type": "image/jpeg"}} \
+                                if method == "post" else {"headers": headers}
+                            if method == "delete" and path.endswith("/0"):
+                                continue  # a valid id: a real delete
+                            r = client.request(method.upper(), path, params=query, **kw)
+                            tried += 1
+                            assert r.status_code < 500, (method, path, query, r.status_code, r.text)
+                            if r.status_code >= 400:
+                                assert set(r.json()) == {"error"} and "\n" not in r.json()["error"], r.text
+    service.close()
+    assert tried > 200 and state(db) == before
+
+
 def test_other_writers_busy_locks_and_concurrent_queries(served, ukb56d, image_dir):
     """Commits of another process show up; a held writer lock is a 503 with Retry-After;
     queries are answered while uploads commit."""
@@ -287,6 +325,24 @@ def test_real_server_refuses_a_huge_body_unread_and_keeps_serving(server):
     assert json.loads(conn.getresponse().read())["status"] == "ok"
 
 
+def test_a_refused_write_is_answered_after_its_body_is_read(server):
+    """A client still sending an upload within the limit (urllib sends it all before it reads)
+    gets the 401, not a broken pipe; an over-limit body is still refused unread (above)."""
+    import urllib.error
+    import urllib.request
+
+    boundary = "vocabtree-boundary"
+    payload = (f"--{boundary}\r\nContent-Disposition: form-data; name=\"images\"; filename=\"a.jpg\"\r\n"
+               f"Content-Type: image/jpeg\r\n\r\n").encode() + jpeg(textured(3)) + bytes(4 * 2**20) \
+        + f"\r\n--{boundary}--\r\n".encode()
+    for headers, status in (({}, 401), ({"Authorization": "Bearer wrong"}, 401)):
+        req = urllib.request.Request(server["url"] + "/api/images", data=payload, method="POST", headers={
+            "Content-Type": f"multipart/form-data; boundary={boundary}", **headers})
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(req, timeout=60)
+        assert e.value.code == status and "error" in json.loads(e.value.read())
+
+
 def test_the_page_in_headless_chromium(server, ukb56d, tmp_path):
     """Must show: a UKBench image chosen on the page fills the top results with its own group."""
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -326,6 +382,27 @@ def test_the_page_in_headless_chromium(server, ukb56d, tmp_path):
         page.wait_for_function("/added|error|wrong|read-only/.test("
                                "document.getElementById('upload-status').textContent)")
         assert "added 1" in page.inner_text("#upload-status"), page.inner_text("#upload-status")
+        # results show the file name, the whole path on hover
+        page.keyboard.press("Escape")
+        first = page.query_selector("[data-result-id] .path")
+        assert first.inner_text() == query.name and first.get_attribute("title").endswith(str(query))
+        # the API's own pages, with every request outside this server refused (no network)
+        offline = browser.new_page()
+        outside = []
+
+        def only_local(route):
+            if route.request.url.startswith(server["url"]):
+                route.continue_()
+            else:
+                outside.append(route.request.url)
+                route.abort()
+
+        offline.route("**/*", only_local)
+        offline.goto(server["url"] + "/docs")
+        offline.wait_for_selector(".opblock-summary-path", timeout=30_000)
+        shown = {e.inner_text() for e in offline.query_selector_all(".opblock-summary-path")}
+        assert {"/api/query", "/api/images", "/api/images/{image_id}/thumbnail"} <= shown, shown
+        assert not outside, outside
         browser.close()
     assert not problems, problems
     assert (tmp_path / "page.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

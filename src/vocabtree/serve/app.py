@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from importlib.resources import files
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Query, Request
+from fastapi import Path as FastPath
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -134,22 +136,22 @@ def _reading(app: FastAPI, service: Service) -> None:
         return service.images(ListConfig(offset=offset, limit=limit))
 
     @app.get("/api/images/{image_id}", summary="One image: catalogue row and metadata")
-    def image(image_id: int) -> dict:
-        return service.image(image_id)
+    def image(image_id: ImageId) -> dict:
+        return service.image(image_id_of(image_id))
 
     @app.get("/api/images/{image_id}/thumbnail", summary="JPEG, longer side at most 256 px (made once)",
              response_class=Response)
-    def thumbnail(image_id: int) -> Response:
-        return _jpeg(service.picture(image_id))
+    def thumbnail(image_id: ImageId) -> Response:
+        return _jpeg(service.picture(image_id_of(image_id)))
 
     @app.get("/api/images/{image_id}/view", summary="JPEG, longer side at most 1024 px (made once)",
              response_class=Response)
-    def view(image_id: int) -> Response:
-        return _jpeg(service.picture(image_id, VIEW_SIDE))
+    def view(image_id: ImageId) -> Response:
+        return _jpeg(service.picture(image_id_of(image_id), VIEW_SIDE))
 
     @app.get("/api/images/{image_id}/file", summary="The image's own bytes", response_class=Response)
-    def original(image_id: int) -> Response:
-        data, media = service.original(image_id)
+    def original(image_id: ImageId) -> Response:
+        data, media = service.original(image_id_of(image_id))
         return Response(data, media_type=media)
 
 
@@ -173,8 +175,20 @@ def _writing(app: FastAPI, service: Service) -> None:
 
     @app.delete("/api/images/{image_id}", summary="Remove an image (needs the key)",
                 dependencies=[Depends(key)])
-    def remove(image_id: int) -> dict:
-        return service.remove(image_id)
+    def remove(image_id: ImageId) -> dict:
+        return service.remove(image_id_of(image_id))
+
+
+#: An image id in a path: ASCII digits (with a minus sign), as the ids are written.
+ImageId = Annotated[str, FastPath(description="an image id, as query and the catalogue give it")]
+
+
+def image_id_of(text: str) -> int:
+    """The id of a path's ``{image_id}``: ASCII digits only (``" 1"`` or ``"١"`` name no image), any
+    size (an id no image has is not found, never an overflow)."""
+    if not re.fullmatch(r"-?[0-9]+", text):
+        raise ParameterError(f"image id {text!r} is not an integer")
+    return int(text)
 
 
 def ranged(cls: type, name: str, hi: float | None = None) -> Any:
