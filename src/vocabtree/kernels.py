@@ -304,12 +304,20 @@ def _dist2_for(a, i, b, j):
 
 
 @nb.njit(cache=True)
+def _copy_row(dst, j, src, i):
+    """``dst[j] = src[i]`` as a loop: numba's row assignment compiles a shape-mismatch error message
+    (its string formatting cost 3.7 s of the first compilation of k-means)."""
+    for t in range(src.shape[1]):
+        dst[j, t] = src[i, t]
+
+
+@nb.njit(cache=True)
 def _seed(x, lo, hi, k, u, c):
     """Seed rows lo..hi into ``c``; returns the number of distinct centres chosen."""
     n = hi - lo
     dmin = np.empty(n, dtype=np.float64)
     first = lo + min(int(u[0] * n), n - 1)
-    c[0] = x[first]
+    _copy_row(c, 0, x, first)
     for i in range(n):
         dmin[i] = dist2(x, lo + i, c, 0)
     kc = 1
@@ -330,7 +338,7 @@ def _seed(x, lo, hi, k, u, c):
                 if dmin[i] > 0.0:
                     pick = i
                     break
-        c[kc] = x[lo + pick]
+        _copy_row(c, kc, x, lo + pick)
         for i in range(n):
             d = dist2(x, lo + i, c, kc)
             if d < dmin[i]:
@@ -376,7 +384,7 @@ def _repair_empty(x, lo, hi, kc, labels, dist, counts, c):
         labels[far] = j
         counts[j] = 1
         dist[far - lo] = 0.0
-        c[j] = x[far]
+        _copy_row(c, j, x, far)
 
 
 @nb.njit(cache=True)
@@ -474,36 +482,22 @@ def _kmeans_hamming_one(x, lo, hi, k, max_iter, u, c, labels):
     return kc
 
 
-@nb.njit(cache=True, parallel=True)
-def kmeans_segments_l2(x, lo, hi, k, max_iter, tol, uniforms):
-    """k-means (k-means++ seeding, Lloyd) on each segment ``x[lo[s]:hi[s]]`` (non-empty).
-
-    Returns ``(centres (S, k, d) float32, n_centres (S,) int32, labels (n,) int32)``; labels are
-    local to each segment. ``uniforms (S, k)`` are the seeding draws, so results are reproducible.
-    """
-    s_count = lo.shape[0]
-    centres = np.zeros((s_count, k, x.shape[1]), dtype=np.float32)
-    n_centres = np.zeros(s_count, dtype=np.int32)
-    labels = np.empty(x.shape[0], dtype=np.int32)
-    for s in nb.prange(s_count):
-        n_centres[s] = _kmeans_l2_one(
-            x, lo[s], hi[s], k, max_iter, tol, uniforms[s], centres[s], labels
-        )
-    return centres, n_centres, labels
+@nb.njit(cache=True, nogil=True)
+def kmeans_range_l2(x, lo, hi, k, max_iter, tol, uniforms, centres, n_centres, labels, s0, s1):
+    """k-means (k-means++ seeding, Lloyd) on each segment ``x[lo[s]:hi[s]]`` (non-empty) for ``s``
+    in ``s0..s1``, into ``centres (S, k, d)`` float32, ``n_centres (S,)`` int32 and ``labels (n,)``
+    int32 (local to each segment). ``uniforms (S, k)`` are the seeding draws, so results are
+    reproducible. Serial and without the GIL: :func:`vocabtree.vocab.kmeans_segments` runs ranges
+    of segments on threads (a ``prange`` kernel cost 7 s more to compile on first use)."""
+    for s in range(s0, s1):
+        n_centres[s] = _kmeans_l2_one(x, lo[s], hi[s], k, max_iter, tol, uniforms[s], centres[s], labels)
 
 
-@nb.njit(cache=True, parallel=True)
-def kmeans_segments_hamming(x, lo, hi, k, max_iter, uniforms):
-    """Binary-descriptor twin of :func:`kmeans_segments_l2` (k-majority)."""
-    s_count = lo.shape[0]
-    centres = np.zeros((s_count, k, x.shape[1]), dtype=np.uint8)
-    n_centres = np.zeros(s_count, dtype=np.int32)
-    labels = np.empty(x.shape[0], dtype=np.int32)
-    for s in nb.prange(s_count):
-        n_centres[s] = _kmeans_hamming_one(
-            x, lo[s], hi[s], k, max_iter, uniforms[s], centres[s], labels
-        )
-    return centres, n_centres, labels
+@nb.njit(cache=True, nogil=True)
+def kmeans_range_hamming(x, lo, hi, k, max_iter, uniforms, centres, n_centres, labels, s0, s1):
+    """Binary-descriptor twin of :func:`kmeans_range_l2` (k-majority; ``centres`` uint8)."""
+    for s in range(s0, s1):
+        n_centres[s] = _kmeans_hamming_one(x, lo[s], hi[s], k, max_iter, uniforms[s], centres[s], labels)
 
 
 # --------------------------------------------------------------------------- inverted file

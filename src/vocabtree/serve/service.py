@@ -25,7 +25,7 @@ import numpy as np
 from ..config import PAGE_MAX, ListConfig, QueryConfig, ServeConfig
 from ..database import Database, Hit, reranked
 from ..errors import Busy, ImageError, NotFound
-from ..features import Upload, decode, extract_gray
+from ..features import Features, Upload, decode, extract_gray, extractor
 from ..features.decode import read_bytes
 from .pictures import cached_jpeg, media_type
 
@@ -50,10 +50,19 @@ class Service:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Load the compiled kernels (numba's disk cache, about a second) before the first query."""
-        voc = self.db.vocabulary
-        one = np.zeros((1, voc.centres.shape[1]), voc.centres.dtype)
-        self.db.scores(voc.quantize(one, self.db.config.beam))
+        """Load the compiled kernels from numba's disk cache before the first query: a whole
+        query (scoring, embedding, verification, expansion) of the first image's stored
+        features. Without it the first query paid 0.1-0.9 s of loading in its stages."""
+        db, voc = self.db, self.db.vocabulary
+        rows = db.list(0, 1)
+        kp = db.keypoints(rows[0]["id"]) if rows else {}
+        if "desc" not in kp:  # an empty database (or one without stored descriptors)
+            one = np.zeros((1, voc.centres.shape[1]), voc.centres.dtype)
+            db.scores(voc.quantize(one, db.config.beam))
+            return
+        feats = Features(kp["xy"], kp["size"], kp["angle"], extractor(voc.feature.kind).restored(kp["desc"]),
+                         rows[0]["width"], rows[0]["height"])
+        db.query(feats, QueryConfig())
 
     def close(self) -> None:
         self.db.close()

@@ -2,11 +2,15 @@
 
 Float descriptors are clustered with Euclidean distance, binary descriptors (``uint8`` rows) with
 Hamming distance and k-majority centres (each bit the majority of the members' bits). The input is
-never written to: centres are fresh arrays.
+never written to: centres are fresh arrays. Segments are clustered on threads, in ranges of about
+equal rows, by a serial kernel that releases the GIL.
 """
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
+import numba as nb
 import numpy as np
 
 from .. import kernels
@@ -45,10 +49,36 @@ def kmeans_segments(
     if lo.shape != hi.shape or np.any(hi - lo < 1) or np.any(lo < 0) or np.any(hi > len(x)):
         raise ParameterError("every k-means segment must be a non-empty range of rows")
     uniforms = rng.random((len(lo), k))
-    if x.dtype == np.uint8:
-        return kernels.kmeans_segments_hamming(np.ascontiguousarray(x), lo, hi, k, max_iter, uniforms)
-    x = np.ascontiguousarray(x, dtype=np.float32)
-    return kernels.kmeans_segments_l2(x, lo, hi, k, max_iter, float(tol), uniforms)
+    binary = x.dtype == np.uint8
+    x = np.ascontiguousarray(x, dtype=np.uint8 if binary else np.float32)
+    centres = np.zeros((len(lo), k, x.shape[1]), dtype=x.dtype)
+    n_centres = np.zeros(len(lo), dtype=np.int32)
+    labels = np.empty(len(x), dtype=np.int32)
+
+    def cluster(s0: int, s1: int) -> None:
+        if binary:
+            kernels.kmeans_range_hamming(x, lo, hi, k, max_iter, uniforms, centres, n_centres, labels, s0, s1)
+        else:
+            kernels.kmeans_range_l2(x, lo, hi, k, max_iter, float(tol), uniforms, centres, n_centres, labels,
+                                    s0, s1)
+
+    parts = _balanced(hi - lo, nb.get_num_threads())
+    if len(parts) == 1:
+        cluster(*parts[0])
+    else:  # segments are independent: the result does not depend on the threads
+        with ThreadPoolExecutor(min(len(parts), nb.get_num_threads())) as pool:
+            list(pool.map(lambda p: cluster(*p), parts))
+    return centres, n_centres, labels
+
+
+def _balanced(sizes: np.ndarray, threads: int) -> list[tuple[int, int]]:
+    """Contiguous ranges of segments holding about equal numbers of rows, 4 a thread (so that one
+    large segment does not leave the other threads idle for long)."""
+    if threads <= 1 or len(sizes) <= 1:
+        return [(0, len(sizes))]
+    ends = np.searchsorted(np.cumsum(sizes), np.linspace(0, sizes.sum(), 4 * threads + 1)[1:], "left") + 1
+    bounds = np.unique(np.concatenate([[0], np.minimum(ends, len(sizes))]))
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
 
 def kmeans(
