@@ -7,7 +7,7 @@ import json
 import pytest
 from conftest import run
 
-from vocabtree import FormatError
+from vocabtree import FormatError, Vocabulary
 from vocabtree import eval as ev
 from vocabtree.config import QueryConfig, TreeConfig
 
@@ -149,7 +149,7 @@ def test_evaluate_ukbench_reproduces_train_add_query(ukb56d, tmp_path):
         (root / src.name).symlink_to(src)
     dis = ukb56d["distractors"] / "skimage"
     out = json.loads(run("evaluate", "ukbench", root, "--distractors", dis, "--vocab", ukb56d["vocab"],
-                         "--json").stdout)
+                         "--json", "--workdir", tmp_path / "work").stdout)
     run("add", tmp_path / "db", root, dis, "--vocab", ukb56d["vocab"])
     lines = run("query", tmp_path / "db", root, "--top", "4", "--json").stdout.splitlines()
     group = [int(json.loads(x)["query"][-9:-4]) // 4 for x in lines]
@@ -157,4 +157,6 @@ def test_evaluate_ukbench_reproduces_train_add_query(ukb56d, tmp_path):
                 for h in json.loads(x)["results"]) for x, g in zip(lines, group, strict=True)]
     assert out["ns_score"] == pytest.approx(sum(hits) / len(hits), abs=1e-12)
     assert out["queries"] == 16 and out["database_images"] == 31 and 0.9 < out["map"] <= 1
-    assert out["settings"]["depth"] == 4 and out["train_s"] < 1.0  # the vocabulary was reused
+    assert out["settings"]["depth"] == 4  # the vocabulary was reused, not trained again:
+    reused = Vocabulary.load(tmp_path / "work" / "vocabulary.vtv")
+    assert reused.digest == Vocabulary.load(ukb56d["vocab"]).digest

@@ -9,7 +9,6 @@ import struct
 import subprocess
 import sys
 import threading
-import time
 import zlib
 from pathlib import Path
 
@@ -165,14 +164,18 @@ def test_a_closed_pipe_ends_quietly(vocab, image_dir, tmp_path):
     assert p.returncode == BROKEN_PIPE and err == b""
 
 
-def test_train_checks_its_output_first_and_leaves_no_part_file(image_dir, tmp_path):
+def test_train_checks_its_output_first_and_leaves_no_part_file(image_dir, tmp_path, monkeypatch):
     (tmp_path / "adir").mkdir()
-    for target, reason in ((tmp_path / "adir", "is a directory"),
-                           (tmp_path / "no" / "v.vtv", "no such directory")):
-        t0 = time.perf_counter()
-        out = run("train", image_dir, "-o", target, ok=False)
-        assert out.returncode == 1 and f"cannot write the vocabulary ({reason}" in out.stderr
-        assert time.perf_counter() - t0 < 60  # refused before the features of 8 images
+
+    def no_work(*args, **kw):
+        raise AssertionError("features were extracted before the output was checked")
+
+    with monkeypatch.context() as m:
+        m.setattr("vocabtree.vocab.train.extract_many", no_work)
+        for target, reason in ((tmp_path / "adir", "is a directory"),
+                               (tmp_path / "no" / "v.vtv", "no such directory")):
+            out = run("train", image_dir, "-o", target, ok=False)
+            assert out.returncode == 1 and f"cannot write the vocabulary ({reason}" in out.stderr
     p = subprocess.Popen([*CLI, "train", str(image_dir), "-o", str(tmp_path / "v.vtv"), "--progress"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     p.stderr.read(1)  # its first progress bar: training is under way (Python has long started)
@@ -253,7 +256,7 @@ def graf_vocab(shared_data, tmp_path_factory):
     return path, seq
 
 
-def test_every_argument_is_described(graf_vocab):
+def test_every_argument_is_described(graf_vocab, tmp_path):
     from vocabtree.cli.main import parser
 
     sub = next(a for a in parser()._actions if a.dest == "command")
@@ -264,8 +267,11 @@ def test_every_argument_is_described(graf_vocab):
     assert '"query stem": [matching ref stems, ...]' in helptext
     assert "--min-inliers" in run("show", "--help").stdout
     voc_path, seq = graf_vocab
-    out = json.loads(run("evaluate", "homography", seq, "--vocab", voc_path, "--json").stdout)
-    assert out["settings"]["words"] == vt.Vocabulary.load(voc_path).n_words and out["train_s"] < 1.0
+    out = json.loads(run("evaluate", "homography", seq, "--vocab", voc_path, "--json", "--workdir",
+                         tmp_path / "evaluation").stdout)
+    assert out["settings"]["words"] == vt.Vocabulary.load(voc_path).n_words
+    reused = vt.Vocabulary.load(tmp_path / "evaluation" / "vocabulary.vtv")
+    assert reused.digest == vt.Vocabulary.load(voc_path).digest  # not trained again
 
 
 def test_short_reprs_closed_database_and_rounded_scores(vocab, image_dir, tmp_path):
