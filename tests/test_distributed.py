@@ -158,15 +158,25 @@ def test_dask_addresses_are_checked(tmp_path, ukb56d):
     assert out.returncode == 2 and "local:N" in out.stderr
 
 
-@pytest.mark.slow  # a Dask cluster
-def test_local_workers_keep_the_fast_allocator():
-    # Dask's nanny default MALLOC_TRIM_THRESHOLD_ slowed extraction in its workers by 30 %
-    from vocabtree.distributed import connect
+def test_one_local_worker_adds_and_answers_as_this_process(vocab, image_dir, tmp_path):
+    """The quick tier's cluster: one local worker extracts and quantises the synthetic images,
+    then holds the shards that answer; the same database and the same answers as locally. Its
+    workers keep the fast allocator (Dask's nanny default MALLOC_TRIM_THRESHOLD_ slowed extraction
+    in them by 30 %)."""
+    from vocabtree.distributed import DaskDatabase, connect, dask_extract
     from vocabtree.distributed.cluster import SLOW_MALLOC_SETTING
 
+    paths = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    run("add", tmp_path / "local", *paths, "--vocab", vocab, "--shards", "2")
     with connect("local:1") as client:
         seen = client.run(lambda: __import__("os").environ.get(SLOW_MALLOC_SETTING, ""))
-    assert list(seen.values()) == [""]
+        assert list(seen.values()) == [""]
+        with vt.ShardedDatabase.create(tmp_path / "dask", vocab, 2) as db:
+            db.add(paths, extract=dask_extract(client, db.vocabulary, db.config.beam))
+        with DaskDatabase(tmp_path / "dask", client) as remote, vt.open_database(tmp_path / "local") as here:
+            for path in paths[:3]:
+                a, b = remote.query(path, top=4), here.query(path, top=4)
+                assert [(h.path, round(h.score, 5)) for h in a] == [(h.path, round(h.score, 5)) for h in b]
 
 
 def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path, scheduler):
