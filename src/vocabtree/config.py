@@ -99,7 +99,8 @@ def check(cls: type, name: str, value: Any) -> None:
         raise ParameterError(f"{name} must be a finite number (got {value})")
     lo, hi = cls.__dataclass_fields__[name].metadata.get("range", (None, None))
     if (lo is not None and value < lo) or (hi is not None and value > hi):
-        hi = None if hi == INT64_MAX else hi  # "in 1..9223372036854775807" says nothing more
+        if hi == INT64_MAX and lo is not None and value < lo:
+            hi = None  # "in 1..9223372036854775807" says nothing more
         want = f"in {_shown(lo)}..{_shown(hi)}" if lo is not None and hi is not None else \
             f">= {_shown(lo)}" if lo is not None else f"<= {_shown(hi)}"
         raise ParameterError(f"{name} must be {want} (got {_shown(value)})")
