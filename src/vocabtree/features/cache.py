@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 from pathlib import Path
 
 import cv2
@@ -42,10 +43,16 @@ def cache_key(gray: np.ndarray, config: FeatureConfig, start: float | None) -> s
     return h.hexdigest()
 
 
+#: One reader at a time: NumPy parses each array's header with ``ast.literal_eval``, and CPython
+#: 3.11's AST construction is not thread-safe (gh-106905: a spurious "AST constructor recursion
+#: depth mismatch" SystemError, seen once in four suite runs with extraction threads reading).
+_READING = threading.Lock()
+
+
 def load(root: Path, key: str, names: tuple[str, ...]) -> dict[str, np.ndarray] | None:
     """The arrays ``names`` cached under ``key``, or None (missing or unreadable)."""
     try:
-        with np.load(root / key[:2] / f"{key}.npz") as a:
+        with _READING, np.load(root / key[:2] / f"{key}.npz") as a:
             return {n: a[n] for n in names}
     except (OSError, KeyError, ValueError, EOFError):
         return None
