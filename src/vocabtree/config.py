@@ -97,7 +97,7 @@ def check(cls: type, name: str, value: Any) -> None:
         return
     if not math.isfinite(value):
         raise ParameterError(f"{name} must be a finite number (got {value})")
-    lo, hi = cls.__dataclass_fields__[name].metadata.get("range", (None, None))
+    lo, hi = rule_of(cls, name)
     if (lo is not None and value < lo) or (hi is not None and value > hi):
         if hi == INT64_MAX and lo is not None and value < lo:
             hi = None  # "in 1..9223372036854775807" says nothing more

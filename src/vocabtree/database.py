@@ -359,10 +359,8 @@ class Database(ImageIndex):
     def destroy(self) -> None:
         """Delete this database from disk and close it (a writer only; an in-memory one is
         just closed): what an ``add`` that created a database and indexed nothing does."""
-        if self._st.root is None:
-            self.close()
-            return
-        self._st.destroy()
+        if self._st.root is not None:
+            self._st.destroy()
         self.close()
 
     def __enter__(self) -> Database:

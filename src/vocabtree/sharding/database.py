@@ -29,7 +29,7 @@ from ..features import Extracted, Features, extract_many
 from ..features.decode import ImageSources, image_list, is_file
 from ..index import weights
 from ..storage.manifest import read_manifest, shard_name, share_file, write_manifest
-from ..storage.store import VOCABULARY, Exists, discard_dir, disk_usage, now
+from ..storage.store import VOCABULARY, Exists, disk_usage, now, remove_dir
 from ..verify import Verification
 from ..vocab import Vocabulary
 from ..vocab.embedding import Signatures
@@ -121,9 +121,7 @@ class ShardedDatabase(ImageIndex):
     def destroy(self) -> None:
         """Delete the sharded database from disk and close it (a writer only)."""
         self._need_writable()
-        aside = discard_dir(self.root)
-        self.close()
-        shutil.rmtree(aside, ignore_errors=True)
+        remove_dir(self.root, self.close)
 
     def __enter__(self) -> ShardedDatabase:
         return self

@@ -180,9 +180,7 @@ class Store:
         is held, so no other process opens it half deleted, then removed."""
         if self.root is None or self._lock_fd is None:
             raise ReadOnly(describe(self.where, "only the writer may delete a database"))
-        aside = discard_dir(self.root)
-        self.close()
-        shutil.rmtree(aside, ignore_errors=True)
+        remove_dir(self.root, self.close)
 
     def close(self) -> None:
         self.catalog.close()
@@ -298,11 +296,13 @@ def disk_usage(root: Path) -> int:
     return total
 
 
-def discard_dir(root: Path) -> Path:
-    """Rename ``root`` aside (hidden, unique) for deletion; returns the new name."""
+def remove_dir(root: Path, close: Callable[[], None]) -> None:
+    """Delete a database directory: renamed aside (hidden, unique) while its writer still holds
+    it, then ``close`` (which releases it), then removed."""
     aside = root.with_name(f".{root.name}.removing-{os.getpid()}-{os.urandom(4).hex()}")
     os.rename(root, aside)
-    return aside
+    close()
+    shutil.rmtree(aside, ignore_errors=True)
 
 
 def _locked(path: Path, wait: float) -> int:
