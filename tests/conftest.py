@@ -10,6 +10,7 @@ import socket
 import struct
 import subprocess
 import sys
+import time
 import zlib
 from pathlib import Path
 
@@ -63,8 +64,8 @@ def shared_data() -> Path:
     return DATA
 
 
-#: Fixtures that make a test slow: the real evaluation data, a real server process.
-SLOW_FIXTURES = {"shared_data", "server"}
+#: Fixtures that make a test slow: the real evaluation data, a real server process, a real cluster.
+SLOW_FIXTURES = {"shared_data", "server", "scheduler"}
 
 
 def pytest_collection_modifyitems(config, items):
@@ -210,3 +211,36 @@ def ukb56d(shared_data, tmp_path_factory) -> dict:
     run("add", tmp / "db", ukb, dis, "--vocab", tmp / "v.vtv")
     return {"vocab": tmp / "v.vtv", "db": tmp / "db", "ukb": ukb, "distractors": dis,
             "images": sorted(ukb.glob("*.jpg"))}
+
+
+@pytest.fixture(scope="session")
+def scheduler():
+    """A real ``dask scheduler`` and two ``dask worker --nthreads 1`` on 127.0.0.1."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    bin_dir = sys.executable.rsplit("/", 1)[0]
+    procs = [subprocess.Popen([f"{bin_dir}/dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=1).close()
+            break
+        except OSError:
+            time.sleep(0.2)
+    procs += [subprocess.Popen([f"{bin_dir}/dask", "worker", address, "--nthreads", "1", "--no-dashboard",
+                                "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+              for _ in range(2)]
+    from dask.distributed import Client
+
+    with Client(address, timeout=60) as c:
+        c.wait_for_workers(2, timeout=60)
+    yield address
+    with Client(address, timeout=30) as c:
+        c.shutdown()  # the scheduler stops its workers
+    for p in procs:
+        try:
+            p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

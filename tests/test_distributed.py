@@ -5,14 +5,11 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
-from conftest import free_port, run
+from conftest import run
 
 import vocabtree as vt
 
@@ -100,39 +97,6 @@ def test_dask_add_writes_the_local_database(ukb56d, tmp_path, scheduler):
     assert "added 0 images" in again.stdout and "12 already indexed" in again.stdout
 
 
-@pytest.fixture(scope="module")
-def scheduler():
-    """A real ``dask scheduler`` and two ``dask worker --nthreads 1`` on 127.0.0.1."""
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    bin_dir = sys.executable.rsplit("/", 1)[0]
-    procs = [subprocess.Popen([f"{bin_dir}/dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            socket.create_connection(("127.0.0.1", port), timeout=1).close()
-            break
-        except OSError:
-            time.sleep(0.2)
-    procs += [subprocess.Popen([f"{bin_dir}/dask", "worker", address, "--nthreads", "1", "--no-dashboard",
-                                "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-              for _ in range(2)]
-    from dask.distributed import Client
-
-    with Client(address, timeout=60) as c:
-        c.wait_for_workers(2, timeout=60)
-    yield address
-    with Client(address, timeout=30) as c:
-        c.shutdown()  # the scheduler stops its workers
-    for p in procs:
-        try:
-            p.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-
-
 def test_a_real_scheduler_trains_adds_and_queries_as_locally(ukb56d, tmp_path, scheduler):
     images = ukb56d["images"][:8]
     run("train", *images, "-o", tmp_path / "local.vtv", "--depth", "2")
@@ -163,7 +127,7 @@ def test_one_local_worker_adds_and_answers_as_this_process(vocab, image_dir, tmp
     then holds the shards that answer; the same database and the same answers as locally. Its
     workers keep the fast allocator (Dask's nanny default MALLOC_TRIM_THRESHOLD_ slowed extraction
     in them by 30 %)."""
-    from vocabtree.distributed import DaskDatabase, connect, dask_extract
+    from vocabtree.distributed import connect, dask_extract
     from vocabtree.distributed.cluster import SLOW_MALLOC_SETTING
 
     paths = sorted(str(p) for p in image_dir.glob("*.jpg"))
@@ -173,7 +137,8 @@ def test_one_local_worker_adds_and_answers_as_this_process(vocab, image_dir, tmp
         assert list(seen.values()) == [""]
         with vt.ShardedDatabase.create(tmp_path / "dask", vocab, 2) as db:
             db.add(paths, extract=dask_extract(client, db.vocabulary, db.config.beam))
-        with DaskDatabase(tmp_path / "dask", client) as remote, vt.open_database(tmp_path / "local") as here:
+        with vt.open_database(tmp_path / "dask", dask=client) as remote, \
+                vt.open_database(tmp_path / "local") as here:
             for path in paths[:3]:
                 a, b = remote.query(path, top=4), here.query(path, top=4)
                 assert [(h.path, round(h.score, 5)) for h in a] == [(h.path, round(h.score, 5)) for h in b]

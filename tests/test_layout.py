@@ -32,10 +32,13 @@ LAYERS = [
     {"kernels", "progress", "versions"},
     {"features", "storage", "index"},
     {"vocab", "verify"},
+    {"search"},
     {"database"},
     {"sharding"},
+    {"distributed"},
+    {"layouts"},
     {"viz"},
-    {"loops", "eval", "demo", "serve", "distributed", "io"},
+    {"loops", "eval", "demo", "serve", "io"},
     {"cli"},
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}

@@ -9,7 +9,7 @@ from .config import (
     TreeConfig,
     VerifyConfig,
 )
-from .database import AddReport, Database, Hit
+from .database import AddReport, Database, Hit, Index
 from .errors import (
     Busy,
     Error,
@@ -22,8 +22,9 @@ from .errors import (
     TooLarge,
 )
 from .features import Features, Upload, extract, extract_many, list_images
+from .layouts import open_database
 from .loops import Loop, LoopDetector
-from .sharding import ShardedDatabase, open_database
+from .sharding import ShardedDatabase
 from .verify import Verification
 from .vocab import Vocabulary
 
@@ -33,6 +34,6 @@ __all__ = [
     "AddConfig", "FeatureConfig", "IndexConfig", "LoopConfig", "QueryConfig", "TreeConfig", "VerifyConfig",
     "Error", "FormatError", "ImageError", "NotAnImage", "TooLarge", "ParameterError", "NotFound", "Busy",
     "ReadOnly", "Features", "Upload", "extract", "extract_many", "list_images",
-    "Vocabulary", "Database", "ShardedDatabase", "open_database", "Hit", "AddReport", "Verification",
+    "Vocabulary", "Database", "ShardedDatabase", "Index", "open_database", "Hit", "AddReport", "Verification",
     "LoopDetector", "Loop",
 ]

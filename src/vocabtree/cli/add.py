@@ -8,10 +8,10 @@ from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 
 from ..config import SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
-from ..database import Database
+from ..database import Index
 from ..errors import Error, ParameterError
 from ..io import colmap
-from ..sharding import ShardedDatabase, open_or_create
+from ..layouts import open_or_create
 from ..storage.store import kind_of
 from .options import dask_option, images_or_colmap, option, shown
 from .render import plural
@@ -46,7 +46,7 @@ def register(sub, common) -> None:
     p.set_defaults(run=run)
 
 
-def _check_fixed(db: Database | ShardedDatabase, args: argparse.Namespace) -> None:
+def _check_fixed(db: Index, args: argparse.Namespace) -> None:
     """Refuse options that differ from what the database was created with (exit status 2)."""
     given = {name: getattr(args, name) for _, name, _ in FIXED}
     for name, have, want in db.differences(args.vocab, **given):
@@ -58,7 +58,7 @@ def _check_fixed(db: Database | ShardedDatabase, args: argparse.Namespace) -> No
 
 
 @contextmanager
-def _unless_empty(db: Database | ShardedDatabase, created: bool) -> Iterator[None]:
+def _unless_empty(db: Index, created: bool) -> Iterator[None]:
     """Close ``db`` at the end; a database this run created is deleted when it holds no image
     (every input skipped or refused): a run that indexed nothing leaves nothing behind."""
     try:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..errors import Error, ParameterError
-from ..sharding import open_database
+from ..layouts import open_database
 from ..vocab import Vocabulary
 from .options import check_output
 

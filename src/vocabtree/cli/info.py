@@ -6,7 +6,7 @@ import argparse
 import json
 
 from ..errors import FormatError
-from ..sharding import open_database
+from ..layouts import open_database
 from ..storage.store import kind_of, not_a
 from ..vocab import Vocabulary
 

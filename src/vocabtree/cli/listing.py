@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..config import ListConfig
-from ..sharding import open_database
+from ..layouts import open_database
 from .options import option
 from .render import json_line
 

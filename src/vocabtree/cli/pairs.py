@@ -7,7 +7,7 @@ import argparse
 from ..config import PairsConfig, QueryConfig, default
 from ..errors import Error, ParameterError
 from ..io import colmap, image_pairs, pair_results, write_pairs
-from ..sharding import open_database
+from ..layouts import open_database
 from .options import embed_config, embed_options, option, verify_config, verify_options
 from .render import plural
 

@@ -6,10 +6,10 @@ import argparse
 from contextlib import ExitStack
 
 from ..config import SCORES, QueryConfig
-from ..database import ImageIndex
+from ..database import Index
 from ..errors import Error, ImageError
 from ..features import list_images
-from ..sharding import open_database
+from ..layouts import open_database
 from .options import (
     check_database,
     dask_option,
@@ -50,18 +50,13 @@ def run(args: argparse.Namespace) -> int:
                          verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args),
                          expand=args.expand, affine_views=args.affine_views, **embed_config(args))
     with ExitStack() as stack:
-        if args.dask:
-            from ..distributed import DaskDatabase, connect
-
-            db = stack.enter_context(DaskDatabase(args.db, stack.enter_context(connect(args.dask))))
-        else:
-            db = stack.enter_context(open_database(args.db))
+        db = stack.enter_context(open_database(args.db, dask=args.dask))
         if len(db) == 0:
             raise Error(f"{args.db}: the database holds no images; add some first")
         return _answer(db, paths, config, args)
 
 
-def _answer(db: ImageIndex, paths: list[str], config: QueryConfig, args: argparse.Namespace) -> int:
+def _answer(db: Index, paths: list[str], config: QueryConfig, args: argparse.Namespace) -> int:
     failed = answered = 0
     for path in paths:
         try:

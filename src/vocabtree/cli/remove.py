@@ -7,7 +7,7 @@ import re
 
 from ..config import AddConfig
 from ..errors import NotFound, ParameterError
-from ..sharding import open_database
+from ..layouts import open_database
 from .options import option
 from .render import plural
 

@@ -11,7 +11,7 @@ from pathlib import Path
 from ..config import ServeConfig
 from ..errors import Error, ParameterError, describe
 from ..storage.store import kind_of, not_a
-from .options import option
+from .options import dask_option, option
 from .render import plural
 
 #: The environment variable that may hold the API key (``--api-key-file`` wins).
@@ -20,7 +20,7 @@ KEY_ENV = "VOCABTREE_API_KEY"
 
 def register(sub, common) -> None:
     p = sub.add_parser("serve", parents=[common], help="serve a database over HTTP: JSON API and web page")
-    p.add_argument("db", metavar="DB", help="database directory")
+    p.add_argument("db", metavar="DB", help="database directory (plain or sharded)")
     option(p, "--host", ServeConfig, "host", "address to listen on")
     option(p, "--port", ServeConfig, "port", "port to listen on (0: any free port)")
     p.add_argument("--api-key-file", metavar="F", help="file holding the key that writes need "
@@ -30,6 +30,7 @@ def register(sub, common) -> None:
            "before answering 503", metavar="SECONDS")
     option(p, "--workers", ServeConfig, "workers", "queries computed at once; none: one per core",
            type=int, metavar="N")
+    dask_option(p, "hold the shards (each opened once by an actor on a worker) and answer there")
     p.set_defaults(run=run)
 
 
@@ -55,7 +56,7 @@ def _loopback(host: str) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    if kind_of(args.db) != "database":
+    if kind_of(args.db) not in ("database", "sharded"):
         raise Error(not_a(args.db, "database"))
     try:
         import uvicorn
@@ -67,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     config = ServeConfig(host=args.host, port=args.port, max_upload_mb=args.max_upload_mb,
                          write_wait=args.write_wait, workers=args.workers)
     key = api_key(args)
-    service = Service(args.db, config, key)
+    service = Service(args.db, config, key, dask=args.dask)
     out = args.out
     if key is None:
         out.info("no API key (--api-key-file or env VOCABTREE_API_KEY): read-only, writes get 403")
@@ -79,7 +80,10 @@ def run(args: argparse.Namespace) -> int:
         service.close()
         raise Error(f"cannot listen on {config.host}:{config.port} ({e.strerror or e})") from None
     host, port = sock.getsockname()[:2]
-    out.info(f"{args.db}: {plural(len(service.db), 'image')}; serving on http://{host}:{port}/ "
+    shards = f" in {service.db.n_shards} shards" if kind_of(args.db) == "sharded" else ""
+    where = f" held on the Dask cluster {args.dask}" if args.dask else ""
+    out.info(f"{args.db}: {plural(len(service.db), 'image')}{shards}{where}; "
+             f"serving on http://{host}:{port}/ "
              f"(API at /docs){'' if key is None else ', writes with the API key'}")
     level = "info" if args.verbose else "warning"
     server = uvicorn.Server(uvicorn.Config(create_app(service), log_level=level))

@@ -6,7 +6,7 @@ import argparse
 
 from ..config import QueryConfig, VerifyConfig
 from ..features.views import extract_views
-from ..sharding import open_database
+from ..layouts import open_database
 from ..viz import draw_results
 from .options import PICTURES, check_database, check_output, option, views_option
 

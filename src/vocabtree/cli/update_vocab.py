@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..config import AddConfig, TreeConfig
-from ..database import Database
+from ..layouts import open_database
 from .options import dask_option, option
 
 
@@ -28,7 +28,7 @@ def register(sub, common) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    with Database.open(args.db, writable=True, wait=args.wait) as db:
+    with open_database(args.db, writable=True, wait=args.wait) as db:
         old = db.vocabulary
         tree = TreeConfig(branching=args.branching or old.branching, depth=args.depth or old.depth,
                           sample=args.sample, seed=args.seed)

@@ -11,11 +11,11 @@ from contextlib import contextmanager
 import numpy as np
 
 from ..config import FeatureConfig
-from ..database import ImageIndex
+from ..database import Index
 from ..errors import Error, ParameterError
 from ..vocab import Vocabulary
+from .actors import dask_database
 from .extract import dask_extract, descriptors_on
-from .query import DaskDatabase
 
 
 class DaskWork:
@@ -33,9 +33,9 @@ class DaskWork:
         """Extraction and quantisation on the workers, for :meth:`Database.add`."""
         return dask_extract(self.client, vocabulary, beam)
 
-    def open(self, path: str | os.PathLike) -> ImageIndex:
+    def open(self, path: str | os.PathLike) -> Index:
         """The database at ``path`` with its shards held by the workers."""
-        return DaskDatabase(path, self.client)
+        return dask_database(path, self.client)
 
 
 #: Seconds to wait for a scheduler given by address.

@@ -19,7 +19,7 @@ from typing import Protocol as Interface
 import numpy as np
 
 from ..config import AddConfig, FeatureConfig, IndexConfig, QueryConfig, TreeConfig
-from ..database import Database, ImageIndex
+from ..database import Database, Index
 from ..errors import Error, describe
 from ..features import Features
 from ..features.views import extract_views
@@ -62,7 +62,7 @@ class Cluster(Interface):
     def extract(self, vocabulary: Vocabulary, beam: int) -> Callable:
         """An ``extract`` for :meth:`Database.add`."""
 
-    def open(self, path: Path) -> AbstractContextManager[ImageIndex]:
+    def open(self, path: Path) -> AbstractContextManager[Index]:
         """The database at ``path``, queried there."""
 
 
@@ -101,7 +101,7 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
         voc.save(work / "vocabulary.vtv")
         t0 = time.perf_counter()
         vocab_file = work / "vocabulary.vtv"
-        made = Database.create(db_path, vocab_file, settings.index) if shards is None else \
+        made: Index = Database.create(db_path, vocab_file, settings.index) if shards is None else \
             ShardedDatabase.create(db_path, vocab_file, shards, settings.index)
         with made as db:
             extract = None if cluster is None else cluster.extract(db.vocabulary, db.config.beam)
@@ -134,8 +134,7 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
     return out
 
 
-def _answer(db: Database | ShardedDatabase, protocol: Protocol, settings: Settings,
-            searcher: ImageIndex) -> _Answers:
+def _answer(db: Index, protocol: Protocol, settings: Settings, searcher: Index) -> _Answers:
     """Every query's full ranking (database indices), top-1 score, timings and, for homography
     sequences with verification, the corner error of each verified homography; ``searcher``
     answers the queries (``db`` itself, or the same database elsewhere)."""

@@ -15,14 +15,14 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..config import PairsConfig, updated
-from ..database import ImageIndex
+from ..database import Index
 from ..errors import ParameterError
 from ..features import Features
 from ..progress import progress
 from ..verify import Verification, contrast, rerank
 
 
-def _neighbours(db: ImageIndex, image_id: int, config: PairsConfig) -> list[tuple[int, Verification | None]]:
+def _neighbours(db: Index, image_id: int, config: PairsConfig) -> list[tuple[int, Verification | None]]:
     """``image_id``'s best ``top`` other images, best first, each with its verification (None
     without ``--verify``)."""
     q = config.query
@@ -40,7 +40,7 @@ def _neighbours(db: ImageIndex, image_id: int, config: PairsConfig) -> list[tupl
     return [(i, checked.get(i)) for i in order[: config.top]]
 
 
-def pair_results(db: ImageIndex, config: PairsConfig | None = None, *, show_progress: bool | None = None,
+def pair_results(db: Index, config: PairsConfig | None = None, *, show_progress: bool | None = None,
                  **changes) -> Iterator[tuple[int, int, Verification | None]]:
     """``(id_a, id_b, verification)`` of every image ``a`` and its ``top`` neighbours
     (:class:`PairsConfig`): never a self pair; directed, one per image and neighbour in rank
@@ -57,7 +57,7 @@ def pair_results(db: ImageIndex, config: PairsConfig | None = None, *, show_prog
             yield r["id"], other, result
 
 
-def image_pairs(db: ImageIndex, config: PairsConfig | None = None, *, show_progress: bool | None = None,
+def image_pairs(db: Index, config: PairsConfig | None = None, *, show_progress: bool | None = None,
                 **changes) -> Iterator[tuple[str, str]]:
     """``(name_a, name_b)`` of the pairs of :func:`pair_results`."""
     names = {r["id"]: r["path"] for r in db.list()}

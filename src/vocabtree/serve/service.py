@@ -1,11 +1,14 @@
 """What ``vocabtree serve`` does, without HTTP: queries on a shared reader, writes one at a time.
 
-One :class:`~vocabtree.Database` is opened for reading and kept; before each request it picks up
-what any process committed since (:meth:`Database.refresh`, one SQLite read), so a ``vocabtree
+One database of any layout (:func:`vocabtree.open_database`: plain, sharded, or with its shards held
+by actors on a Dask cluster) is opened for reading and kept; before each request it picks up what
+any process committed since (:meth:`Database.refresh`, one SQLite read a shard), so a ``vocabtree
 add`` run from cron shows up at once, and readers always see the last committed generation. A
-write takes the database's writer lock only while it writes (:meth:`Database.writer`, sharing the
-loaded vocabulary), after the service's own write lock: one writer inside the server at a time,
-and none while another process writes beyond ``write_wait`` seconds (:class:`~vocabtree.Busy`).
+write takes a writer lock only while it writes (:meth:`Database.writer`, sharing the loaded
+vocabulary; a sharded database locks only the shard it writes to: uploads go to the least filled
+one, a delete to the one holding the id), after the service's own write lock: one writer inside
+the server at a time, and none while another process writes beyond ``write_wait`` seconds
+(:class:`~vocabtree.Busy`).
 At most ``workers`` queries compute at once; extraction, the match kernel and OpenCV's model
 fitting release the GIL, so threads use every core.
 """
@@ -19,14 +22,16 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..config import PAGE_MAX, ListConfig, QueryConfig, ServeConfig
-from ..database import Database, Hit, reranked
+from ..database import Hit, Index, reranked
 from ..errors import Busy, ImageError, NotFound
 from ..features import Features, Upload, decode, extract_gray, extractor
 from ..features.decode import read_bytes
+from ..layouts import open_database
 from .pictures import cached_jpeg, media_type
 
 #: Longer side of the views the page draws inlier lines on.
@@ -39,9 +44,10 @@ class Service:
     """The state of one server over one database directory."""
 
     def __init__(self, path: str | os.PathLike, config: ServeConfig | None = None,
-                 api_key: str | None = None) -> None:
+                 api_key: str | None = None, dask: Any = None) -> None:
+        """``dask``: a client or address whose workers hold the shards (see :func:`open_database`)."""
         self.config = config or ServeConfig()
-        self.db = Database.open(path)
+        self.db: Index = open_database(path, dask=dask)
         self.api_key = api_key or None
         self._refresh_lock = threading.Lock()
         self._write_lock = threading.Lock()
@@ -77,7 +83,7 @@ class Service:
         return self.api_key is not None and given is not None and hmac.compare_digest(
             given.encode(), self.api_key.encode())
 
-    def current(self) -> Database:
+    def current(self) -> Index:
         """The reader, at the last committed generation."""
         with self._refresh_lock:
             self.db.refresh()
@@ -111,7 +117,7 @@ class Service:
         return {"query": name, "width": feats.width, "height": feats.height, "features": len(feats),
                 "results": results, "timing_ms": timings}
 
-    def _result(self, db: Database, h: Hit, feats, verify: bool) -> dict:
+    def _result(self, db: Index, h: Hit, feats, verify: bool) -> dict:
         entry = db.entry(h.id)
         out = {**h.to_json(verify), "width": entry["width"], "height": entry["height"],
                "thumbnail": f"/api/images/{h.id}/thumbnail", "view": f"/api/images/{h.id}/view"}
@@ -152,7 +158,7 @@ class Service:
                            entry["path"])
 
     @staticmethod
-    def _bytes(db: Database, image_id: int) -> bytes:
+    def _bytes(db: Index, image_id: int) -> bytes:
         path = db.locate(image_id)
         try:
             return read_bytes(path)
@@ -181,7 +187,7 @@ class Service:
         return {"removed": [image_id], "images": len(self.current())}
 
     @contextmanager
-    def _writing(self) -> Iterator[Database]:
+    def _writing(self) -> Iterator[Index]:
         """The writable twin, under the service's write lock; the writer lock is held only inside."""
         wait = self.config.write_wait
         if not self._write_lock.acquire(timeout=wait):

@@ -1,65 +1,47 @@
-"""``ShardedDatabase``: K ordinary databases (shards) behind the :class:`~vocabtree.Database` interface.
+"""``ShardedDatabase``: K shards (:class:`~vocabtree.database.Shard`) behind the one
+:class:`~vocabtree.database.Index` interface, as faiss's ``IndexShards`` puts indexes behind its own.
 
 - **Ids are global and stable**: the image of local id ``i`` in shard ``s`` of ``K`` has id
-  ``i * K + s``; no table to keep, no id ever reused.
+  ``i * K + s``; no table to keep, no id ever reused. This class is the only place that maps ids
+  and merges the shards' answers, whatever the shards are: databases opened here, or proxies of
+  shards held by Dask actors (:mod:`vocabtree.distributed.actors`).
 - **Scores are global**: the document frequencies and image counts of all shards give one idf,
-  and every shard's image norms are computed with it (:meth:`Database.set_idf`), so a query
-  returns what one database holding all the images returns (scores equal to float rounding: the
-  votes are summed in another order).
+  and every shard scores with it (:meth:`Database.set_idf`), so a query returns what one database
+  holding all the images returns (scores equal to float rounding: the votes are summed in another
+  order).
 - **Writers**: new images go to the shard with the fewest images (ties: the lowest); a changed
   file goes to the shard that holds it, and is replaced there in one commit. A writer takes a
   shard's lock only to write to it; when that shard is busy it uses the next free one, so K
   writers (on K machines sharing the directory) ingest in parallel.
+- **Layout changes** (a vocabulary update switches every shard at once, :mod:`.update`) are
+  followed by :meth:`refresh`, which reopens the shards the manifest names.
 """
 
 from __future__ import annotations
 
+import builtins
 import os
-import shutil
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from ..config import AddConfig, IndexConfig, QueryConfig, VerifyConfig, default, updated
-from ..database import AddReport, Database, Hit, ImageIndex, new_content
-from ..errors import Busy, FormatError, NotFound, ParameterError, ReadOnly, describe
-from ..features import Extracted, Features, extract_many
-from ..features.decode import ImageSources, image_list, is_file
-from ..index import weights
-from ..storage.manifest import read_manifest, shard_name, share_file, write_manifest
-from ..storage.store import VOCABULARY, Exists, disk_usage, now, remove_dir
-from ..verify import Verification
+from ..config import INT64_MAX, IndexConfig, QueryConfig, VerifyConfig, updated
+from ..database import Database, Hit
+from ..features import Features
+from ..search import search
+from ..storage.manifest import read_manifest, shard_name
+from ..storage.store import disk_usage
+from ..verify import Side, Verification
 from ..vocab import Vocabulary
 from ..vocab.embedding import Signatures
+from .files import make_sharded, open_all
+from .writes import ShardedWrites
 
 
-def split_ids(ids: Iterable[int], n_shards: int) -> dict[int, list[int]]:
-    """Global ids as local ids by shard (id ``i * K + s`` is local ``i`` of shard ``s``)."""
-    out: dict[int, list[int]] = {}
-    for i in ids:
-        out.setdefault(int(i) % n_shards, []).append(int(i) // n_shards)
-    return out
-
-
-def local_max_id(max_id: int | None, shard: int, n_shards: int) -> int | None:
-    """The largest local id of ``shard`` whose global id is at most ``max_id`` (-1: none)."""
-    return None if max_id is None else (int(max_id) - shard) // n_shards
-
-
-class ShardedDatabase(ImageIndex):
-    """A sharded database. Make one with :meth:`create`, reopen it with :meth:`open`."""
-
-    def __init__(self, root: Path, shards: list[Database], writable: bool, wait: float) -> None:
-        self.root, self.shards = root, shards
-        self.writable, self.wait = writable, wait
-        self.vocabulary = shards[0].vocabulary
-        self.config = shards[0].config
-        digests = {s.vocabulary_digest for s in shards}
-        if len(digests) != 1:
-            raise FormatError(describe(root, "its shards have different vocabularies"))
-        self._globalise()
+class ShardedDatabase(ShardedWrites):
+    """Shards behind one index. Open one with :func:`vocabtree.open_database` or :meth:`open`,
+    create one with :meth:`create`."""
 
     # ------------------------------------------------------------------ life cycle
 
@@ -68,255 +50,47 @@ class ShardedDatabase(ImageIndex):
                config: IndexConfig | None = None, **changes) -> ShardedDatabase:
         """Create an empty sharded database of ``shards`` shards at ``path`` (a new directory),
         built under a temporary name and renamed: nothing is left behind in any outcome."""
-        config = updated(config, IndexConfig, changes)
-        if shards < 1:
-            raise ParameterError(f"shards must be >= 1 (got {shards})")
-        root = Path(path)
-        if root.exists() or root.is_symlink():
-            raise Exists(describe(root, "already exists"))
-        tmp = root.with_name(f".{root.name}.creating-{os.getpid()}-{os.urandom(4).hex()}")
-        try:
-            tmp.mkdir(parents=True)
-            vocab_file = tmp / VOCABULARY
-            if isinstance(vocabulary, Vocabulary):
-                vocabulary.save(vocab_file)
-            else:
-                shutil.copyfile(vocabulary, vocab_file)
-            names = [shard_name(i) for i in range(shards)]
-            for name in names:
-                Database.create(tmp / name, vocab_file, config).close()
-                share_file(vocab_file, tmp / name / VOCABULARY)
-            write_manifest(tmp, names, now())
-            try:
-                os.rename(tmp, root)
-            except OSError as e:
-                raise Exists(describe(root, "already exists")) from e
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return cls.open(root, writable=True)
+        make_sharded(path, vocabulary, shards, updated(config, IndexConfig, changes))
+        return cls.open(path, writable=True)
 
     @classmethod
     def open(cls, path: str | os.PathLike, writable: bool = False,
              wait: float | None = None) -> ShardedDatabase:
-        """Open a sharded database. ``writable`` allows adds and removes; each takes the lock of
-        the shards it writes to, waiting up to ``wait`` seconds (default :class:`AddConfig`'s)."""
+        """Open a sharded database here. ``writable`` allows adds and removes; each takes the lock
+        of the shards it writes to, waiting up to ``wait`` seconds (default :class:`AddConfig`'s)."""
         root = Path(path)
-        manifest = read_manifest(root)
-        shards: list[Database] = []
+        names = read_manifest(root)["shards"]
+        shards = open_all([root / n for n in names], Database.open, Database.close)
         try:
-            for name in manifest["shards"]:
-                shards.append(Database.open(root / name))
-            return cls(root, shards, writable, default(AddConfig, "wait") if wait is None else wait)
+            return cls(shards, root, names=names, opener=Database.open, writable=writable, wait=wait)
         except BaseException:
             for s in shards:
                 s.close()
             raise
 
-    def close(self) -> None:
-        """Close every shard; any later call raises :class:`vocabtree.Error`."""
-        for s in self.shards:
-            s.close()
-
-    def destroy(self) -> None:
-        """Delete the sharded database from disk and close it (a writer only)."""
-        self._need_writable()
-        remove_dir(self.root, self.close)
-
-    def __enter__(self) -> ShardedDatabase:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    @property
-    def path(self) -> Path:
-        return self.root
-
-    @property
-    def n_shards(self) -> int:
-        return len(self.shards)
-
-    def __len__(self) -> int:
-        return sum(len(s) for s in self.shards)
-
-    def __repr__(self) -> str:
-        return (f"ShardedDatabase({str(self.root)!r}, shards={self.n_shards}, images={len(self)}, "
-                f"words={self.vocabulary.n_words}, feature={self.vocabulary.feature.kind!r})")
-
-    def _globalise(self) -> None:
-        """One idf from all shards' document frequencies; every shard scores with it."""
-        n = sum(len(s) for s in self.shards)
-        df = np.sum([s.index.df.astype(np.int64) for s in self.shards], axis=0)
-        self._idf = weights.idf(df, n)
-        for s in self.shards:
-            s.set_idf(self._idf)
-
-    def refresh(self) -> bool:
-        """Pick up what other processes committed to any shard; returns whether anything changed."""
-        changed = [s.refresh() for s in self.shards]
-        if any(changed):
-            self._globalise()
-        return any(changed)
-
-    def differences(self, vocabulary: Vocabulary | str | os.PathLike | None = None,
-                    **settings) -> list[tuple[str, object, object]]:
-        """As :meth:`Database.differences` (every shard was created alike)."""
-        return self.shards[0].differences(vocabulary, **settings)
-
-    @property
-    def vocabulary_digest(self) -> str:
-        return self.shards[0].vocabulary_digest
-
-    # ------------------------------------------------------------------ ids
-
-    def _gid(self, shard: int, local: int) -> int:
-        return int(local) * self.n_shards + shard
-
-    def _shard_of(self, image_id: int) -> tuple[Database, int]:
-        if int(image_id) < 0:
-            raise NotFound(f"{self.root}: no image with id {image_id}")
-        return self.shards[int(image_id) % self.n_shards], int(image_id) // self.n_shards
-
-    # ------------------------------------------------------------------ writing
-
-    def _need_writable(self) -> None:
-        if not self.writable:
-            raise ReadOnly(describe(self.root, "opened read-only; use "
-                                               "ShardedDatabase.open(path, writable=True)"))
-
-    @contextmanager
-    def _writers(self) -> Iterator[dict[int, Database]]:
-        """Writers opened on demand (see :meth:`_writer`), all closed at the end."""
-        open_: dict[int, Database] = {}
-        try:
-            yield open_
-        finally:
-            for w in open_.values():
-                w.close()
-            self.refresh()
-
-    def _writer(self, writers: dict[int, Database], shard: int, wait: float) -> Database:
-        if shard not in writers:
-            writers[shard] = self.shards[shard].writer(wait)
-        return writers[shard]
-
-    def _free_shard(self, writers: dict[int, Database], sizes: list[int], wait: float) -> int:
-        """The least filled shard whose lock this process has or can take now; when every one is
-        busy, the least filled after waiting ``wait`` seconds for it."""
-        order = sorted(range(self.n_shards), key=lambda s: (sizes[s], s))
-        for s in order:
-            if s in writers:
-                return s
-            try:
-                self._writer(writers, s, 0.0)
-                return s
-            except Busy:
-                continue
-        self._writer(writers, order[0], wait)
-        return order[0]
-
-    def add(self, images: ImageSources, config: AddConfig | None = None, *,
-            show_progress: bool | None = None, extract: Callable | None = None, **changes) -> AddReport:
-        """As :meth:`Database.add`, over the shards (ids are global)."""
-        config = updated(config, AddConfig, changes)
-        self._need_writable()
-        images = image_list(images)
-        known: dict[str, int | str] = {}
-        for s, shard in enumerate(self.shards):
-            known.update((h, self._gid(s, i)) for h, i in shard.hashes().items())
-        report = AddReport()
-        results = (extract or extract_many)(images, self.vocabulary.feature, config.workers,
-                                            known.__contains__)
-        with self._writers() as writers:
-            sizes = [len(s) for s in self.shards]
-            for batch in new_content(results, known, report, config.batch_size, len(images), show_progress):
-                self._index(batch, report, writers, sizes, config.wait)
-        return report
-
-    def _index(self, batch: list[tuple[str, Extracted, object]], report: AddReport,
-               writers: dict[int, Database], sizes: list[int], wait: float) -> None:
-        """Deal a batch over the shards and commit each shard's part; ids in input order."""
-        files = [n for n, _, src in batch if is_file(src)]
-        holder = {p: s for s, shard in enumerate(self.shards)
-                  for p, ids in shard.ids_of(files).items() if ids}
-        parts: dict[int, list[int]] = {}
-        for k, (name, _, _) in enumerate(batch):
-            s = holder.get(name)
-            if s is None:
-                s = self._free_shard(writers, sizes, wait)
-            else:
-                self._writer(writers, s, wait)
-            sizes[s] += 1
-            parts.setdefault(s, []).append(k)
-        new: dict[int, int] = {}
-        for s, ks in sorted(parts.items()):
-            ids, changed = writers[s].index_batch([batch[k] for k in ks])
-            new.update((k, self._gid(s, i)) for k, i in zip(ks, ids, strict=True))
-            report.updated += [(n, self._gid(s, o), self._gid(s, i)) for n, o, i in changed]
-        report.ids += [new[k] for k in range(len(batch))]
-
-    def add_features(self, features: Sequence[Features], paths: Sequence[str],
-                     sha256: Sequence[str] | None = None,
-                     words: Sequence[np.ndarray] | None = None) -> list[int]:
-        """As :meth:`Database.add_features`, dealt over the shards; returns global ids."""
-        self._need_writable()
-        if len(features) != len(paths) or (words is not None and len(words) != len(paths)):
-            raise ParameterError("add_features: features, paths (and words) differ in length")
-        hashes = sha256 or [""] * len(paths)
-        out: dict[int, int] = {}
-        with self._writers() as writers:
-            sizes = [len(s) for s in self.shards]
-            parts: dict[int, list[int]] = {}
-            for k in range(len(paths)):
-                s = self._free_shard(writers, sizes, self.wait)
-                sizes[s] += 1
-                parts.setdefault(s, []).append(k)
-            for s, ks in sorted(parts.items()):
-                ids = writers[s].add_features([features[k] for k in ks], [paths[k] for k in ks],
-                                              [hashes[k] for k in ks],
-                                              None if words is None else [words[k] for k in ks])
-                out.update((k, self._gid(s, i)) for k, i in zip(ks, ids, strict=True))
-        return [out[k] for k in range(len(paths))]
-
-    def remove(self, ids: Iterable[int]) -> None:
-        """Remove images by global id."""
-        self._need_writable()
-        ids = sorted({int(i) for i in ids})
-        missing = [i for i in ids if i < 0]
-        for s, local in split_ids((i for i in ids if i >= 0), self.n_shards).items():
-            have = self.shards[s].paths(local)
-            missing += [self._gid(s, i) for i in local if i not in have]
-        if missing:
-            raise NotFound(f"{self.root}: no image with id {', '.join(map(str, sorted(missing)))}")
-        with self._writers() as writers:
-            for s, local in split_ids(ids, self.n_shards).items():
-                self._writer(writers, s, self.wait).remove(local)
-
     # ------------------------------------------------------------------ reading
 
     def hashes(self) -> dict[str, int]:
         """sha256 -> global id of every image."""
-        return {h: self._gid(s, i) for s, shard in enumerate(self.shards) for h, i in shard.hashes().items()}
+        return {h: self._gid(s, i) for s, d in enumerate(self._each(lambda _, sh: sh.hashes()))
+                for h, i in d.items()}
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         shard, local = self._shard_of(image_id)
         return shard.keypoints(local)
 
-    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
-        return [self.keypoints(int(i))["words"] for i in ids]
+    def words(self, ids: Sequence[int]) -> builtins.list[np.ndarray]:
+        return self._per_image(ids, lambda s, local: s.words(local))
 
-    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
-        out: dict[int, Signatures] = {}
-        for s, local in split_ids(ids, self.n_shards).items():
-            out.update(zip((self._gid(s, i) for i in local), self.shards[s].signatures(local), strict=True))
-        return [out[int(i)] for i in ids]
+    def signatures(self, ids: Sequence[int]) -> builtins.list[Signatures]:
+        return self._per_image(ids, lambda s, local: s.signatures(local))
+
+    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> builtins.list[Side]:
+        return self._per_image(ids, lambda s, local: s.sides(local, cfg))
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
         """By the shard that holds each image (every shard scores with the global idf)."""
-        out: dict[int, float] = {}
-        for s, local in split_ids(ids, self.n_shards).items():
-            out.update((self._gid(s, i), v) for i, v in self.shards[s].embedding_scores(query, local).items())
+        out = self._by_shard(ids, lambda s, local: s.embedding_scores(query, local))
         return {int(i): out[int(i)] for i in ids}
 
     def entry(self, image_id: int) -> dict:
@@ -327,44 +101,76 @@ class ShardedDatabase(ImageIndex):
         shard, local = self._shard_of(image_id)
         return shard.locate(local, image_root)
 
-    def ids_of(self, paths: Iterable[str]) -> dict[str, list[int]]:
-        paths = list(paths)
-        out: dict[str, list[int]] = {p: [] for p in paths}
-        for s, shard in enumerate(self.shards):
-            for p, ids in shard.ids_of(paths).items():
+    def ids_of(self, paths: Iterable[str]) -> dict[str, builtins.list[int]]:
+        paths = builtins.list(paths)
+        out: dict[str, builtins.list[int]] = {p: [] for p in paths}
+        for s, found in enumerate(self._each(lambda _, sh: sh.ids_of(paths))):
+            for p, ids in found.items():
                 out[p] += [self._gid(s, i) for i in ids]
         return {p: sorted(v) for p, v in out.items()}
 
     def paths(self, ids: Sequence[int]) -> dict[int, str]:
-        out: dict[int, str] = {}
-        for s, local in split_ids((i for i in ids if int(i) >= 0), self.n_shards).items():
-            out.update((self._gid(s, i), p) for i, p in self.shards[s].paths(local).items())
-        return out
+        return self._by_shard(ids, lambda s, local: s.paths(local))
 
-    def list(self, offset: int = 0, limit: int | None = None) -> list[dict]:
-        """Catalogue rows of every shard, by global id."""
-        rows = [{**r, "id": self._gid(s, r["id"])}
-                for s, shard in enumerate(self.shards) for r in shard.list()]
-        rows.sort(key=lambda r: r["id"])
-        return rows[offset: None if limit is None else offset + limit]
+    def count_below(self, image_id: int) -> int:
+        """How many images have a global id below ``image_id``."""
+        return sum(self._each(lambda k, s: s.count_below(self._local_start(image_id, k))))
+
+    def rows_from(self, start: int, limit: int) -> builtins.list[dict]:
+        """At most ``limit`` catalogue rows of global ids ``start`` and up, by id: each shard's
+        first ``limit`` from there, merged."""
+        parts = self._each(lambda k, s: s.rows_from(self._local_start(start, k), limit))
+        rows = [{**r, "id": self._gid(k, r["id"])} for k, part in enumerate(parts) for r in part]
+        return sorted(rows, key=lambda r: r["id"])[:limit]
+
+    def list(self, offset: int = 0, limit: int | None = None) -> builtins.list[dict]:
+        """Catalogue rows by global id, from the ``offset``-th, at most ``limit``: the first id of
+        the page is found by bisection on :meth:`count_below` (no shard reads a row before it)."""
+        limit = INT64_MAX if limit is None else int(limit)
+        if offset <= 0:
+            return self.rows_from(0, limit)
+        hi = 1
+        while self.count_below(hi) <= offset:
+            if hi > INT64_MAX // 2:
+                return []
+            hi *= 2
+        lo = 0  # count_below(lo) <= offset < count_below(hi)
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            lo, hi = (mid, hi) if self.count_below(mid) <= offset else (lo, mid)
+        return self.rows_from(lo, limit)
 
     def idf(self) -> np.ndarray:
         """The idf of every index term over all shards (what every shard scores with)."""
         return self._idf.copy()
 
+    def frequencies(self) -> tuple[int, np.ndarray]:
+        counts = self._each(lambda _, s: s.frequencies())
+        return sum(n for n, _ in counts), np.sum([df for _, df in counts], axis=0)
+
+    def set_idf(self, idf: np.ndarray | None) -> None:
+        """Score every shard with this idf; None goes back to the shards' own global one."""
+        if idf is None:
+            self._globalise()
+        else:
+            self._idf = np.asarray(idf, np.float32)
+            self._each(lambda _, s: s.set_idf(self._idf))
+
     def info(self) -> dict:
         """Counts, sizes and parameters, JSON-ready (and each shard's)."""
-        per = [s.info() for s in self.shards]
+        per = self._each(lambda _, s: s.info())
         first = per[0]
+        names = self._names or [shard_name(i) for i in range(self.n_shards)]
         return {
-            "path": str(self.root), "format_version": first["format_version"], "shards": self.n_shards,
+            "path": str(self.path), "format_version": first["format_version"], "shards": self.n_shards,
             "images": sum(p["images"] for p in per), "words": first["words"],
             "score_levels": first["score_levels"], "beam": first["beam"],
             "postings": sum(p["postings"] for p in per), "segments": sum(p["segments"] for p in per),
-            "bytes_on_disk": disk_usage(self.root),
+            "bytes_on_disk": disk_usage(self.root) if self.root is not None else
+            sum(p["bytes_on_disk"] for p in per),
             "weighting": first["weighting"], "score": first["score"], "vocabulary": first["vocabulary"],
-            "per_shard": [{"name": shard_name(i), "images": p["images"], "postings": p["postings"],
-                           "bytes_on_disk": p["bytes_on_disk"]} for i, p in enumerate(per)],
+            "per_shard": [{"name": n, "images": p["images"], "postings": p["postings"],
+                           "bytes_on_disk": p["bytes_on_disk"]} for n, p in zip(names, per, strict=True)],
         }
 
     # ------------------------------------------------------------------ querying
@@ -372,28 +178,38 @@ class ShardedDatabase(ImageIndex):
     def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
                max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
         """As :meth:`Database.scores`, indexed by global id."""
-        parts = [s.scores(words, score=score, stop_words=stop_words, unmatched=unmatched,
-                          max_id=local_max_id(max_id, k, self.n_shards)) for k, s in enumerate(self.shards)]
+        parts = self._each(lambda k, s: s.scores(words, score=score, stop_words=stop_words,
+                                                 unmatched=unmatched, max_id=self._local_max_id(max_id, k)))
         out = np.full(max(len(p) for p in parts) * self.n_shards, -np.inf, np.float32)
         for k, p in enumerate(parts):
             out[np.arange(len(p)) * self.n_shards + k] = p
         return out
 
-    def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
+    def query_words(self, words: np.ndarray, config: QueryConfig | None = None,
+                    **changes) -> builtins.list[Hit]:
         """Each shard's best ``top``, merged (score descending, then id)."""
         config = updated(config, QueryConfig, changes)
-        hits = []
-        for k, s in enumerate(self.shards):
-            part = s.query_words(words, config, max_id=local_max_id(config.max_id, k, self.n_shards))
-            hits += [Hit(self._gid(k, h.id), h.path, h.score) for h in part]
+        parts = self._each(lambda k, s: s.query_words(
+            words, updated(config, QueryConfig, {"max_id": self._local_max_id(config.max_id, k)})))
+        hits = [Hit(self._gid(k, h.id), h.path, h.score) for k, part in enumerate(parts) for h in part]
         hits.sort(key=lambda h: (-h.score, h.id))
         return hits[: config.top]
 
     def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
                config: VerifyConfig | None = None) -> dict[int, Verification]:
         """Verification by the shard that holds each candidate's keypoints."""
-        out: dict[int, Verification] = {}
-        for s, local in split_ids(ids, self.n_shards).items():
-            done = self.shards[s].verify(features, words, local, config)
-            out.update((self._gid(s, i), v) for i, v in done.items())
+        out = self._by_shard(ids, lambda s, local: s.verify(features, words, local, config))
         return {int(i): out[int(i)] for i in ids}
+
+    def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
+              timings: dict[str, float] | None = None, **changes) -> builtins.list[Hit]:
+        """As :meth:`Database.query` (:mod:`vocabtree.search.pipeline`), over the shards; a query
+        that a layout change (a vocabulary update) overtook is answered again from the new shards."""
+        config = updated(config, QueryConfig, changes)
+        try:
+            return search(self, image, config, timings)
+        except Exception:
+            if not self._layout_changed():
+                raise
+            self._reopen()
+            return search(self, image, config, timings)

@@ -190,6 +190,26 @@ class Catalog:
                 f"SELECT {_COLUMNS} FROM images WHERE id IN ({','.join('?' * len(part))})", part)]
         return sorted(out, key=lambda r: r.id)
 
+    def rows_from(self, start: int, limit: int) -> list[ImageRow]:
+        """At most ``limit`` rows of ids ``start`` and up, by ascending id (one indexed range read)."""
+        start = min(max(int(start), 0), INT64_MAX)
+        cur = self._conn.execute(f"SELECT {_COLUMNS} FROM images WHERE id >= ? ORDER BY id LIMIT ?",
+                                 (start, min(max(int(limit), 0), INT64_MAX)))
+        return [ImageRow(*r) for r in cur]
+
+    def count_below(self, image_id: int) -> int:
+        """How many images have an id below ``image_id``."""
+        image_id = min(max(int(image_id), 0), INT64_MAX)
+        return int(self._conn.execute("SELECT COUNT(*) FROM images WHERE id < ?", (image_id,)).fetchone()[0])
+
+    def copy_to(self, path: Path) -> None:
+        """A consistent copy of the whole catalogue in a new file ``path`` (SQLite's backup)."""
+        dest = sqlite3.connect(path)
+        try:
+            self._conn.backup(dest)
+        finally:
+            dest.close()
+
     def ids_of_paths(self, paths: Iterable[str]) -> dict[str, list[int]]:
         """path -> ids of the images added under that path."""
         out: dict[str, list[int]] = {}

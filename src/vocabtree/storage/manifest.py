@@ -7,6 +7,9 @@
     DB/vocabulary.vtv    the vocabulary; each shard's ``vocabulary.vtv`` is a hard link to it
                          (a copy where the file system has no hard links)
     DB/shard-000/ ...    ordinary databases (each can be opened, queried or copied on its own)
+
+A vocabulary update writes a whole new set of shards (``shard-000-v1``, ...) beside the old ones;
+the manifest's rename is the one step that makes them current, and the old ones are deleted after.
 """
 
 from __future__ import annotations
@@ -42,11 +45,13 @@ def read_manifest(root: Path) -> dict:
     return m
 
 
-def write_manifest(root: Path, shards: list[str], created_at: str) -> None:
-    """Write the manifest (by rename: never half written)."""
+def write_manifest(root: Path, shards: list[str], created_at: str, generation: int = 0) -> None:
+    """Write the manifest (by rename: never half written, and what makes a new layout current).
+    ``generation`` counts the vocabulary updates that switched every shard (0: none)."""
     tmp = root / f".{MANIFEST}.{os.getpid()}"
     tmp.write_text(json.dumps({"magic": SHARDED_MAGIC, "format_version": SHARDED_VERSION,
-                               "shards": shards, "created_at": created_at}, indent=2) + "\n")
+                               "shards": shards, "created_at": created_at, "generation": generation},
+                              indent=2) + "\n")
     os.replace(tmp, root / MANIFEST)
 
 

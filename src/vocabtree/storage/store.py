@@ -31,7 +31,7 @@ from ..errors import Busy, FormatError, ReadOnly, describe
 from . import container
 from .catalog import Catalog, ImageRow
 from .container import VOCABULARY_MAGIC
-from .manifest import MANIFEST
+from .manifest import MANIFEST, share_file
 
 MAGIC = "vocabtree-database"
 FORMAT_VERSION = 2  # 2: keypoint files also hold the descriptors (verification)
@@ -181,6 +181,22 @@ class Store:
         if self.root is None or self._lock_fd is None:
             raise ReadOnly(describe(self.where, "only the writer may delete a database"))
         remove_dir(self.root, self.close)
+
+    def clone(self, dest: Path) -> None:
+        """A copy of this database at ``dest`` (a new directory; a writer's, so nothing changes
+        meanwhile): header, vocabulary, array files and kept originals hard-linked (none is changed
+        once written), the catalogue copied; the thumbnails are left (they are made again)."""
+        if self.root is None:
+            raise FormatError("an in-memory database has no files to copy")
+        (dest / DATA).mkdir(parents=True)
+        for name in (HEADER, VOCABULARY):
+            share_file(self.root / name, dest / name)
+        for name in self.files.names():
+            share_file(self.root / DATA / name, dest / DATA / name)
+        for kept in (self.root / ORIGINALS).glob("*/*"):
+            (dest / ORIGINALS / kept.parent.name).mkdir(parents=True, exist_ok=True)
+            share_file(kept, dest / ORIGINALS / kept.parent.name / kept.name)
+        self.catalog.copy_to(dest / CATALOG)
 
     def close(self) -> None:
         self.catalog.close()

@@ -1,0 +1,122 @@
+"""The two interfaces of the house, in the shape of faiss's ``Index`` and ``IndexShards``:
+
+- :class:`Shard` — what one shard does. :class:`~vocabtree.Database` implements it, and so does
+  the proxy over a Dask actor (:class:`vocabtree.distributed.ActorShard`);
+  :class:`~vocabtree.sharding.ShardedDatabase` holds shards and is the only place that maps their
+  ids to global ones and merges their answers.
+- :class:`Index` — what every layout answers (plain, sharded, shards on a cluster):
+  :func:`vocabtree.open_database` returns it, and the commands and the service use nothing else.
+"""
+
+from __future__ import annotations
+
+import builtins
+import os
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from ..config import AddConfig, IndexConfig, QueryConfig, TreeConfig, VerifyConfig
+from ..features import Features
+from ..features.decode import ImageSources
+from ..search import Hit, Searchable
+from ..verify import Side
+from ..vocab import Vocabulary
+from .writes import AddReport, BatchItem
+
+
+class Shard(Searchable, Protocol):
+    """One shard: its own ids, counts and document frequencies, scoring with an idf it is given,
+    verification inputs, catalogue rows, and writes through a writer."""
+
+    vocabulary: Vocabulary
+    config: IndexConfig
+
+    def __len__(self) -> int: ...
+
+    @property
+    def vocabulary_digest(self) -> str: ...
+
+    def frequencies(self) -> tuple[int, np.ndarray]:
+        """Images indexed, and the document frequency of every index term."""
+        ...
+
+    def set_idf(self, idf: np.ndarray | None) -> None:
+        """Score with this idf (the collection's) from now on."""
+        ...
+
+    def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
+               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray: ...
+
+    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> builtins.list[Side]: ...
+
+    def keypoints(self, image_id: int) -> dict[str, np.ndarray]: ...
+
+    def paths(self, ids: Sequence[int]) -> dict[int, str]: ...
+
+    def hashes(self) -> dict[str, int]: ...
+
+    def ids_of(self, paths: Iterable[str]) -> dict[str, builtins.list[int]]: ...
+
+    def entry(self, image_id: int) -> dict: ...
+
+    def locate(self, image_id: int, image_root: str | os.PathLike | None = None) -> Path: ...
+
+    def rows_from(self, start: int, limit: int) -> builtins.list[dict]: ...
+
+    def count_below(self, image_id: int) -> int: ...
+
+    def info(self) -> dict: ...
+
+    def writer(self, wait: float | None = None) -> Shard:
+        """A writable twin holding the shard's writer lock until closed."""
+        ...
+
+    def index_batch(self, batch: builtins.list[BatchItem]
+                    ) -> tuple[builtins.list[int], builtins.list[tuple[str, int, int]]]: ...
+
+    def add_features(self, features: Sequence[Features], paths: Sequence[str],
+                     sha256: Sequence[str] | None = None,
+                     words: Sequence[np.ndarray] | None = None) -> builtins.list[int]: ...
+
+    def remove(self, ids: Iterable[int]) -> None: ...
+
+    def refresh(self) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+class Index(Shard, Protocol):
+    """A database of any layout: a :class:`Shard`'s calls (ids global) and the whole façade."""
+
+    @property
+    def path(self) -> Path | str: ...
+
+    @property
+    def n_shards(self) -> int: ...
+
+    def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
+              timings: dict[str, float] | None = None, **changes) -> builtins.list[Hit]: ...
+
+    def add(self, images: ImageSources, config: AddConfig | None = None, *,
+            show_progress: bool | None = None, extract: Callable | None = None, **changes) -> AddReport: ...
+
+    def list(self, offset: int = 0, limit: int | None = None) -> builtins.list[dict]: ...
+
+    def idf(self) -> np.ndarray: ...
+
+    def update_vocabulary(self, config: TreeConfig | None = None, *, show_progress: bool | None = None,
+                          quantize: Callable | None = None, **changes) -> dict: ...
+
+    def differences(self, vocabulary: Vocabulary | str | os.PathLike | None = None,
+                    **settings) -> builtins.list[tuple[str, object, object]]: ...
+
+    def writer(self, wait: float | None = None) -> Index: ...
+
+    def destroy(self) -> None: ...
+
+    def __enter__(self) -> Index: ...
+
+    def __exit__(self, *exc: object) -> None: ...

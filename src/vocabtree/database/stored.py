@@ -1,0 +1,154 @@
+"""The stored features of the images: the keypoint files (kept mapped, least recently used dropped)
+and what verification and the Hamming embedding read from them (docs/formats.md)."""
+
+from __future__ import annotations
+
+import builtins
+import threading
+from collections import OrderedDict
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..config import VerifyConfig
+from ..errors import Error, FormatError, ParameterError, describe
+from ..features import Features, extractor, work_scale
+from ..storage import ImageRow, Store
+from ..verify import Side, Verification, verify_pair
+from ..vocab import Vocabulary
+from ..vocab.embedding import HammingEmbedding, Signatures
+from .catalogue import Catalogue
+
+#: Bytes stored per feature besides its descriptor, for geometric verification: x, y (float32),
+#: size and angle (float16), word id (int32). The descriptor adds its own size as uint8 (SIFT and
+#: RootSIFT 128, ORB 32, BRISK 64, AKAZE 61), and float descriptors 12 for their embedding signature
+#: (8) and its twins (4).
+KEYPOINT_BYTES = 16
+#: Keypoint files kept mapped at once (least recently used ones are dropped).
+KEYPOINT_CACHE = 64
+
+
+class VocabularyMoved(Exception):
+    """A reader found stored words of a vocabulary newer than its own (another process updated it)."""
+
+
+class StoredFeatures(Catalogue):
+    """Keypoints, word ids, descriptors and signatures of the indexed images, and verification."""
+
+    def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
+        self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._keypoint_lock = threading.Lock()  # readers share the cache across threads
+        super().__init__(st, vocabulary, idf)
+
+    def _forget_keypoints(self) -> None:
+        """Drop the mapped keypoint files (their word ids belong to a vocabulary left behind)."""
+        with self._keypoint_lock:
+            self._keypoint_files.clear()
+
+    def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
+        """Stored ``xy``, ``size``, ``angle``, ``words`` and ``desc`` (uint8) of an image's
+        features (``desc`` is missing in databases of format version 1), and for float
+        descriptors their embedding signatures ``sig`` and ``twins`` (docs/formats.md)."""
+        return self._keypoints_of(self._row(image_id))
+
+    def _keypoints_many(self, ids: Sequence[int]) -> builtins.list[dict[str, np.ndarray]]:
+        """:meth:`keypoints` of many images, their rows read in one catalogue query."""
+        return [self._keypoints_of(row) for row in self._rows(ids)]
+
+    def _keypoints_of(self, row: ImageRow) -> dict[str, np.ndarray]:
+        cache = self._keypoint_files
+        with self._keypoint_lock:
+            arrays = cache.get(row.keypoints)
+            if arrays is None:
+                self._check_vocabulary()  # the row's words may be those of a newer vocabulary
+                try:
+                    arrays = self._st.files.read(row.keypoints)
+                except Error:
+                    self._check_vocabulary()  # the update that moved on deleted the file
+                    raise
+                cache[row.keypoints] = arrays
+                if len(cache) > KEYPOINT_CACHE:
+                    cache.popitem(last=False)
+            else:
+                cache.move_to_end(row.keypoints)
+        n, off = row.n_features, row.kp_offset
+        return {k: v[off: off + n] for k, v in arrays.items()}
+
+    def _check_vocabulary(self) -> None:
+        """Raise :class:`VocabularyMoved` when another process updated the vocabulary since this
+        one read: its stored word ids are no longer this reader's."""
+        if not self._st.writable and self._st.catalog.generation().get("vocabulary") != self._vocabulary_name:
+            raise VocabularyMoved
+
+    def words(self, ids: Sequence[int]) -> builtins.list[np.ndarray]:
+        """The word ids of each image's features (as indexed), in ``ids`` order."""
+        return [self.keypoints(int(i))["words"] for i in ids]
+
+    def signatures(self, ids: Sequence[int]) -> builtins.list[Signatures]:
+        """The embedding signatures of each image's features (stored, or computed from the stored
+        descriptors in databases made before signatures were stored)."""
+        emb, ex = self._embedding(), extractor(self.vocabulary.feature.kind)
+        return [emb.signatures(None, kp["words"], kp["sig"], kp["twins"]) if "twins" in kp
+                else emb.signatures(ex.restored(self._desc(kp)), kp["words"])
+                for kp in self._keypoints_many(ids)]
+
+    def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
+        """Hamming embedding similarity of a query's signatures to images by id."""
+        sims = self._embedding().similarities(query, self.signatures(ids), self.index.g)
+        return {int(i): float(v) for i, v in zip(ids, sims, strict=True)}
+
+    def _embedding(self) -> HammingEmbedding:
+        emb = self.vocabulary.embedding
+        if emb is None:
+            raise ParameterError(f"{self.path}: binary descriptors have no Hamming embedding")
+        return emb
+
+    def _desc(self, kp: dict[str, np.ndarray]) -> np.ndarray:
+        if "desc" not in kp:
+            raise FormatError(describe(self.path, "made by an older vocabtree without stored descriptors; "
+                                                  "rebuild it to verify"))
+        return kp["desc"]
+
+    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> builtins.list[Side]:
+        """The stored data verification needs of database images (no image is read), their rows
+        read in one catalogue query."""
+        cfg = cfg or VerifyConfig()
+        voc, out = self.vocabulary, []
+        for row in self._rows(ids):
+            kp = self._keypoints_of(row)
+            out.append(Side(kp["xy"], self._desc(kp), voc.nodes_at(kp["words"], cfg.match_levels),
+                            work_scale(row.width, row.height, voc.feature), kp["size"], kp["angle"]))
+        return out
+
+    def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
+               config: VerifyConfig | None = None) -> dict[int, Verification]:
+        """Verify a query (its features and their word ids) against database images, in parallel
+        on the database's threads (OpenCV and the match kernel release the GIL)."""
+        cfg = config or VerifyConfig()
+        voc = self.vocabulary
+        q = Side(features.xy, extractor(voc.feature.kind).storable(features.descriptors),
+                 voc.nodes_at(words, cfg.match_levels),
+                 work_scale(features.width, features.height, voc.feature), features.size, features.angle)
+        sides = self.sides(ids, cfg)  # SQLite: this thread only
+        done = self._executor().map(lambda d: verify_pair(q, d, cfg, voc.binary), sides)
+        return dict(zip([int(i) for i in ids], done, strict=True))
+
+
+def keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], voc: Vocabulary) -> dict:
+    """What a batch stores per feature for verification and the embedding (docs/formats.md)."""
+    ex = extractor(voc.feature.kind)
+    images = [with_signatures({
+        "xy": f.xy.astype(np.float32), "size": f.size.astype(np.float16),
+        "angle": f.angle.astype(np.float16), "words": np.asarray(w, np.int32),
+        "desc": ex.storable(f.descriptors)}, voc) for f, w in zip(feats, words, strict=True)]
+    return {k: np.concatenate([kp[k] for kp in images]) for k in images[0]}
+
+
+def with_signatures(kp: dict, voc: Vocabulary) -> dict:
+    """One image's ``kp`` with the signatures (``sig``) of its stored descriptors and their
+    ``twins``, when ``voc`` embeds them: computed from the stored descriptors, so a database
+    that lacks them computes the same ones."""
+    if voc.embedding is None:
+        return kp
+    sig = voc.embedding.signatures(extractor(voc.feature.kind).restored(kp["desc"]), kp["words"])
+    return {**kp, "sig": sig.bits, "twins": sig.twins}

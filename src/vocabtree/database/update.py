@@ -1,0 +1,145 @@
+"""Vocabulary update: retrain on the descriptors the database stores (no image is read), re-quantise
+every stored feature, and switch to the new vocabulary and index in one commit. Readers keep the
+previous generation until they refresh; a crash before the commit leaves the database as it was."""
+
+from __future__ import annotations
+
+import builtins
+import time
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from ..config import AddConfig, FeatureConfig, TreeConfig, default, updated
+from ..errors import Error, FormatError, ParameterError, describe
+from ..features import extractor
+from ..index import InvertedFile, bag_of_words
+from ..progress import progress
+from ..storage import ImageRow
+from ..storage.manifest import share_file
+from ..vocab import Vocabulary
+from .stored import with_signatures
+from .writes import Writes
+
+#: Where each image's keypoint rows are after a re-quantisation: (id, file name, offset).
+Moved = builtins.list[tuple[int, str, int]]
+
+
+def tree_config(old: Vocabulary, config: TreeConfig | None, changes: dict) -> TreeConfig:
+    """The retraining's settings: ``config`` with ``changes``, by default the current tree's
+    branching and depth."""
+    return updated(config or TreeConfig(branching=old.branching, depth=old.depth), TreeConfig, changes)
+
+
+def train_on(descriptors: Iterable[np.ndarray], total: int, config: TreeConfig, feature: FeatureConfig,
+             show_progress: bool | None) -> tuple[Vocabulary, float]:
+    """A vocabulary trained on a stream of stored descriptor arrays, and the seconds it took."""
+    t0 = time.perf_counter()
+    voc = Vocabulary.train(progress(descriptors, total=total, desc="sample", enabled=show_progress),
+                           config, feature=feature, show_progress=show_progress)
+    return voc, time.perf_counter() - t0
+
+
+def figures(images: int, old: Vocabulary, voc: Vocabulary, train_s: float, requantise_s: float) -> dict:
+    """What an update reports."""
+    return {"images": images, "words_before": old.n_words, "words": voc.n_words,
+            "sample": voc.meta["n_train_descriptors"], "train_s": round(train_s, 2),
+            "requantise_s": round(requantise_s, 2)}
+
+
+class VocabularyUpdate(Writes):
+    """``update_vocabulary`` and the two halves a sharded database runs shard by shard."""
+
+    def update_vocabulary(self, config: TreeConfig | None = None, *, show_progress: bool | None = None,
+                          quantize: Callable | None = None, **changes) -> dict:
+        """Retrain the vocabulary on the descriptors the database stores, re-quantise every stored
+        feature and switch to the new vocabulary and index in one commit.
+
+        ``config`` (:class:`TreeConfig`; keyword ``changes`` such as ``sample=``, ``seed=``)
+        defaults to the current tree's branching and depth. Readers keep querying the previous
+        generation until they refresh; a crash before the commit leaves the database as it was.
+        Image ids, paths and everything else stay. ``quantize(voc)`` gives a function from a list
+        of descriptor arrays to their word ids that runs elsewhere
+        (:func:`vocabtree.distributed.dask_quantize`); default: here. Returns the figures.
+        """
+        self._writable()
+        old = self.vocabulary
+        rows = self.training_rows()
+        voc, train_s = train_on(self.stored_descriptors(rows), len(rows), tree_config(old, config, changes),
+                                old.feature, show_progress)
+        t1 = time.perf_counter()
+        self.switch_vocabulary(voc, show_progress=show_progress, quantize=quantize and quantize(voc))
+        return figures(len(rows), old, voc, train_s, time.perf_counter() - t1)
+
+    def training_rows(self) -> builtins.list[ImageRow]:
+        """The rows of the images with features, checked to store their descriptors."""
+        st = self._writable()
+        if st.root is None:
+            raise ParameterError("an in-memory database cannot update its vocabulary")
+        rows = [r for r in st.catalog.rows() if r.n_features]
+        if not rows:
+            raise Error(f"{st.where}: the database holds no features to train on")
+        if "desc" not in self._keypoints_of(rows[0]):
+            raise FormatError(describe(st.where, "format version 1 stores no descriptors; rebuild it"))
+        return rows
+
+    def stored_descriptors(self, rows: Iterable[ImageRow]) -> Iterator[np.ndarray]:
+        """The stored descriptors of each row's image, restored to the extractor's form."""
+        ex = extractor(self.vocabulary.feature.kind)
+        return (ex.restored(self._keypoints_of(r)["desc"]) for r in rows)
+
+    def clone(self, dest: Path) -> None:
+        """A copy of this database at ``dest`` (a new directory; a writer's), its files hard-linked:
+        what a sharded update re-quantises while the original stays as it was."""
+        self._writable().clone(dest)
+
+    def switch_vocabulary(self, voc: Vocabulary, *, show_progress: bool | None = None,
+                          quantize: Callable | None = None, vocabulary_file: Path | None = None) -> None:
+        """Re-quantise every stored feature with ``voc`` and commit the new index and vocabulary
+        in one generation (``vocabulary_file``: an existing file of ``voc`` to link instead of
+        writing another copy)."""
+        st = self._writable()
+        rows = st.catalog.rows()
+        inv, names, moved = self._requantised(voc, rows, show_progress, quantize)
+        vocab_name = st.write_vocabulary(voc.save if vocabulary_file is None else
+                                         lambda dest: share_file(vocabulary_file, dest))
+        try:
+            st.commit(names, st.write_arrays("state", inv.state_arrays()), moved=moved,
+                      vocabulary=vocab_name)
+        except BaseException:
+            self._load_index()
+            raise
+        self.vocabulary, self.index, self._segment_names = voc, inv, names
+        self._vocabulary_name = vocab_name
+        self._forget_keypoints()
+
+    def _requantised(self, voc: Vocabulary, rows: builtins.list[ImageRow], show_progress: bool | None,
+                     quantize: Callable | None = None) -> tuple[InvertedFile, builtins.list[str], Moved]:
+        """Every stored feature quantised by ``voc``: the new index (same ids, dead slots stay
+        dead), the names of its segment, and where each image's keypoint rows now are."""
+        st, inv = self._st, self.index
+        empty = (np.zeros(0, np.int32), np.zeros(0, np.uint16))
+        bows = [empty] * inv.n_slots
+        ex, beam, size = extractor(voc.feature.kind), self.config.beam, default(AddConfig, "batch_size")
+        moved: Moved = []
+        for start in progress(range(0, len(rows), size), total=-(-len(rows) // size), desc="re-quantise",
+                              enabled=show_progress):
+            part = rows[start:start + size]
+            kps = [dict(self._keypoints_of(r)) for r in part]
+            descs = [ex.restored(kp["desc"]) for kp in kps]
+            words = quantize(descs) if quantize else [voc.quantize(d, beam) for d in descs]
+            for r, kp, w in zip(part, kps, words, strict=True):
+                kp["words"] = np.asarray(w, np.int32)
+                bows[r.id] = bag_of_words(voc.terms(kp["words"], self.config.score_levels))
+            kps = [with_signatures(kp, voc) for kp in kps]
+            name = st.write_arrays("kp", {k: np.concatenate([kp[k] for kp in kps]) for k in kps[0]})
+            offsets = np.concatenate([[0], np.cumsum([len(kp["words"]) for kp in kps])[:-1]])
+            moved += [(r.id, name, int(o)) for r, o in zip(part, offsets, strict=True)]
+        new = InvertedFile(voc.n_nodes, self.config.weighting)
+        new.add(bows)
+        dead = np.flatnonzero(~inv.alive)
+        if len(dead):
+            new.remove(dead, [empty] * len(dead))
+        new.refresh()
+        return new, [st.write_arrays("seg", new.segments[0].arrays())], moved

@@ -1,0 +1,9 @@
+"""The search pipeline over any index: shortlist → embedding → verification → contrast → re-rank →
+expansion (:mod:`.pipeline`), and what it returns (:mod:`.hits`)."""
+
+from __future__ import annotations
+
+from .hits import SCORE_DIGITS, Hit, reranked
+from .pipeline import Searchable, search
+
+__all__ = ["SCORE_DIGITS", "Hit", "Searchable", "reranked", "search"]

@@ -1,0 +1,201 @@
+"""One query, stage by stage, over any index (a plain database, a sharded one, shards on a cluster):
+
+1. **shortlist** — bag-of-words scores (:meth:`Searchable.query_words`);
+2. **embedding** — the best ``embed_top`` scored again by Hamming embedding similarity (Jégou et al.
+   2008; :mod:`vocabtree.vocab.embedding`), blended with their scores;
+3. **verification** — RANSAC on the best ``verify_top`` (:mod:`vocabtree.verify`), and with
+   ``affine_views`` the unverified ones again against each affine view of the query;
+4. **contrast** — verified only when clearly ahead of the other tried candidates;
+5. **re-rank** — verified first by inliers, then the other tried ones by score and consensus;
+6. **expansion** — average query expansion (Chum et al. 2007) from the best verified results.
+
+Each stage is a function of what the previous ones returned; the index answers only the
+:class:`Searchable` calls, so a change to re-ranking never touches a database class.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import numpy as np
+
+from ..config import IndexConfig, QueryConfig, VerifyConfig
+from ..errors import ParameterError
+from ..features import Features
+from ..features.views import View, extract_views
+from ..verify import Verification, contrast, rerank
+from ..verify.views import better, through_view
+from ..vocab import Vocabulary
+from ..vocab.embedding import Signatures, blend
+from .hits import Hit
+
+
+class Searchable(Protocol):
+    """What the pipeline asks of an index (ids are the index's own)."""
+
+    vocabulary: Vocabulary
+    config: IndexConfig
+
+    def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
+        """The best images for a query given as word ids, by bag-of-words score."""
+        ...
+
+    def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
+               config: VerifyConfig | None = None) -> dict[int, Verification]:
+        """Geometric verification of a query against images by id."""
+        ...
+
+    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
+        """The word ids of each image's features, in ``ids`` order."""
+        ...
+
+    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
+        """The Hamming embedding signatures of each image's features, in ``ids`` order."""
+        ...
+
+    def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
+        """Hamming embedding similarity of a query's signatures to images by id."""
+        ...
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What a query's settings ask of the stages."""
+
+    config: QueryConfig
+    embedded: bool  # the embedding stage runs
+    shortlist: int  # candidates the embedding and verification look at
+    bags: QueryConfig  # the shortlist's settings (min_score applies after the embedding)
+
+    @property
+    def wanted(self) -> int:
+        return max(self.config.top, self.shortlist)
+
+
+def plan(index: Searchable, config: QueryConfig) -> _Plan:
+    """The stages ``config`` runs on ``index``."""
+    embedded = bool(config.embed_top) and index.vocabulary.embedding is not None
+    shortlist = max(config.embed_top if embedded else 0, config.verify_top if config.verify else 0)
+    return _Plan(config, embedded, shortlist, replace(config, min_score=None) if embedded else config)
+
+
+def search(index: Searchable, image: str | os.PathLike | bytes | Features, config: QueryConfig,
+           timings: dict[str, float] | None = None) -> list[Hit]:
+    """The ``config.top`` best images of ``index`` for ``image``, through every stage ``config``
+    asks for; ``timings`` (when given) receives each stage's milliseconds (extract, quantize,
+    score, embed, verify, expand)."""
+    clock = Stages(timings)
+    feats = query_features(index.vocabulary, image, config)
+    if not isinstance(image, Features):
+        clock.done("extract")
+    words = index.vocabulary.quantize(feats.descriptors, index.config.beam)
+    clock.done("quantize")
+    p = plan(index, config)
+    hits = index.query_words(words, p.bags, top=p.wanted)
+    clock.done("score")
+    sig = index.vocabulary.embedding.signatures(feats.descriptors, words) \
+        if p.embedded and index.vocabulary.embedding is not None else None
+    hits, ranks = embedding(index, sig, hits, p)
+    if p.embedded:
+        clock.done("embed")
+    if not config.verify:
+        return hits[: config.top]
+    results = verification(index, feats, words, [h.id for h in hits[: config.verify_top]], config)
+    clock.done("verify")
+    by_id = {h.id: h for h in hits}
+    order = rerank([h.id for h in hits], results, ranks)
+    verified = [i for i in order if results.get(i) is not None and results[i].verified]
+    if config.expand and verified:
+        more, order = expansion(index, words, sig, verified, results, p)
+        by_id |= {h.id: h for h in more if h.id not in results or not results[h.id].verified}
+        clock.done("expand")
+    return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
+
+
+def query_features(vocabulary: Vocabulary, image: str | os.PathLike | bytes | Features,
+                   config: QueryConfig) -> Features:
+    """The query's features, with its affine views when verification asks for them."""
+    views = config.affine_views if config.verify else 0
+    if isinstance(image, Features):
+        if views and not image.views:
+            raise ParameterError("affine_views needs the query image, or its features from "
+                                 "features.views.extract_views")
+        return image
+    return extract_views(image, vocabulary.feature, views)
+
+
+def embedding(index: Searchable, sig: Signatures | None, hits: list[Hit],
+              p: _Plan) -> tuple[list[Hit], dict[int, float]]:
+    """``hits`` scored again, given the query's signatures ``sig``: the first ``shortlist`` by
+    :func:`blend`, the rest as if no signature matched (``w * s / (1 + w)``, below every blended
+    score), in score order, without those under ``min_score``; and the score of each hit (what
+    verification re-ranks by)."""
+    if sig is None or not hits:
+        return hits, {h.id: h.score for h in hits}
+    w = p.config.embed_weight
+    ids = [h.id for h in hits[: p.shortlist]]
+    new = {h.id: w * h.score / (1.0 + w) for h in hits}
+    new |= blend(index.embedding_scores(sig, ids), {h.id: h.score for h in hits}, w)
+    out = sorted((Hit(h.id, h.path, new[h.id]) for h in hits), key=lambda h: (-h.score, h.id))
+    if p.config.min_score is not None:
+        out = [h for h in out if h.score >= p.config.min_score]
+    return out, {h.id: h.score for h in out}
+
+
+def verification(index: Searchable, feats: Features, words: np.ndarray, ids: list[int],
+                 config: QueryConfig) -> dict[int, Verification]:
+    """The candidates ``ids`` verified (with the affine views the query carries, when asked), then
+    the contrast rule applied."""
+    cfg = config.verify_config
+    results = index.verify(feats, words, ids, cfg)
+    if feats.views and config.affine_views:
+        results = through_views(index, feats.views[: config.affine_views], results, cfg)
+    return contrast(results, cfg)
+
+
+def through_views(index: Searchable, views: Sequence[View], results: dict[int, Verification],
+                  cfg: VerifyConfig) -> dict[int, Verification]:
+    """The candidates the query itself did not verify, verified against each affine view in turn
+    until verified; each keeps its best outcome (:func:`~vocabtree.verify.views.better`)."""
+    out = dict(results)
+    for k, view in enumerate(views, 1):
+        todo = [i for i, v in out.items() if not v.verified]
+        if not todo:
+            break
+        words = index.vocabulary.quantize(view.features.descriptors, index.config.beam)
+        for i, v in index.verify(view.features, words, todo, cfg).items():
+            v = through_view(v, view, k)
+            if better(v, out[i]):
+                out[i] = v
+    return out
+
+
+def expansion(index: Searchable, words: np.ndarray, sig: Signatures | None, verified: list[int],
+              results: dict[int, Verification], p: _Plan) -> tuple[list[Hit], list[int]]:
+    """Average query expansion: the query's words (and signatures) and those of its best verified
+    results score the index again; returns the new hits and the order (the verified stay first,
+    the rest are re-ranked by the expanded scores)."""
+    best = verified[: p.config.expand]
+    more = index.query_words(np.concatenate([words, *index.words(best)]), p.bags,
+                             top=p.wanted + len(verified))
+    if sig is not None and index.vocabulary.embedding is not None:
+        sig = index.vocabulary.embedding.joined([sig, *index.signatures(best)])
+    more, ranks = embedding(index, sig, more, p)
+    return more, rerank([h.id for h in more], results, ranks)
+
+
+class Stages:
+    """Milliseconds per stage into ``out`` (when there is one)."""
+
+    def __init__(self, out: dict[str, float] | None) -> None:
+        self.out, self.t = out, time.perf_counter()
+
+    def done(self, stage: str) -> None:
+        if self.out is not None:
+            t = time.perf_counter()
+            self.out[stage] = round((t - self.t) * 1000, 2)
+            self.t = t

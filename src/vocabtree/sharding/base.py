@@ -1,0 +1,207 @@
+"""The shards of a sharded database held together: life cycle, following commits and layout
+changes, one global idf, and the one mapping between global and local ids."""
+
+from __future__ import annotations
+
+import builtins
+import os
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Self, TypeVar
+
+import numpy as np
+
+from ..config import AddConfig, default
+from ..database import Shard
+from ..database.core import differences
+from ..errors import FormatError, NotFound, ReadOnly, describe
+from ..index import weights
+from ..storage.manifest import read_manifest
+from ..storage.store import remove_dir
+from ..vocab import Vocabulary
+
+T = TypeVar("T")
+
+
+class ShardsBase:
+    """K shards in id order (see :mod:`vocabtree.sharding.database`)."""
+
+    def __init__(self, shards: Sequence[Shard], root: Path | None = None, *,
+                 names: Sequence[str] | None = None, opener: Callable[[Path], Shard] | None = None,
+                 writable: bool = False, wait: float | None = None, owner: bool = True,
+                 on_close: Sequence[Callable[[], None]] = ()) -> None:
+        """``shards`` in id order; ``root``, ``names`` and ``opener``: the directory and manifest
+        names they were opened from and how to open a shard again (to follow a layout change);
+        ``owner``: whether closing this closes the shards (a :meth:`writer` shares them)."""
+        self.root, self.shards = root, builtins.list(shards)
+        self._names = builtins.list(names or [])
+        self._opener = opener
+        self.writable = writable
+        self.wait = default(AddConfig, "wait") if wait is None else wait
+        self._owner = owner
+        self._on_close = builtins.list(on_close)
+        self._pool: ThreadPoolExecutor | None = None
+        self._adopt()
+
+    def _adopt(self) -> None:
+        """Take the shards' vocabulary and settings (all alike) and score with their one idf."""
+        self.vocabulary = self.shards[0].vocabulary
+        self.config = self.shards[0].config
+        if len({s.vocabulary_digest for s in self.shards}) != 1:
+            raise FormatError(describe(self.path, "its shards have different vocabularies"))
+        self._globalise()
+
+
+    # ------------------------------------------------------------------ life cycle
+    def close(self) -> None:
+        """Close every shard (an owner's); any later call raises :class:`vocabtree.Error`."""
+        if self._owner:
+            for s in self.shards:
+                s.close()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+        for fn in self._on_close:
+            fn()
+        self._on_close = []
+
+    def on_close(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` when this database is closed (after its shards)."""
+        self._on_close.append(fn)
+
+    def destroy(self) -> None:
+        """Delete the sharded database from disk and close it (a writer only)."""
+        self._need_writable()
+        if self.root is None:
+            raise ReadOnly("shards held elsewhere are deleted where they are")
+        remove_dir(self.root, self.close)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def path(self) -> Path | str:
+        return self.root if self.root is not None else "<shards>"
+
+    @property
+    def n_shards(self) -> int:
+        return len(self.shards)
+
+    def __len__(self) -> int:
+        return sum(self._sizes())
+
+    def __repr__(self) -> str:
+        return (f"ShardedDatabase({str(self.path)!r}, shards={self.n_shards}, images={len(self)}, "
+                f"words={self.vocabulary.n_words}, feature={self.vocabulary.feature.kind!r})")
+
+    def _each(self, fn: Callable[[int, Shard], T], shards: Sequence[int] | None = None) -> builtins.list[T]:
+        """``fn(k, shard k)`` for each shard (of ``shards``), in order; on threads when there are
+        several, so that shards on other machines answer at once."""
+        picked = builtins.list(range(self.n_shards) if shards is None else shards)
+        if len(picked) == 1:
+            return [fn(picked[0], self.shards[picked[0]])]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.n_shards, thread_name_prefix="vocabtree-shard")
+        return builtins.list(self._pool.map(lambda k: fn(k, self.shards[k]), picked))
+
+    def _sizes(self) -> builtins.list[int]:
+        return self._each(lambda _, s: len(s))
+
+    def _globalise(self) -> None:
+        """One idf from all shards' document frequencies; every shard scores with it."""
+        counts = self._each(lambda _, s: s.frequencies())
+        self._idf = weights.idf(np.sum([df for _, df in counts], axis=0), sum(n for n, _ in counts))
+        self._each(lambda _, s: s.set_idf(self._idf))
+
+    def refresh(self) -> bool:
+        """Pick up what other processes committed to any shard, and a new layout (the shards a
+        vocabulary update switched to); returns whether anything changed."""
+        if self._layout_changed():
+            self._reopen()
+            return True
+        changed = any(self._each(lambda _, s: s.refresh()))
+        if changed:
+            self._adopt()
+        return changed
+
+    def _layout_changed(self) -> bool:
+        return bool(self._names) and self.root is not None and self._opener is not None and \
+            read_manifest(self.root)["shards"] != self._names
+
+    def _reopen(self) -> None:
+        """Open the shards the manifest names now, then close the old ones."""
+        if self.root is None or self._opener is None:
+            return
+        names = read_manifest(self.root)["shards"]
+        fresh: builtins.list[Shard] = []
+        try:
+            for n in names:
+                fresh.append(self._opener(self.root / n))
+        except BaseException:
+            for s in fresh:
+                s.close()
+            raise
+        old, self.shards, self._names = self.shards, fresh, names
+        self._adopt()
+        if self._owner:
+            for s in old:
+                s.close()
+
+    def differences(self, vocabulary: Vocabulary | str | os.PathLike | None = None,
+                    **settings) -> builtins.list[tuple[str, object, object]]:
+        """As :meth:`Database.differences` (every shard was created alike)."""
+        return differences(self.config, self.vocabulary_digest, vocabulary, settings)
+
+    @property
+    def vocabulary_digest(self) -> str:
+        return self.shards[0].vocabulary_digest
+
+    # ------------------------------------------------------------------ ids
+
+    def _gid(self, shard: int, local: int) -> int:
+        return int(local) * self.n_shards + shard
+
+    def _split(self, ids: Iterable[int]) -> dict[int, builtins.list[int]]:
+        """Global ids as local ids by shard (id ``i * K + s`` is local ``i`` of shard ``s``);
+        negative ids (no image has them) are left out."""
+        out: dict[int, builtins.list[int]] = {}
+        for i in ids:
+            if int(i) >= 0:
+                out.setdefault(int(i) % self.n_shards, []).append(int(i) // self.n_shards)
+        return out
+
+    def _local_max_id(self, max_id: int | None, shard: int) -> int | None:
+        """The largest local id of ``shard`` whose global id is at most ``max_id`` (-1: none)."""
+        return None if max_id is None else (int(max_id) - shard) // self.n_shards
+
+    def _local_start(self, start: int, shard: int) -> int:
+        """The smallest local id of ``shard`` whose global id is at least ``start``."""
+        return max(0, -(-(int(start) - shard) // self.n_shards))
+
+    def _shard_of(self, image_id: int) -> tuple[Shard, int]:
+        if int(image_id) < 0:
+            raise NotFound(f"{self.path}: no image with id {image_id}")
+        return self.shards[int(image_id) % self.n_shards], int(image_id) // self.n_shards
+
+    def _by_shard(self, ids: Sequence[int], fn: Callable[[Shard, builtins.list[int]], dict]) -> dict:
+        """``fn(shard, local ids)`` (a dict by local id) for the shards holding ``ids``, keyed
+        by global id."""
+        parts = self._split(ids)
+        order = sorted(parts)
+        done = self._each(lambda k, s: fn(s, parts[k]), order)
+        return {self._gid(k, i): v for k, d in zip(order, done, strict=True) for i, v in d.items()}
+
+    def _per_image(self, ids: Sequence[int], fn: Callable[[Shard, builtins.list[int]], builtins.list]
+                   ) -> builtins.list:
+        """``fn(shard, local ids)`` (a list in their order) for the shards holding ``ids``, in
+        ``ids`` order."""
+        got = self._by_shard(ids, lambda s, local: dict(zip(local, fn(s, local), strict=True)))
+        if len(got) < len(ids):
+            missing = next(int(i) for i in ids if int(i) not in got)
+            raise NotFound(f"{self.path}: no image with id {missing}")
+        return [got[int(i)] for i in ids]
+
