@@ -100,7 +100,8 @@ def run_demo(
         with Database.create(work / "demo.vtdb", voc) as db:
             db.add(db_paths, show_progress=show_progress)
             add_ms = (time.perf_counter() - t0) / len(db_paths) * 1e3
-            rows, times = [], []
+            rows: list[dict] = []
+            times: list[float] = []
             for q, truth in queries:
                 t = time.perf_counter()
                 hits = db.query(q, top=len(db_paths))

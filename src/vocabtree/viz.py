@@ -56,8 +56,9 @@ def draw_results(query: str, hits: Sequence, out: str | os.PathLike, query_xy: n
         unreadable += [problem] if problem else []
         row = np.concatenate([qimg, rimg], axis=1)
         v = h.verification
-        if v is not None and len(v.pairs) and qs and rs and query_xy is not None:
-            _draw_pairs(row, v, query_xy, result_xy[rank - 1], qs, rs, qimg.shape[1])
+        rxy = result_xy[rank - 1] if rank <= len(result_xy) else None
+        if v is not None and len(v.pairs) and qs and rs and query_xy is not None and rxy is not None:
+            _draw_pairs(row, v, query_xy, rxy, qs, rs, qimg.shape[1])
         label = f"#{rank}  id {h.id}  score {h.score:.3f}"
         if v is not None:
             label += (f"  {'verified' if v.verified else 'rejected'}: {v.inliers} inliers"

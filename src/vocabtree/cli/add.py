@@ -52,7 +52,7 @@ def _check_fixed(db: Index, args: argparse.Namespace) -> None:
     for name, have, want in db.differences(args.vocab, **given):
         if name == "vocabulary":
             raise ParameterError(f"{args.db}: --vocab {args.vocab} is not this database's vocabulary "
-                                 f"(sha256 {have[:12]}…, fixed at creation)")
+                                 f"(sha256 {str(have)[:12]}…, fixed at creation)")
         raise ParameterError(f"{args.db}: --{name.replace('_', '-')} {want} differs from the database's "
                              f"{have}, which is fixed at creation")
 

@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     voc = Vocabulary.from_dbow(dbow_files.read(args.input), args.feature)
     read = time.perf_counter() - t0
     size = voc.save(args.output)
-    h = voc.dbow
+    h = voc.dbow or {"k": voc.branching, "L": voc.depth}
     args.out.info(f"{args.output}: {voc.n_words} words, {voc.n_nodes - 1} nodes ({voc.feature.kind}, "
                   f"k {h['k']}, L {h['L']}, {FORMATS[kind]}, read in {read:.2f} s), {size / 1e6:.1f} MB")
     return 0

@@ -128,6 +128,8 @@ def accuracy(loops: list, truth: dict[int, set[int]]) -> dict:
 
 def _loop_line(args, r: FrameResult, name: str, names: dict, times: dict) -> None:
     lo = r.loop
+    if lo is None:
+        return
     if args.json:
         row = {"frame": lo.frame, "match": lo.match, "score": round(lo.score, 4),
                "inliers": lo.verification.inliers, "path": name, "match_path": names[lo.match],

@@ -60,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
         found = list(pair_results(db, config, show_progress=args.progress))
         n = write_pairs(((names[a], names[b]) for a, b, _ in found), args.output)
         geometries = [colmap.TwoView(ids[names[a]], ids[names[b]], v.pairs, v.model, v.matrix)
-                      for a, b, v in found if v is not None and v.verified]
+                      for a, b, v in found
+                      if v is not None and v.verified and v.model is not None and v.matrix is not None]
         written = colmap.write_two_view(args.colmap, geometries)
         args.out.info(f"{args.output}: {plural(n, 'pair')} of {plural(len(db), 'image')}; "
                       f"{args.colmap}: {plural(written, 'verified pair')} with matches and geometry")

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Iterable
+
+import numpy as np
 
 from ..config import CENTRES, FeatureConfig, TreeConfig
 from ..io import colmap
@@ -41,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     feature = FeatureConfig(kind=args.feature, max_features=args.max_features)
     if args.colmap:
         colmap.check_kind(feature.kind)  # before any work
-        stream = (im.features.descriptors for im in colmap.images(args.colmap, feature.kind))
+        stream: Iterable[np.ndarray] = (im.features.descriptors
+                                        for im in colmap.images(args.colmap, feature.kind))
         voc = Vocabulary.train(progress(stream, total=len(colmap.image_ids(args.colmap)), desc="features",
                                         enabled=args.progress), tree, feature=feature,
                                show_progress=args.progress)

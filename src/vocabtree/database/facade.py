@@ -133,7 +133,7 @@ class Database(VocabularyUpdate):
         best = top_k(scores, config.top)
         if config.min_score is not None:
             best = best[scores[best] >= config.min_score]
-        paths = self.paths(best)
+        paths = self.paths(best.tolist())
         # an id without a row was removed by another writer since the index was read
         return [Hit(int(i), paths[int(i)], float(scores[i])) for i in best if int(i) in paths]
 

@@ -44,7 +44,7 @@ def _extract_chunk(sources: list, config: FeatureConfig, vocabulary: Vocabulary 
     out = [extract_one(src, config) for src in sources]
     if vocabulary is None:
         return out
-    return [r if isinstance(r, ImageError) else
+    return [r if isinstance(r, ImageError) or r.features is None else
             replace(r, words=vocabulary.quantize(r.features.descriptors, beam)) for r in out]
 
 

@@ -40,7 +40,7 @@ def ukbench(root: str | os.PathLike, distractors: Sequence[str | os.PathLike] = 
     if not ukb:
         raise FormatError(describe(root, "no ukbenchNNNNN images found"))
     extra = list_images(distractors)
-    group = [int(_UKB.search(p).group(1)) // 4 for p in ukb]
+    group = [int(m.group(1)) // 4 for p in ukb if (m := _UKB.search(p))]
     members: dict[int, set[int]] = {}
     for i, g in enumerate(group):
         members.setdefault(g, set()).add(i)
@@ -103,7 +103,8 @@ def oxford(root: str | os.PathLike, gt_dir: str | os.PathLike) -> Protocol:
             return set()
         return {index[n] for n in path.read_text().split() if n in index}
 
-    queries, relevant, junk, boxes = [], [], [], []
+    queries, relevant, junk = [], [], []
+    boxes: list[tuple[float, float, float, float] | None] = []
     for qf in qfiles:
         base = qf.name[: -len("_query.txt")]
         fields = qf.read_text().split()
@@ -111,7 +112,8 @@ def oxford(root: str | os.PathLike, gt_dir: str | os.PathLike) -> Protocol:
         if name not in index:
             raise FormatError(describe(qf, f"query image {name!r} not under {root}"))
         queries.append(imgs[index[name]])
-        boxes.append(tuple(float(v) for v in fields[1:5]))
+        x0, y0, x1, y1 = (float(v) for v in fields[1:5])
+        boxes.append((x0, y0, x1, y1))
         relevant.append(names(gt_dir / f"{base}_good.txt") | names(gt_dir / f"{base}_ok.txt"))
         junk.append(names(gt_dir / f"{base}_junk.txt"))
     return Protocol("oxford", imgs, queries, relevant, junk, boxes)

@@ -11,7 +11,8 @@ import numpy as np
 from .datasets import Protocol
 
 
-def average_precision(ranked: Sequence[int], relevant: set[int], junk: set[int] = frozenset()) -> float:
+def average_precision(ranked: Sequence[int], relevant: set[int] | frozenset[int],
+                      junk: set[int] | frozenset[int] = frozenset()) -> float:
     """Average precision of a ranking, as Oxford's ``compute_ap``: junk is skipped, precision is
     integrated with the trapezoid rule over recall steps. No relevant items: 0."""
     if not relevant:
@@ -98,7 +99,7 @@ def metrics(protocol: Protocol, rankings: Sequence[Sequence[int]],
         out["ns_score"] = ns_score(rankings, protocol.relevant, 4)
     if protocol.name == "vpr" and all(s is not None for s in top1):
         correct = [bool(r) and r[0] in rel for r, rel in zip(rankings, protocol.relevant, strict=True)]
-        pr = precision_recall(top1, correct)
+        pr = precision_recall([float(s) for s in top1 if s is not None], correct)
         out["pr_auc"] = pr["auc"]
         out["recall@100%precision"] = pr["recall_at_100_precision"]
         out["pr_curve"] = {"precision": pr["precision"], "recall": pr["recall"]}

@@ -165,9 +165,9 @@ def _answer(db: Index, protocol: Protocol, settings: Settings, searcher: Index) 
                 i = index_of[h.id]
                 if i in protocol.homographies:
                     v = h.verification
-                    ok = v is not None and v.verified and v.model == "homography"
-                    a.corners[Path(protocol.database[i]).name] = corner_error(
-                        v.matrix, protocol.homographies[i], feats.width, feats.height) if ok else None
+                    m = v.matrix if v is not None and v.verified and v.model == "homography" else None
+                    a.corners[Path(protocol.database[i]).name] = None if m is None else corner_error(
+                        m, protocol.homographies[i], feats.width, feats.height)
         a.rankings.append([index_of[h.id] for h in hits])
         a.top1.append(hits[0].score if hits else -np.inf)
     return a

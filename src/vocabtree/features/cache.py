@@ -58,14 +58,14 @@ def load(root: Path, key: str, names: tuple[str, ...]) -> dict[str, np.ndarray] 
         return None
 
 
-def store(root: Path, key: str, arrays: dict[str, np.ndarray]) -> None:
+def store(root: Path, key: str, arrays: dict[str, object]) -> None:
     """Keep ``arrays`` under ``key`` (written to a temporary name, then renamed: readers never
     see a partial file). A cache that cannot be written is skipped silently: it only saves time."""
     path = root / key[:2] / f"{key}.npz"
     tmp = path.with_name(f".{key}.{os.getpid()}.{os.urandom(4).hex()}.npz")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(tmp, **arrays)
+        np.savez(tmp, allow_pickle=False, **{k: np.asarray(v) for k, v in arrays.items()})
         os.replace(tmp, path)
     except OSError:
         tmp.unlink(missing_ok=True)

@@ -62,11 +62,13 @@ def image_list(images: object) -> list:
                              f"{type(images).__name__})") from None
 
 
-def source_name(source: object) -> object:
+def source_name(source: object) -> str | os.PathLike:
     """What error messages call an image given as a path, as bytes or as an :class:`Upload`."""
     if isinstance(source, Upload):
         return source.name
-    return "<bytes>" if isinstance(source, bytes | bytearray | memoryview) else source
+    if isinstance(source, bytes | bytearray | memoryview):
+        return "<bytes>"
+    return source if isinstance(source, str | os.PathLike) else str(source)
 
 
 def read_bytes(source: str | os.PathLike | bytes | Upload) -> bytes:

@@ -76,7 +76,7 @@ class Sift(Extractor):
     describes_on_detect = True
 
     def detector(self, threshold: float, n: int):
-        return cv2.SIFT_create(nfeatures=n, contrastThreshold=threshold)
+        return cv2.SIFT.create(nfeatures=n, contrastThreshold=threshold)
 
 
 class RootSift(Sift):
@@ -106,7 +106,7 @@ class Orb(Extractor):
     describes_on_detect = True
 
     def detector(self, threshold: float, n: int):
-        return cv2.ORB_create(nfeatures=n, fastThreshold=int(threshold))
+        return cv2.ORB.create(nfeatures=n, fastThreshold=int(threshold))
 
 
 class Brisk(Extractor):
@@ -118,7 +118,7 @@ class Brisk(Extractor):
     thresholds = (30, 15, 8, 4)
 
     def detector(self, threshold: float, n: int):
-        return cv2.BRISK_create(thresh=int(threshold))
+        return cv2.BRISK.create(thresh=int(threshold))
 
 
 class Akaze(Extractor):
@@ -130,7 +130,7 @@ class Akaze(Extractor):
     thresholds = (1e-3, 5e-4, 2.5e-4, 1e-4)
 
     def detector(self, threshold: float, n: int):
-        return cv2.AKAZE_create(threshold=threshold)
+        return cv2.AKAZE.create(threshold=threshold)
 
 
 #: The registry: descriptor kind -> its extractor.

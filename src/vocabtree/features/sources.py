@@ -36,7 +36,7 @@ def list_images(args: Iterable[str | os.PathLike]) -> list[str]:
                 raise ImageError(describe(s[1:], f"cannot read list file ({e.strerror})")) from None
             out.extend(line.strip() for line in lines if line.strip() and not line.startswith("#"))
         elif os.path.isdir(s):
-            found = []
+            found: list[str] = []
             for root, dirs, files in os.walk(s):
                 dirs.sort()
                 found.extend(

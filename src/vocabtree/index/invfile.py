@@ -53,8 +53,8 @@ class InvertedFile:
         self.alive = np.zeros(0, bool) if alive is None else alive.astype(bool)
         self.df = np.zeros(self.n_words, np.int32) if df is None else df
         self._stop: dict[int, np.ndarray] = {}
-        self.norm1: np.ndarray | None = None
-        self.norm2: np.ndarray | None = None
+        self.norm1 = np.zeros(0, np.float32)  # set by refresh (or from the stored state)
+        self.norm2 = np.zeros(0, np.float32)
         if norms is None:
             self.refresh()
         else:  # stored with the state: opening does not read the postings
@@ -87,7 +87,7 @@ class InvertedFile:
     def refresh(self) -> None:
         """Recompute idf and every image's weight norms (after adds and removes). With a fixed
         idf the norms never change: :meth:`add` computed the new images', nothing is read."""
-        if self.fixed_idf is not None and self.norm1 is not None and len(self.norm1) == self.n_slots:
+        if self.fixed_idf is not None and len(self.norm1) == self.n_slots:
             self._set_weights(self.norm1, self.norm2)
             return
         g = weights.word_factor(self.weighting, self._current_idf())

@@ -33,6 +33,9 @@ NARROW_MAX = 255
 #: then takes at most this many bytes a posting (3 in the narrow form), and is voted far faster.
 DENSE_SHARE = 8
 
+#: Flat postings: (words, image ids, counts).
+Postings = tuple[np.ndarray, np.ndarray, np.ndarray]
+
 
 @dataclass(frozen=True)
 class Segment:
@@ -63,7 +66,7 @@ class Segment:
                "counts": self.counts}
         if self.wide is not None:
             out |= {f"wide_{k}": v for k, v in self.wide.arrays().items() if k != "base"}
-        if self.dense is not None:
+        if self.dense is not None and self.dense_words is not None:
             out |= {"dense_words": self.dense_words, "dense": self.dense}
         return out
 
@@ -150,7 +153,7 @@ class Segment:
             lens = np.array([len(w) for w, _ in bows])
             images = np.repeat(np.arange(first_id, first_id + len(bows), dtype=np.int64), lens)
         else:
-            words = images = np.empty(0, dtype=np.int64)
+            words, images = np.empty(0, np.int32), np.empty(0, np.int64)
             counts = np.empty(0, dtype=np.uint32)
         return cls.from_postings(words, images, counts, n_words, base=first_id)
 
@@ -163,7 +166,7 @@ class Segment:
         narrow and dense postings, concatenated segment by segment, are in order for the (stable)
         counting sort; so are the wide ones, apart."""
 
-        def live(parts: list[tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
+        def live(parts: list[Postings]) -> Postings:
             words, images, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
             keep = alive[images]
             return words[keep], images[keep], counts[keep]
@@ -185,20 +188,21 @@ class Segment:
         """The narrow block and, when there is one, the wide block (dense terms apart)."""
         return [self] if self.wide is None else [self, self.wide]
 
-    def expand(self, n_words: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def expand(self, n_words: int) -> Postings:
         """This block's CSR postings as flat ``(words, image ids, counts)`` in storage order."""
         return kernels.expand(self.offsets, self.ids, self.counts, self.base, n_words, CHUNK)
 
-    def expand_dense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def expand_dense(self) -> Postings:
         """The dense terms' postings as flat ``(words, image ids, counts)``, by term then image."""
         if self.dense is None:
             return np.empty(0, np.int32), np.empty(0, np.int64), np.empty(0, np.uint32)
         return kernels.expand_dense(self.dense_words, self.dense, self.base)
 
-    def postings(self, n_words: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def postings(self, n_words: int) -> Postings:
         """Every posting of the segment, flat ``(words, image ids, counts)`` (no order)."""
         parts = [b.expand(n_words) for b in self.blocks()] + [self.expand_dense()]
-        return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+        words, images, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        return words, images, counts
 
     def ranges(self, words: np.ndarray, n_words: int) -> tuple[np.ndarray, ...]:
         """``(starts, ends, first ids, word index)`` of each (chunk, word) range of ``words``,
@@ -210,9 +214,9 @@ class Segment:
 
     def dense_rows(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(rows, word index)`` of the query ``words`` stored dense here."""
-        if self.dense is None:
+        dw = self.dense_words
+        if self.dense is None or dw is None:
             return np.empty(0, np.int64), np.empty(0, np.int64)
-        pos = np.searchsorted(self.dense_words, words)
-        hit = np.nonzero((pos < len(self.dense_words))
-                         & (self.dense_words[np.minimum(pos, len(self.dense_words) - 1)] == words))[0]
+        pos = np.searchsorted(dw, words)
+        hit = np.nonzero((pos < len(dw)) & (dw[np.minimum(pos, len(dw) - 1)] == words))[0]
         return pos[hit].astype(np.int64), hit

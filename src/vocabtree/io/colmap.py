@@ -162,7 +162,8 @@ def write_two_view(path: str | os.PathLike, pairs: list[TwoView]) -> int:
             raise FormatError(describe(path, "no matches / two_view_geometries tables to write"))
         with con:
             for tv in pairs:
-                m, matrix = tv.matches.astype(np.uint32), np.asarray(tv.matrix, np.float64)
+                m = tv.matches.astype(np.uint32)
+                matrix: np.ndarray = np.asarray(tv.matrix, np.float64)
                 if tv.a > tv.b:  # COLMAP's rows go from the smaller id to the larger
                     m = m[:, ::-1]
                     matrix = np.linalg.inv(matrix) if tv.model == "homography" else matrix.T

@@ -132,13 +132,13 @@ class LoopDetector:
         frame = i if frame is None else int(frame)
         words = self.vocabulary.quantize(features.descriptors, self.db.config.beam)
         if self.fabmap is not None:
-            return self._fabmap_step(features, words, frame, t0)
+            return self._fabmap_step(self.fabmap, features, words, frame, t0)
         loop, reason, value, kept = None, "first frame", None, None
         if i >= 1:
             scores = self._similarity(features, words, i)
             kept = scores.copy() if self.keep_scores else None
             match, value, reason = self._candidate(scores, i)
-            if match is not None:
+            if match is not None and value is not None:
                 loop, reason = self._checked(features, words, (i, frame), match, value)
             self._matches.append(match)
         self.db.add_features([features], [str(frame)], words=[words])
@@ -153,16 +153,18 @@ class LoopDetector:
         if not self._consistent(match):
             return None, "not temporally consistent"
         if not self._continues(i, match):
-            return None, f"does not continue the loop of frame {self.positions[self._last[0]]}"
+            last = self._last[0] if self._last is not None else i
+            return None, f"does not continue the loop of frame {self.positions[last]}"
         v = self.db.verify(features, words, [match], self.verify_config)[match]
         if not v.verified:
             return None, f"geometry rejected ({v.inliers} inliers)"
         self._last = (i, match)
         return Loop(frame, self.positions[match], score, v), "accepted"
 
-    def _fabmap_step(self, features: Features, words: np.ndarray, frame: int, t0: float) -> FrameResult:
+    def _fabmap_step(self, fm: FabMap, features: Features, words: np.ndarray, frame: int,
+                     t0: float) -> FrameResult:
         """FAB-MAP's decision for one frame, then the frame is added as a place."""
-        i, fm = len(self.db), self.fabmap
+        i = len(self.db)
         observed = fm.words.observe(words)
         n_old = max(i - self.config.exclude_recent, 0)
         places, p_new = fm.posterior(observed, n_old)
@@ -240,8 +242,8 @@ class LoopDetector:
 
     def _consistent(self, match: int) -> bool:
         """Stage 3: the last ``consistency`` matches advance together."""
-        chain = [*self._matches, match]
-        if len(chain) < self.config.consistency or any(m is None for m in chain):
+        chain = [m for m in [*self._matches, match] if m is not None]
+        if len(chain) < self.config.consistency or len(chain) < len(self._matches) + 1:
             return False
         gap = self.config.island_gap
         return all(abs(b - (a + 1)) <= gap for a, b in itertools.pairwise(chain))

@@ -7,7 +7,7 @@ import itertools
 import os
 import time
 from collections import deque
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -77,7 +77,7 @@ def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig
 
 
 def extracted(stream: Iterable[Frame], config: FeatureConfig, workers: int | None = None
-              ) -> Iterator[tuple[Frame, Features | ImageError, float]]:
+              ) -> Generator[tuple[Frame, Features | ImageError, float], None, None]:
     """``(frame, features or the error, extraction ms)`` of every frame, in input order, extracted
     :data:`~vocabtree.config.LOOKAHEAD` frames ahead on ``workers`` threads (default: all cores;
     OpenCV releases the GIL). A frame's detector starts at the threshold the frame ``LOOKAHEAD``

@@ -129,7 +129,7 @@ class Service:
                 theirs = db.keypoints(h.id)["xy"][v.pairs[:, 1]]
                 both = np.c_[v.query_points(feats.xy), theirs]
                 out["matches"] = np.round(both.astype(np.float64), COORD_DECIMALS).tolist()
-            if v is not None and v.verified and v.model == "homography":
+            if v is not None and v.verified and v.model == "homography" and v.matrix is not None:
                 out["polygon"] = _corners_through(v.matrix, feats.width, feats.height)
         return out
 

@@ -15,10 +15,9 @@ import numpy as np
 from ..config import AddConfig, default
 from ..database import Shard
 from ..database.core import differences
-from ..errors import FormatError, NotFound, ReadOnly, describe
+from ..errors import FormatError, NotFound, describe
 from ..index import weights
 from ..storage.manifest import read_manifest
-from ..storage.store import remove_dir
 from ..vocab import Vocabulary
 
 T = TypeVar("T")
@@ -69,13 +68,6 @@ class ShardsBase:
     def on_close(self, fn: Callable[[], None]) -> None:
         """Call ``fn`` when this database is closed (after its shards)."""
         self._on_close.append(fn)
-
-    def destroy(self) -> None:
-        """Delete the sharded database from disk and close it (a writer only)."""
-        self._need_writable()
-        if self.root is None:
-            raise ReadOnly("shards held elsewhere are deleted where they are")
-        remove_dir(self.root, self.close)
 
     def __enter__(self) -> Self:
         return self
@@ -205,3 +197,10 @@ class ShardsBase:
             raise NotFound(f"{self.path}: no image with id {missing}")
         return [got[int(i)] for i in ids]
 
+    def hashes(self) -> dict[str, int]:
+        """sha256 -> global id of every image."""
+        return {h: self._gid(s, i) for s, d in enumerate(self._each(lambda _, sh: sh.hashes()))
+                for h, i in d.items()}
+
+    def paths(self, ids: Sequence[int]) -> dict[int, str]:
+        return self._by_shard(ids, lambda s, local: s.paths(local))

@@ -70,11 +70,6 @@ class ShardedDatabase(ShardedWrites):
 
     # ------------------------------------------------------------------ reading
 
-    def hashes(self) -> dict[str, int]:
-        """sha256 -> global id of every image."""
-        return {h: self._gid(s, i) for s, d in enumerate(self._each(lambda _, sh: sh.hashes()))
-                for h, i in d.items()}
-
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         shard, local = self._shard_of(image_id)
         return shard.keypoints(local)
@@ -108,9 +103,6 @@ class ShardedDatabase(ShardedWrites):
             for p, ids in found.items():
                 out[p] += [self._gid(s, i) for i in ids]
         return {p: sorted(v) for p, v in out.items()}
-
-    def paths(self, ids: Sequence[int]) -> dict[int, str]:
-        return self._by_shard(ids, lambda s, local: s.paths(local))
 
     def count_below(self, image_id: int) -> int:
         """How many images have a global id below ``image_id``."""

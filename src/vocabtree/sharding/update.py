@@ -31,13 +31,13 @@ from ..vocab import Vocabulary
 from .files import open_all
 
 if TYPE_CHECKING:
-    from .database import ShardedDatabase
+    from .base import ShardsBase
 
 #: What an update makes: shard directories ``shard-007-v2`` and, while it builds them, hidden ones.
 _MADE = re.compile(r"^(shard-\d+(-v\d+)?|\.shard-\d+-v\d+\.building-.*)$")
 
 
-def update_sharded(db: ShardedDatabase, config, changes: dict, show_progress: bool | None,
+def update_sharded(db: ShardsBase, config, changes: dict, show_progress: bool | None,
                    quantize: Callable | None) -> dict:
     """Retrain ``db``'s vocabulary on all its shards' stored descriptors and switch every shard to
     it in one step; returns the figures of :meth:`Database.update_vocabulary`."""

@@ -16,6 +16,7 @@ from ..database.writes import check_lengths, extracted
 from ..errors import Busy, FormatError, NotFound, ReadOnly, describe
 from ..features import Features
 from ..features.decode import ImageSources, is_file
+from ..storage.store import remove_dir
 from .base import ShardsBase
 
 
@@ -23,6 +24,13 @@ class ShardedWrites(ShardsBase):
     """``add``, ``add_features``, ``index_batch``, ``remove`` and the vocabulary update."""
 
     # ------------------------------------------------------------------ writing
+
+    def destroy(self) -> None:
+        """Delete the sharded database from disk and close it (a writer only)."""
+        self._need_writable()
+        if self.root is None:
+            raise ReadOnly("shards held elsewhere are deleted where they are")
+        remove_dir(self.root, self.close)
 
     def _need_writable(self) -> None:
         if not self.writable:

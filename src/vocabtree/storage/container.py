@@ -66,7 +66,7 @@ def write(path: str | os.PathLike, magic: bytes, arrays: dict[str, np.ndarray], 
             for name, a in specs:
                 pad = table[name]["offset"] - pos
                 f.write(b"\0" * pad)
-                f.write(memoryview(a).cast("B") if a.nbytes else b"")
+                f.write(np.ascontiguousarray(a).data.cast("B") if a.nbytes else b"")
                 pos += pad + a.nbytes
             f.flush()
             os.fsync(f.fileno())

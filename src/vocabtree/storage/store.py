@@ -22,7 +22,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -232,7 +232,7 @@ class Store:
         name = self.generation.get("vocabulary")
         return self.root / DATA / name if name else self.root / VOCABULARY
 
-    def write_vocabulary(self, write: Callable[[Path], None]) -> str:
+    def write_vocabulary(self, write: Callable[[Path], object]) -> str:
         """Write a new vocabulary file for the next generation (``write(path)``); returns its name."""
         if self.root is None:
             raise FormatError("an in-memory database cannot change its vocabulary")
@@ -276,9 +276,9 @@ class Store:
 
     # ------------------------------------------------------------------ commit
 
-    def commit(self, segments: list[str], state: str, insert: list[ImageRow] = (),
-               delete: list[int] = (), cwd: str | None = None,
-               metadata: dict[int, dict] | None = None, moved: list[tuple[int, str, int]] = (),
+    def commit(self, segments: list[str], state: str, insert: Sequence[ImageRow] = (),
+               delete: Sequence[int] = (), cwd: str | None = None,
+               metadata: dict[int, dict] | None = None, moved: Sequence[tuple[int, str, int]] = (),
                vocabulary: str | None = None) -> None:
         """Make a new generation visible in one transaction, then drop unreferenced files.
         ``vocabulary`` names a new vocabulary file (default: the current one is kept)."""
@@ -357,7 +357,7 @@ def kind_of(path: str | os.PathLike) -> str:
     return {VOCABULARY_MAGIC: "vocabulary", ARRAY_MAGIC: "array"}.get(head, "other")
 
 
-def not_a(path: object, wanted: str) -> str:
+def not_a(path: str | os.PathLike, wanted: str) -> str:
     """The one-line reason why ``path`` is not a ``wanted`` ("database" or "vocabulary")."""
     kind = kind_of(path)
     if kind == "missing":

@@ -127,7 +127,7 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
     # distance of t, is a 4-D distance of t / sqrt(2)
     limits = {"homography": cfg.threshold**2 / 2, "fundamental": cfg.threshold_fundamental**2 / 2}
     turn = shape.turned(sh, rotation, cfg)  # matches turned as the best hypothesis turns them
-    fits = {}
+    fits: dict[str, tuple] = {}
     # the hypothesis refined (LO), and minimal samples of the matches turned alike, which have
     # far fewer outliers than all matches: the homography with more inliers is kept
     for h in (shape.refine(p, r, sh, seed, cfg), _fit("homography", p[turn], r[turn], cfg)[0]):

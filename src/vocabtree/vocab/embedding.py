@@ -22,6 +22,7 @@ import numpy as np
 
 from .. import kernels
 from ..config import EmbeddingConfig
+from ..errors import ParameterError
 
 if TYPE_CHECKING:
     from .tree import Vocabulary
@@ -90,7 +91,11 @@ class HammingEmbedding:
         """The :class:`Signatures` of one image's features (``bits``, ``twins`` as stored, else
         computed from ``descriptors``)."""
         nodes = np.ascontiguousarray(self.nodes(np.asarray(words)), np.int32)
-        bits = np.ascontiguousarray(self._bits(descriptors, nodes) if bits is None else bits, np.uint64)
+        if bits is None:
+            if descriptors is None:
+                raise ParameterError("signatures need the descriptors or the stored bits")
+            bits = self._bits(descriptors, nodes)
+        bits = np.ascontiguousarray(bits, np.uint64)
         if twins is None:
             twins = self._twins(nodes, bits)
         return Signatures(nodes, bits, np.asarray(twins, np.float32))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import itertools
 import logging
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Sized
 
 import numpy as np
 
@@ -116,7 +116,7 @@ def _descriptor_stream(data: Iterable, config: FeatureConfig, show_progress: boo
     if isinstance(data, np.ndarray):
         yield data
         return
-    total = len(data) if hasattr(data, "__len__") else None
+    total = len(data) if isinstance(data, Sized) else None
     it = iter(data)
     first = next(it, None)
     if first is None:

@@ -301,7 +301,7 @@ class Vocabulary:
             h = hashlib.sha256(json.dumps(self.feature.to_dict(), sort_keys=True).encode())
             for name, a in self.arrays().items():
                 h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
-                h.update(memoryview(np.ascontiguousarray(a)).cast("B"))
+                h.update(np.ascontiguousarray(a).data.cast("B"))
             self._digest = h.hexdigest()
         return self._digest
 

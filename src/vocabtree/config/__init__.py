@@ -8,15 +8,23 @@ new object (``dataclasses.replace(config, top=5)``), which validates again.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import numbers
-import types
-import typing
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
 
-from .errors import ParameterError
+from ..errors import ParameterError  # noqa: F401 - what the checks raise
+from .rules import (  # noqa: F401 - the checks and builders, used across the house
+    INT64_MAX,
+    check,
+    checked_fields,
+    choice,
+    default,
+    from_dict,
+    kind_of_field,
+    need,
+    rule,
+    rule_of,
+    updated,
+)
 
 #: Descriptor kinds (see :mod:`vocabtree.features.extractors`), float ones first.
 FEATURE_KINDS = ("sift", "rootsift", "orb", "brisk", "akaze")
@@ -29,127 +37,12 @@ CENTRES = ("exact", "float16", "uint8")
 #: with SIFT's own tolerance of about 45° either way, this covers views 45–70° off the axis.
 AFFINE_TILT = 2.0
 
-#: Largest image id, seed or count: SQLite's and NumPy's int64.
-INT64_MAX = 2**63 - 1
 #: Largest random seed (NumPy's legacy generators and numba take 32 bits).
 SEED_MAX = 2**32 - 1
 #: Most images in one page of the service's catalogue.
 PAGE_MAX = 1000
 #: Most affine views of a query (ASIFT's tilt 2 needs about 5; each view is one more extraction).
 AFFINE_VIEWS_MAX = 32
-
-C = TypeVar("C")
-T = TypeVar("T")
-
-
-def _need(ok: bool, message: str) -> None:
-    if not ok:
-        raise ParameterError(message)
-
-
-def rule(default: T, lo: float | None = None, hi: float | None = None) -> T:
-    """A config field with default ``default`` whose values must lie in ``[lo, hi]`` (None: no
-    bound): the one range rule of that setting, checked at construction and by the CLI's parser
-    (:func:`check`)."""
-    return field(default=default, metadata={"range": (lo, hi)})  # type: ignore[return-value]
-
-
-@functools.cache
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
-
-
-def _kinds(hint: Any) -> tuple[Any, ...]:
-    """The alternatives of a type hint (``int | None`` -> int, NoneType)."""
-    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
-        return typing.get_args(hint)
-    return (hint,)
-
-
-def _of_kind(value: Any, kind: Any) -> bool:
-    if kind is type(None):
-        return value is None
-    if kind is bool:
-        return isinstance(value, bool) or type(value).__name__ == "bool_"  # NumPy's too
-    if kind is int:
-        return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-    if kind is float:
-        return isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if typing.get_origin(kind) is tuple:
-        inner = typing.get_args(kind)[0]
-        return isinstance(value, tuple) and all(_of_kind(v, inner) for v in value)
-    return isinstance(value, kind)
-
-
-def _kind_name(kinds: tuple[Any, ...]) -> str:
-    names = {int: "an integer", float: "a number", str: "a string", bool: "true or false",
-             type(None): "none"}
-    return " or ".join(names.get(k, getattr(k, "__name__", str(k))) for k in kinds)
-
-
-def check(cls: type, name: str, value: Any) -> None:
-    """Raise :class:`ParameterError` unless ``value`` is of field ``name``'s type and within its
-    :func:`rule` (floats must also be finite)."""
-    kinds = _kinds(_hints(cls)[name])
-    if not any(_of_kind(value, k) for k in kinds):
-        raise ParameterError(f"{name} must be {_kind_name(kinds)} (got {value!r})")
-    if value is None or not isinstance(value, numbers.Real):
-        return
-    if not math.isfinite(value):
-        raise ParameterError(f"{name} must be a finite number (got {value})")
-    lo, hi = rule_of(cls, name)
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        if hi == INT64_MAX and lo is not None and value < lo:
-            hi = None  # "in 1..9223372036854775807" says nothing more
-        want = f"in {_shown(lo)}..{_shown(hi)}" if lo is not None and hi is not None else \
-            f">= {_shown(lo)}" if lo is not None else f"<= {_shown(hi)}"
-        raise ParameterError(f"{name} must be {want} (got {_shown(value)})")
-
-
-def _shown(x: float) -> str:
-    return str(int(x)) if isinstance(x, numbers.Integral) else f"{x:g}"
-
-
-def kind_of_field(cls: type, name: str) -> Any:
-    """The type of field ``name`` without its ``None`` (``int | None`` -> int)."""
-    kinds = [k for k in _kinds(_hints(cls)[name]) if k is not type(None)]
-    return kinds[0] if len(kinds) == 1 else None
-
-
-def rule_of(cls: type, name: str) -> tuple[float | None, float | None]:
-    """The ``(lo, hi)`` range of field ``name`` (None: unbounded), e.g. for HTTP parameters."""
-    return cls.__dataclass_fields__[name].metadata.get("range", (None, None))
-
-
-def _checked(config: object) -> None:
-    """Check every field of a config object against its type and rule."""
-    for f in dataclasses.fields(config):  # type: ignore[arg-type]
-        check(type(config), f.name, getattr(config, f.name))
-
-
-def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    _need(value in choices, f"unknown {name} {value!r} (choose from {choices})")
-
-
-def default(cls: type, name: str) -> Any:
-    """The default of field ``name`` of config class ``cls`` (what the CLI shows and uses)."""
-    f = cls.__dataclass_fields__[name]
-    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-
-
-def from_dict(cls: type[C], d: dict) -> C:
-    """A config from a dict, ignoring keys it does not know (headers of other versions)."""
-    return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
-
-
-def updated(config: C | None, cls: type[C], changes: dict) -> C:
-    """``config`` (or the defaults of ``cls``) with the non-None ``changes`` applied."""
-    base = config if config is not None else cls()
-    changes = {k: v for k, v in changes.items() if v is not None}
-    unknown = set(changes) - set(cls.__dataclass_fields__)
-    _need(not unknown, f"unknown {cls.__name__} setting(s): {', '.join(sorted(unknown))}")
-    return dataclasses.replace(base, **changes) if changes else base
-
 
 @dataclass(frozen=True)
 class FeatureConfig:
@@ -170,9 +63,9 @@ class FeatureConfig:
     grid: int = rule(4, 0, 64)
 
     def __post_init__(self) -> None:
-        _checked(self)
-        _choice("feature", self.kind, FEATURE_KINDS)
-        _need(self.min_side <= self.max_side,
+        checked_fields(self)
+        choice("feature", self.kind, FEATURE_KINDS)
+        need(self.min_side <= self.max_side,
               f"need min_side <= max_side (got {self.min_side}, {self.max_side})")
 
     @property
@@ -207,9 +100,9 @@ class TreeConfig:
     centres: str = "exact"
 
     def __post_init__(self) -> None:
-        _checked(self)
-        _need(self.sample >= self.branching, f"sample must be >= branching (got {self.sample})")
-        _choice("centres", self.centres, CENTRES)
+        checked_fields(self)
+        need(self.sample >= self.branching, f"sample must be >= branching (got {self.sample})")
+        choice("centres", self.centres, CENTRES)
 
 
 @dataclass(frozen=True)
@@ -229,9 +122,9 @@ class IndexConfig:
     beam: int = rule(3, 1, 64)
 
     def __post_init__(self) -> None:
-        _checked(self)
-        _choice("weighting", self.weighting, WEIGHTINGS)
-        _choice("score", self.score, SCORES)
+        checked_fields(self)
+        choice("weighting", self.weighting, WEIGHTINGS)
+        choice("score", self.score, SCORES)
 
 
 @dataclass(frozen=True)
@@ -274,12 +167,12 @@ class VerifyConfig:
     contrast_cap: int = rule(30, 0, 1_000_000)
 
     def __post_init__(self) -> None:
-        _checked(self)
-        _need(self.planar_ratio > 0 and self.ratio > 0, "need planar_ratio > 0 and ratio > 0")
-        _need(self.threshold > 0 and self.threshold_fundamental > 0, "thresholds must be > 0")
-        _need(0 < self.confidence < 1, f"confidence must be strictly between 0 and 1 (got {self.confidence})")
-        _need(self.shape_rotation > 0 and self.shape_scale > 1, "need shape_rotation > 0 and shape_scale > 1")
-        _need(self.hypothesis_tolerance > 0, "hypothesis_tolerance must be > 0")
+        checked_fields(self)
+        need(self.planar_ratio > 0 and self.ratio > 0, "need planar_ratio > 0 and ratio > 0")
+        need(self.threshold > 0 and self.threshold_fundamental > 0, "thresholds must be > 0")
+        need(0 < self.confidence < 1, f"confidence must be strictly between 0 and 1 (got {self.confidence})")
+        need(self.shape_rotation > 0 and self.shape_scale > 1, "need shape_rotation > 0 and shape_scale > 1")
+        need(self.hypothesis_tolerance > 0, "hypothesis_tolerance must be > 0")
 
 
 @dataclass(frozen=True)
@@ -302,8 +195,8 @@ class EmbeddingConfig:
     sigma: float = rule(16.0, 0)
 
     def __post_init__(self) -> None:
-        _checked(self)
-        _need(self.sigma > 0, f"sigma must be > 0 (got {self.sigma})")
+        checked_fields(self)
+        need(self.sigma > 0, f"sigma must be > 0 (got {self.sigma})")
 
 
 @dataclass(frozen=True)
@@ -340,9 +233,9 @@ class QueryConfig:
     affine_views: int = rule(0, 0, AFFINE_VIEWS_MAX)
 
     def __post_init__(self) -> None:
-        _checked(self)
+        checked_fields(self)
         if self.score is not None:
-            _choice("score", self.score, SCORES)
+            choice("score", self.score, SCORES)
 
 
 @dataclass(frozen=True)
@@ -358,7 +251,7 @@ class AddConfig:
     shards: int | None = rule(None, 1, 1024)
 
     def __post_init__(self) -> None:
-        _checked(self)
+        checked_fields(self)
 
 
 @dataclass(frozen=True)
@@ -373,7 +266,7 @@ class PairsConfig:
     query: QueryConfig = field(default_factory=lambda: QueryConfig(verify=False))
 
     def __post_init__(self) -> None:
-        _checked(self)
+        checked_fields(self)
 
 
 #: Verification of a loop candidate. The sequence evidence has already picked the place, so the
@@ -423,11 +316,11 @@ class FabMapConfig:
     temperature: float = rule(70.0, 0)
 
     def __post_init__(self) -> None:
-        _checked(self)
-        _need(0 < self.p_false < self.p_detect < 1, "need 0 < p_false < p_detect < 1")
-        _need(0 < self.p_new < 1 and self.min_p > 0, "need 0 < p_new < 1 and min_p > 0")
-        _choice("new-place model", self.new_place, NEW_PLACE)
-        _need(self.smoothing > 0 and self.temperature > 0, "need smoothing > 0 and temperature > 0")
+        checked_fields(self)
+        need(0 < self.p_false < self.p_detect < 1, "need 0 < p_false < p_detect < 1")
+        need(0 < self.p_new < 1 and self.min_p > 0, "need 0 < p_new < 1 and min_p > 0")
+        choice("new-place model", self.new_place, NEW_PLACE)
+        need(self.smoothing > 0 and self.temperature > 0, "need smoothing > 0 and temperature > 0")
 
 
 @dataclass(frozen=True)
@@ -471,9 +364,9 @@ class LoopConfig:
     embed_weight: float | None = rule(1.0, 0)
 
     def __post_init__(self) -> None:
-        _checked(self)
-        _choice("loop method", self.method, LOOP_METHODS)
-        _need(bool(self.velocities) and all(math.isfinite(v) and v > 0 for v in self.velocities),
+        checked_fields(self)
+        choice("loop method", self.method, LOOP_METHODS)
+        need(bool(self.velocities) and all(math.isfinite(v) and v > 0 for v in self.velocities),
               f"velocities must be positive (got {self.velocities})")
 
 
@@ -500,8 +393,8 @@ class ServeConfig:
     page_size: int = rule(100, 1, PAGE_MAX)
 
     def __post_init__(self) -> None:
-        _checked(self)
-        _need(self.max_upload_mb > 0, f"max_upload_mb must be > 0 (got {self.max_upload_mb})")
+        checked_fields(self)
+        need(self.max_upload_mb > 0, f"max_upload_mb must be > 0 (got {self.max_upload_mb})")
 
 
 @dataclass(frozen=True)
@@ -514,4 +407,4 @@ class ListConfig:
     limit: int | None = rule(None, 1, INT64_MAX)
 
     def __post_init__(self) -> None:
-        _checked(self)
+        checked_fields(self)
