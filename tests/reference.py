@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vocabtree.index.postings import Postings, Segment
 from vocabtree.kernels import BHATTACHARYYA, CHI2, KL, L1
 
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
@@ -424,3 +425,28 @@ def fit_homography(p, r):
     a = np.r_[np.c_[-x, zero, u[:, :1] * x], np.c_[zero, -x, u[:, 1:2] * x]]
     h = np.linalg.inv(tr) @ np.linalg.svd(a)[2][-1].reshape(3, 3) @ tp
     return h / h[2, 2]
+
+
+def merge(segments, alive: np.ndarray, n_words: int):
+    """One segment holding the postings of live images from ``segments``, in order.
+
+    Segments hold ascending id ranges, and within a segment a term's postings are in one
+    form, narrow or dense (each expanding in ascending ids), besides the wide ones: the
+    narrow and dense postings, concatenated segment by segment, are in order for the (stable)
+    counting sort; so are the wide ones, apart."""
+
+    def live(parts: list[Postings]) -> Postings:
+        words, images, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        keep = alive[images]
+        return words[keep], images[keep], counts[keep]
+
+    main = live([p for s in segments for p in (s.expand(n_words), s.expand_dense())])
+    wides = [s.wide.expand(n_words) for s in segments if s.wide is not None]
+    wide = live(wides) if wides else None
+    ids = np.concatenate([main[1]] + ([wide[1]] if wide else []))
+    base = int(ids.min()) if len(ids) else 0
+    if wide is None or not len(wide[0]):
+        return Segment.from_postings(*main, n_words, base=base)
+    words, images, counts = (np.concatenate([m, w]) for m, w in zip(main, wide, strict=True))
+    order = np.lexsort((images, words))  # rare: only segments holding counts above 255
+    return Segment.from_postings(words[order], images[order], counts[order], n_words, base=base)

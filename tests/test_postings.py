@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
+import reference
 
 from vocabtree.index import InvertedFile, Segment, bag_of_words
 from vocabtree.index.postings import CHUNK, DENSE_SHARE, NARROW_MAX
@@ -112,3 +114,42 @@ def test_bytes_per_posting_is_about_three():
     seg = Segment.from_postings(words, images, counts, n_words)
     size = sum(a.nbytes for a in seg.arrays().values())
     assert size / len(words) < 3.1
+
+
+@pytest.mark.parametrize("chunks", [1, 2, 5])
+def test_the_streamed_merge_is_the_merge_array_for_array(monkeypatch, chunks):
+    """Segments of odd sizes over many (here 16-id) chunks, removed images, counts above 255 and
+    words frequent enough to be dense: the bounded-memory merge writes what the whole-index merge
+    writes."""
+    from vocabtree.index import merge, postings
+
+    monkeypatch.setattr(postings, "CHUNK", 16)
+    monkeypatch.setattr(merge, "CHUNK", 16)
+    rng = np.random.default_rng(5)
+    n_words = 40
+    bows = []
+    for i in range(150):
+        w = np.concatenate([rng.integers(0, n_words, 12), [7, 7]])  # word 7 in every image: dense
+        if i % 11 == 0:
+            w = np.concatenate([w, np.full(NARROW_MAX + i, 3)])
+        bows.append(bag_of_words(w))
+    bows[0] = (np.zeros(0, np.int32), np.zeros(0, np.uint16))  # an image without features first
+    segments, start = [], 0
+    for size in (5, 23, 1, 40, 33, 48):
+        segments.append(Segment.build(bows[start:start + size], start, n_words))
+        start += size
+    alive = np.ones(start, bool)
+    alive[[1, 2, 30, 31, 32, 77, start - 1]] = False
+    want = reference.merge(segments, alive, n_words).arrays()
+    made: dict[str, np.ndarray] = {}
+
+    def allocate(name, dtype, shape):
+        made[name] = np.zeros(shape, dtype)
+        return made[name]
+
+    got = merge.merge_streamed(segments, alive, n_words, allocate, chunks=chunks).arrays()
+    assert sorted(got) == sorted(want) and {"dense", "wide_ids"} <= set(got)
+    for name in want:
+        assert got[name].dtype == want[name].dtype, name
+        np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    assert set(made) <= set(got) | {"wide_offsets", "wide_ids", "wide_counts"}

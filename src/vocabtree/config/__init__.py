@@ -37,6 +37,9 @@ CENTRES = ("exact", "float16", "uint8")
 #: with SIFT's own tolerance of about 45° either way, this covers views 45–70° off the axis.
 AFFINE_TILT = 2.0
 
+#: Chunks of 65,536 image ids a segment merge reads and writes at a time (:mod:`vocabtree.index.merge`):
+#: its memory is about 3 GB a chunk at 1,000 words an image, however large the index.
+MERGE_CHUNKS = 1
 #: Largest random seed (NumPy's legacy generators and numba take 32 bits).
 SEED_MAX = 2**32 - 1
 #: Most images in one page of the service's catalogue.

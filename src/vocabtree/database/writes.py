@@ -14,6 +14,7 @@ from ..config import AddConfig, updated
 from ..errors import ImageError, NotFound, ParameterError
 from ..features import Extracted, Features, extract_many
 from ..features.decode import ImageSources, Upload, image_list, is_file, read_bytes, source_name
+from ..index import Segment
 from ..progress import progress
 from ..storage import ImageRow
 from ..storage.store import now
@@ -147,12 +148,10 @@ class Writes(StoredFeatures):
             if replace:
                 inv.remove(np.asarray(replace), old_bows)
             ids = inv.add([self._bag(w) for w in words])
-            compacted = inv.maybe_compact()
+            merged = self._compacted()
             inv.refresh()
-            if compacted:
-                names = [st.write_arrays("seg", inv.segments[0].arrays())]
-            else:
-                names = self._segment_names + [st.write_arrays("seg", inv.segments[-1].arrays())]
+            names = [merged] if merged else \
+                self._segment_names + [st.write_arrays("seg", inv.segments[-1].arrays())]
             kp_name = st.write_arrays("kp", keypoint_arrays(feats, words, voc))
             state = st.write_arrays("state", inv.state_arrays())
             offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])[:-1]])
@@ -167,6 +166,18 @@ class Writes(StoredFeatures):
             raise
         self._segment_names = names
         return [int(i) for i in ids]
+
+    def _compacted(self, force: bool = False) -> str | None:
+        """Merge the index's segments when there are too many (or ``force``), streamed through
+        scratch files (:meth:`Store.scratch`), and write the merged one: its file name, or None
+        when nothing was merged. The index then maps the written file."""
+        st, inv = self._st, self.index
+        with st.scratch() as allocate:
+            if not inv.maybe_compact(force, allocate):
+                return None
+            name = st.write_arrays("seg", inv.segments[0].arrays())
+            inv.segments = [Segment.from_arrays(st.files.read(name), inv.n_words)]
+        return name
 
     def remove(self, ids: Iterable[int]) -> None:
         """Remove images by id (their postings are dropped at the next merge)."""
@@ -183,8 +194,9 @@ class Writes(StoredFeatures):
         inv = self.index
         try:
             inv.remove(np.array(ids), bows)
-            if inv.maybe_compact(force=inv.n_slots > 2 * max(inv.n_images, 1)):
-                self._segment_names = [st.write_arrays("seg", inv.segments[0].arrays())]
+            merged = self._compacted(force=inv.n_slots > 2 * max(inv.n_images, 1))
+            if merged:
+                self._segment_names = [merged]
             inv.refresh()
             st.commit(self._segment_names, st.write_arrays("state", inv.state_arrays()), delete=ids)
         except BaseException:

@@ -13,6 +13,7 @@ from .. import kernels
 from ..config import IndexConfig
 from ..errors import ParameterError
 from . import weights
+from .merge import Allocate, in_memory, merge_streamed
 from .postings import CHUNK, Segment
 from .scores import SCORES
 
@@ -153,11 +154,12 @@ class InvertedFile:
             df[w] -= 1
         self.df = df.astype(np.int32)
 
-    def maybe_compact(self, force: bool = False) -> bool:
-        """Merge all segments into one when there are too many; returns whether it merged."""
+    def maybe_compact(self, force: bool = False, allocate: Allocate = in_memory) -> bool:
+        """Merge all segments into one when there are too many (in bounded memory, its arrays
+        made by ``allocate``: :mod:`.merge`); returns whether it merged."""
         if len(self.segments) <= MAX_SEGMENTS and not force:
             return False
-        self.segments = [Segment.merge(self.segments, self.alive, self.n_words)]
+        self.segments = [merge_streamed(self.segments, self.alive, self.n_words, allocate)]
         return True
 
     # ------------------------------------------------------------------ queries

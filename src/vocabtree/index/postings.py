@@ -157,31 +157,6 @@ class Segment:
             counts = np.empty(0, dtype=np.uint32)
         return cls.from_postings(words, images, counts, n_words, base=first_id)
 
-    @classmethod
-    def merge(cls, segments: list[Segment], alive: np.ndarray, n_words: int) -> Segment:
-        """One segment holding the postings of live images from ``segments``, in order.
-
-        Segments hold ascending id ranges, and within a segment a term's postings are in one
-        form, narrow or dense (each expanding in ascending ids), besides the wide ones: the
-        narrow and dense postings, concatenated segment by segment, are in order for the (stable)
-        counting sort; so are the wide ones, apart."""
-
-        def live(parts: list[Postings]) -> Postings:
-            words, images, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
-            keep = alive[images]
-            return words[keep], images[keep], counts[keep]
-
-        main = live([p for s in segments for p in (s.expand(n_words), s.expand_dense())])
-        wides = [s.wide.expand(n_words) for s in segments if s.wide is not None]
-        wide = live(wides) if wides else None
-        ids = np.concatenate([main[1]] + ([wide[1]] if wide else []))
-        base = int(ids.min()) if len(ids) else 0
-        if wide is None or not len(wide[0]):
-            return cls.from_postings(*main, n_words, base=base)
-        words, images, counts = (np.concatenate([m, w]) for m, w in zip(main, wide, strict=True))
-        order = np.lexsort((images, words))  # rare: only segments holding counts above 255
-        return cls.from_postings(words[order], images[order], counts[order], n_words, base=base)
-
     # ------------------------------------------------------------------ reading
 
     def blocks(self) -> list[Segment]:

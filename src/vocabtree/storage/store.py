@@ -22,7 +22,8 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -239,6 +240,26 @@ class Store:
         name = f"vocab-{self.generation['number'] + 1:06d}-{os.urandom(4).hex()}.vtv"
         write(self.root / DATA / name)
         return name
+
+    @contextmanager
+    def scratch(self) -> Iterator[Callable[[str, np.dtype, tuple[int, ...]], np.ndarray]]:
+        """``allocate(name, dtype, shape)`` for a merge's output arrays: zero-filled files mapped in
+        the data folder (so its memory stays bounded), deleted at the end of the block (what a
+        crash leaves is garbage, collected); in memory for an in-memory store."""
+        made: list[Path] = []
+
+        def allocate(name: str, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+            if self.root is None or not int(np.prod(shape)):
+                return np.zeros(shape, dtype)
+            path = self.root / DATA / f".merge-{os.getpid()}-{os.urandom(4).hex()}-{name}"
+            made.append(path)
+            return np.memmap(path, dtype, "w+", shape=shape)
+
+        try:
+            yield allocate
+        finally:
+            for p in made:
+                p.unlink(missing_ok=True)
 
     def collect_garbage(self) -> None:
         """Delete array files no generation refers to (left by an interrupted write)."""
