@@ -20,49 +20,100 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from vocabtree.index import InvertedFile, Segment, bag_of_words, top_k
+from vocabtree.index.postings import CHUNK
 from vocabtree.index.scores import SCORES
 from vocabtree.storage import container
 from vocabtree.storage.store import ARRAY_MAGIC
 from vocabtree.versions import versions
 
-
-def zipf_words(rng: np.random.Generator, cdf: np.ndarray, perm: np.ndarray, n: int) -> np.ndarray:
-    """``n`` word ids with P(rank k) proportional to 1/k, ranks mapped to ids by ``perm``."""
-    return perm[np.searchsorted(cdf, rng.random(n), side="right").clip(0, len(cdf) - 1)]
+MEASURED = Path(__file__).with_name("word_frequencies.json")
 
 
-def build(args, rng, cdf, perm) -> tuple[InvertedFile, float]:
+class Words:
+    """The word distribution of the synthetic images: ``zipf`` (P(rank k) proportional to 1/k) or
+    ``measured`` (the rank-share curve of real vocabularies, benchmarks/word_frequencies.json);
+    ranks are mapped to word ids by a seeded permutation."""
+
+    def __init__(self, kind: str, n_words: int, seed: int) -> None:
+        rank = np.arange(1, n_words + 1, dtype=np.float64)
+        if kind == "zipf":
+            cdf = np.cumsum(1.0 / rank)
+        else:
+            c = json.loads(MEASURED.read_text())["curve"]
+            cdf = np.interp(rank / n_words, c["rank_fraction"], c["cumulative_share"])
+        self.cdf = cdf / cdf[-1]
+        self.perm = np.random.default_rng(seed).permutation(n_words).astype(np.int32)
+        self.kind = kind
+
+    def draw(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` word ids."""
+        return self.perm[np.searchsorted(self.cdf, rng.random(n), side="right").clip(0, len(self.cdf) - 1)]
+
+
+def build(args, rng, words: Words, root: Path) -> tuple[InvertedFile, float]:
+    """The index of ``args.images`` synthetic images, built as a database grows: a segment of at
+    most :data:`CHUNK` images at a time, each written to ``root`` and mapped back (its memory
+    freed); then all are merged into one by the streamed merge, its arrays files in ``root``
+    (memory bounded by the merge's chunks, not by the index)."""
     t0 = time.perf_counter()
     inv = InvertedFile(args.vocabulary)
-    batch = max(1, args.images // 10)
+    batch = min(CHUNK, max(1, args.images // 10))
     for start in range(0, args.images, batch):
         n = min(batch, args.images - start)
-        draws = zipf_words(rng, cdf, perm, n * args.words_per_image).reshape(n, -1)
+        draws = words.draw(rng, n * args.words_per_image).reshape(n, -1)
         inv.add([bag_of_words(row) for row in draws])
+        del draws
+        inv.segments[-1] = mapped(inv.segments[-1], root / f"part-{start}.vta", args.vocabulary)
         print(f"  built {start + n}/{args.images} images", file=sys.stderr)
-    inv.maybe_compact(force=True)
+    parts = sorted(root.glob("part-*.vta"))
+    with scratch(root) as allocate:
+        inv.maybe_compact(force=True, allocate=allocate)
+        inv.segments = [mapped(inv.segments[0], root / "seg-0.vta", args.vocabulary)]
+    for p in parts:
+        p.unlink()
     inv.refresh()
     return inv, time.perf_counter() - t0
 
 
-def save(inv: InvertedFile, root: Path) -> tuple[list[Path], Path]:
-    segs = []
-    for i, s in enumerate(inv.segments):
-        p = root / f"seg-{i}.vta"
-        container.write(p, ARRAY_MAGIC, s.arrays(), {})
-        segs.append(p)
+def mapped(seg: Segment, path: Path, n_words: int) -> Segment:
+    """``seg`` written to ``path`` and read back memory-mapped."""
+    container.write(path, ARRAY_MAGIC, seg.arrays(), {})
+    return Segment.from_arrays(container.read(path, ARRAY_MAGIC)[1], n_words)
+
+
+@contextmanager
+def scratch(root: Path):
+    """``allocate`` for the merge's output: zero-filled files mapped in ``root``, deleted after."""
+    made: list[Path] = []
+
+    def allocate(name, dtype, shape):
+        if not int(np.prod(shape)):
+            return np.zeros(shape, dtype)
+        made.append(root / f"merge-{name}.tmp")
+        return np.memmap(made[-1], dtype, "w+", shape=shape)
+
+    try:
+        yield allocate
+    finally:
+        for p in made:
+            p.unlink(missing_ok=True)
+
+
+def save_state(inv: InvertedFile, root: Path) -> Path:
     state = root / "state.vta"
     container.write(state, ARRAY_MAGIC, inv.state_arrays(), {})
-    return segs, state
+    return state
 
 
 def reopen(n_words: int, segs: list[Path], state: Path) -> InvertedFile:
@@ -72,14 +123,46 @@ def reopen(n_words: int, segs: list[Path], state: Path) -> InvertedFile:
                         norms=(a["norm1"], a["norm2"]))
 
 
+def scipy_matrix(inv: InvertedFile, n_words: int):
+    """The same postings and weights as a plain ``scipy.sparse`` (V x N) CSR matrix, filled chunk
+    of ids by chunk of ids (rows from the document frequencies)."""
+    import scipy.sparse as sp
+
+    seg = inv.segments[0]
+    indptr = np.r_[0, np.cumsum(inv.df, dtype=np.int64)]
+    indices = np.empty(indptr[-1], np.int32)
+    data = np.empty(indptr[-1], np.float32)
+    fill = indptr[:-1].copy()
+    scale = inv.scale("dot")
+    for c in range(seg.n_chunks(n_words)):
+        first, last = seg.base + c * CHUNK, seg.base + (c + 1) * CHUNK
+        parts = [seg.block_postings(first, last, n_words), seg.dense_postings(first, last)]
+        if seg.wide is not None:
+            parts.append(seg.wide.block_postings(first, last, n_words))
+        w, ids, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
+        order = np.lexsort((ids, w))
+        w, ids, counts = w[order], ids[order], counts[order]
+        uniq, at, n = np.unique(w, return_index=True, return_counts=True)
+        pos = fill[w] + (np.arange(len(w)) - np.repeat(at, n))
+        indices[pos] = ids
+        data[pos] = counts.astype(np.float32) * inv.g[w] * scale[ids]
+        fill[uniq] += n
+    return sp.csr_matrix((data, indices, indptr), shape=(n_words, inv.n_slots))
+
+
+def peak_rss_gb() -> float:
+    """The process's peak resident memory so far (GB)."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2)
+
+
 def postings_of(inv: InvertedFile, words: np.ndarray) -> float:
     """Postings of ``words`` in the index (every image is alive here: its document frequency)."""
     return float(inv.df[words].sum())
 
 
-def time_queries(fns: dict, queries) -> dict[str, float]:
-    """Median milliseconds per query of each function; each query runs through all of them in
-    turn, so a busy spell of the (shared) machine weighs on every method alike."""
+def time_queries(fns: dict, queries) -> dict[str, list[float]]:
+    """Seconds of each query by each function; each query runs through all of them in turn, so a
+    busy spell of the (shared) machine weighs on every method alike."""
     for fn in fns.values():
         fn(queries[0])  # warm-up (JIT, page cache)
     ts: dict[str, list[float]] = {name: [] for name in fns}
@@ -88,7 +171,7 @@ def time_queries(fns: dict, queries) -> dict[str, float]:
             t = time.perf_counter()
             fn(q)
             ts[name].append(time.perf_counter() - t)
-    return {name: statistics.median(v) * 1e3 for name, v in ts.items()}
+    return ts
 
 
 class SyntheticShard:
@@ -99,14 +182,11 @@ class SyntheticShard:
 
         import psutil
 
-        rng = np.random.default_rng(args.seed)
-        ranks = 1.0 / np.arange(1, args.vocabulary + 1)
-        self.cdf = np.cumsum(ranks) / ranks.sum()
-        self.perm = rng.permutation(args.vocabulary).astype(np.int32)  # shared by all shards
-        inv, self.build_s = build(args, np.random.default_rng([args.seed, shard + 1]), self.cdf, self.perm)
+        words = Words(args.words, args.vocabulary, args.seed)  # one distribution for all shards
         path = Path(root) / f"shard-{shard}"
         path.mkdir(parents=True, exist_ok=True)
-        segs, state = save(inv, path)
+        inv, self.build_s = build(args, np.random.default_rng([args.seed, shard + 1]), words, path)
+        segs, state = [path / "seg-0.vta"], save_state(inv, path)
         self.disk = sum(f.stat().st_size for f in [*segs, state])
         self.n_postings = inv.n_postings
         del inv
@@ -143,12 +223,9 @@ def sharded(args: argparse.Namespace) -> dict:
     from vocabtree.distributed import connect
     from vocabtree.index import weights
 
-    rng = np.random.default_rng(args.seed)
-    ranks = 1.0 / np.arange(1, args.vocabulary + 1)
-    cdf = np.cumsum(ranks) / ranks.sum()
-    perm = rng.permutation(args.vocabulary).astype(np.int32)
+    words = Words(args.words, args.vocabulary, args.seed)
     qrng = np.random.default_rng([args.seed, 0])
-    queries = [bag_of_words(zipf_words(qrng, cdf, perm, args.words_per_image)) for _ in range(args.queries)]
+    queries = [bag_of_words(words.draw(qrng, args.words_per_image)) for _ in range(args.queries)]
     k_shards = args.shards
     with tempfile.TemporaryDirectory() as tmp, connect(args.dask) as client:
         n_workers = len(client.scheduler_info()["workers"])
@@ -223,6 +300,10 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--shards", type=int, default=0, help="build this many shards on a Dask cluster")
     p.add_argument("--dask", default="local:2", help="the cluster for --shards: local:N or tcp://host:port")
+    p.add_argument("--words", choices=["zipf", "measured"], default="zipf",
+                   help="word distribution: Zipf(1), or the rank-share curve of real vocabularies "
+                        "(benchmarks/word_frequencies.json)")
+    p.add_argument("--workdir", default=None, help="where the index files go (default: the temp folder)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     if args.shards:
@@ -230,61 +311,65 @@ def main() -> None:
         out["versions"] = versions()  # what the figures were measured with
         print(json.dumps(out) if args.json else json.dumps(out, indent=2))
         return
+    out = single(args)
+    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+
+
+def single(args: argparse.Namespace) -> dict:
+    """One shard built, written, freed and reopened; its queries against scipy.sparse in the same run."""
     stop = args.stop_words if args.stop_words is not None else args.vocabulary // 100
     rng = np.random.default_rng(args.seed)
-    ranks = 1.0 / np.arange(1, args.vocabulary + 1)
-    cdf = np.cumsum(ranks) / ranks.sum()
-    perm = rng.permutation(args.vocabulary).astype(np.int32)
-
-    inv, build_s = build(args, rng, cdf, perm)
-    n_post = inv.n_postings
-    with tempfile.TemporaryDirectory() as tmp:
-        segs, state = save(inv, Path(tmp))
-        seg_bytes = sum(s.stat().st_size for s in segs)
+    words = Words(args.words, args.vocabulary, args.seed)
+    with tempfile.TemporaryDirectory(dir=args.workdir) as tmp:
+        root = Path(tmp)
+        inv, build_s = build(args, rng, words, root)
+        n_post = inv.n_postings
+        segs, state = [root / "seg-0.vta"], save_state(inv, root)
+        disk = sum(f.stat().st_size for f in [*segs, state])
+        seg_bytes = segs[0].stat().st_size
         del inv
+        build_rss = peak_rss_gb()  # building and writing, before anything is reopened
         t = time.perf_counter()
         inv = reopen(args.vocabulary, segs, state)
         open_s = time.perf_counter() - t
-
-        queries = [bag_of_words(zipf_words(rng, cdf, perm, args.words_per_image))
-                   for _ in range(args.queries)]
+        queries = [bag_of_words(words.draw(rng, args.words_per_image)) for _ in range(args.queries)]
         touched = statistics.median(postings_of(inv, q[0]) for q in queries[:20])
-
-        # the same postings and weights as a plain scipy.sparse (V x N) CSR matrix
+        top1 = np.sort(inv.df)[::-1][: max(1, args.vocabulary // 100)].sum() / inv.df.sum()
+        mat = scipy_matrix(inv, args.vocabulary)
         import scipy.sparse as sp
 
-        flat = [s.postings(args.vocabulary) for s in inv.segments]
-        words, ids, counts = (np.concatenate([f[i] for f in flat]) for i in range(3))
-        del flat
-        data = counts.astype(np.float32) * inv.g[words] * inv.scale("dot")[ids]
-        mat = sp.csr_matrix((data, (words, ids)), shape=(args.vocabulary, inv.n_slots))
-        del words, ids, counts, data
         def scipy_query(q):
             w, c = q
-            qv = sp.csr_matrix((SCORES["dot"].query_weights(c, inv.g[w], True),
-                                w, [0, len(w)]), shape=(1, args.vocabulary))
+            qv = sp.csr_matrix((SCORES["dot"].query_weights(c, inv.g[w], True), w, [0, len(w)]),
+                               shape=(1, args.vocabulary))
             return top_k((qv @ mat).toarray()[0], 10)
 
-        ms = time_queries({
-            "exact": lambda q: top_k(inv.scores(*q), 10),
-            "stoplist": lambda q: top_k(inv.scores(*q, stop_words=stop), 10),
-            "scipy": scipy_query,
-        }, queries)
-        exact, stopped, scipy_ms = ms["exact"], ms["stoplist"], ms["scipy"]
-
-    out = {
-        "images": args.images, "words_per_image": args.words_per_image,
+        fns = {"exact": lambda q: top_k(inv.scores(*q), 10),  # the default score, L1
+               "exact_dot": lambda q: top_k(inv.scores(*q, score="dot"), 10),  # scipy's product
+               "stoplist": lambda q: top_k(inv.scores(*q, stop_words=stop), 10), "scipy": scipy_query}
+        ts = time_queries(fns, queries)
+        agree = statistics.mean(set(fns["exact_dot"](q).tolist()) == set(scipy_query(q).tolist())
+                                for q in queries[:20])
+    ms = {name: statistics.median(v) * 1e3 for name, v in ts.items()}
+    p95 = {name: float(np.quantile(v, 0.95)) * 1e3 for name, v in ts.items()}
+    return {
+        "images": args.images, "words_per_image": args.words_per_image, "words": args.words,
         "vocabulary": args.vocabulary, "queries": args.queries,
-        "postings": n_post, "postings_touched_median": touched,
-        "query_ms_median": round(exact, 3),
-        "query_ms_median_stoplist": round(stopped, 3), "stop_words": stop,
-        "scipy_sparse_ms_median": round(scipy_ms, 3),
-        "query_over_scipy": round(exact / scipy_ms, 3),
+        "postings": n_post, "postings_share_top_1%_words": round(float(top1), 4),
+        "postings_touched_median": touched,
+        "query_ms_median": round(ms["exact"], 3), "query_ms_p95": round(p95["exact"], 3),
+        "query_ms_median_stoplist": round(ms["stoplist"], 3), "stop_words": stop,
+        "scipy_sparse_ms_median": round(ms["scipy"], 3), "scipy_sparse_ms_p95": round(p95["scipy"], 3),
+        "query_over_scipy": round(ms["exact"] / ms["scipy"], 3),
+        "query_dot_ms_median": round(ms["exact_dot"], 3),
+        "dot_over_scipy": round(ms["exact_dot"] / ms["scipy"], 3),
+        "dot_same_top10_as_scipy": agree,
+        "stoplist_over_exact": round(ms["stoplist"] / ms["exact"], 3),
         "bytes_per_posting": round(seg_bytes / max(n_post, 1), 3),
-        "open_s": round(open_s, 4), "build_s": round(build_s, 2),
+        "disk_gb": round(disk / 1e9, 3), "open_s": round(open_s, 4), "build_s": round(build_s, 2),
+        "build_peak_rss_gb": build_rss, "peak_rss_gb_with_scipy": peak_rss_gb(),
         "versions": versions(),
     }
-    print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 
 if __name__ == "__main__":

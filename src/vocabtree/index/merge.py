@@ -117,47 +117,16 @@ def _gathered(segments: list[Segment], alive: np.ndarray, first: int, last: int,
         end = s.base + s.n_chunks(n_words) * CHUNK
         if end <= first or s.base >= last:
             continue
-        main.append(_block(s, first, last, n_words))
-        main.append(_dense_block(s, first, last))
+        main.append(s.block_postings(first, last, n_words))
+        main.append(s.dense_postings(first, last))
         if s.wide is not None:
-            wide.append(_block(s.wide, first, last, n_words))
+            wide.append(s.wide.block_postings(first, last, n_words))
     return _live(main, alive), _live(wide, alive)
-
-
-def _block(s: Segment, first: int, last: int, n_words: int) -> Postings:
-    """A CSR block's postings of ids in ``[first, last)`` (only its chunks there are read)."""
-    c0 = max(0, (first - s.base) // CHUNK)
-    c1 = min(s.n_chunks(n_words), -(-(last - s.base) // CHUNK))
-    if c1 <= c0:
-        return _empty()
-    off = np.asarray(s.offsets[c0 * n_words: c1 * n_words + 1])
-    lo, hi = int(off[0]), int(off[-1])
-    words, images, counts = kernels.expand(off - lo, s.ids[lo:hi], s.counts[lo:hi], s.base + c0 * CHUNK,
-                                           n_words, CHUNK)
-    keep = (images >= first) & (images < last)
-    return words[keep], images[keep], counts[keep]
-
-
-def _dense_block(s: Segment, first: int, last: int) -> Postings:
-    """The dense rows' postings of ids in ``[first, last)``, by word then id."""
-    if s.dense is None or s.dense_words is None:
-        return _empty()
-    a, b = max(first - s.base, 0), min(last - s.base, s.dense.shape[1])
-    if b <= a:
-        return _empty()
-    rows, cols = np.nonzero(s.dense[:, a:b])
-    return (s.dense_words[rows].astype(np.int32), (s.base + a + cols).astype(np.int64),
-            s.dense[rows, a + cols].astype(np.uint32))
 
 
 def _live(parts: list[Postings], alive: np.ndarray) -> Postings:
     if not parts:
-        return _empty()
+        return np.empty(0, np.int32), np.empty(0, np.int64), np.empty(0, np.uint32)
     words, images, counts = (np.concatenate([p[i] for p in parts]) for i in range(3))
     keep = alive[images]
     return words[keep], images[keep], counts[keep]
-
-
-def _empty() -> Postings:
-    return np.empty(0, np.int32), np.empty(0, np.int64), np.empty(0, np.uint32)
-

@@ -173,6 +173,31 @@ class Segment:
             return np.empty(0, np.int32), np.empty(0, np.int64), np.empty(0, np.uint32)
         return kernels.expand_dense(self.dense_words, self.dense, self.base)
 
+    def block_postings(self, first: int, last: int, n_words: int) -> Postings:
+        """This CSR block's postings of ids ``first <= id < last`` (only its chunks there are
+        read), each word's ids ascending within a chunk."""
+        c0 = max(0, (first - self.base) // CHUNK)
+        c1 = min(self.n_chunks(n_words), -(-(last - self.base) // CHUNK))
+        if c1 <= c0:
+            return _no_postings()
+        off = np.asarray(self.offsets[c0 * n_words: c1 * n_words + 1])
+        lo, hi = int(off[0]), int(off[-1])
+        words, images, counts = kernels.expand(off - lo, self.ids[lo:hi], self.counts[lo:hi],
+                                               self.base + c0 * CHUNK, n_words, CHUNK)
+        keep = (images >= first) & (images < last)
+        return words[keep], images[keep], counts[keep]
+
+    def dense_postings(self, first: int, last: int) -> Postings:
+        """The dense rows' postings of ids ``first <= id < last``, by word then id."""
+        if self.dense is None or self.dense_words is None:
+            return _no_postings()
+        a, b = max(first - self.base, 0), min(last - self.base, self.dense.shape[1])
+        if b <= a:
+            return _no_postings()
+        rows, cols = np.nonzero(self.dense[:, a:b])
+        return (self.dense_words[rows].astype(np.int32), (self.base + a + cols).astype(np.int64),
+                self.dense[rows, a + cols].astype(np.uint32))
+
     def postings(self, n_words: int) -> Postings:
         """Every posting of the segment, flat ``(words, image ids, counts)`` (no order)."""
         parts = [b.expand(n_words) for b in self.blocks()] + [self.expand_dense()]
@@ -195,3 +220,7 @@ class Segment:
         pos = np.searchsorted(dw, words)
         hit = np.nonzero((pos < len(dw)) & (dw[np.minimum(pos, len(dw) - 1)] == words))[0]
         return pos[hit].astype(np.int64), hit
+
+
+def _no_postings() -> Postings:
+    return np.empty(0, np.int32), np.empty(0, np.int64), np.empty(0, np.uint32)
