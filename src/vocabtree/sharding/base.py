@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import builtins
 import os
+import typing
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -154,7 +155,17 @@ class ShardsBase:
 
     # ------------------------------------------------------------------ ids
 
-    def _gid(self, shard: int, local: int) -> int:
+    @typing.overload
+    def _gid(self, shard: int, local: int) -> int: ...
+
+    @typing.overload
+    def _gid(self, shard: int, local: np.ndarray) -> np.ndarray: ...
+
+    def _gid(self, shard: int, local: int | np.ndarray) -> int | np.ndarray:
+        """The global id(s) of local id(s) of ``shard``: ``local * K + shard``, the one place ids
+        are mapped (:meth:`_split` is its inverse)."""
+        if isinstance(local, np.ndarray):
+            return local.astype(np.int64) * self.n_shards + shard
         return int(local) * self.n_shards + shard
 
     def _split(self, ids: Iterable[int]) -> dict[int, builtins.list[int]]:
@@ -163,8 +174,14 @@ class ShardsBase:
         out: dict[int, builtins.list[int]] = {}
         for i in ids:
             if int(i) >= 0:
-                out.setdefault(int(i) % self.n_shards, []).append(int(i) // self.n_shards)
+                shard, local = self._local(i)
+                out.setdefault(shard, []).append(local)
         return out
+
+    def _local(self, image_id: int) -> tuple[int, int]:
+        """``(shard, local id)`` of a global id (the inverse of :meth:`_gid`)."""
+        local, shard = divmod(int(image_id), self.n_shards)
+        return shard, local
 
     def _local_max_id(self, max_id: int | None, shard: int) -> int | None:
         """The largest local id of ``shard`` whose global id is at most ``max_id`` (-1: none)."""
@@ -177,7 +194,8 @@ class ShardsBase:
     def _shard_of(self, image_id: int) -> tuple[Shard, int]:
         if int(image_id) < 0:
             raise NotFound(f"{self.path}: no image with id {image_id}")
-        return self.shards[int(image_id) % self.n_shards], int(image_id) // self.n_shards
+        shard, local = self._local(image_id)
+        return self.shards[shard], local
 
     def _by_shard(self, ids: Sequence[int], fn: Callable[[Shard, builtins.list[int]], dict]) -> dict:
         """``fn(shard, local ids)`` (a dict by local id) for the shards holding ``ids``, keyed

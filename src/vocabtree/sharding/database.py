@@ -174,7 +174,7 @@ class ShardedDatabase(ShardedWrites):
                                                  unmatched=unmatched, max_id=self._local_max_id(max_id, k)))
         out = np.full(max(len(p) for p in parts) * self.n_shards, -np.inf, np.float32)
         for k, p in enumerate(parts):
-            out[np.arange(len(p)) * self.n_shards + k] = p
+            out[self._gid(k, np.arange(len(p)))] = p
         return out
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None,
