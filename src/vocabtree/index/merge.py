@@ -13,7 +13,8 @@ the index. The result equals the reference's array for array (tests/test_posting
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+import mmap
+from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -55,6 +56,9 @@ def merge_streamed(segments: list[Segment], alive: np.ndarray, n_words: int,
         narrow.append(words[keep], images[keep] - first, counts[keep], c0, n_words)
         if wide is not None:
             wide.append(big[0], big[1] - first, big[2], c0, n_words)
+        release([*_arrays_of(segments), narrow.offsets, narrow.ids, narrow.counts,
+                 *([] if wide is None else [wide.offsets, wide.ids, wide.counts]),
+                 *([] if dense is None else [dense])])
     return Segment(base, narrow.offsets, narrow.ids, narrow.counts,
                    None if wide is None else Segment(base, wide.offsets, wide.ids, wide.counts),
                    dense_words if dense is not None else None, dense)
@@ -92,12 +96,37 @@ def _count(segments: list[Segment], alive: np.ndarray, n_words: int,
     for s in segments:
         for first, last in _ranges(s, n_words, chunks):
             (words, images, _), big = _gathered([s], alive, first, last, n_words)
+            release(_arrays_of([s]))
             df += np.bincount(words, minlength=n_words)
             wide += len(big[0])
             for ids in (images, big[1]):
                 if len(ids):
                     lo, hi = min(lo, int(ids.min())), max(hi, int(ids.max()))
     return df, wide, lo, hi
+
+
+def release(arrays: Iterable[np.ndarray]) -> None:
+    """Hand back the pages of the memory-mapped ones among ``arrays`` (``madvise(MADV_DONTNEED)``:
+    their data stays in the file and the page cache), so that what a merge has read or written is
+    not kept resident by this process; arrays in memory are left alone."""
+    seen: set[int] = set()
+    for a in arrays:
+        m: object = a
+        while m is not None and not isinstance(m, mmap.mmap):
+            m = getattr(m, "base", None) if not isinstance(m, memoryview) else m.obj
+        if isinstance(m, mmap.mmap) and id(m) not in seen:
+            seen.add(id(m))
+            m.madvise(mmap.MADV_DONTNEED)
+
+
+def _arrays_of(segments: list[Segment]) -> list[np.ndarray]:
+    out: list[np.ndarray] = []
+    for s in segments:
+        for b in s.blocks():
+            out += [b.offsets, b.ids, b.counts]
+        if s.dense is not None:
+            out.append(s.dense)
+    return out
 
 
 def _ranges(s: Segment, n_words: int, chunks: int) -> Iterator[tuple[int, int]]:
