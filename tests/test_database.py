@@ -235,3 +235,24 @@ def test_query_expansion_keeps_the_verified_first(ukb56d):
             assert rest == sorted(rest, reverse=True) and len(expanded) == 12
         dis = sorted(ukb56d["distractors"].rglob("*.jpg"))[0]
         assert [h.id for h in db.query(str(dis), expand=5)] == [h.id for h in db.query(str(dis), expand=0)]
+
+
+def test_compaction_streams_through_scratch_files_and_leaves_none(vocab, image_dir, tmp_path):
+    """One image a commit: past MAX_SEGMENTS segments the index is merged (streamed into files
+    mapped in the data folder); the answers stay, and no scratch file is left."""
+    from vocabtree.index import MAX_SEGMENTS
+
+    paths = sorted(image_dir.glob("*.jpg"))
+    for k in range(3):  # more images than segments kept unmerged
+        paths.append(tmp_path / f"extra{k}.jpg")
+        cv2.imwrite(str(paths[-1]), textured(30 + k))
+    with Database.create(tmp_path / "db", vocab) as db:
+        db.add(paths, batch_size=1)
+        assert len(db.index.segments) < MAX_SEGMENTS < len(paths)
+        before = [(h.id, round(h.score, 5)) for h in db.query(paths[2], top=4, verify=False)]
+        db.remove([5])
+        assert 5 not in db.paths([5])
+    assert not [p for p in (tmp_path / "db" / "data").iterdir() if p.name.startswith(".merge-")]
+    with Database.open(tmp_path / "db") as db:
+        again = [(h.id, round(h.score, 5)) for h in db.query(paths[2], top=4, verify=False)]
+        assert [i for i, _ in again] == [i for i, _ in before if i != 5][: len(again)]
