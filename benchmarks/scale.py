@@ -342,7 +342,9 @@ def single(args: argparse.Namespace) -> dict:
             w, c = q
             qv = sp.csr_matrix((SCORES["dot"].query_weights(c, inv.g[w], True), w, [0, len(w)]),
                                shape=(1, args.vocabulary))
-            return top_k((qv @ mat).toarray()[0], 10)
+            scores = (qv @ mat).toarray()[0]
+            best = np.argpartition(-scores, 9)[:10]  # a plain scipy user's top 10
+            return best[np.argsort(-scores[best], kind="stable")]
 
         fns = {"exact": lambda q: top_k(inv.scores(*q), 10),  # the default score, L1
                "exact_dot": lambda q: top_k(inv.scores(*q, score="dot"), 10),  # scipy's product

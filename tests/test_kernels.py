@@ -142,10 +142,10 @@ def test_dense_kernels_match_reference(kind, use_count):
     ends = np.cumsum([len(s) for s in sel])
     want = reference.vote(first + span, ends - [len(s) for s in sel], ends, np.full(4, first), qw, gw,
                           ids, cnt, scale, use_count, kind)
-    for threads in (1, 2, 3):
-        acc = np.zeros((threads, first + span), np.float32)
-        kernels.vote_dense(acc, rows, qw, gw, dense, first, scale, use_count, kind)
-        np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)
+    for parts in (1, 2, 3):
+        acc = np.zeros(first + span, np.float64)
+        kernels.vote_dense(acc, rows, qw, gw, dense, first, scale, use_count, kind, parts)
+        np.testing.assert_allclose(acc, want, rtol=2e-6, atol=2e-6)
 
 
 @pytest.mark.parametrize("kind", [0, 1, 2, 3, 4, 5])
@@ -163,11 +163,11 @@ def test_vote_matches_reference(kind, use_count):
     scale = (rng.random(base + n_img) + 0.1).astype(np.float32) / 10
     want = reference.vote(base + n_img, offsets[keys], offsets[keys + 1], firsts, qw, gw, ids, cnt,
                           scale, use_count, kind)
-    for threads in (1, 2, 3):
-        acc = np.zeros((threads, base + n_img), np.float32)
+    for parts in (1, 2, 3, 4):
+        acc = np.zeros(base + n_img, np.float64)
         kernels.vote(acc, offsets[keys], offsets[keys + 1], firsts, qw, gw, ids, cnt, scale,
-                     use_count, kind)
-        np.testing.assert_allclose(acc.sum(axis=0), want, rtol=2e-4, atol=2e-4)
+                     use_count, kind, parts, CHUNK)
+        np.testing.assert_allclose(acc, want, rtol=2e-6, atol=2e-6)
 
 
 @pytest.mark.parametrize("width", [0, 32, 61])  # float; 8-byte words (ORB); bytes (AKAZE)

@@ -581,26 +581,43 @@ def _vote_range(kind, row, ids, counts, first, q, g, img_scale, use_count):
         row[j] += _term(kind, q, d, le)
 
 
-@nb.njit(cache=True, parallel=True)
-def vote(acc, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, kind):
-    """Accumulate the per-word score terms of a query into ``acc (T, N)``, one row per part.
+def threads() -> int:
+    """The threads numba's parallel kernels run on (``NUMBA_NUM_THREADS``, or set at run time)."""
+    return nb.get_num_threads()
 
-    Range ``i`` is the postings ``ids/counts[starts[i]:ends[i]]`` of one query word (image ids
-    ``firsts[i] + ids[p]``, ascending); a posting of image ``j`` has database weight
-    ``d = f(count) * gw[i] * img_scale[j]`` and adds ``term(qw[i], d)`` to ``acc[t, j]``. Every
-    range is cut into T equal parts, thread t taking part t: the load is even, and since ids
-    ascend, each thread works in its own stretch of images (its accumulators stay in cache).
-    The caller sums the rows.
+
+@nb.njit(cache=True)
+def _lower_bound(ids, p0, p1, v):
+    """The first position in ``ids[p0:p1]`` (ascending) holding ``v`` or more."""
+    while p0 < p1:
+        m = (p0 + p1) // 2
+        if ids[m] < v:
+            p0 = m + 1
+        else:
+            p1 = m
+    return p0
+
+
+@nb.njit(cache=True, parallel=True)
+def vote(acc, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, kind, parts, chunk):
+    """Accumulate the per-word score terms of a query into ``acc (N,)``.
+
+    Range ``i`` is the postings ``ids/counts[starts[i]:ends[i]]`` of one query word in one chunk
+    (image ids ``firsts[i] + ids[p]``, ``ids`` ascending below ``chunk``); a posting of image
+    ``j`` has database weight ``d = f(count) * gw[i] * img_scale[j]`` and adds ``term(qw[i], d)``
+    to ``acc[j]``. Part ``t`` of ``parts`` takes the ``t``-th stretch of every chunk's ids (found
+    by bisection in each range): parts write to different images, each image's votes are summed
+    in range order whatever the number of threads, and a thread's writes stay in its stretch of
+    the chunk (in cache).
     """
-    n_threads = acc.shape[0]
-    for t in nb.prange(n_threads):
-        row = acc[t]
+    for t in nb.prange(parts):
+        lo = nb.uint16(chunk * t // parts)
+        hi = chunk * (t + 1) // parts
         for i in range(starts.shape[0]):
-            length = ends[i] - starts[i]
-            p0 = starts[i] + length * t // n_threads
-            p1 = starts[i] + length * (t + 1) // n_threads
+            p0 = _lower_bound(ids, starts[i], ends[i], lo)
+            p1 = ends[i] if t == parts - 1 else _lower_bound(ids, p0, ends[i], nb.uint16(hi))
             if p0 < p1:
-                _vote_range(kind, row, ids[p0:p1], counts[p0:p1], nb.uint32(firsts[i]),
+                _vote_range(kind, acc, ids[p0:p1], counts[p0:p1], nb.uint32(firsts[i]),
                             np.float32(qw[i]), np.float32(gw[i]), img_scale, use_count)
 
 
@@ -616,20 +633,44 @@ def _vote_dense_row(kind, row, counts, q, g, img_scale, use_count):
 
 
 @nb.njit(cache=True, parallel=True)
-def vote_dense(acc, rows, qw, gw, dense, first, img_scale, use_count, kind):
-    """Accumulate the votes of dense terms into ``acc (T, N)``: term ``i`` has count
-    ``dense[rows[i], k]`` (0: absent) in image ``first + k``. Thread t takes the t-th stretch of
+def vote_dense(acc, rows, qw, gw, dense, first, img_scale, use_count, kind, parts):
+    """Accumulate the votes of dense terms into ``acc (N,)``: term ``i`` has count
+    ``dense[rows[i], k]`` (0: absent) in image ``first + k``. Part t takes the t-th stretch of
     the images, so every image's votes are summed in term order whatever the thread count."""
-    n_threads = acc.shape[0]
     span = dense.shape[1]
-    for t in nb.prange(n_threads):
-        lo = span * t // n_threads
-        hi = span * (t + 1) // n_threads
-        row = acc[t, first + lo: first + hi]
+    for t in nb.prange(parts):
+        lo = span * t // parts
+        hi = span * (t + 1) // parts
+        row = acc[first + lo: first + hi]
         scale = img_scale[first + lo: first + hi]
         for i in range(rows.shape[0]):
             _vote_dense_row(kind, row, dense[rows[i], lo:hi], np.float32(qw[i]), np.float32(gw[i]),
                             scale, use_count)
+
+
+@nb.njit(cache=True)
+def top_k_small(scores, k):
+    """Indices of the ``k`` highest finite scores, best first, ties to the lower index, in one
+    scan keeping the best ``k`` in order (for small ``k``: an insertion costs ``k``). The scan's
+    one test is ``score > the k-th best so far``, false for -inf and NaN: no branch to mispredict
+    on the unmatched images."""
+    best = np.empty(k, np.int64)
+    n = 0
+    thr = -np.inf
+    for j in range(scores.shape[0]):
+        v = scores[j]
+        if v > thr and np.isfinite(v):
+            pos = n if n < k else k - 1
+            while pos > 0 and scores[best[pos - 1]] < v:
+                if pos < k:
+                    best[pos] = best[pos - 1]
+                pos -= 1
+            best[pos] = j
+            if n < k:
+                n += 1
+            if n == k:
+                thr = scores[best[k - 1]]
+    return best[:n].copy()
 
 
 @nb.njit(cache=True)

@@ -19,9 +19,6 @@ from .scores import SCORES
 
 #: Segments are merged into one when there are more than this many.
 MAX_SEGMENTS = 8
-#: Each term's postings are voted in this many parts (threads take parts), summed in a fixed
-#: order: the scores are the same bit for bit on every machine, whatever its number of cores.
-VOTE_PARTS = 4
 
 
 class InvertedFile:
@@ -194,29 +191,41 @@ class InvertedFile:
             keep &= ~self.stop_mask(stop_words)[words]
         vw, vq, vg = words[keep], q[keep], g[keep]
         # float64 sums: a score is the same to 1e-12 whatever the order of its votes (shards, segments)
-        acc = np.zeros((VOTE_PARTS, self.n_slots), np.float64)
+        raw = np.zeros(self.n_slots, np.float64)
         img_scale = self.scale(score)
+        # one part a thread, each a stretch of every chunk's image ids: every image's votes are
+        # summed in term order, so the scores are the same bit for bit on every machine and
+        # layout, whatever the number of cores
+        parts = kernels.threads()
         for s in self.segments:
             for b in s.blocks():
                 starts, ends, firsts, i = b.ranges(vw, self.n_words)
-                kernels.vote(acc, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
-                             counting, sc.kernel)
+                kernels.vote(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
+                             counting, sc.kernel, parts, CHUNK)
             rows, i = s.dense_rows(vw)
             if len(rows):
-                kernels.vote_dense(acc, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting,
-                                   sc.kernel)
-        raw = acc.sum(axis=0)
+                kernels.vote_dense(raw, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting,
+                                   sc.kernel, parts)
         out = sc.finish(raw, q).astype(np.float32)
+        # copyto with a mask writes in one pass (indexing by a mask gathered the indices first:
+        # 2.3 ms at 10⁶ images, most of them unmatched)
         if unmatched is not None:
-            out[raw == 0] = unmatched  # every shared term adds a non-zero vote
-        out[~self.alive] = -np.inf
+            np.copyto(out, np.float32(unmatched), where=raw == 0)  # every shared term adds a non-zero vote
+        np.copyto(out, np.float32(-np.inf), where=~self.alive)
         if max_id is not None:
             out[max(int(max_id) + 1, 0):] = -np.inf
         return out
 
 
+#: Up to this many results, top_k scans once keeping the best in order (``kernels.top_k_small``);
+#: beyond, it partitions (NumPy).
+TOP_K_SCAN = 256
+
+
 def top_k(scores: np.ndarray, k: int) -> np.ndarray:
     """Indices of the ``k`` highest finite scores, best first (ties: lower index first)."""
+    if 0 < k <= TOP_K_SCAN:
+        return kernels.top_k_small(scores, int(k))
     finite = np.isfinite(scores)
     k = min(k, int(finite.sum()))
     if k <= 0:
