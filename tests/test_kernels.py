@@ -163,10 +163,10 @@ def test_vote_matches_reference(kind, use_count):
     scale = (rng.random(base + n_img) + 0.1).astype(np.float32) / 10
     want = reference.vote(base + n_img, offsets[keys], offsets[keys + 1], firsts, qw, gw, ids, cnt,
                           scale, use_count, kind)
-    for parts in (1, 2, 3, 4):
+    for parts in (1, 2, 3, 4):  # by whole chunks (3 chunks, 1 part), else by stretches of chunks
         acc = np.zeros(base + n_img, np.float64)
         kernels.vote(acc, offsets[keys], offsets[keys + 1], firsts, qw, gw, ids, cnt, scale,
-                     use_count, kind, parts, CHUNK)
+                     use_count, kind, parts, CHUNK, 25)
         np.testing.assert_allclose(acc, want, rtol=2e-6, atol=2e-6)
 
 

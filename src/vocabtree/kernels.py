@@ -599,17 +599,27 @@ def _lower_bound(ids, p0, p1, v):
 
 
 @nb.njit(cache=True, parallel=True)
-def vote(acc, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, kind, parts, chunk):
+def vote(acc, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, kind, parts, chunk, per_chunk):
     """Accumulate the per-word score terms of a query into ``acc (N,)``.
 
     Range ``i`` is the postings ``ids/counts[starts[i]:ends[i]]`` of one query word in one chunk
-    (image ids ``firsts[i] + ids[p]``, ``ids`` ascending below ``chunk``); a posting of image
-    ``j`` has database weight ``d = f(count) * gw[i] * img_scale[j]`` and adds ``term(qw[i], d)``
-    to ``acc[j]``. Part ``t`` of ``parts`` takes the ``t``-th stretch of every chunk's ids (found
-    by bisection in each range): parts write to different images, each image's votes are summed
-    in range order whatever the number of threads, and a thread's writes stay in its stretch of
-    the chunk (in cache).
+    (image ids ``firsts[i] + ids[p]``, ``ids`` ascending below ``chunk``), the ranges chunk by
+    chunk, ``per_chunk`` of them each; a posting of image ``j`` has database weight
+    ``d = f(count) * gw[i] * img_scale[j]`` and adds ``term(qw[i], d)`` to ``acc[j]``. The work
+    is cut into ``parts`` that write to different images: with many chunks, part ``t`` takes the
+    ``t``-th block of whole chunks; with few, the ``t``-th stretch of every chunk's ids (found by
+    bisection in each range). Either way each image's votes are summed in range order, whatever
+    the number of threads.
     """
+    n_chunks = starts.shape[0] // per_chunk
+    if n_chunks >= 2 * parts:
+        for t in nb.prange(parts):
+            for i in range(n_chunks * t // parts * per_chunk, n_chunks * (t + 1) // parts * per_chunk):
+                if starts[i] < ends[i]:
+                    _vote_range(kind, acc, ids[starts[i]:ends[i]], counts[starts[i]:ends[i]],
+                                nb.uint32(firsts[i]), np.float32(qw[i]), np.float32(gw[i]), img_scale,
+                                use_count)
+        return
     for t in nb.prange(parts):
         lo = nb.uint16(chunk * t // parts)
         hi = chunk * (t + 1) // parts

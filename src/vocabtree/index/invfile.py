@@ -201,7 +201,7 @@ class InvertedFile:
             for b in s.blocks():
                 starts, ends, firsts, i = b.ranges(vw, self.n_words)
                 kernels.vote(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
-                             counting, sc.kernel, parts, CHUNK)
+                             counting, sc.kernel, parts, CHUNK, max(len(vw), 1))
             rows, i = s.dense_rows(vw)
             if len(rows):
                 kernels.vote_dense(raw, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting,
