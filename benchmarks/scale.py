@@ -86,6 +86,13 @@ def build(args, rng, words: Words, root: Path) -> tuple[InvertedFile, float]:
     return inv, time.perf_counter() - t0
 
 
+def skip_draws(args, rng) -> None:
+    """Advance ``rng`` past the draws :func:`build` makes (batch by batch, as it draws them)."""
+    batch = min(CHUNK, max(1, args.images // 10))
+    for start in range(0, args.images, batch):
+        rng.random(min(batch, args.images - start) * args.words_per_image)
+
+
 def mapped(seg: Segment, path: Path, n_words: int) -> Segment:
     """``seg`` written to ``path`` and read back memory-mapped."""
     container.write(path, ARRAY_MAGIC, seg.arrays(), {})
@@ -304,6 +311,9 @@ def main() -> None:
                    help="word distribution: Zipf(1), or the rank-share curve of real vocabularies "
                         "(benchmarks/word_frequencies.json)")
     p.add_argument("--workdir", default=None, help="where the index files go (default: the temp folder)")
+    p.add_argument("--index-dir", default=None,
+                   help="keep the built index here, and time the one found there (same settings) instead of "
+                        "building again")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     if args.shards:
@@ -321,14 +331,25 @@ def single(args: argparse.Namespace) -> dict:
     rng = np.random.default_rng(args.seed)
     words = Words(args.words, args.vocabulary, args.seed)
     with tempfile.TemporaryDirectory(dir=args.workdir) as tmp:
-        root = Path(tmp)
-        inv, build_s = build(args, rng, words, root)
-        n_post = inv.n_postings
-        segs, state = [root / "seg-0.vta"], save_state(inv, root)
+        root = Path(args.index_dir or tmp)
+        root.mkdir(parents=True, exist_ok=True)
+        settings = {k: getattr(args, k) for k in ("images", "words_per_image", "vocabulary", "seed", "words")}
+        built = root / "built.json"
+        if built.is_file() and json.loads(built.read_text())["settings"] == settings:
+            skip_draws(args, rng)  # the draws the build made: then the same queries
+            n_post, build_s, build_rss = (json.loads(built.read_text())[k]
+                                          for k in ("postings", "build_s", "rss"))
+        else:
+            inv, build_s = build(args, rng, words, root)
+            n_post = inv.n_postings
+            save_state(inv, root)
+            del inv
+            build_rss = peak_rss_gb()  # building and writing, before anything is reopened
+            built.write_text(json.dumps({"settings": settings, "postings": n_post, "build_s": build_s,
+                                         "rss": build_rss}))
+        segs, state = [root / "seg-0.vta"], root / "state.vta"
         disk = sum(f.stat().st_size for f in [*segs, state])
         seg_bytes = segs[0].stat().st_size
-        del inv
-        build_rss = peak_rss_gb()  # building and writing, before anything is reopened
         t = time.perf_counter()
         inv = reopen(args.vocabulary, segs, state)
         open_s = time.perf_counter() - t
