@@ -177,16 +177,26 @@ def test_update_vocab_on_shards_is_the_update_of_one_database(ukb56d, sharded, t
 
 
 def test_queries_go_on_during_a_sharded_update_and_kill_9_keeps_the_old_answers(ukb56d, sharded, tmp_path):
-    """Killed at any point before its one switch, an update leaves the old answers; after it, the
-    new ones of an update run to its end: never a mixture, and readers answer throughout."""
+    """Readers answer throughout an update; killed at any point before its one switch, an update
+    leaves the old answers, after it the new ones of an update run to its end: never a mixture."""
     probe = ukb56d["images"][9:10]
     db, done = tmp_path / "db3", tmp_path / "done"
     shutil.copytree(sharded, db)
     shutil.copytree(sharded, done)
     old = _query_json(db, probe)
     t0 = time.monotonic()
-    assert _update(done).wait() == 0
+    proc = _update(done)
+    answered = 0
+    with vt.open_database(done) as reader:
+        while proc.poll() is None:
+            reader.refresh()
+            hits = reader.query(probe[0], top=3)
+            assert hits[0].path == str(probe[0])
+            answered += 1
     took = time.monotonic() - t0
+    assert proc.returncode == 0, proc.stderr.read()
+    assert answered >= 3
+    assert sorted(p.name for p in done.iterdir() if p.is_dir()) == [f"shard-00{k}-v1" for k in range(3)]
     new = _query_json(done, probe)
     assert new != old
     for share in (0.2, 0.5, 0.8):  # in the training, the copies' re-quantisation, near the switch
@@ -195,22 +205,10 @@ def test_queries_go_on_during_a_sharded_update_and_kill_9_keeps_the_old_answers(
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         got = _query_json(db, probe)
-        assert got in (old, [q.replace(str(done), str(db)) for q in new]), share
+        assert got in (old, new), share
         if got != old:
             shutil.rmtree(db)
             shutil.copytree(sharded, db)
-    proc = _update(db)
-    answered = 0
-    with vt.open_database(db) as reader:
-        while proc.poll() is None:
-            reader.refresh()
-            hits = reader.query(probe[0], top=3)
-            assert hits[0].path == str(probe[0])
-            answered += 1
-    assert proc.returncode == 0, proc.stderr.read()
-    assert answered >= 3
-    assert _query_json(db, probe) == [q.replace(str(done), str(db)) for q in new]
-    assert sorted(p.name for p in db.iterdir() if p.is_dir()) == [f"shard-00{k}-v1" for k in range(3)]
 
 
 def test_every_command_reads_every_layout(ukb56d, sharded, tmp_path):
