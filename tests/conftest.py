@@ -6,6 +6,7 @@ import contextlib
 import io
 import logging
 import os
+import signal
 import socket
 import struct
 import subprocess
@@ -121,6 +122,13 @@ def _in_process(argv: list[str]) -> subprocess.CompletedProcess:
     finally:
         logging.getLogger().handlers[:] = handlers
     return subprocess.CompletedProcess(["vocabtree", *argv], status, stdout.getvalue(), stderr.getvalue())
+
+
+def kill_after(proc: subprocess.Popen, seconds: float) -> None:
+    """``kill -9`` of ``proc`` after ``seconds`` (reaped: nothing is left running)."""
+    time.sleep(seconds)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
 
 
 def free_port() -> int:

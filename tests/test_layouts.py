@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import signal
 import subprocess
 import sys
 import threading
@@ -14,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import run, textured
+from conftest import kill_after, run, textured
 from fastapi.testclient import TestClient
 from test_serve import AUTH, KEY, jpeg, post_image, upload
 
@@ -200,10 +199,7 @@ def test_queries_go_on_during_a_sharded_update_and_kill_9_keeps_the_old_answers(
     new = _query_json(done, probe)
     assert new != old
     for share in (0.2, 0.5, 0.8):  # in the training, the copies' re-quantisation, near the switch
-        proc = _update(db)
-        time.sleep(share * took)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        kill_after(_update(db), share * took)
         got = _query_json(db, probe)
         assert got in (old, new), share
         if got != old:

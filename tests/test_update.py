@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
 
 import pytest
-from conftest import run
+from conftest import kill_after, run
 
 from vocabtree import Database
 from vocabtree.storage.store import DATA
@@ -100,10 +99,7 @@ def test_queries_succeed_during_the_update_and_kill_9_keeps_the_database(foreign
     new = _answers(done, probe)
     assert new[0] != old[0]
     for share in (0.15, 0.45, 0.75):  # into the sampling, the training, the re-quantisation
-        proc = _update(db_path)
-        time.sleep(share * took)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
+        kill_after(_update(db_path), share * took)
         got = _answers(db_path, probe)
         assert got in (old, new), share
         if got == new:  # it had committed: start again from the old state
