@@ -25,7 +25,6 @@ import statistics
 import sys
 import tempfile
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +33,7 @@ from vocabtree.index import InvertedFile, Segment, bag_of_words, top_k
 from vocabtree.index.postings import CHUNK
 from vocabtree.index.scores import SCORES
 from vocabtree.storage import container
-from vocabtree.storage.store import ARRAY_MAGIC
+from vocabtree.storage.store import ARRAY_MAGIC, scratch_arrays
 from vocabtree.versions import versions
 
 MEASURED = Path(__file__).with_name("word_frequencies.json")
@@ -77,7 +76,7 @@ def build(args, rng, words: Words, root: Path) -> tuple[InvertedFile, float]:
         inv.segments[-1] = mapped(inv.segments[-1], root / f"part-{start}.vta", args.vocabulary)
         print(f"  built {start + n}/{args.images} images", file=sys.stderr)
     parts = sorted(root.glob("part-*.vta"))
-    with scratch(root) as allocate:
+    with scratch_arrays(root) as allocate:
         inv.maybe_compact(force=True, allocate=allocate)
         inv.segments = [mapped(inv.segments[0], root / "seg-0.vta", args.vocabulary)]
     for p in parts:
@@ -97,24 +96,6 @@ def mapped(seg: Segment, path: Path, n_words: int) -> Segment:
     """``seg`` written to ``path`` and read back memory-mapped."""
     container.write(path, ARRAY_MAGIC, seg.arrays(), {})
     return Segment.from_arrays(container.read(path, ARRAY_MAGIC)[1], n_words)
-
-
-@contextmanager
-def scratch(root: Path):
-    """``allocate`` for the merge's output: zero-filled files mapped in ``root``, deleted after."""
-    made: list[Path] = []
-
-    def allocate(name, dtype, shape):
-        if not int(np.prod(shape)):
-            return np.zeros(shape, dtype)
-        made.append(root / f"merge-{name}.tmp")
-        return np.memmap(made[-1], dtype, "w+", shape=shape)
-
-    try:
-        yield allocate
-    finally:
-        for p in made:
-            p.unlink(missing_ok=True)
 
 
 def save_state(inv: InvertedFile, root: Path) -> Path:

@@ -23,7 +23,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -241,25 +241,10 @@ class Store:
         write(self.root / DATA / name)
         return name
 
-    @contextmanager
-    def scratch(self) -> Iterator[Callable[[str, np.dtype, tuple[int, ...]], np.ndarray]]:
-        """``allocate(name, dtype, shape)`` for a merge's output arrays: zero-filled files mapped in
-        the data folder (so its memory stays bounded), deleted at the end of the block (what a
-        crash leaves is garbage, collected); in memory for an in-memory store."""
-        made: list[Path] = []
-
-        def allocate(name: str, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
-            if self.root is None or not int(np.prod(shape)):
-                return np.zeros(shape, dtype)
-            path = self.root / DATA / f".merge-{os.getpid()}-{os.urandom(4).hex()}-{name}"
-            made.append(path)
-            return np.memmap(path, dtype, "w+", shape=shape)
-
-        try:
-            yield allocate
-        finally:
-            for p in made:
-                p.unlink(missing_ok=True)
+    def scratch(self) -> AbstractContextManager[Callable[[str, np.dtype, tuple[int, ...]], np.ndarray]]:
+        """:func:`scratch_arrays` in the data folder (in memory for an in-memory store): what a
+        merge's output arrays are made of; what a crash leaves is garbage, collected."""
+        return scratch_arrays(None if self.root is None else self.root / DATA)
 
     def collect_garbage(self) -> None:
         """Delete array files no generation refers to (left by an interrupted write)."""
@@ -315,6 +300,27 @@ class Store:
 
     def bytes_on_disk(self) -> int:
         return 0 if self.root is None else disk_usage(self.root)
+
+
+@contextmanager
+def scratch_arrays(folder: Path | None) -> Iterator[Callable[[str, np.dtype, tuple[int, ...]], np.ndarray]]:
+    """``allocate(name, dtype, shape)``: zero-filled arrays as files mapped in ``folder`` (so the
+    memory of what fills them stays bounded), deleted at the end of the block; in memory when
+    ``folder`` is None."""
+    made: list[Path] = []
+
+    def allocate(name: str, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+        if folder is None or not int(np.prod(shape)):
+            return np.zeros(shape, dtype)
+        path = folder / f".merge-{os.getpid()}-{os.urandom(4).hex()}-{name}"
+        made.append(path)
+        return np.memmap(path, dtype, "w+", shape=shape)
+
+    try:
+        yield allocate
+    finally:
+        for p in made:
+            p.unlink(missing_ok=True)
 
 
 def disk_usage(root: Path) -> int:
