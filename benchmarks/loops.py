@@ -15,6 +15,12 @@ loops / 111 query frames.
 - **FAB-MAP**: ``vocabtree loops --method fabmap`` with SIFT and ORB (precision, recall, the share
   of first-traversal frames with ``p_new >= 0.9``, ms a frame), and its sweep over ``min_p``;
   ``--pr-plot OUT.png`` draws both sweeps as precision-recall curves.
+- **per frame, features given** (what a SLAM system running its own ORB pays): ORB extraction of
+  each frame on this thread, then ``LoopDetector.process`` of the extracted features, median and
+  p95 ms, split into its stages (quantise, score, verify, add; the rest is the similarity,
+  sequence and candidate stages), on the corridor's 222 frames and on a sequence of
+  ``--long`` frames (default 10,000): the corridor driven again and again, each lap's frames
+  shifted by a few pixels and brightened a little, so that no two laps give the same features.
 """
 
 from __future__ import annotations
@@ -26,11 +32,15 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 from vocabtree import Vocabulary
-from vocabtree.config import FeatureConfig, LoopConfig, default
-from vocabtree.features import Features, frames, list_images
+from vocabtree.config import LOOKAHEAD, FeatureConfig, LoopConfig, default
+from vocabtree.features import Features, decode, extract_gray, frames, list_images
 from vocabtree.loops import LoopDetector, sample_idf
 from vocabtree.loops.pipeline import extracted
 from vocabtree.versions import versions
@@ -49,6 +59,69 @@ def score(loops: list[tuple[int, int]], n_ref: int, n_query: int, gt: dict[int, 
     return {"loops": len(loops), "correct": correct,
             "precision": round(correct / len(loops), 4) if loops else None,
             "recall": round(correct / n_query, 4)}
+
+
+def lap(gray: np.ndarray, k: int) -> np.ndarray:
+    """Lap ``k`` of a frame: shifted by up to 3 pixels and brightened by up to 6 %."""
+    if k == 0:
+        return gray
+    m = np.float32([[1, 0, k % 4 - 1.5], [0, 1, (k // 4) % 4 - 1.5]])
+    moved = cv2.warpAffine(gray, m, (gray.shape[1], gray.shape[0]), borderMode=cv2.BORDER_REFLECT)
+    return cv2.convertScaleAbs(moved, alpha=1 + 0.01 * (k % 7), beta=0)
+
+
+def stage_timer(obj: object, name: str, into: dict[str, float]) -> None:
+    """Wrap method ``name`` of ``obj`` so that its milliseconds add up in ``into[name]``."""
+    fn = getattr(obj, name)
+
+    def timed(*a, **k):
+        t = time.perf_counter()
+        try:
+            return fn(*a, **k)
+        finally:
+            into[name] = into.get(name, 0.0) + (time.perf_counter() - t) * 1e3
+
+    setattr(obj, name, timed)
+
+
+def per_frame(paths: list[str], n_frames: int) -> dict:
+    """ORB extraction and ``LoopDetector.process`` ms a frame over ``n_frames`` frames (the
+    sequence ``paths`` lap after lap)."""
+    cfg = FeatureConfig(kind="orb")
+    grays = [decode(Path(p).read_bytes(), p) for p in paths]
+    feats: list[Features] = []
+    extract_ms = []
+    for i in range(n_frames):  # as `vocabtree loops` extracts (LOOKAHEAD: its detector's start)
+        k, j = divmod(i, len(grays))
+        start = feats[i - LOOKAHEAD].threshold if i >= LOOKAHEAD else None
+        t = time.perf_counter()
+        feats.append(extract_gray(lap(grays[j], k), cfg, start=start))
+        extract_ms.append((time.perf_counter() - t) * 1e3)
+    voc = Vocabulary.train([f.descriptors for f in feats[:TRAIN_FRAMES]], feature=cfg, show_progress=False)
+    det = LoopDetector(voc, idf=sample_idf(voc, feats[:TRAIN_FRAMES]))
+    stages: dict[str, float] = {}
+    stage_timer(det.vocabulary, "quantize", stages)
+    for name in ("scores", "verify", "add_features"):
+        stage_timer(det.db, name, stages)
+    rows, loops = [], 0
+    for f in feats:
+        before = dict(stages)
+        r = det.process(f)
+        loops += r.loop is not None
+        rows.append({"ms": r.ms, **{k: v - before.get(k, 0.0) for k, v in stages.items()}})
+    ms = [r["ms"] for r in rows]
+    ext = statistics.median(extract_ms)
+    parts = {k: round(statistics.median(r.get(k, 0.0) for r in rows), 2)
+             for k in ("quantize", "scores", "verify", "add_features")}
+    last = rows[-len(rows) // 10:]  # how it grows: the last tenth of the sequence
+    return {"frames": n_frames, "loops": loops, "orb_extract_ms_median": round(ext, 2),
+            "orb_extract_ms_p95": round(float(np.percentile(extract_ms, 95)), 2),
+            "process_ms_median": round(statistics.median(ms), 2),
+            "process_ms_p95": round(float(np.percentile(ms, 95)), 2),
+            "process_ms_median_last_tenth": round(statistics.median(r["ms"] for r in last), 2),
+            "median_over_extraction": round(statistics.median(ms) / ext, 3),
+            "p95_over_extraction": round(float(np.percentile(ms, 95)) / ext, 3),
+            "stages_ms_median": parts}
 
 
 def pr_plot(sweep: list[dict], fab: list[dict], path: str) -> None:
@@ -80,11 +153,17 @@ def main() -> None:
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--json", action="store_true")
     p.add_argument("--pr-plot", metavar="OUT.png", help="precision-recall of both detectors' sweeps")
+    p.add_argument("--long", type=int, default=10_000, help="frames of the long sequence (0: none)")
+    p.add_argument("--per-frame-only", action="store_true", help="only the per-frame timings")
     args = p.parse_args()
     c = args.data / "corridor"
     refs, queries = list_images([c / "ref"]), list_images([c / "query"])
     gt = {int(k): set(v) for k, v in json.loads((c / "ground_truth.json").read_text()).items()}
-    out = {}
+    out = {"per_frame": [per_frame(refs + queries, n) for n in (len(refs + queries), args.long) if n]}
+    if args.per_frame_only:
+        out["versions"] = versions()
+        print(json.dumps(out) if args.json else json.dumps(out, indent=2))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         lst = Path(tmp) / "sequence.txt"
         lst.write_text("\n".join(refs + queries) + "\n")

@@ -16,6 +16,7 @@ import pytest
 from conftest import textured
 
 from vocabtree import Busy, Database, Error, FormatError, ParameterError, Vocabulary
+from vocabtree.config import IndexConfig
 from vocabtree.eval import corner_error
 from vocabtree.features import extract
 from vocabtree.verify.rerank import spatial_score
@@ -204,7 +205,7 @@ def test_verify_finds_the_rotated_view_and_its_similarity(kind, image_dir, tmp_p
 
 
 def test_verify_refuses_a_database_without_descriptors(vocab, image_dir, tmp_path):
-    with Database.create(tmp_path / "db", vocab) as db:
+    with Database.create(tmp_path / "db", vocab, IndexConfig(keypoints="full")) as db:
         img = str(next(image_dir.glob("*.jpg")))
         db.add([img])
         stored = db.keypoints(db.list()[0]["id"])

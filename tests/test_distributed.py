@@ -92,7 +92,10 @@ def test_dask_add_writes_the_local_database(ukb56d, tmp_path, scheduler):
         assert [{k: v for k, v in r.items() if k != "added_at"} for r in a.list()] == \
                [{k: v for k, v in r.items() if k != "added_at"} for r in b.list()]
         for i in range(12):
-            np.testing.assert_array_equal(a.keypoints(i)["desc"], b.keypoints(i)["desc"])
+            ka, kb = a.keypoints(i), b.keypoints(i)
+            assert ka.keys() == kb.keys() and "code" in ka
+            for k in ka:
+                np.testing.assert_array_equal(ka[k], kb[k])
     again = run("add", dist, *images, "--dask", scheduler)  # hashed on the workers, nothing decoded
     assert "added 0 images" in again.stdout and "12 already indexed" in again.stdout
 

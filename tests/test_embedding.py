@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vocabtree import Database, FeatureConfig, QueryConfig, TreeConfig, Vocabulary
+from vocabtree import Database, FeatureConfig, IndexConfig, QueryConfig, TreeConfig, Vocabulary
 from vocabtree.errors import ParameterError
 from vocabtree.features import extract
 from vocabtree.vocab.embedding import blend
@@ -35,9 +35,10 @@ def test_binary_vocabularies_have_no_embedding(image_dir):
         db.signatures([0])
 
 
-def test_stored_signatures_are_those_of_the_stored_descriptors(ukb56d, monkeypatch):
-    with Database.open(ukb56d["db"]) as db:
-        ids = [0, 5, 60]
+def test_stored_signatures_are_those_of_the_stored_descriptors(ukb56d, tmp_path, monkeypatch):
+    with Database.create(tmp_path / "full", ukb56d["vocab"], IndexConfig(keypoints="full")) as db:
+        db.add(ukb56d["images"][:8], show_progress=False)
+        ids = [0, 5, 7]
         stored = db.signatures(ids)
         many = db._keypoints_many
         assert all({"sig", "twins"} <= set(db.keypoints(i)) for i in ids)

@@ -134,3 +134,31 @@ def test_threshold_ladder_and_its_start(kind):
     assert rich.threshold == ladder[0]
     low = extract_gray(cv2.cvtColor(textured(4), cv2.COLOR_BGR2GRAY), few, start=ladder[1])
     assert low.threshold == ladder[1] and len(low) == len(rich)
+
+
+def test_sift_from_octave_0_finds_the_same_places_in_original_pixels():
+    """first_octave=0 detects on the image halved (OpenCV doubles it back, exactly): the
+    keypoints it shares with OpenCV's own doubled scale space lie where those do, in original
+    pixels, and it keeps none of the finest scales."""
+    img = cv2.cvtColor(textured(5), cv2.COLOR_BGR2GRAY)
+    full = extract_gray(img, FeatureConfig())
+    fast = extract_gray(img, FeatureConfig(first_octave=0))
+    assert len(fast) > 200 and fast.width == 640 and fast.height == 480
+    assert fast.size.min() > np.percentile(full.size, 10)  # the doubled octave's small blobs are gone
+    matches = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True).match(fast.descriptors, full.descriptors)
+    close = [m for m in matches if m.distance < 80]
+    assert len(close) > 100
+    gap = np.array([fast.xy[m.queryIdx] - full.xy[m.trainIdx] for m in close])
+    # OpenCV's own doubling puts every keypoint a quarter pixel down and right; the exact one does not
+    assert np.abs(np.median(gap, axis=0) + 0.25).max() < 0.15
+
+
+def test_first_octave_is_checked_and_older_vocabularies_read_as_octave_minus_1():
+    from vocabtree import ParameterError
+
+    with pytest.raises(ParameterError, match="first_octave applies to SIFT kinds only"):
+        FeatureConfig(kind="orb", first_octave=0)
+    old = {k: v for k, v in FeatureConfig().to_dict().items() if k != "first_octave"}
+    assert FeatureConfig.stored(old).first_octave == -1  # what every earlier vocabulary used
+    assert FeatureConfig.stored(old).identity() == old  # so their digests stay what they were
+    assert FeatureConfig(first_octave=0).identity()["first_octave"] == 0

@@ -146,6 +146,9 @@ def test_dense_kernels_match_reference(kind, use_count):
         acc = np.zeros(first + span, np.float64)
         kernels.vote_dense(acc, rows, qw, gw, dense, first, scale, use_count, kind, parts)
         np.testing.assert_allclose(acc, want, rtol=2e-6, atol=2e-6)
+    serial = np.zeros(first + span, np.float64)
+    kernels.vote_dense_serial(serial, rows, qw, gw, dense, first, scale, use_count, kind)
+    np.testing.assert_allclose(serial, want, rtol=2e-6, atol=2e-6)  # the same sums, one thread
 
 
 @pytest.mark.parametrize("kind", [0, 1, 2, 3, 4, 5])
@@ -168,6 +171,10 @@ def test_vote_matches_reference(kind, use_count):
         kernels.vote(acc, offsets[keys], offsets[keys + 1], firsts, qw, gw, ids, cnt, scale,
                      use_count, kind, parts, CHUNK, 25)
         np.testing.assert_allclose(acc, want, rtol=2e-6, atol=2e-6)
+    serial = np.zeros(base + n_img, np.float64)
+    kernels.vote_serial(serial, offsets[keys], offsets[keys + 1], firsts, qw, gw, ids, cnt, scale,
+                        use_count, kind)
+    np.testing.assert_allclose(serial, want, rtol=2e-6, atol=2e-6)  # the same sums, one thread
 
 
 @pytest.mark.parametrize("width", [0, 32, 61])  # float; 8-byte words (ORB); bytes (AKAZE)

@@ -39,6 +39,30 @@ def test_detector_finds_the_second_traversal(route):
     assert voc.embedding is None
 
 
+def test_frames_join_the_database_in_batches_with_the_answers_of_one_at_a_time(route):
+    """With a fixed idf a frame cannot match before ``exclude_recent`` more have come, so the
+    detector adds them that many at a time (one segment, few merges): every answer, score and
+    reason is the one of adding each frame as it comes."""
+    cfg = FeatureConfig(kind="orb")
+    feats = [extract_gray(fr.image, cfg, fr.name) for fr in frames(str(route), 1)]
+    voc = Vocabulary.train([f.descriptors for f in feats[:N]], feature=cfg, seed=0)
+    runs = []
+    for batch in (None, 1):
+        det = LoopDetector(voc, LoopConfig(exclude_recent=12, sequence=5), keep_scores=True,
+                           idf=sample_idf(voc, feats[:N]))
+        if batch is not None:
+            det._batch = batch  # each frame into the database as it comes
+        runs.append([det.process(f) for f in feats])
+        assert len(det) == 2 * N
+    batched, single = runs
+    assert sum(r.loop is not None for r in batched) >= 5
+    for a, b in zip(batched, single, strict=True):
+        assert (a.reason, a.score, a.loop and (a.loop.frame, a.loop.match)) == \
+            (b.reason, b.score, b.loop and (b.loop.frame, b.loop.match))
+        if a.scores is not None:
+            np.testing.assert_array_equal(a.scores, b.scores)
+
+
 def test_float_frames_are_compared_by_score_and_embedding(route):
     """SIFT frames: the similarity stage blends each old frame's score with its Hamming embedding
     similarity, (h + w s) / (1 + w); with ``embed_weight=None`` it is the score alone."""

@@ -97,7 +97,7 @@ def test_merge_keeps_live_postings_and_scores():
     inv.remove(np.array([3, 14, 15, 40]), [bows[i] for i in (3, 14, 15, 40)])
     inv.refresh()
     before = [inv.scores(*bows[q]) for q in (0, 7, 21)]
-    assert inv.maybe_compact(force=True) and len(inv.segments) == 1
+    assert inv.maybe_compact(force=True) == 0 and len(inv.segments) == 1
     inv.refresh()
     seg = inv.segments[0]
     assert seg.wide is not None
@@ -105,6 +105,35 @@ def test_merge_keeps_live_postings_and_scores():
     assert seg.n_postings == sum(len(bows[i][0]) for i in alive)
     for q, want in zip((0, 7, 21), before, strict=True):
         np.testing.assert_allclose(inv.scores(*bows[q]), want, rtol=1e-6)
+
+
+def test_an_index_grown_one_image_at_a_time_merges_in_tiers():
+    """A loop detector's index: one image a segment. The tiered merge keeps at most
+    MAX_SEGMENTS + 1 segments, merges each posting about log2(n) times (a merge of everything
+    every few images was n / MAX_SEGMENTS times), and scores as one merged segment does."""
+    from vocabtree.index import MAX_SEGMENTS
+
+    rng = np.random.default_rng(4)
+    n_words, n = 300, 400
+    bows = [bag_of_words(rng.integers(0, n_words, 60)) for _ in range(n)]
+    inv, merged = InvertedFile(n_words), 0
+    for b in bows:
+        inv.add([b])
+        k = inv.maybe_compact()
+        if k is not None:
+            merged += inv.segments[k].n_postings
+        assert len(inv.segments) <= MAX_SEGMENTS
+    inv.remove(np.array([7, 100]), [bows[7], bows[100]])
+    inv.refresh()
+    total = sum(s.n_postings for s in inv.segments)
+    assert merged <= total * (np.log2(n) + 1)
+    sizes = [s.n_postings for s in inv.segments]
+    assert all(sizes[i] >= sum(sizes[i + 1:]) for i in range(len(sizes) - MAX_SEGMENTS))
+    tiered = [inv.scores(*bows[q]) for q in (0, 50, 399)]
+    inv.maybe_compact(force=True)
+    inv.refresh()
+    for a, q in zip(tiered, (0, 50, 399), strict=True):
+        np.testing.assert_allclose(a, inv.scores(*bows[q]), rtol=1e-6)
 
 
 def test_bytes_per_posting_is_about_three():

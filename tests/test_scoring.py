@@ -53,7 +53,7 @@ def test_remove_and_compact_keep_scores_exact(score):
     assert np.all(np.isneginf(got[gone]))
     atol = 1e-3 if score == "l2" else 1e-4
     np.testing.assert_allclose(got[live], want, rtol=1e-4, atol=atol)
-    assert inv.maybe_compact(force=True)
+    assert inv.maybe_compact(force=True) == 0
     inv.refresh()
     assert inv.n_postings == sum(len(bows[i][0]) for i in live)
     np.testing.assert_allclose(inv.scores(*q, score=score)[live], want, rtol=1e-4, atol=atol)

@@ -631,6 +631,17 @@ def vote(acc, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, k
                             np.float32(qw[i]), np.float32(gw[i]), img_scale, use_count)
 
 
+@nb.njit(cache=True, nogil=True)
+def vote_serial(acc, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_count, kind):
+    """:func:`vote` on the calling thread, range after range (each image's votes in the same
+    order): for a query that reads few postings, where starting the parallel region costs more than the votes
+    (and, on a busy machine, waits for a core)."""
+    for i in range(starts.shape[0]):
+        if starts[i] < ends[i]:
+            _vote_range(kind, acc, ids[starts[i]:ends[i]], counts[starts[i]:ends[i]], nb.uint32(firsts[i]),
+                        np.float32(qw[i]), np.float32(gw[i]), img_scale, use_count)
+
+
 @nb.njit(cache=True, fastmath=True, inline="never")
 def _vote_dense_row(kind, row, counts, q, g, img_scale, use_count):
     # slices from 0, no branch in the common scores: the loop compiles to SIMD code
@@ -656,6 +667,16 @@ def vote_dense(acc, rows, qw, gw, dense, first, img_scale, use_count, kind, part
         for i in range(rows.shape[0]):
             _vote_dense_row(kind, row, dense[rows[i], lo:hi], np.float32(qw[i]), np.float32(gw[i]),
                             scale, use_count)
+
+
+@nb.njit(cache=True, nogil=True)
+def vote_dense_serial(acc, rows, qw, gw, dense, first, img_scale, use_count, kind):
+    """:func:`vote_dense` on the calling thread (each image's votes in term order)."""
+    span = dense.shape[1]
+    row = acc[first: first + span]
+    scale = img_scale[first: first + span]
+    for i in range(rows.shape[0]):
+        _vote_dense_row(kind, row, dense[rows[i]], np.float32(qw[i]), np.float32(gw[i]), scale, use_count)
 
 
 @nb.njit(cache=True)

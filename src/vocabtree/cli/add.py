@@ -7,7 +7,7 @@ import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 
-from ..config import SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
+from ..config import KEYPOINT_FORMS, SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
 from ..database import Index
 from ..errors import Error, ParameterError
 from ..io import colmap
@@ -19,7 +19,9 @@ from .render import plural
 #: Settings fixed when a database is created: (option, IndexConfig field, help).
 FIXED = (("--weighting", "weighting", "word weighting"), ("--score", "score", "default score"),
          ("--score-levels", "score_levels", "tree levels scored, deepest first"),
-         ("--beam", "beam", "beam width of the tree descent; 1: greedy"))
+         ("--beam", "beam", "beam width of the tree descent; 1: greedy"),
+         ("--keypoints", "keypoints", "what is kept for verification: compact (float descriptors as "
+          "16-byte codes; update-vocab reads the images again) or full (the descriptors)"))
 
 
 def register(sub, common) -> None:
@@ -32,8 +34,8 @@ def register(sub, common) -> None:
     p.add_argument("--vocab", metavar="VOCAB",
                    help="vocabulary file: required to create DB; an existing DB accepts only its own")
     for flag, name, what in FIXED:
-        kw = {"choices": WEIGHTINGS if name == "weighting" else SCORES} if name in ("weighting", "score") \
-            else {"metavar": "N"}
+        choices = {"weighting": WEIGHTINGS, "score": SCORES, "keypoints": KEYPOINT_FORMS}.get(name)
+        kw = {"choices": choices} if choices else {"metavar": "N"}
         option(p, flag, IndexConfig, name, f"{what} of a new database; fixed at creation, so an existing "
                "database refuses a different value", default=None,
                default_text=shown(default(IndexConfig, name)), **kw)

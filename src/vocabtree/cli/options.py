@@ -73,6 +73,9 @@ def feature_options(p: argparse.ArgumentParser, what: str = "features extracted"
     option(p, "--feature", FeatureConfig, "kind", what, choices=FEATURE_KINDS)
     option(p, "--max-features", FeatureConfig, "max_features", "features kept per image, strongest and "
            "spread over the image", metavar="N")
+    option(p, "--first-octave", FeatureConfig, "first_octave", "where SIFT's scale space starts: -1 at the "
+           "image doubled (OpenCV's own), 0 at the image itself (a quarter of the cost, fewer fine "
+           "features; docs/tuning.md)", choices=(-1, 0), type=int, metavar="{-1,0}")
 
 
 def tree_options(p: argparse.ArgumentParser) -> None:

@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     skipped: list[str] = []
     tree = TreeConfig(branching=args.branching, depth=args.depth, sample=args.sample,
                       max_iter=args.max_iter, seed=args.seed, centres=args.centres)
-    feature = FeatureConfig(kind=args.feature, max_features=args.max_features)
+    feature = FeatureConfig(kind=args.feature, max_features=args.max_features,
+                                first_octave=args.first_octave)
     if args.colmap:
         colmap.check_kind(feature.kind)  # before any work
         stream: Iterable[np.ndarray] = (im.features.descriptors

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from ..errors import ParameterError  # noqa: F401 - what the checks raise
 from .rules import (  # noqa: F401 - the checks and builders, used across the house
@@ -44,6 +45,11 @@ MERGE_CHUNKS = 1
 SEED_MAX = 2**32 - 1
 #: Most images in one page of the service's catalogue.
 PAGE_MAX = 1000
+#: Match codes (:mod:`vocabtree.vocab.codes`) are relative to the node this many levels above the
+#: leaves: the direct index verification matches in by default (``VerifyConfig.match_levels``).
+CODE_LEVELS = 4
+#: How a database keeps its features for verification (:class:`IndexConfig` ``keypoints``).
+KEYPOINT_FORMS = ("compact", "full")
 #: Most affine views of a query (ASIFT's tilt 2 needs about 5; each view is one more extraction).
 AFFINE_VIEWS_MAX = 32
 
@@ -55,7 +61,10 @@ class FeatureConfig:
     max_side: larger images are shrunk to this longer side. min_side: smaller images are enlarged
     to this longer side (tiny robot frames). max_pixels: images with more pixels are refused
     unread (decompression bombs). grid: keypoints are spread over a grid x grid partition of the
-    image (as ORB-SLAM spreads its features); 0 or 1 keeps the strongest.
+    image (as ORB-SLAM spreads its features); 0 or 1 keeps the strongest. first_octave: where
+    SIFT's scale space starts, as in COLMAP and VLFeat: -1 at the image doubled (OpenCV's own SIFT,
+    four times the pixels of the image itself, about 3/4 of the time), 0 at the working resolution
+    (a quarter of the cost, fewer fine features; docs/tuning.md measures both); SIFT kinds only.
     """
 
     kind: str = "sift"
@@ -64,10 +73,17 @@ class FeatureConfig:
     min_side: int = rule(640, 1, 65_536)
     max_pixels: int = rule(100_000_000, 1, INT64_MAX)
     grid: int = rule(4, 0, 64)
+    first_octave: int = rule(-1, -1, 0)
+
+    #: Settings added after vocabularies were first saved, with the value every earlier
+    #: vocabulary was extracted with: what a stored setting without them means.
+    LEGACY: ClassVar[dict[str, object]] = {"first_octave": -1}
 
     def __post_init__(self) -> None:
         checked_fields(self)
         choice("feature", self.kind, FEATURE_KINDS)
+        need(self.first_octave == -1 or self.kind in ("sift", "rootsift"),
+             f"first_octave applies to SIFT kinds only (got {self.first_octave} with {self.kind})")
         need(self.min_side <= self.max_side,
               f"need min_side <= max_side (got {self.min_side}, {self.max_side})")
 
@@ -78,6 +94,16 @@ class FeatureConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def stored(cls, d: dict) -> FeatureConfig:
+        """The settings a saved vocabulary records (those it predates at their :attr:`LEGACY` value)."""
+        return from_dict(cls, {**cls.LEGACY, **d})
+
+    def identity(self) -> dict:
+        """:meth:`to_dict` without the settings at their :attr:`LEGACY` value, so that what a
+        vocabulary's digest hashes is unchanged by settings added after it was saved."""
+        return {k: v for k, v in self.to_dict().items() if self.LEGACY.get(k, object()) != v}
 
 
 @dataclass(frozen=True)
@@ -116,18 +142,24 @@ class IndexConfig:
     (:data:`SCORES`). score_levels: index terms per feature, the leaf and its ancestors up to this
     many levels (Nistér & Stewénius score every level; the coarser terms forgive descent errors;
     docs/tuning.md). beam: width of the tree descent quantising database and query features
-    (1: greedy; 3 expands the 3 nearest nodes of every level).
+    (1: greedy; 3 expands the 3 nearest nodes of every level). keypoints: what is kept of each
+    feature for verification (:data:`KEYPOINT_FORMS`): "compact" keeps float descriptors as
+    16-byte match codes and positions as 16-bit fractions of the image (40 bytes a SIFT feature;
+    ``update-vocab`` then reads the images again), "full" the descriptors themselves (156 bytes);
+    binary descriptors are kept as they are either way (docs/formats.md).
     """
 
     weighting: str = "tf-idf"
     score: str = "l1"
     score_levels: int = rule(4, 1, 12)
     beam: int = rule(3, 1, 64)
+    keypoints: str = "compact"
 
     def __post_init__(self) -> None:
         checked_fields(self)
         choice("weighting", self.weighting, WEIGHTINGS)
         choice("score", self.score, SCORES)
+        choice("keypoints", self.keypoints, KEYPOINT_FORMS)
 
 
 @dataclass(frozen=True)
@@ -135,7 +167,8 @@ class VerifyConfig:
     """Geometric verification (defaults measured in docs/verification.md).
 
     ratio: Lowe's ratio test, nearest against second nearest in the node. match_levels: the
-    direct index groups features by their node this many levels above the leaves.
+    direct index groups features by their node this many levels above the leaves (float
+    descriptors of a compact store match within their codes' node, :data:`CODE_LEVELS`).
     threshold: inlier threshold of the homography, transfer error in pixels at detection
     resolution; threshold_fundamental: of the fundamental matrix, distance to the epipolar line
     (tighter: a 1-D constraint catches random points far more easily). min_inliers: inliers of a
@@ -152,7 +185,7 @@ class VerifyConfig:
     """
 
     ratio: float = rule(0.9, 0, 1)
-    match_levels: int = rule(4, 0, 12)
+    match_levels: int = rule(CODE_LEVELS, 0, 12)
     threshold: float = rule(4.0, 0)
     threshold_fundamental: float = rule(2.0, 0)
     min_inliers: int = rule(12, 4, 1_000_000)

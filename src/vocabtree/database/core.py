@@ -28,7 +28,7 @@ class DatabaseCore:
         self._store: Store | None = st
         self.vocabulary = vocabulary
         # headers older than score levels and beams scored leaves only, with a greedy descent
-        self.config = from_dict(IndexConfig, {"score_levels": 1, "beam": 1, **st.header})
+        self.config = from_dict(IndexConfig, {"score_levels": 1, "beam": 1, "keypoints": "full", **st.header})
         self._idf = idf
         self._pool: ThreadPoolExecutor | None = None
         self._vocabulary_name = st.generation.get("vocabulary")
@@ -269,6 +269,7 @@ def header(vocabulary: Vocabulary, config: IndexConfig) -> dict:
         "score": config.score,
         "score_levels": config.score_levels,
         "beam": config.beam,
+        "keypoints": config.keypoints,
         "feature": vocabulary.feature.to_dict(),
         "vocabulary": {**vocabulary.info(), "sha256": vocabulary.digest},
         "created_at": now(),

@@ -6,7 +6,7 @@ from __future__ import annotations
 import builtins
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -22,8 +22,11 @@ from .catalogue import Catalogue
 #: Bytes stored per feature besides its descriptor, for geometric verification: x, y (float32),
 #: size and angle (float16), word id (int32). The descriptor adds its own size as uint8 (SIFT and
 #: RootSIFT 128, ORB 32, BRISK 64, AKAZE 61), and float descriptors 12 for their embedding signature
-#: (8) and its twins (4).
+#: (8) and its twins (4). A compact store keeps x, y as uint16 (4 bytes less) and a float
+#: descriptor as its match code (16 bytes): 40 bytes a SIFT feature in all (docs/formats.md).
 KEYPOINT_BYTES = 16
+#: Steps of a compact store's positions across the image's width and height (uint16).
+XY_STEPS = 65535
 #: Keypoint files kept mapped at once (least recently used ones are dropped).
 KEYPOINT_CACHE = 64
 
@@ -46,9 +49,10 @@ class StoredFeatures(Catalogue):
             self._keypoint_files.clear()
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
-        """Stored ``xy``, ``size``, ``angle``, ``words`` and ``desc`` (uint8) of an image's
-        features (``desc`` is missing in databases of format version 1), and for float
-        descriptors their embedding signatures ``sig`` and ``twins`` (docs/formats.md)."""
+        """Stored ``xy`` (float32, original pixels), ``size``, ``angle``, ``words`` and ``desc``
+        (uint8) of an image's features (``desc`` is missing in databases of format version 1, and
+        in compact ones, which keep float descriptors as their match codes ``code``), and for
+        float descriptors their embedding signatures ``sig`` and ``twins`` (docs/formats.md)."""
         return self._keypoints_of(self._row(image_id))
 
     def _keypoints_many(self, ids: Sequence[int]) -> builtins.list[dict[str, np.ndarray]]:
@@ -72,7 +76,10 @@ class StoredFeatures(Catalogue):
             else:
                 cache.move_to_end(row.keypoints)
         n, off = row.n_features, row.kp_offset
-        return {k: v[off: off + n] for k, v in arrays.items()}
+        out = {k: v[off: off + n] for k, v in arrays.items()}
+        if out["xy"].dtype == np.uint16:
+            out["xy"] = restored_xy(out["xy"], row.width, row.height)
+        return out
 
     def _check_vocabulary(self) -> None:
         """Raise :class:`VocabularyMoved` when another process updated the vocabulary since this
@@ -116,39 +123,86 @@ class StoredFeatures(Catalogue):
         voc, out = self.vocabulary, []
         for row in self._rows(ids):
             kp = self._keypoints_of(row)
-            out.append(Side(kp["xy"], self._desc(kp), voc.nodes_at(kp["words"], cfg.match_levels),
-                            work_scale(row.width, row.height, voc.feature), kp["size"], kp["angle"]))
+            scale = work_scale(row.width, row.height, voc.feature)
+            if "code" in kp and voc.codes is not None:
+                out.append(Side(kp["xy"], kp["code"], voc.codes.nodes(kp["words"]), scale, kp["size"],
+                                kp["angle"]))
+            else:
+                out.append(Side(kp["xy"], self._desc(kp), voc.nodes_at(kp["words"], cfg.match_levels),
+                                scale, kp["size"], kp["angle"]))
         return out
+
+    @property
+    def compact(self) -> bool:
+        """Whether float descriptors are kept as match codes (:class:`IndexConfig` ``keypoints``)."""
+        return self.config.keypoints == "compact" and self.vocabulary.codes is not None
 
     def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
                config: VerifyConfig | None = None) -> dict[int, Verification]:
         """Verify a query (its features and their word ids) against database images, in parallel
-        on the database's threads (OpenCV and the match kernel release the GIL)."""
+        on the database's threads (OpenCV and the match kernel release the GIL). In a compact
+        store the query's descriptors may be given as their match codes (uint64 rows, as
+        :meth:`keypoints` has them)."""
         cfg = config or VerifyConfig()
         voc = self.vocabulary
-        q = Side(features.xy, extractor(voc.feature.kind).storable(features.descriptors),
-                 voc.nodes_at(words, cfg.match_levels),
-                 work_scale(features.width, features.height, voc.feature), features.size, features.angle)
+        scale = work_scale(features.width, features.height, voc.feature)
+        d = features.descriptors
+        if self.compact and voc.codes is not None:
+            codes = d if d.dtype == np.uint64 else voc.codes.codes(d, words)
+            q = Side(features.xy, codes, voc.codes.nodes(words), scale, features.size, features.angle)
+        else:
+            q = Side(features.xy, extractor(voc.feature.kind).storable(d),
+                     voc.nodes_at(words, cfg.match_levels), scale, features.size, features.angle)
+        binary = voc.binary or self.compact  # codes compare by Hamming distance
         sides = self.sides(ids, cfg)  # SQLite: this thread only
-        done = self._executor().map(lambda d: verify_pair(q, d, cfg, voc.binary), sides)
+        if len(sides) == 1:  # one candidate (a loop detector's): no hand-over to a thread
+            done: Iterable[Verification] = [verify_pair(q, sides[0], cfg, binary)]
+        else:
+            done = self._executor().map(lambda d: verify_pair(q, d, cfg, binary), sides)
         return dict(zip([int(i) for i in ids], done, strict=True))
 
 
-def keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], voc: Vocabulary) -> dict:
-    """What a batch stores per feature for verification and the embedding (docs/formats.md)."""
-    ex = extractor(voc.feature.kind)
-    images = [with_signatures({
-        "xy": f.xy.astype(np.float32), "size": f.size.astype(np.float16),
-        "angle": f.angle.astype(np.float16), "words": np.asarray(w, np.int32),
-        "desc": ex.storable(f.descriptors)}, voc) for f, w in zip(feats, words, strict=True)]
+def keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], voc: Vocabulary,
+                    compact: bool) -> dict:
+    """What a batch stores per feature for verification and the embedding (docs/formats.md);
+    ``compact``: float descriptors as match codes, positions as uint16."""
+    images = [stored_arrays(f, w, voc, compact) for f, w in zip(feats, words, strict=True)]
     return {k: np.concatenate([kp[k] for kp in images]) for k in images[0]}
 
 
-def with_signatures(kp: dict, voc: Vocabulary) -> dict:
-    """One image's ``kp`` with the signatures (``sig``) of its stored descriptors and their
-    ``twins``, when ``voc`` embeds them: computed from the stored descriptors, so a database
-    that lacks them computes the same ones."""
+def stored_arrays(f: Features, words: np.ndarray, voc: Vocabulary, compact: bool) -> dict:
+    """One image's stored arrays (:func:`keypoint_arrays`)."""
+    ex = extractor(voc.feature.kind)
+    w = np.asarray(words, np.int32)
+    kp = {"size": f.size.astype(np.float16), "angle": f.angle.astype(np.float16), "words": w}
+    desc = ex.storable(f.descriptors)
+    if compact and voc.codes is not None:
+        restored = ex.restored(desc)  # what a full store's signatures are computed from
+        kp |= {"xy": quantised_xy(f.xy, f.width, f.height), "code": voc.codes.codes(restored, w)}
+        return with_signatures(kp, voc, restored)
+    return with_signatures({**kp, "xy": f.xy.astype(np.float32), "desc": desc}, voc)
+
+
+def with_signatures(kp: dict, voc: Vocabulary, descriptors: np.ndarray | None = None) -> dict:
+    """One image's ``kp`` with the signatures (``sig``) of its stored descriptors (or of
+    ``descriptors``, restored from them) and their ``twins``, when ``voc`` embeds them: computed
+    from the stored descriptors, so a database that lacks them computes the same ones."""
     if voc.embedding is None:
         return kp
-    sig = voc.embedding.signatures(extractor(voc.feature.kind).restored(kp["desc"]), kp["words"])
+    if descriptors is None:
+        descriptors = extractor(voc.feature.kind).restored(kp["desc"])
+    sig = voc.embedding.signatures(descriptors, kp["words"])
     return {**kp, "sig": sig.bits, "twins": sig.twins}
+
+
+def quantised_xy(xy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Pixel positions as uint16 fractions of the image (``XY_STEPS`` steps across it)."""
+    size = np.array([width, height], np.float64)
+    steps = np.rint((np.asarray(xy, np.float64) + 0.5) / size * XY_STEPS)
+    return np.clip(steps, 0, XY_STEPS).astype(np.uint16)
+
+
+def restored_xy(q: np.ndarray, width: int, height: int) -> np.ndarray:
+    """:func:`quantised_xy`'s positions in pixels (to within half a step)."""
+    size = np.array([width, height], np.float64)
+    return (np.asarray(q, np.float64) / XY_STEPS * size - 0.5).astype(np.float32)

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 
 from ..config import AddConfig, FeatureConfig, TreeConfig, default, updated
-from ..errors import Error, FormatError, ParameterError, describe
-from ..features import extractor
+from ..errors import Error, FormatError, ImageError, ParameterError, describe
+from ..features import Features, extract_many, extractor
 from ..index import InvertedFile, bag_of_words
 from ..progress import progress
 from ..storage import ImageRow
 from ..storage.manifest import share_file
 from ..vocab import Vocabulary
-from .stored import with_signatures
+from .stored import keypoint_arrays, with_signatures
 from .writes import Writes
 
 #: Where each image's keypoint rows are after a re-quantisation: (id, file name, offset).
@@ -80,14 +80,34 @@ class VocabularyUpdate(Writes):
         rows = [r for r in st.catalog.rows() if r.n_features]
         if not rows:
             raise Error(f"{st.where}: the database holds no features to train on")
-        if "desc" not in self._keypoints_of(rows[0]):
+        if "desc" not in self._keypoints_of(rows[0]) and not self.compact:
             raise FormatError(describe(st.where, "format version 1 stores no descriptors; rebuild it"))
         return rows
 
     def stored_descriptors(self, rows: Iterable[ImageRow]) -> Iterator[np.ndarray]:
-        """The stored descriptors of each row's image, restored to the extractor's form."""
+        """The stored descriptors of each row's image, restored to the extractor's form (a
+        compact store's from its images, read again)."""
+        if self.compact:
+            return (f.descriptors for _, f in self.reextracted(builtins.list(rows)))
         ex = extractor(self.vocabulary.feature.kind)
         return (ex.restored(self._keypoints_of(r)["desc"]) for r in rows)
+
+    def reextracted(self, rows: builtins.list[ImageRow]) -> Iterator[tuple[ImageRow, Features]]:
+        """Each row's features extracted again from its image (on all cores): what a compact
+        store, which keeps no descriptors, re-quantises. The image must be where ``add`` found
+        it (or kept by the database) and unchanged, giving the features it gave then."""
+        sources = [self.locate(row.id) for row in rows]
+        for row, (src, r) in zip(rows, extract_many(sources, self.vocabulary.feature), strict=True):
+            if isinstance(r, ImageError):
+                raise Error(f"{r}; a compact database reads its images again to update its vocabulary")
+            if r.sha256 != row.sha256:
+                raise Error(describe(src, "changed since it was added (a compact database reads its images "
+                                          "again to update its vocabulary)"))
+            n = 0 if r.features is None else len(r.features)
+            if r.features is None or n != row.n_features:
+                raise Error(describe(src, f"gives {n} features, the database holds {row.n_features} "
+                                          "(extracted by another OpenCV?)"))
+            yield row, r.features
 
     def clone(self, dest: Path) -> None:
         """A copy of this database at ``dest`` (a new directory; a writer's), its files hard-linked:
@@ -126,15 +146,24 @@ class VocabularyUpdate(Writes):
         for start in progress(range(0, len(rows), size), total=-(-len(rows) // size), desc="re-quantise",
                               enabled=show_progress):
             part = rows[start:start + size]
-            kps = [dict(self._keypoints_of(r)) for r in part]
-            descs = [ex.restored(kp["desc"]) for kp in kps]
+            if self.compact:  # no descriptors kept: the images' features again
+                feats = [f for _, f in self.reextracted(part)]
+                descs = [f.descriptors for f in feats]
+            else:
+                kps = [dict(self._keypoints_of(r)) for r in part]
+                descs = [ex.restored(kp["desc"]) for kp in kps]
             words = quantize(descs) if quantize else [voc.quantize(d, beam) for d in descs]
-            for r, kp, w in zip(part, kps, words, strict=True):
-                kp["words"] = np.asarray(w, np.int32)
-                bows[r.id] = bag_of_words(voc.terms(kp["words"], self.config.score_levels))
-            kps = [with_signatures(kp, voc) for kp in kps]
-            name = st.write_arrays("kp", {k: np.concatenate([kp[k] for kp in kps]) for k in kps[0]})
-            offsets = np.concatenate([[0], np.cumsum([len(kp["words"]) for kp in kps])[:-1]])
+            for r, w in zip(part, words, strict=True):
+                bows[r.id] = bag_of_words(voc.terms(np.asarray(w, np.int32), self.config.score_levels))
+            if self.compact:
+                arrays = keypoint_arrays(feats, words, voc, True)
+            else:
+                for kp, w in zip(kps, words, strict=True):
+                    kp["words"] = np.asarray(w, np.int32)
+                kps = [with_signatures(kp, voc) for kp in kps]
+                arrays = {k: np.concatenate([kp[k] for kp in kps]) for k in kps[0]}
+            name = st.write_arrays("kp", arrays)
+            offsets = np.concatenate([[0], np.cumsum([r.n_features for r in part])[:-1]])
             moved += [(r.id, name, int(o)) for r, o in zip(part, offsets, strict=True)]
         new = InvertedFile(voc.n_nodes, self.config.weighting)
         new.add(bows)

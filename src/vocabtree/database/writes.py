@@ -150,9 +150,9 @@ class Writes(StoredFeatures):
             ids = inv.add([self._bag(w) for w in words])
             merged = self._compacted()
             inv.refresh()
-            names = [merged] if merged else \
+            names = self._segment_names[:merged[0]] + [merged[1]] if merged else \
                 self._segment_names + [st.write_arrays("seg", inv.segments[-1].arrays())]
-            kp_name = st.write_arrays("kp", keypoint_arrays(feats, words, voc))
+            kp_name = st.write_arrays("kp", keypoint_arrays(feats, words, voc, self.compact))
             state = st.write_arrays("state", inv.state_arrays())
             offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])[:-1]])
             added = now()
@@ -167,17 +167,19 @@ class Writes(StoredFeatures):
         self._segment_names = names
         return [int(i) for i in ids]
 
-    def _compacted(self, force: bool = False) -> str | None:
-        """Merge the index's segments when there are too many (or ``force``), streamed through
-        scratch files (:meth:`Store.scratch`), and write the merged one: its file name, or None
+    def _compacted(self, force: bool = False) -> tuple[int, str] | None:
+        """Merge the index's newest segments when there are too many (all of them with
+        ``force``: :meth:`InvertedFile.maybe_compact`), streamed through scratch files
+        (:meth:`Store.scratch`), and write the merged one: its position and file name, or None
         when nothing was merged. The index then maps the written file."""
         st, inv = self._st, self.index
         with st.scratch() as allocate:
-            if not inv.maybe_compact(force, allocate):
+            k = inv.maybe_compact(force, allocate)
+            if k is None:
                 return None
-            name = st.write_arrays("seg", inv.segments[0].arrays())
-            inv.segments = [Segment.from_arrays(st.files.read(name), inv.n_words)]
-        return name
+            name = st.write_arrays("seg", inv.segments[k].arrays())
+            inv.segments[k] = Segment.from_arrays(st.files.read(name), inv.n_words)
+        return k, name
 
     def remove(self, ids: Iterable[int]) -> None:
         """Remove images by id (their postings are dropped at the next merge)."""
@@ -196,7 +198,7 @@ class Writes(StoredFeatures):
             inv.remove(np.array(ids), bows)
             merged = self._compacted(force=inv.n_slots > 2 * max(inv.n_images, 1))
             if merged:
-                self._segment_names = [merged]
+                self._segment_names = [merged[1]]
             inv.refresh()
             st.commit(self._segment_names, st.write_arrays("state", inv.state_arrays()), delete=ids)
         except BaseException:

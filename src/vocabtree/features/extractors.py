@@ -47,8 +47,16 @@ class Extractor(ABC):
     describes_on_detect = False
 
     @abstractmethod
-    def detector(self, threshold: float, n: int):
+    def detector(self, threshold: float, n: int, config: FeatureConfig):
         """An OpenCV Feature2D at ``threshold`` keeping at most ``n`` features (where it can)."""
+
+    def ladder(self, config: FeatureConfig) -> tuple[float, ...]:
+        """The thresholds tried in turn (:attr:`thresholds`)."""
+        return self.thresholds
+
+    def detection_factor(self, config: FeatureConfig) -> float:
+        """The detector's input at this factor of the working resolution (1: the image itself)."""
+        return 1.0
 
     def finish(self, descriptors: np.ndarray) -> np.ndarray:
         """OpenCV's descriptors as vocabtree uses them: float32 rows, or uint8 for binary kinds."""
@@ -69,14 +77,32 @@ class Extractor(ABC):
 
 class Sift(Extractor):
     """SIFT (Lowe 2004). The contrast threshold starts at half OpenCV's default (0.04): on ukb56+d
-    the weaker features of feature-poor images raised the N-S score from 3.80 to 3.93."""
+    the weaker features of feature-poor images raised the N-S score from 3.80 to 3.93.
+
+    OpenCV's SIFT always starts its scale space at the image it is given doubled (octave -1):
+    four times the pixels, about 3/4 of its time. With ``first_octave=0`` the detector is given
+    the working image halved, so that its doubled octave is the working resolution again (at
+    sigma 1.6, where the half image's missing detail is blurred away): the scale space from octave
+    0, as COLMAP's ``first_octave=0``, at a quarter of the cost. SIFT's response is its contrast
+    and OpenCV keeps the strongest ``n``, so one pass at the floor of the ladder keeps what the
+    ladder would (but for images with between ``n`` and ``CANDIDATES * n`` features at a higher
+    step). That doubling is OpenCV's exact one (``enable_precise_upscale``: pixel x at 2x, else
+    every keypoint would be half a working pixel off); ``first_octave=-1`` keeps OpenCV's own
+    (a quarter of a working pixel off, in every image alike)."""
 
     name = "sift"
     thresholds = (0.02, 0.01, 0.005)
     describes_on_detect = True
 
-    def detector(self, threshold: float, n: int):
-        return cv2.SIFT.create(nfeatures=n, contrastThreshold=threshold)
+    def detector(self, threshold: float, n: int, config: FeatureConfig):
+        return cv2.SIFT.create(nfeatures=n, contrastThreshold=threshold,
+                               enable_precise_upscale=config.first_octave == 0)
+
+    def ladder(self, config: FeatureConfig) -> tuple[float, ...]:
+        return self.thresholds[-1:] if config.first_octave == 0 else self.thresholds
+
+    def detection_factor(self, config: FeatureConfig) -> float:
+        return 0.5 if config.first_octave == 0 else 1.0
 
 
 class RootSift(Sift):
@@ -105,7 +131,7 @@ class Orb(Extractor):
     thresholds = (20, 10, 5)
     describes_on_detect = True
 
-    def detector(self, threshold: float, n: int):
+    def detector(self, threshold: float, n: int, config: FeatureConfig):
         return cv2.ORB.create(nfeatures=n, fastThreshold=int(threshold))
 
 
@@ -117,7 +143,7 @@ class Brisk(Extractor):
     size = 64
     thresholds = (30, 15, 8, 4)
 
-    def detector(self, threshold: float, n: int):
+    def detector(self, threshold: float, n: int, config: FeatureConfig):
         return cv2.BRISK.create(thresh=int(threshold))
 
 
@@ -129,7 +155,7 @@ class Akaze(Extractor):
     size = 61
     thresholds = (1e-3, 5e-4, 2.5e-4, 1e-4)
 
-    def detector(self, threshold: float, n: int):
+    def detector(self, threshold: float, n: int, config: FeatureConfig):
         return cv2.AKAZE.create(threshold=threshold)
 
 
@@ -200,7 +226,7 @@ def _detect(gray: np.ndarray, config: FeatureConfig, ex: Extractor, threshold: f
     and the descriptors when the detector made them on the way (else None)."""
     n = config.max_features
     cand = max(n, int(n * CANDIDATES)) if config.grid > 1 else n
-    det = ex.detector(threshold, cand)
+    det = ex.detector(threshold, cand, config)
     h, w = gray.shape
     if ex.describes_on_detect:
         kps, desc = det.detectAndCompute(gray, None)
@@ -260,10 +286,11 @@ def to_detection(s: float) -> np.ndarray:
     return np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1]])
 
 
-def work_image(gray: np.ndarray, config: FeatureConfig) -> tuple[np.ndarray, float]:
-    """A gray image at the resolution features are detected at, and its :func:`work_scale`."""
+def work_image(gray: np.ndarray, config: FeatureConfig, factor: float = 1.0) -> tuple[np.ndarray, float]:
+    """A gray image at the resolution features are detected at (at ``factor`` of it), and its
+    scale to the original (:func:`work_scale` times ``factor``)."""
     h, w = gray.shape[:2]
-    scale = work_scale(w, h, config)
+    scale = work_scale(w, h, config) * factor
     if scale == 1.0:
         return gray, scale
     size = (max(1, round(w * scale)), max(1, round(h * scale)))
@@ -273,9 +300,9 @@ def work_image(gray: np.ndarray, config: FeatureConfig) -> tuple[np.ndarray, flo
 def _extract_gray(gray: np.ndarray, config: FeatureConfig, name: object, start: float | None) -> Features:
     ex = extractor(config.kind)
     h, w = gray.shape[:2]
-    work, scale = work_image(gray, config)
+    work, scale = work_image(gray, config, ex.detection_factor(config))
     kps, desc = (), None
-    ladder = ex.thresholds
+    ladder = ex.ladder(config)
     if start is not None:
         ladder = tuple(t for t in ladder if t <= start) or ladder[-1:]
     for threshold in ladder:

@@ -17,7 +17,10 @@ from .merge import Allocate, in_memory, merge_streamed
 from .postings import CHUNK, Segment
 from .scores import SCORES
 
-#: Segments are merged into one when there are more than this many.
+#: Votes of one block (or dense rows times images) below which a query votes on its own thread:
+#: a loop detector's frame reads a few thousand, and starting the threads cost more than that.
+SERIAL_VOTES = 50_000
+#: Past this many segments the newest are merged (:meth:`InvertedFile.maybe_compact`).
 MAX_SEGMENTS = 8
 
 
@@ -151,13 +154,23 @@ class InvertedFile:
             df[w] -= 1
         self.df = df.astype(np.int32)
 
-    def maybe_compact(self, force: bool = False, allocate: Allocate = in_memory) -> bool:
-        """Merge all segments into one when there are too many (in bounded memory, its arrays
-        made by ``allocate``: :mod:`.merge`); returns whether it merged."""
-        if len(self.segments) <= MAX_SEGMENTS and not force:
-            return False
-        self.segments = [merge_streamed(self.segments, self.alive, self.n_words, allocate)]
-        return True
+    def maybe_compact(self, force: bool = False, allocate: Allocate = in_memory) -> int | None:
+        """Merge segments when there are more than :data:`MAX_SEGMENTS` (all of them with
+        ``force``), in bounded memory, the arrays made by ``allocate`` (:mod:`.merge`); returns
+        the merged segment's position, or None when nothing was merged.
+
+        A tiered merge, as log-structured stores do: the newest segments are merged, back to
+        the first one that is larger than all those after it together. Segment sizes then fall
+        geometrically from the oldest, a posting is merged about log2(n) times in all, and an
+        index grown one image at a time (a loop detector's) does not merge everything it holds
+        every few images."""
+        n = len(self.segments)
+        if n <= MAX_SEGMENTS and not force:
+            return None
+        k = 0 if force else _tier(self.segments)
+        self.segments = [*self.segments[:k],
+                         merge_streamed(self.segments[k:], self.alive, self.n_words, allocate)]
+        return k
 
     # ------------------------------------------------------------------ queries
 
@@ -200,10 +213,19 @@ class InvertedFile:
         for s in self.segments:
             for b in s.blocks():
                 starts, ends, firsts, i = b.ranges(vw, self.n_words)
-                kernels.vote(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
-                             counting, sc.kernel, parts, CHUNK, max(len(vw), 1))
+                if parts == 1 or int((ends - starts).sum()) < SERIAL_VOTES:
+                    kernels.vote_serial(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
+                                        counting, sc.kernel)
+                else:
+                    kernels.vote(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
+                                 counting, sc.kernel, parts, CHUNK, max(len(vw), 1))
             rows, i = s.dense_rows(vw)
-            if len(rows):
+            if not len(rows):
+                continue
+            if parts == 1 or len(rows) * (s.dense.shape[1] if s.dense is not None else 0) < SERIAL_VOTES:
+                kernels.vote_dense_serial(raw, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting,
+                                          sc.kernel)
+            else:
                 kernels.vote_dense(raw, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting,
                                    sc.kernel, parts)
         out = sc.finish(raw, q).astype(np.float32)
@@ -215,6 +237,17 @@ class InvertedFile:
         if max_id is not None:
             out[max(int(max_id) + 1, 0):] = -np.inf
         return out
+
+
+def _tier(segments: list[Segment]) -> int:
+    """Where a tiered merge starts: at least the two newest segments, and each older one no
+    larger than all those after it together."""
+    sizes = [s.n_postings for s in segments]
+    k, tail = len(sizes) - 2, sizes[-1] + sizes[-2]
+    while k > 0 and sizes[k - 1] <= tail:
+        k -= 1
+        tail += sizes[k]
+    return k
 
 
 #: Up to this many results, top_k scans once keeping the best in order (``kernels.top_k_small``);

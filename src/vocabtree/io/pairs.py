@@ -34,7 +34,8 @@ def _neighbours(db: Index, image_id: int, config: PairsConfig) -> list[tuple[int
     checked: dict[int, Verification] = {}
     if q.verify and order:
         row = db.entry(image_id)
-        feats = Features(kp["xy"], kp["size"], kp["angle"], kp["desc"], row["width"], row["height"])
+        desc = kp["desc"] if "desc" in kp else kp["code"]  # a compact store verifies by its codes
+        feats = Features(kp["xy"], kp["size"], kp["angle"], desc, row["width"], row["height"])
         checked = contrast(db.verify(feats, words, order[: q.verify_top], q.verify_config), q.verify_config)
         order = rerank(order, checked, {h.id: h.score for h in hits})
     return [(i, checked.get(i)) for i in order[: config.top]]

@@ -110,13 +110,38 @@ class LoopDetector:
             beam = self.db.config.beam
             self.fabmap = FabMap(words, [words.observe(vocabulary.quantize(f.descriptors, beam))
                                          for f in training], self.config.fabmap)
+        # With a fixed idf a frame's scores do not depend on the frames after it, and a frame is
+        # no candidate before ``exclude_recent`` more have come: frames wait in ``_pending`` and
+        # join the database that many at a time (one segment, not one a frame to merge)
+        self._batch = self.config.exclude_recent if idf is not None and self.config.sequence > 1 else 1
+        self._pending: list[tuple[Features, str, np.ndarray]] = []
         self.positions: list[int] = []  # input position of each processed frame (database id)
         self._z: deque[np.ndarray] = deque(maxlen=self.config.sequence)  # newest first
         self._matches: deque[int | None] = deque(maxlen=self.config.consistency)
         self._last: tuple[int, int] | None = None  # (frame id, match id) of the last accepted loop
 
     def __len__(self) -> int:
-        return len(self.db)
+        return len(self.db) + len(self._pending)
+
+    def _add(self, features: Features, frame: int, words: np.ndarray) -> None:
+        """Add a processed frame (:attr:`_pending` explains when it reaches the database)."""
+        self._pending.append((features, str(frame), words))
+        self.positions.append(frame)
+        if len(self._pending) >= self._batch:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._pending:
+            feats, names, words = zip(*self._pending, strict=True)
+            self.db.add_features(list(feats), list(names), words=list(words))
+            self._pending = []
+
+    def _needed(self, i: int) -> None:
+        """Frames up to ``i - exclude_recent - 1`` (the previous one with ``sequence=1``) are in the
+        database before frame ``i`` is scored."""
+        last = i - 1 if self.config.sequence == 1 else i - self.config.exclude_recent - 1
+        if self._pending and len(self.db) <= last:
+            self._flush()
 
     def __repr__(self) -> str:
         c = self.config
@@ -128,8 +153,9 @@ class LoopDetector:
         """Query with one frame, decide, then add it; returns the frame's result. ``frame`` is its
         position in the input (default: the number of frames processed before it)."""
         t0 = time.perf_counter()
-        i = len(self.db)
+        i = len(self)
         frame = i if frame is None else int(frame)
+        self._needed(i)
         words = self.vocabulary.quantize(features.descriptors, self.db.config.beam)
         if self.fabmap is not None:
             return self._fabmap_step(self.fabmap, features, words, frame, t0)
@@ -141,8 +167,7 @@ class LoopDetector:
             if match is not None and value is not None:
                 loop, reason = self._checked(features, words, (i, frame), match, value)
             self._matches.append(match)
-        self.db.add_features([features], [str(frame)], words=[words])
-        self.positions.append(frame)
+        self._add(features, frame, words)
         return FrameResult(frame, loop, reason, value, (time.perf_counter() - t0) * 1e3, kept)
 
     def _checked(self, features: Features, words: np.ndarray, at: tuple[int, int], match: int,
@@ -164,7 +189,7 @@ class LoopDetector:
     def _fabmap_step(self, fm: FabMap, features: Features, words: np.ndarray, frame: int,
                      t0: float) -> FrameResult:
         """FAB-MAP's decision for one frame, then the frame is added as a place."""
-        i = len(self.db)
+        i = len(self)
         observed = fm.words.observe(words)
         n_old = max(i - self.config.exclude_recent, 0)
         places, p_new = fm.posterior(observed, n_old)
@@ -185,8 +210,7 @@ class LoopDetector:
             kept = np.full(i, -np.inf)
             kept[:n_old] = places
         fm.add(observed)
-        self.db.add_features([features], [str(frame)], words=[words])
-        self.positions.append(frame)
+        self._add(features, frame, words)
         return FrameResult(frame, loop, reason, p_match, (time.perf_counter() - t0) * 1e3, kept,
                            p_new=p_new, p_match=p_match)
 
@@ -196,7 +220,10 @@ class LoopDetector:
         frames' z-scores join the history."""
         n_old = i - self.config.exclude_recent
         last = i - 1 if self.config.sequence == 1 else n_old - 1
-        scores = self._embedded(features, words, self.db.scores(words, max_id=last), last)
+        raw = self.db.scores(words, max_id=last)
+        if len(raw) < i:  # frames waiting to join the database: too recent to match
+            raw = np.concatenate([raw, np.full(i - len(raw), -np.inf, raw.dtype)])
+        scores = self._embedded(features, words, raw, last)
         old = scores[: max(n_old, 0)].astype(np.float64)
         spread = old.std() if len(old) >= 2 else 0.0
         self._z.appendleft((old - old.mean()) / spread if spread > 0 else np.zeros(len(old)))

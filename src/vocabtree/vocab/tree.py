@@ -16,13 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from .. import kernels
-from ..config import FeatureConfig, IndexConfig, TreeConfig, default, from_dict, updated
+from ..config import FeatureConfig, IndexConfig, TreeConfig, default, updated
 from ..errors import FormatError, ParameterError, describe
 from ..features import extractor
 from ..storage import container
 from ..storage.store import kind_of, not_a
 from . import dbow, dbow_files
 from . import train as training
+from .codes import MatchCodes
 from .embedding import HammingEmbedding
 
 #: The beam of :meth:`Vocabulary.quantize`: a database's (words quantised by hand match stored ones).
@@ -58,7 +59,7 @@ class Vocabulary:
         self.node_weight: np.ndarray | None = arrays.get("node_weight")
         self.node_id: np.ndarray | None = arrays.get("node_id")
         self.meta = meta
-        self.feature = from_dict(FeatureConfig, meta["feature"])
+        self.feature = FeatureConfig.stored(meta["feature"])
         self.branching = int(meta["branching"])
         self.depth = int(meta["depth"])
         self.n_words = int(meta["n_words"])
@@ -66,6 +67,7 @@ class Vocabulary:
         self._node_at: dict[int, np.ndarray] = {}  # per target level: node of each word
         self._digest: str | None = None
         self._embedding: HammingEmbedding | None = None
+        self._codes: MatchCodes | None = None
 
     @property
     def binary(self) -> bool:
@@ -191,6 +193,13 @@ class Vocabulary:
         return self._embedding
 
     @property
+    def codes(self) -> MatchCodes | None:
+        """The match codes of this vocabulary's float descriptors (None for binary ones)."""
+        if self._codes is None and MatchCodes.supports(self):
+            self._codes = MatchCodes(self)
+        return self._codes
+
+    @property
     def n_nodes(self) -> int:
         return int(len(self.centres))
 
@@ -298,7 +307,7 @@ class Vocabulary:
         """sha256 of the tree's content (arrays and feature settings): databases record it, and
         two vocabularies are the same when their digests are."""
         if self._digest is None:
-            h = hashlib.sha256(json.dumps(self.feature.to_dict(), sort_keys=True).encode())
+            h = hashlib.sha256(json.dumps(self.feature.identity(), sort_keys=True).encode())
             for name, a in self.arrays().items():
                 h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
                 h.update(np.ascontiguousarray(a).data.cast("B"))

@@ -1,0 +1,196 @@
+"""The whole query's cost, file to results, against OpenCV's own SIFT in the same run.
+
+    python benchmarks/e2e.py [--data ../shared/data] [--seed 0] [--clients 1 4] [--json FILE]
+
+Two databases are built (ukb56+d and landmarks+d, default tree and settings), and each is queried
+in this one process with the default ``vocabtree query`` settings (verified, expanded) by its
+protocol's query images (the 56 UKBench images, the 23 landmarks). Per query and interleaved:
+
+- ``reference``: ``cv2.SIFT_create()`` with OpenCV's defaults on the decoded gray image;
+- ``decode`` and ``extract`` (vocabtree's extraction of the same decoded image), then the query's
+  own stages (``quantize``, ``score``, ``embed``, ``verify``, ``expand``) given those features;
+- ``whole``: ``Database.query(path)``, file to results.
+
+Then each database is served (``vocabtree serve`` on 127.0.0.1, uvicorn) and its query images are
+posted to ``/api/query`` (default settings) by 1 and by 4 concurrent clients: latency median and
+p95, queries a second. Ingestion: ``Database.add`` of the database's images against the bare
+extraction of the same images on the same threads (``extract_many``), timed before and after it.
+Medians and p95 in ms; ratios are of medians measured in this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+
+from vocabtree import Database, Vocabulary, extract_many
+from vocabtree.config import QueryConfig, TreeConfig
+from vocabtree.features import decode, extract_gray, list_images
+from vocabtree.versions import versions
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from serve import free_port, percentile  # noqa: E402
+
+ENV = {k: v for k, v in os.environ.items() if k != "VOCABTREE_FEATURE_CACHE"}
+STAGES = ("decode", "extract", "quantize", "score", "embed", "verify", "expand")
+
+
+def protocols(data: Path) -> dict[str, tuple[list[str], list[str]]]:
+    """name -> (database images, query images)."""
+    ukb = [str(p) for p in list_images(data / "ukbench56" / "images")]
+    dis = [str(p) for p in list_images(data / "distractors")]
+    land = [str(p) for p in list_images(data / "landmarks" / "images")]
+    return {"ukb56+d": (ukb + dis, ukb), "landmarks+d": (land + ukb + dis, land)}
+
+
+def summary(values: list[float]) -> dict:
+    return {"median": round(statistics.median(values), 2), "p95": round(percentile(values, 95), 2)}
+
+
+def ingest(db_path: Path, voc: Vocabulary, images: list[str]) -> dict:
+    """``add`` of ``images`` against their bare extraction on the same threads."""
+    def bare() -> float:
+        t = time.perf_counter()
+        for _, r in extract_many(images, voc.feature):
+            assert not isinstance(r, Exception), r
+        return time.perf_counter() - t
+
+    before = bare()
+    t = time.perf_counter()
+    with Database.create(db_path, voc) as db:
+        db.add(images, show_progress=False)
+    add = time.perf_counter() - t
+    after = bare()
+    extraction = (before + after) / 2
+    return {"images": len(images), "add_s": round(add, 2), "extract_s": round(extraction, 2),
+            "add_images_per_s": round(len(images) / add, 2),
+            "extract_images_per_s": round(len(images) / extraction, 2),
+            "add_rate_vs_extraction": round(extraction / add, 3)}
+
+
+def in_process(db: Database, queries: list[str]) -> dict:
+    """Per-stage timings of each query, OpenCV's default SIFT beside them."""
+    sift = cv2.SIFT_create()
+    config = QueryConfig()
+    times: dict[str, list[float]] = {k: [] for k in ("reference", *STAGES, "whole")}
+    for q in queries:
+        data = Path(q).read_bytes()
+        t = time.perf_counter()
+        gray = decode(data, q, db.vocabulary.feature.max_pixels)
+        times["decode"].append((time.perf_counter() - t) * 1e3)
+        t = time.perf_counter()
+        sift.detectAndCompute(gray, None)
+        times["reference"].append((time.perf_counter() - t) * 1e3)
+        t = time.perf_counter()
+        feats = extract_gray(gray, db.vocabulary.feature, q)
+        times["extract"].append((time.perf_counter() - t) * 1e3)
+        stages: dict[str, float] = {}
+        db.query(feats, config, timings=stages)
+        for k in STAGES[2:]:
+            times[k].append(stages.get(k, 0.0))
+        t = time.perf_counter()
+        db.query(q, config)
+        times["whole"].append((time.perf_counter() - t) * 1e3)
+    out = {k: summary(v) for k, v in times.items()}
+    ref = out["reference"]["median"]
+    extraction = [d + e for d, e in zip(times["decode"], times["extract"], strict=True)]
+    out["extraction"] = summary(extraction)
+    out["extraction_vs_reference"] = round(out["extraction"]["median"] / ref, 3)
+    out["whole_vs_reference"] = round(out["whole"]["median"] / ref, 3)
+    return out
+
+
+async def _post_all(url: str, queries: list[bytes], clients: int) -> dict:
+    latencies: list[float] = []
+    errors: list[str] = []
+    limits = httpx.Limits(max_connections=clients + 1)
+    async with httpx.AsyncClient(base_url=url, timeout=120, limits=limits) as c:
+
+        async def client(k: int) -> None:
+            for data in queries[k::clients]:
+                t = time.perf_counter()
+                r = await c.post("/api/query", files={"image": ("q.jpg", data)})
+                if r.status_code == 200:
+                    latencies.append((time.perf_counter() - t) * 1e3)
+                else:
+                    errors.append(f"{r.status_code} {r.text[:200]}")
+
+        await c.post("/api/query", files={"image": ("q.jpg", queries[0])})  # warm the server
+        t0 = time.perf_counter()
+        await asyncio.gather(*(client(k) for k in range(clients)))
+        wall = time.perf_counter() - t0
+    return {"clients": clients, "queries": len(latencies), "errors": len(errors), **summary(latencies),
+            "queries_per_s": round(len(latencies) / wall, 2)}
+
+
+def served(db_path: Path, queries: list[str], clients: list[int]) -> list[dict]:
+    """The queries through ``vocabtree serve`` (read-only) with each number of clients."""
+    port = free_port()
+    cmd = [sys.executable, "-m", "vocabtree.cli", "serve", str(db_path), "--port", str(port)]
+    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            if proc.poll() is not None:
+                raise SystemExit(f"the server did not start: {proc.stderr.read() if proc.stderr else ''}")
+            try:
+                if httpx.get(f"{url}/api/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise SystemExit("the server did not answer within 120 s")
+            time.sleep(0.3)
+        blobs = [Path(q).read_bytes() for q in queries]
+        return [asyncio.run(_post_all(url, blobs, k)) for k in clients]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default=str(HERE.parents[1] / "shared" / "data"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--clients", type=int, nargs="+", default=[1, 4])
+    p.add_argument("--json", help="also write the figures to this file")
+    args = p.parse_args()
+    os.environ.pop("VOCABTREE_FEATURE_CACHE", None)
+    out: dict = {"versions": versions(), "cores": os.cpu_count(), "seed": args.seed}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, (images, queries) in protocols(Path(args.data)).items():
+            print(f"{name}: training and adding {len(images)} images ...", flush=True)
+            voc = Vocabulary.train(images, config=TreeConfig(seed=args.seed), show_progress=False)
+            db_path = Path(tmp) / name
+            row: dict = {"ingest": ingest(db_path, voc, images)}
+            with Database.open(db_path) as db:
+                in_process(db, queries[:4])  # warm: numba's kernels, the keypoint cache
+                row["query"] = in_process(db, queries)
+            row["served"] = served(db_path, queries, args.clients)
+            out[name] = row
+            q = row["query"]
+            print(f"  extraction {q['extraction']['median']} ms = {q['extraction_vs_reference']} x OpenCV "
+                  "SIFT "
+                  f"({q['reference']['median']} ms); whole query {q['whole']['median']} ms = "
+                  f"{q['whole_vs_reference']} x; add {row['ingest']['add_rate_vs_extraction']} x the bare "
+                  "extraction rate", flush=True)
+    print(json.dumps(out, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

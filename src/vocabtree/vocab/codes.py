@@ -1,0 +1,58 @@
+"""Match codes: what a compact keypoint store keeps of a float descriptor for verification.
+
+Verification matches features only within one tree node (the direct index, ``match_levels``
+above the leaves). Inside a node a descriptor is told apart from its neighbours by where it lies
+around the node's centre, so the code of a descriptor is the sign of each coordinate of
+``R (d - c)``, with ``R`` a random rotation (all its rows: as many bits as dimensions, 128 for
+SIFT) and ``c`` the centre of the descriptor's matching node: 16 bytes instead of 128, compared
+by Hamming distance (the angle between the two descriptors seen from the centre, as sign random
+projections estimate it). The first 64 rows of ``R`` are the Hamming embedding's projection;
+the embedding thresholds at a deeper node, these at the matching node (docs/formats.md).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .. import kernels
+from ..config import CODE_LEVELS, EmbeddingConfig
+
+if TYPE_CHECKING:
+    from .tree import Vocabulary
+
+
+class MatchCodes:
+    """The match codes of one vocabulary's float descriptors: ``(n, dim / 64)`` uint64 rows."""
+
+    def __init__(self, vocabulary: Vocabulary) -> None:
+        self.vocabulary = vocabulary
+        dim = vocabulary.centres.shape[1]
+        rng = np.random.default_rng(EmbeddingConfig().seed)
+        q, _ = np.linalg.qr(rng.standard_normal((dim, dim)))
+        #: (dim, dim) float32: a random rotation
+        self.rotation = np.ascontiguousarray(q, np.float32)
+        nodes = np.unique(vocabulary.nodes_at(np.arange(vocabulary.n_words), CODE_LEVELS))
+        self._row = np.full(vocabulary.n_nodes, -1, np.int64)
+        self._row[nodes] = np.arange(len(nodes))
+        self._thresholds = kernels.project(np.ascontiguousarray(vocabulary.centres[nodes], np.float32),
+                                           self.rotation)
+
+    @staticmethod
+    def supports(vocabulary: Vocabulary) -> bool:
+        """Float descriptors whose dimension is a multiple of 64 (SIFT, RootSIFT)."""
+        return not vocabulary.binary and vocabulary.centres.shape[1] % 64 == 0
+
+    def nodes(self, words: np.ndarray) -> np.ndarray:
+        """The matching node of each leaf word (the node its code is relative to)."""
+        return self.vocabulary.nodes_at(np.asarray(words), CODE_LEVELS)
+
+    def codes(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
+        """The code of each float descriptor quantised to leaf ``words``."""
+        d = np.ascontiguousarray(descriptors, np.float32)
+        width = self.rotation.shape[0] // 64
+        if not len(d):
+            return np.zeros((0, width), np.uint64)
+        above = kernels.project(d, self.rotation) > self._thresholds[self._row[self.nodes(words)]]
+        return np.packbits(above, axis=1, bitorder="little").view("<u8").astype(np.uint64).reshape(-1, width)
