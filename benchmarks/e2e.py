@@ -14,7 +14,8 @@ protocol's query images (the 56 UKBench images, the 23 landmarks). Per query and
 Then each database is served (``vocabtree serve`` on 127.0.0.1, uvicorn) and its query images are
 posted to ``/api/query`` (default settings) by 1 and by 4 concurrent clients: latency median and
 p95, queries a second. Ingestion: ``Database.add`` of the database's images against the bare
-extraction of the same images on the same threads (``extract_many``), timed before and after it.
+extraction of the same images on the same threads (``extract_many``), timed before and after it,
+and the keypoint files' bytes a feature.
 Medians and p95 in ms; ratios are of medians measured in this run.
 """
 
@@ -49,9 +50,9 @@ STAGES = ("decode", "extract", "quantize", "score", "embed", "verify", "expand")
 
 def protocols(data: Path) -> dict[str, tuple[list[str], list[str]]]:
     """name -> (database images, query images)."""
-    ukb = [str(p) for p in list_images(data / "ukbench56" / "images")]
-    dis = [str(p) for p in list_images(data / "distractors")]
-    land = [str(p) for p in list_images(data / "landmarks" / "images")]
+    ukb = list_images([data / "ukbench56" / "images"])
+    dis = list_images([data / "distractors"])
+    land = list_images([data / "landmarks" / "images"])
     return {"ukb56+d": (ukb + dis, ukb), "landmarks+d": (land + ukb + dis, land)}
 
 
@@ -74,7 +75,12 @@ def ingest(db_path: Path, voc: Vocabulary, images: list[str]) -> dict:
     add = time.perf_counter() - t
     after = bare()
     extraction = (before + after) / 2
-    return {"images": len(images), "add_s": round(add, 2), "extract_s": round(extraction, 2),
+    with Database.open(db_path) as db:
+        features = sum(r["n_features"] for r in db.list())
+    kp_bytes = sum(p.stat().st_size for p in (db_path / "data").glob("kp-*"))
+    return {"images": len(images), "features": features,
+            "keypoint_bytes_per_feature": round(kp_bytes / features, 1), "add_s": round(add, 2),
+            "extract_s": round(extraction, 2),
             "add_images_per_s": round(len(images) / add, 2),
             "extract_images_per_s": round(len(images) / extraction, 2),
             "add_rate_vs_extraction": round(extraction / add, 3)}
