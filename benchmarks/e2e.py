@@ -1,13 +1,14 @@
 """The whole query's cost, file to results, against OpenCV's own SIFT in the same run.
 
-    python benchmarks/e2e.py [--data ../shared/data] [--seed 0] [--clients 1 4] [--json FILE]
+    python benchmarks/e2e.py [--data ../shared/data] [--seed 0] [--clients 1 4] [--repeats 3] [--json FILE]
 
 Two databases are built (ukb56+d and landmarks+d, default tree and settings), and each is queried
 in this one process with the default ``vocabtree query`` settings (verified, expanded) by its
 protocol's query images (the 56 UKBench images, the 23 landmarks). Per query and interleaved:
 
 - ``reference``: ``cv2.SIFT_create()`` with OpenCV's defaults on the decoded gray image;
-- ``decode`` and ``extract`` (vocabtree's extraction of the same decoded image), then the query's
+- ``decode`` and ``extract`` (vocabtree's extraction of the same decoded image; it and the
+  reference ``--repeats`` times each, interleaved, each query's median), then the query's
   own stages (``quantize``, ``score``, ``embed``, ``verify``, ``expand``) given those features;
 - ``whole``: ``Database.query(path)``, file to results.
 
@@ -86,8 +87,9 @@ def ingest(db_path: Path, voc: Vocabulary, images: list[str]) -> dict:
             "add_rate_vs_extraction": round(extraction / add, 3)}
 
 
-def in_process(db: Database, queries: list[str]) -> dict:
-    """Per-stage timings of each query, OpenCV's default SIFT beside them."""
+def in_process(db: Database, queries: list[str], repeats: int = 1) -> dict:
+    """Per-stage timings of each query, OpenCV's default SIFT beside them (both ``repeats``
+    times, interleaved: each query's median)."""
     sift = cv2.SIFT_create()
     config = QueryConfig()
     times: dict[str, list[float]] = {k: [] for k in ("reference", *STAGES, "whole")}
@@ -96,12 +98,16 @@ def in_process(db: Database, queries: list[str]) -> dict:
         t = time.perf_counter()
         gray = decode(data, q, db.vocabulary.feature.max_pixels)
         times["decode"].append((time.perf_counter() - t) * 1e3)
-        t = time.perf_counter()
-        sift.detectAndCompute(gray, None)
-        times["reference"].append((time.perf_counter() - t) * 1e3)
-        t = time.perf_counter()
-        feats = extract_gray(gray, db.vocabulary.feature, q)
-        times["extract"].append((time.perf_counter() - t) * 1e3)
+        ref, ours = [], []
+        for _ in range(repeats):  # interleaved, each query's median: the machine's speed drifts
+            t = time.perf_counter()
+            sift.detectAndCompute(gray, None)
+            ref.append((time.perf_counter() - t) * 1e3)
+            t = time.perf_counter()
+            feats = extract_gray(gray, db.vocabulary.feature, q)
+            ours.append((time.perf_counter() - t) * 1e3)
+        times["reference"].append(statistics.median(ref))
+        times["extract"].append(statistics.median(ours))
         stages: dict[str, float] = {}
         db.query(feats, config, timings=stages)
         for k in STAGES[2:]:
@@ -172,6 +178,7 @@ def main() -> None:
     p.add_argument("--data", default=str(HERE.parents[1] / "shared" / "data"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clients", type=int, nargs="+", default=[1, 4])
+    p.add_argument("--repeats", type=int, default=3, help="extractions of each query (and of the reference)")
     p.add_argument("--json", help="also write the figures to this file")
     args = p.parse_args()
     os.environ.pop("VOCABTREE_FEATURE_CACHE", None)
@@ -184,7 +191,7 @@ def main() -> None:
             row: dict = {"ingest": ingest(db_path, voc, images)}
             with Database.open(db_path) as db:
                 in_process(db, queries[:4])  # warm: numba's kernels, the keypoint cache
-                row["query"] = in_process(db, queries)
+                row["query"] = in_process(db, queries, args.repeats)
             row["served"] = served(db_path, queries, args.clients)
             out[name] = row
             q = row["query"]

@@ -14,7 +14,8 @@ from .. import kernels
 @dataclass(frozen=True, repr=False)
 class Side:
     """What verification needs of one image: keypoints (original pixels), descriptors (uint8, as
-    stored: :meth:`Extractor.storable`), the node of each feature in the direct index, the
+    stored: :meth:`Extractor.storable`; or a compact store's match codes, uint64 rows compared by
+    Hamming distance), the node of each feature in the direct index, the
     factor to detection resolution, and each feature's size (diameter, original pixels) and
     angle (degrees; negative when the detector gives none)."""
 
