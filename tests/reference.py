@@ -189,13 +189,24 @@ def dense_scores(db_bows, q_bow, n_words: int, weighting: str, score: str) -> np
     return (q * d).sum(axis=1)
 
 
+def margin_distances(m, codes):
+    """Definition of the margin distance of float margins ``m (nq, 64 k)`` to uint64 codes
+    ``(nd, k)``: the sum of ``|m|`` over the bits whose sign the code does not share."""
+    bits = np.unpackbits(np.ascontiguousarray(codes).view(np.uint8), axis=1, bitorder="little").astype(bool)
+    wrong = (m[:, None, :] > 0) != bits[None, :, :]
+    return (np.abs(m).astype(np.float64)[:, None, :] * wrong).sum(axis=2)
+
+
 def match(qd, qnode, dd, dnode, ratio, binary):
     """Definition of :func:`vocabtree.kernels.match` by dense distances.
 
     ``ratio`` compares distances as the kernels do: squared distances for float rows, bit counts
-    for binary rows. Returns (query index, database index) pairs sorted by (query node, query id).
+    for binary rows, margin distances for float rows against uint64 codes. Returns (query index,
+    database index) pairs sorted by (query node, query id).
     """
-    if binary:
+    if dd.dtype == np.uint64 and qd.dtype != np.uint64:
+        dist = margin_distances(qd, dd).astype(np.float32)
+    elif binary:
         bits = np.unpackbits(qd[:, None, :] ^ dd[None, :, :], axis=2)
         dist = bits.sum(axis=2).astype(np.float32)
     else:

@@ -212,8 +212,9 @@ def test_corridor_sequence_precision_and_recall(shared_data, tmp_path):
     correct = [r for r in loops
                if r["frame"] >= n and r["match"] < n and r["match"] in gt[r["frame"] - n]]
     assert loops and len(correct) == len(loops)  # precision 1.00
-    # 0.532 with OpenCV 4.14 / NumPy 2.4 / numba 0.68 (0.577 measured on the versions of 2026-11;
-    # 0.486 before the continuity stage): the figure moves with OpenCV's SIFT, the precision does not
+    # 0.604 with OpenCV 4.14 / NumPy 2.4 / numba 0.68 and the compact store's margin distance (0.532
+    # with full descriptors; 0.577 on the versions of 2026-11; 0.486 before the continuity stage):
+    # the figure moves with OpenCV's SIFT, the precision does not
     assert len(correct) / len(queries) >= 0.52
     # the wrong candidates it turned down jumped from the place just found into the revisit itself
     jumps = [r for r in rows if r.get("reason", "").startswith("does not continue the loop of frame")]

@@ -40,6 +40,26 @@ def test_match_kernel_matches_reference(binary):
             assert len(qi) >= 20
 
 
+def test_margins_against_match_codes_match_as_the_definition():
+    """A compact store's verification: the query's float margins against stored 128-bit codes."""
+    rng = np.random.default_rng(11)
+    for trial in range(5):
+        nq, nd = 100, 130
+        margins = rng.integers(-6, 7, (nq, 128)).astype(np.float32)  # integers: exact sums, real ties
+        codes = rng.integers(0, 2**63, (nd, 2), dtype=np.uint64)
+        codes[:30] = np.packbits(margins[:30] > 0, axis=1, bitorder="little").view("<u8").reshape(30, 2)
+        qn = rng.integers(0, 5, nq).astype(np.int32)
+        dn = rng.integers(0, 5, nd).astype(np.int32)
+        dn[:30] = qn[:30]
+        qo, do = np.argsort(qn, kind="stable"), np.argsort(dn, kind="stable")
+        qi, di = kernels.match(margins, qo, qn[qo], codes, do, dn[do], np.float32(0.9))
+        ri, rj = reference.match(margins, qn, codes, dn, 0.9, False)
+        np.testing.assert_array_equal(qi, ri)
+        np.testing.assert_array_equal(di, rj)
+        if trial == 0:
+            assert len(qi) >= 20
+
+
 def test_match_kernel_empty_and_disjoint_nodes():
     d = np.zeros((3, 4), np.float32)
     order = np.arange(3)

@@ -69,21 +69,40 @@ def _hamming64(a, i, b, j):
     return s
 
 
+@nb.njit(cache=True)
+def _margin_distance(m, i, c, j):
+    """Asymmetric distance of a float row of margins ``m[i]`` (a descriptor's rotated coordinates
+    less its node centre's) to a code ``c[j]`` (uint64 words of sign bits, least significant
+    first): the sum of ``|m|`` over the bits whose sign the code does not share."""
+    s = np.float32(0.0)
+    for w in range(c.shape[1]):
+        word = c[j, w]
+        for b in range(64):
+            v = m[i, w * 64 + b]
+            if (v > 0) != (((word >> np.uint64(b)) & np.uint64(1)) == np.uint64(1)):
+                s += abs(v)
+    return s
+
+
 #: The distance of each descriptor dtype (others: squared Euclidean).
 _DISTANCE = {np.dtype(np.uint64): _hamming64, np.dtype(np.uint8): _hamming}
 
 
 def dist(a, i, b, j):
     """Distance of rows ``a[i]`` and ``b[j]``, chosen by dtype: Hamming for uint8 rows, Hamming of
-    uint64 words (binary descriptors viewed 8 bytes at a time), squared Euclidean otherwise.
-    Inside kernels numba makes the choice once, when it compiles the caller: so one module-level
-    kernel per algorithm serves every metric and is cached on disk (numba does not reload
-    closures made by a factory)."""
+    uint64 words (binary descriptors viewed 8 bytes at a time), the margin distance of float rows
+    to uint64 codes (:func:`_margin_distance`), squared Euclidean otherwise. Inside kernels numba
+    makes the choice once, when it compiles the caller: so one module-level kernel per algorithm
+    serves every metric and is cached on disk (numba does not reload closures made by a factory)."""
+    if a.dtype != np.uint64 and b.dtype == np.uint64:
+        return _margin_distance(a, i, b, j)
     return _DISTANCE.get(a.dtype, _sqdist)(a, i, b, j)
 
 
 @overload(dist, jit_options={"fastmath": True})
 def _dist_for(a, i, b, j):
+    if as_dtype(a.dtype) != np.uint64 and as_dtype(b.dtype) == np.uint64:
+        return lambda a, i, b, j: _margin_distance(a, i, b, j)
     fn = _DISTANCE.get(as_dtype(a.dtype), _sqdist)
     return lambda a, i, b, j: fn(a, i, b, j)
 

@@ -148,8 +148,9 @@ class StoredFeatures(Catalogue):
         scale = work_scale(features.width, features.height, voc.feature)
         d = features.descriptors
         if self.compact and voc.codes is not None:
-            codes = d if d.dtype == np.uint64 else voc.codes.codes(d, words)
-            q = Side(features.xy, codes, voc.codes.nodes(words), scale, features.size, features.angle)
+            # the query's margins against the stored codes (its own codes when only those are given)
+            side = d if d.dtype == np.uint64 else voc.codes.margins(d, words)
+            q = Side(features.xy, side, voc.codes.nodes(words), scale, features.size, features.angle)
         else:
             q = Side(features.xy, extractor(voc.feature.kind).storable(d),
                      voc.nodes_at(words, cfg.match_levels), scale, features.size, features.angle)

@@ -44,8 +44,11 @@ class Side:
 
 def tentative_matches(q: Side, d: Side, ratio: float, binary: bool) -> tuple[np.ndarray, np.ndarray]:
     """Indices (query, candidate) of mutual nearest neighbours within shared nodes (``binary``:
-    Hamming distance, else Euclidean)."""
-    if binary:  # Hamming distance
+    Hamming distance, else Euclidean; a query's float margins against match codes: the margin
+    distance, :func:`vocabtree.kernels.dist`)."""
+    if d.descriptors.dtype == np.uint64 and q.descriptors.dtype != np.uint64:  # linear, as Hamming
+        r, qd, dd = ratio, q.float_descriptors, d.descriptors
+    elif binary:  # Hamming distance
         r, qd, dd = ratio, q.descriptors, d.descriptors
     else:  # squared distance: the ratio squared
         r, qd, dd = ratio * ratio, q.float_descriptors, d.float_descriptors

@@ -48,11 +48,20 @@ class MatchCodes:
         """The matching node of each leaf word (the node its code is relative to)."""
         return self.vocabulary.nodes_at(np.asarray(words), CODE_LEVELS)
 
+    def margins(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
+        """``(n, dim)`` float32: each rotated descriptor less its matching node centre's rotation
+        (a query's side of the margin distance; its signs are the code)."""
+        d = np.ascontiguousarray(descriptors, np.float32)
+        if not len(d):
+            return np.zeros((0, self.rotation.shape[0]), np.float32)
+        return kernels.project(d, self.rotation) - self._thresholds[self._row[self.nodes(words)]]
+
     def codes(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
         """The code of each float descriptor quantised to leaf ``words``."""
-        d = np.ascontiguousarray(descriptors, np.float32)
-        width = self.rotation.shape[0] // 64
-        if not len(d):
-            return np.zeros((0, width), np.uint64)
-        above = kernels.project(d, self.rotation) > self._thresholds[self._row[self.nodes(words)]]
-        return np.packbits(above, axis=1, bitorder="little").view("<u8").astype(np.uint64).reshape(-1, width)
+        return packed(self.margins(descriptors, words) > 0)
+
+
+def packed(above: np.ndarray) -> np.ndarray:
+    """Sign bits ``(n, 64 k)`` as ``(n, k)`` uint64 codes, least significant bit first."""
+    bits = np.packbits(above, axis=1, bitorder="little")
+    return bits.view("<u8").astype(np.uint64).reshape(len(above), above.shape[1] // 64)
