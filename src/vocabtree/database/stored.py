@@ -16,6 +16,7 @@ from ..features import Features, extractor, work_scale
 from ..storage import ImageRow, Store
 from ..verify import Side, Verification, verify_pair
 from ..vocab import Vocabulary
+from ..vocab.codes import packed
 from ..vocab.embedding import HammingEmbedding, Signatures
 from .catalogue import Catalogue
 
@@ -179,7 +180,13 @@ def stored_arrays(f: Features, words: np.ndarray, voc: Vocabulary, compact: bool
     desc = ex.storable(f.descriptors)
     if compact and voc.codes is not None:
         restored = ex.restored(desc)  # what a full store's signatures are computed from
-        kp |= {"xy": quantised_xy(f.xy, f.width, f.height), "code": voc.codes.codes(restored, w)}
+        rotated = voc.codes.rotated(restored)  # one projection for the code and the signature
+        kp |= {"xy": quantised_xy(f.xy, f.width, f.height),
+               "code": packed(voc.codes.margins(restored, w, rotated) > 0)}
+        emb = voc.embedding
+        if emb is not None and np.array_equal(emb.projection, voc.codes.rotation[: len(emb.projection)]):
+            sig = emb.signatures(None, w, emb.bits_projected(rotated, w))
+            return {**kp, "sig": sig.bits, "twins": sig.twins}
         return with_signatures(kp, voc, restored)
     return with_signatures({**kp, "xy": f.xy.astype(np.float32), "desc": desc}, voc)
 

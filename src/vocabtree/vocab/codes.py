@@ -48,13 +48,19 @@ class MatchCodes:
         """The matching node of each leaf word (the node its code is relative to)."""
         return self.vocabulary.nodes_at(np.asarray(words), CODE_LEVELS)
 
-    def margins(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
-        """``(n, dim)`` float32: each rotated descriptor less its matching node centre's rotation
-        (a query's side of the margin distance; its signs are the code)."""
-        d = np.ascontiguousarray(descriptors, np.float32)
-        if not len(d):
+    def rotated(self, descriptors: np.ndarray) -> np.ndarray:
+        """``(n, dim)`` float32: the descriptors rotated (its first 64 columns are the Hamming
+        embedding's projection, when it is drawn from the same seed)."""
+        return kernels.project(np.ascontiguousarray(descriptors, np.float32), self.rotation)
+
+    def margins(self, descriptors: np.ndarray, words: np.ndarray, rotated: np.ndarray | None = None
+                ) -> np.ndarray:
+        """``(n, dim)`` float32: each rotated descriptor (``rotated``, when known) less its matching
+        node centre's rotation (a query's side of the margin distance; its signs are the code)."""
+        if not len(descriptors):
             return np.zeros((0, self.rotation.shape[0]), np.float32)
-        return kernels.project(d, self.rotation) - self._thresholds[self._row[self.nodes(words)]]
+        r = self.rotated(descriptors) if rotated is None else rotated
+        return r - self._thresholds[self._row[self.nodes(words)]]
 
     def codes(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
         """The code of each float descriptor quantised to leaf ``words``."""

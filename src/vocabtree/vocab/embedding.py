@@ -82,7 +82,18 @@ class HammingEmbedding:
         """:meth:`bits` of descriptors whose comparison ``nodes`` are known."""
         if not len(nodes):
             return np.zeros(0, np.uint64)
-        proj = kernels.project(np.ascontiguousarray(descriptors, np.float32), self.projection)
+        return self._bits_projected(kernels.project(np.ascontiguousarray(descriptors, np.float32),
+                                                    self.projection), nodes)
+
+    def bits_projected(self, projected: np.ndarray, words: np.ndarray) -> np.ndarray:
+        """:meth:`bits` of descriptors already projected by a matrix whose first rows are
+        :attr:`projection` (the match codes' rotation: one projection for both)."""
+        return self._bits_projected(projected, self.nodes(np.asarray(words)))
+
+    def _bits_projected(self, projected: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+        if not len(nodes):
+            return np.zeros(0, np.uint64)
+        proj = projected[:, : len(self.projection)]
         above = proj > self._thresholds[self._row[nodes]]
         return np.packbits(above, axis=1, bitorder="little").view("<u8").ravel().astype(np.uint64)
 
