@@ -27,7 +27,6 @@ import asyncio
 import json
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -43,9 +42,8 @@ from vocabtree.versions import versions
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from serve import free_port, percentile  # noqa: E402
+from serve import KEY, percentile, start_server  # noqa: E402
 
-ENV = {k: v for k, v in os.environ.items() if k != "VOCABTREE_FEATURE_CACHE"}
 STAGES = ("decode", "extract", "quantize", "score", "embed", "verify", "expand")
 
 
@@ -148,24 +146,11 @@ async def _post_all(url: str, queries: list[bytes], clients: int) -> dict:
 
 
 def served(db_path: Path, queries: list[str], clients: list[int]) -> list[dict]:
-    """The queries through ``vocabtree serve`` (read-only) with each number of clients."""
-    port = free_port()
-    cmd = [sys.executable, "-m", "vocabtree.cli", "serve", str(db_path), "--port", str(port)]
-    proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    url = f"http://127.0.0.1:{port}"
+    """The queries through ``vocabtree serve`` with each number of clients."""
+    key = db_path.parent / f"{db_path.name}.key"
+    key.write_text(KEY + "\n")
+    proc, url = start_server(db_path, key)
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            if proc.poll() is not None:
-                raise SystemExit(f"the server did not start: {proc.stderr.read() if proc.stderr else ''}")
-            try:
-                if httpx.get(f"{url}/api/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("the server did not answer within 120 s")
-            time.sleep(0.3)
         blobs = [Path(q).read_bytes() for q in queries]
         return [asyncio.run(_post_all(url, blobs, k)) for k in clients]
     finally:

@@ -206,6 +206,20 @@ FUZZ = ["9223372036854775808", "99999999999999999999999", "-1", "-92233720368547
         "1e3", "nan", "inf", "0x10", "%00", "é", "١", "²", " 1", "1.5", "[1]", "true"]
 
 
+def test_a_service_starts_on_an_empty_database_and_on_a_full_store(vocab, image_dir, tmp_path):
+    """The warm-up before the first query: nothing to query in an empty database; a full store's
+    stored descriptors, a compact one's keypoints with stand-in descriptors."""
+    img = sorted(image_dir.glob("*.jpg"))[0]
+    vt.Database.create(tmp_path / "empty", vocab).close()
+    with vt.Database.create(tmp_path / "full", vocab, vt.IndexConfig(keypoints="full")) as db:
+        db.add([img])
+    for name in ("empty", "full"):
+        service = Service(tmp_path / name)
+        with TestClient(create_app(service)) as client:
+            assert client.get("/api/health").status_code == 200
+        service.close()
+
+
 def test_every_route_answers_hostile_parameters_with_json_and_no_5xx(vocab, image_dir, tmp_path):
     """The route fuzz: every route of the OpenAPI document, each path and query parameter given
     each hostile value (the others left valid), with and without the key; the database unchanged."""

@@ -125,7 +125,7 @@ class StoredFeatures(Catalogue):
         for row in self._rows(ids):
             kp = self._keypoints_of(row)
             scale = work_scale(row.width, row.height, voc.feature)
-            if "code" in kp and voc.codes is not None:
+            if self.compact and voc.codes is not None:
                 out.append(Side(kp["xy"], kp["code"], voc.codes.nodes(kp["words"]), scale, kp["size"],
                                 kp["angle"]))
             else:
@@ -155,7 +155,7 @@ class StoredFeatures(Catalogue):
         else:
             q = Side(features.xy, extractor(voc.feature.kind).storable(d),
                      voc.nodes_at(words, cfg.match_levels), scale, features.size, features.angle)
-        binary = voc.binary or self.compact  # codes compare by Hamming distance
+        binary = voc.binary or self.compact  # codes given for the query: Hamming distance
         sides = self.sides(ids, cfg)  # SQLite: this thread only
         if len(sides) == 1:  # one candidate (a loop detector's): no hand-over to a thread
             done: Iterable[Verification] = [verify_pair(q, sides[0], cfg, binary)]
@@ -178,28 +178,24 @@ def stored_arrays(f: Features, words: np.ndarray, voc: Vocabulary, compact: bool
     w = np.asarray(words, np.int32)
     kp = {"size": f.size.astype(np.float16), "angle": f.angle.astype(np.float16), "words": w}
     desc = ex.storable(f.descriptors)
-    if compact and voc.codes is not None:
-        restored = ex.restored(desc)  # what a full store's signatures are computed from
-        rotated = voc.codes.rotated(restored)  # one projection for the code and the signature
-        kp |= {"xy": quantised_xy(f.xy, f.width, f.height),
-               "code": packed(voc.codes.margins(restored, w, rotated) > 0)}
-        emb = voc.embedding
-        if emb is not None and np.array_equal(emb.projection, voc.codes.rotation[: len(emb.projection)]):
-            sig = emb.signatures(None, w, emb.bits_projected(rotated, w))
-            return {**kp, "sig": sig.bits, "twins": sig.twins}
-        return with_signatures(kp, voc, restored)
+    emb, codes = voc.embedding, voc.codes
+    if compact and codes is not None and emb is not None:
+        # the stored descriptors, as a full store's signatures are computed from, rotated once
+        # for the code and the signature (the embedding's projection is the rotation's first rows)
+        rotated = codes.rotated(ex.restored(desc))
+        sig = emb.signatures(None, w, emb.bits_projected(rotated, w))
+        return {**kp, "xy": quantised_xy(f.xy, f.width, f.height),
+                "code": packed(codes.margins(desc, w, rotated) > 0), "sig": sig.bits, "twins": sig.twins}
     return with_signatures({**kp, "xy": f.xy.astype(np.float32), "desc": desc}, voc)
 
 
-def with_signatures(kp: dict, voc: Vocabulary, descriptors: np.ndarray | None = None) -> dict:
-    """One image's ``kp`` with the signatures (``sig``) of its stored descriptors (or of
-    ``descriptors``, restored from them) and their ``twins``, when ``voc`` embeds them: computed
-    from the stored descriptors, so a database that lacks them computes the same ones."""
+def with_signatures(kp: dict, voc: Vocabulary) -> dict:
+    """One image's ``kp`` with the signatures (``sig``) of its stored descriptors and their
+    ``twins``, when ``voc`` embeds them: computed from the stored descriptors, so a database
+    that lacks them computes the same ones."""
     if voc.embedding is None:
         return kp
-    if descriptors is None:
-        descriptors = extractor(voc.feature.kind).restored(kp["desc"])
-    sig = voc.embedding.signatures(descriptors, kp["words"])
+    sig = voc.embedding.signatures(extractor(voc.feature.kind).restored(kp["desc"]), kp["words"])
     return {**kp, "sig": sig.bits, "twins": sig.twins}
 
 

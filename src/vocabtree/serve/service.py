@@ -62,18 +62,16 @@ class Service:
         db, voc = self.db, self.db.vocabulary
         rows = db.list(0, 1)
         kp = db.keypoints(rows[0]["id"]) if rows else {}
-        one = np.zeros((1, voc.centres.shape[1]), voc.centres.dtype)
-        db.scores(voc.quantize(one, db.config.beam))
-        size = rows[0]["width"], rows[0]["height"]
         if "desc" in kp:
             desc = extractor(voc.feature.kind).restored(kp["desc"])
-            db.query(Features(kp["xy"], kp["size"], kp["angle"], desc, *size), QueryConfig())
-        elif "code" in kp:  # a compact store: the stages after extraction, on the stored codes
-            image = rows[0]["id"]
-            feats = Features(kp["xy"], kp["size"], kp["angle"], kp["code"], *size)
-            if voc.embedding is not None:
-                db.embedding_scores(db.signatures([image])[0], [image])
-            db.verify(feats, kp["words"], [image], QueryConfig().verify_config)
+        elif "code" in kp:  # a compact store: stand-in descriptors at the stored keypoints
+            desc = np.zeros((len(kp["xy"]), voc.centres.shape[1]), np.float32)
+        else:  # an empty database (or one without stored descriptors)
+            one = np.zeros((1, voc.centres.shape[1]), voc.centres.dtype)
+            db.scores(voc.quantize(one, db.config.beam))
+            return
+        db.query(Features(kp["xy"], kp["size"], kp["angle"], desc, rows[0]["width"], rows[0]["height"]),
+                 QueryConfig())
 
     def close(self) -> None:
         self.db.close()

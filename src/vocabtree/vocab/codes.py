@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .. import kernels
-from ..config import CODE_LEVELS, EmbeddingConfig
+from ..config import CODE_LEVELS
 
 if TYPE_CHECKING:
     from .tree import Vocabulary
@@ -26,13 +26,12 @@ if TYPE_CHECKING:
 class MatchCodes:
     """The match codes of one vocabulary's float descriptors: ``(n, dim / 64)`` uint64 rows."""
 
-    def __init__(self, vocabulary: Vocabulary) -> None:
+    def __init__(self, vocabulary: Vocabulary, rotation: np.ndarray) -> None:
+        """``rotation``: the Hamming embedding's (:attr:`HammingEmbedding.rotation`), so that a
+        feature's code and signature come from one projection."""
         self.vocabulary = vocabulary
-        dim = vocabulary.centres.shape[1]
-        rng = np.random.default_rng(EmbeddingConfig().seed)
-        q, _ = np.linalg.qr(rng.standard_normal((dim, dim)))
         #: (dim, dim) float32: a random rotation
-        self.rotation = np.ascontiguousarray(q, np.float32)
+        self.rotation = rotation
         nodes = np.unique(vocabulary.nodes_at(np.arange(vocabulary.n_words), CODE_LEVELS))
         self._row = np.full(vocabulary.n_nodes, -1, np.int64)
         self._row[nodes] = np.arange(len(nodes))

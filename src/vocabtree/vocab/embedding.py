@@ -51,8 +51,10 @@ class HammingEmbedding:
         dim = vocabulary.centres.shape[1]
         rng = np.random.default_rng(self.config.seed)
         q, _ = np.linalg.qr(rng.standard_normal((dim, dim)))
-        #: (bits, dim) float32: rows of a random orthogonal matrix
-        self.projection = np.ascontiguousarray(q[: self.config.bits], np.float32)
+        #: (dim, dim) float32: a random rotation (the match codes' too, :mod:`.codes`)
+        self.rotation = np.ascontiguousarray(q, np.float32)
+        #: (bits, dim) float32: its first rows
+        self.projection = np.ascontiguousarray(self.rotation[: self.config.bits])
         level = int(np.floor(np.log(self.config.level_nodes) / np.log(vocabulary.branching) + 1e-9))
         self._levels_up = max(vocabulary.depth - max(level, 1), 0)
         nodes = np.unique(vocabulary.nodes_at(np.arange(vocabulary.n_words), self._levels_up))

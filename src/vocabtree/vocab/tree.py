@@ -195,8 +195,8 @@ class Vocabulary:
     @property
     def codes(self) -> MatchCodes | None:
         """The match codes of this vocabulary's float descriptors (None for binary ones)."""
-        if self._codes is None and MatchCodes.supports(self):
-            self._codes = MatchCodes(self)
+        if self._codes is None and MatchCodes.supports(self) and self.embedding is not None:
+            self._codes = MatchCodes(self, self.embedding.rotation)
         return self._codes
 
     @property
