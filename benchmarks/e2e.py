@@ -1,6 +1,7 @@
 """The whole query's cost, file to results, against OpenCV's own SIFT in the same run.
 
-    python benchmarks/e2e.py [--data ../shared/data] [--seed 0] [--clients 1 4] [--repeats 3] [--json FILE]
+    python benchmarks/e2e.py [--data ../shared/data] [--seed 0] [--clients 1 4] [--repeats 3]
+                             [--first-octave -1|0] [--json FILE]
 
 Two databases are built (ukb56+d and landmarks+d, default tree and settings), and each is queried
 in this one process with the default ``vocabtree query`` settings (verified, expanded) by its
@@ -36,7 +37,7 @@ import cv2
 import httpx
 
 from vocabtree import Database, Vocabulary, extract_many
-from vocabtree.config import QueryConfig, TreeConfig
+from vocabtree.config import FeatureConfig, QueryConfig, TreeConfig
 from vocabtree.features import decode, extract_gray, list_images
 from vocabtree.versions import versions
 
@@ -164,14 +165,18 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clients", type=int, nargs="+", default=[1, 4])
     p.add_argument("--repeats", type=int, default=3, help="extractions of each query (and of the reference)")
+    p.add_argument("--first-octave", type=int, choices=(-1, 0), default=-1,
+                   help="the vocabularies' SIFT first octave (FeatureConfig.first_octave; docs/tuning.md)")
     p.add_argument("--json", help="also write the figures to this file")
     args = p.parse_args()
     os.environ.pop("VOCABTREE_FEATURE_CACHE", None)
-    out: dict = {"versions": versions(), "cores": os.cpu_count(), "seed": args.seed}
+    out: dict = {"versions": versions(), "cores": os.cpu_count(), "seed": args.seed,
+                 "first_octave": args.first_octave}
     with tempfile.TemporaryDirectory() as tmp:
         for name, (images, queries) in protocols(Path(args.data)).items():
             print(f"{name}: training and adding {len(images)} images ...", flush=True)
-            voc = Vocabulary.train(images, config=TreeConfig(seed=args.seed), show_progress=False)
+            voc = Vocabulary.train(images, config=TreeConfig(seed=args.seed), show_progress=False,
+                                   feature=FeatureConfig(first_octave=args.first_octave))
             db_path = Path(tmp) / name
             row: dict = {"ingest": ingest(db_path, voc, images)}
             with Database.open(db_path) as db:
