@@ -461,3 +461,16 @@ def merge(segments, alive: np.ndarray, n_words: int):
     words, images, counts = (np.concatenate([m, w]) for m, w in zip(main, wide, strict=True))
     order = np.lexsort((images, words))  # rare: only segments holding counts above 255
     return Segment.from_postings(words[order], images[order], counts[order], n_words, base=base)
+
+
+def sequence_paths(history: np.ndarray, speeds: np.ndarray) -> np.ndarray:
+    """kernels.sequence_paths: the mean of each straight path back from every reference frame."""
+    n, r = history.shape
+    out = np.zeros((len(speeds), r))
+    ends = np.arange(r)
+    for a, v in enumerate(speeds):
+        for k in range(n):
+            i = np.floor(ends - v * k + 0.5).astype(np.int64)
+            ok = (i >= 0) & (i < r)
+            out[a, ok] += history[k, i[ok]]
+    return out / n

@@ -43,7 +43,7 @@ LAYERS = [
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
 #: Within a layer, which room may use which (features before vocab and verify; vocab uses storage).
-SAME_LAYER_OK = {("vocab", "features"), ("vocab", "storage"), ("verify", "features")}
+SAME_LAYER_OK = {("vocab", "features"), ("vocab", "storage"), ("verify", "features"), ("eval", "loops")}
 
 
 def modules():

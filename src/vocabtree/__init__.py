@@ -23,7 +23,7 @@ from .errors import (
 )
 from .features import Features, Upload, extract, extract_many, list_images
 from .layouts import open_database
-from .loops import Loop, LoopDetector
+from .loops import Loop, LoopDetector, SequenceMatcher
 from .sharding import ShardedDatabase
 from .verify import Verification
 from .vocab import Vocabulary
@@ -35,5 +35,5 @@ __all__ = [
     "Error", "FormatError", "ImageError", "NotAnImage", "TooLarge", "ParameterError", "NotFound", "Busy",
     "ReadOnly", "Features", "Upload", "extract", "extract_many", "list_images",
     "Vocabulary", "Database", "ShardedDatabase", "Index", "open_database", "Hit", "AddReport", "Verification",
-    "LoopDetector", "Loop",
+    "LoopDetector", "Loop", "SequenceMatcher",
 ]

@@ -1079,3 +1079,22 @@ def homography_check(h, p, r, log_scale, rotation, tol_rotation, tol_log_scale):
         turn = (turn + np.pi) % (2 * np.pi) - np.pi
         ok[i] = abs(turn) <= tol_rotation and abs(log_scale[i] - ls) <= tol_log_scale
     return e2, ok
+
+
+@nb.njit(cache=True)
+def sequence_paths(history, speeds):
+    """Mean, over the ``n`` rows of ``history`` (newest first, one column per reference frame), of
+    each straight path: ``out[a, j]`` follows speed ``speeds[a]`` back from reference frame ``j``,
+    row ``k`` read at frame ``floor(j - speeds[a] * k + 0.5)``; steps outside the reference add 0."""
+    n, r = history.shape
+    out = np.zeros((len(speeds), r))
+    for a in range(len(speeds)):
+        v = speeds[a]
+        for j in range(r):
+            total = 0.0
+            for k in range(n):
+                i = int(np.floor(j - v * k + 0.5))
+                if 0 <= i < r:
+                    total += history[k, i]
+            out[a, j] = total / n
+    return out

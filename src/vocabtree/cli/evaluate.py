@@ -15,6 +15,7 @@ from ..config import (
     FeatureConfig,
     IndexConfig,
     QueryConfig,
+    SequenceConfig,
     TreeConfig,
     default,
 )
@@ -65,6 +66,12 @@ def register(sub, common) -> None:
     ev_.add_argument("--query", required=True, metavar="DIR", help="query traversal")
     ev_.add_argument("--gt", required=True, metavar="FILE.json",
                      help='JSON {"query stem": [matching ref stems, ...]} (integer file stems)')
+    option(ev_, "--sequence", SequenceConfig, "length", "also answer the queries in order as a sequence of "
+           "the latest N frames against the reference traversal (docs/sequences.md)", default=None,
+           default_text="off", metavar="N")
+    ev_.add_argument("--reverse", action="store_true", help="drive the query traversal backwards")
+    ev_.add_argument("--every", type=int, default=1, metavar="K",
+                     help="use every K-th query frame (default 1: all)")
     eg = esub.add_parser("homography", parents=layouts,
                          help="Oxford-affine / HPatches sequence: rank of each image for img1")
     eg.add_argument("seq", metavar="SEQDIR", help="folder of img1..imgN and H1toNp (or 1..N.ppm, H_1_N)")
@@ -121,7 +128,7 @@ def _protocol(args: argparse.Namespace) -> ev.Protocol:
     if args.layout == "oxford":
         return ev.oxford(args.root, args.gt)
     if args.layout == "vpr":
-        return ev.vpr(args.ref, args.query, args.gt)
+        return ev.traversed(ev.vpr(args.ref, args.query, args.gt), args.reverse, args.every)
     return ev.homography(args.seq)
 
 
@@ -140,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         index=IndexConfig(weighting=args.weighting, score=args.score, score_levels=args.score_levels,
                           beam=args.beam),
         add=AddConfig(batch_size=args.batch_size),
+        sequence=SequenceConfig(length=args.sequence) if getattr(args, "sequence", None) else None,
         query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top, expand=args.expand,
                           affine_views=args.affine_views, **embed_config(args)))
     with ExitStack() as stack:
@@ -166,6 +174,11 @@ def run(args: argparse.Namespace) -> int:
         if result.get(k) is not None:
             v = result[k]
             print(f"  {k:22s} {v:.4f}" if isinstance(v, float) else f"  {k:22s} {v}")
+    if "sequence" in result:
+        seq = result["sequence"]
+        print(f"  sequence of {seq['length']} frames:")
+        for k in ("recall@1", "pr_auc", "recall@100%precision"):
+            print(f"    {k:20s} {seq[k]:.4f}")
     for name, rank in result.get("ranks", {}).items():
         print(f"  rank of {name:14s} {rank}")
     for name, err in result.get("corner_error", {}).items():

@@ -406,6 +406,41 @@ class LoopConfig:
               f"velocities must be positive (got {self.velocities})")
 
 
+#: Relative speeds a sequence query searches (reference frames per query frame): 2^(k/6) for
+#: k = -6..9 either way, 0.5 to 2.8 times the reference's pace forwards or backwards. The step,
+#: 12 % a speed, is about what ten frames can tell apart. Speed 0 (a stop) is left out: on the
+#: corridor it took matches from moving frames (recall@1 0.970 -> 0.928 at seed 0; docs/sequences.md);
+#: a stop of a few frames is followed by the slowest speeds.
+SEQUENCE_SPEEDS = tuple(sorted(s * round(2 ** (k / 6), 4) for k in range(-6, 10) for s in (1, -1)))
+
+
+@dataclass(frozen=True)
+class SequenceConfig:
+    """Sequence queries across traversals (SeqSLAM, Milford & Wyeth 2012; docs/sequences.md).
+
+    length: query frames, the latest ones, whose scores against the reference traversal decide a
+    frame (fewer at the start). speeds: relative speeds searched (reference frames per query
+    frame; negative: the query runs the route backwards). temperature: a place's evidence is
+    ``temperature * log mean exp(P / temperature)`` over the speeds of the paths ``P`` ending there
+    (the mean z-score along each), so that a place many speeds reach beats one a single lucky
+    speed reaches (0 would be the best path alone). spread: the match is the evidence-weighted
+    centre of the reference frames within this many of the best one. window: a frame's score is
+    its evidence over the best evidence more than this many reference frames away.
+    """
+
+    length: int = rule(10, 1, 10_000)
+    speeds: tuple[float, ...] = SEQUENCE_SPEEDS
+    temperature: float = rule(0.3, 0)
+    spread: int = rule(4, 0, 10_000)
+    window: int = rule(5, 0, 10_000)
+
+    def __post_init__(self) -> None:
+        checked_fields(self)
+        need(bool(self.speeds) and all(math.isfinite(v) for v in self.speeds),
+             f"speeds must be finite numbers (got {self.speeds})")
+        need(self.temperature > 0, f"temperature must be > 0 (got {self.temperature})")
+
+
 @dataclass(frozen=True)
 class ServeConfig:
     """The HTTP service (``vocabtree serve``).

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FormatError, describe
+from ..errors import FormatError, ParameterError, describe
 from ..features import list_images
 
 
@@ -132,6 +132,18 @@ def vpr(ref: str | os.PathLike, query: str | os.PathLike, gt_file: str | os.Path
     keep = [q for q in qs if int(Path(q).stem) in gt]
     relevant = [{ref_index[j] for j in gt[int(Path(q).stem)] if j in ref_index} for q in keep]
     return Protocol("vpr", refs, keep, relevant)
+
+
+def traversed(protocol: Protocol, reverse: bool = False, every: int = 1) -> Protocol:
+    """The query traversal of a two-traversal protocol driven another way: every ``every``-th frame
+    (a faster pass, or a lower frame rate), and with ``reverse`` backwards along the route."""
+    if every < 1:
+        raise ParameterError(f"every must be >= 1 (got {every})")
+    keep = list(range(len(protocol.queries)))[::every]
+    if reverse:
+        keep.reverse()
+    return Protocol(protocol.name, protocol.database, [protocol.queries[i] for i in keep],
+                    [protocol.relevant[i] for i in keep])
 
 
 def homography(seq: str | os.PathLike) -> Protocol:

@@ -18,16 +18,17 @@ from typing import Protocol as Interface
 
 import numpy as np
 
-from ..config import AddConfig, FeatureConfig, IndexConfig, QueryConfig, TreeConfig
+from ..config import AddConfig, FeatureConfig, IndexConfig, QueryConfig, SequenceConfig, TreeConfig
 from ..database import Database, Index
-from ..errors import Error, describe
+from ..errors import Error, ParameterError, describe
 from ..features import Features
 from ..features.views import extract_views
+from ..loops import SequenceAnswer, SequenceMatcher
 from ..sharding import ShardedDatabase
 from ..versions import versions
 from ..vocab import Vocabulary
 from .datasets import Protocol
-from .metrics import corner_error, metrics
+from .metrics import corner_error, metrics, precision_recall
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,8 @@ class Settings:
     index: IndexConfig = field(default_factory=IndexConfig)
     query: QueryConfig = field(default_factory=QueryConfig)
     add: AddConfig = field(default_factory=AddConfig)
+    #: two traversals (vpr): the queries also answered in order by a sequence matcher
+    sequence: SequenceConfig | None = None
 
     def summary(self) -> dict:
         """The flat, JSON-ready form that results report."""
@@ -50,7 +53,8 @@ class Settings:
                 "top": self.query.top, "score": self.index.score, "score_levels": self.index.score_levels,
                 "beam": self.index.beam, "verify": self.query.verify, "verify_top": self.query.verify_top,
                 "expand": self.query.expand, "embed_top": self.query.embed_top,
-                "embed_weight": self.query.embed_weight}
+                "embed_weight": self.query.embed_weight,
+                "sequence": None if self.sequence is None else self.sequence.length}
 
 
 class Cluster(Interface):
@@ -74,6 +78,7 @@ class _Answers:
     feature_s: list = field(default_factory=list)
     failed: list = field(default_factory=list)
     corners: dict = field(default_factory=dict)
+    sequence: list = field(default_factory=list)
 
 
 def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.PathLike | None = None,
@@ -108,7 +113,8 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
             report = db.add(protocol.database, settings.add, show_progress=show_progress, extract=extract)
             add_ms = (time.perf_counter() - t0) / max(len(protocol.database), 1) * 1e3
             with nullcontext(db) if cluster is None else cluster.open(db_path) as searcher:
-                answers = _answer(db, protocol, settings, searcher)
+                answers = _answer_sequence(db, protocol, settings, searcher) if settings.sequence \
+                    else _answer(db, protocol, settings, searcher)
     finally:
         if tmp is not None:
             tmp.cleanup()
@@ -125,6 +131,8 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
         "skipped": [r for _, r in report.skipped] + answers.failed,
         "versions": versions(),
     }
+    if answers.sequence:
+        out["sequence"] = sequence_figures(protocol, answers.sequence, settings.sequence)
     if answers.corners:
         out["corner_error"] = dict(sorted(answers.corners.items()))
     out["per_query"] = [
@@ -171,6 +179,46 @@ def _answer(db: Index, protocol: Protocol, settings: Settings, searcher: Index) 
         a.rankings.append([index_of[h.id] for h in hits])
         a.top1.append(hits[0].score if hits else -np.inf)
     return a
+
+
+def _answer_sequence(db: Index, protocol: Protocol, settings: Settings, searcher: Index) -> _Answers:
+    """Two traversals answered in query order by a :class:`SequenceMatcher` over the reference in
+    database order: each query's single-image ranking (as :func:`_answer`) and its sequence answer."""
+    if protocol.name != "vpr":
+        raise ParameterError(f"sequence queries need two traversals (vpr), not {protocol.name}")
+    slot: dict[str, int] = {}
+    for r in db.list():
+        slot.setdefault(r["path"], r["id"])
+    order = [slot[p] for p in protocol.database if p in slot]
+    index_of = {i: k for k, i in enumerate(order)}
+    query = replace(settings.query, top=max(len(protocol.database), 1))
+    matcher = SequenceMatcher(searcher, settings.sequence, query, reference=order)
+    a = _Answers()
+    for q in protocol.queries:
+        t = time.perf_counter()
+        answer = matcher.process(q)
+        a.query_s.append(time.perf_counter() - t)
+        if answer.match is None:
+            a.failed.append(answer.reason)
+        hits = answer.hits
+        a.rankings.append([index_of[h.id] for h in hits if h.id in index_of])
+        a.top1.append(hits[0].score if hits else -np.inf)
+        a.sequence.append(answer)
+    return a
+
+
+def sequence_figures(protocol: Protocol, answers: list[SequenceAnswer], config: SequenceConfig) -> dict:
+    """recall@1, the precision-recall curve of the sequence scores and recall at 100 % precision of
+    sequence answers (database ids as the protocol's reference indices), with each frame's answer."""
+    index = {p: i for i, p in enumerate(protocol.database)}
+    correct = [a.path is not None and index.get(a.path) in rel for a, rel in zip(answers, protocol.relevant,
+                                                                                   strict=True)]
+    pr = precision_recall([-np.inf if a.score is None else a.score for a in answers], correct)
+    return {"length": config.length, "recall@1": float(np.mean(correct)) if correct else 0.0,
+            "pr_auc": pr["auc"], "recall@100%precision": pr["recall_at_100_precision"],
+            "pr_curve": {"precision": pr["precision"], "recall": pr["recall"]},
+            "per_frame": [{**a.to_json(q), "correct": c}
+                          for a, q, c in zip(answers, protocol.queries, correct, strict=True)]}
 
 
 def _crop(feats: Features, box: tuple[float, float, float, float]) -> Features:
