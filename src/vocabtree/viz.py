@@ -157,9 +157,17 @@ def plot_evaluation(result: dict, out: str | os.PathLike) -> None:
     else:
         fig, ax = plt.subplots(figsize=(7, 4.5), dpi=110)
         if "pr_curve" in result:
-            ax.plot(result["pr_curve"]["recall"], result["pr_curve"]["precision"], marker=".")
+            ax.plot(result["pr_curve"]["recall"], result["pr_curve"]["precision"], marker=".",
+                    label=f"single image (AUC {result['pr_auc']:.3f}, "
+                          f"R@100P {result['recall@100%precision']:.2f})")
+            seq = result.get("sequence")
+            if seq:
+                ax.plot(seq["pr_curve"]["recall"], seq["pr_curve"]["precision"], marker=".",
+                        label=f"sequence of {seq['length']} (AUC {seq['pr_auc']:.3f}, "
+                              f"R@100P {seq['recall@100%precision']:.2f})")
+            ax.legend(loc="lower left")
             ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02),
-                   title=f"{result['protocol']}: top-1 precision-recall (AUC {result['pr_auc']:.3f})")
+                   title=f"{result['protocol']}: top-1 precision-recall")
         else:
             aps = [q["ap"] for q in result["per_query"]]
             ax.bar(range(len(aps)), aps, width=1.0)

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 from contextlib import ExitStack
+from pathlib import Path
 
-from ..config import SCORES, QueryConfig
+from ..config import SCORES, QueryConfig, SequenceConfig
 from ..database import Index
 from ..errors import Error, ImageError
-from ..features import list_images
+from ..features import frames, list_images
 from ..layouts import open_database
+from ..loops import SequenceMatcher
 from .options import (
     check_database,
     dask_option,
@@ -26,7 +28,9 @@ from .render import error, hit_lines, json_line
 def register(sub, common) -> None:
     p = sub.add_parser("query", parents=[common], help="find the database images most similar to each query")
     p.add_argument("db", metavar="DB", help="database directory")
-    p.add_argument("images", nargs="+", metavar="IMAGES", help="query images")
+    p.add_argument("images", nargs="+", metavar="IMAGES",
+                   help="query images; with --sequence one query traversal: a folder of frames (sorted by "
+                        "name), @listfile or video")
     option(p, "--top", QueryConfig, "top", "results per query", metavar="K")
     p.add_argument("--json", action="store_true", help="one JSON object per query and line")
     option(p, "--score", QueryConfig, "score", "score; none: the database's", choices=SCORES)
@@ -38,13 +42,20 @@ def register(sub, common) -> None:
     verify_options(p)
     views_option(p)
     dask_option(p, "score on shards each opened once on a worker (verification where the keypoints are)")
+    option(p, "--sequence", SequenceConfig, "length", "answer each frame of a query traversal from its "
+           "latest N frames against the database as the reference traversal, in id order "
+           "(docs/sequences.md)",
+           default=None, default_text="off: each image alone", metavar="N")
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     check_database(args.db)
-    paths = list_images(args.images)
-    if not paths:
+    if args.sequence and len(args.images) != 1:
+        raise Error(f"--sequence takes one query traversal (a folder, @listfile or video), not "
+                    f"{len(args.images)} arguments")
+    paths = [] if args.sequence else list_images(args.images)
+    if not paths and not args.sequence:
         raise Error(f"{' '.join(args.images)}: no image files found")
     config = QueryConfig(top=args.top, score=args.score, stop_words=args.stop_words, min_score=args.min_score,
                          verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args),
@@ -53,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
         db = stack.enter_context(open_database(args.db, dask=args.dask))
         if len(db) == 0:
             raise Error(f"{args.db}: the database holds no images; add some first")
+        if args.sequence:
+            return sequence_answers(db, args.images[0], SequenceConfig(length=args.sequence), config, args)
         return _answer(db, paths, config, args)
 
 
@@ -75,6 +88,32 @@ def _answer(db: Index, paths: list[str], config: QueryConfig, args: argparse.Nam
         if not hits:
             args.out.warning(f"{path}: no match ({_why_none(args)})")
     return 1 if failed or not answered else 0
+
+
+def sequence_answers(db: Index, source: str, config: SequenceConfig, query: QueryConfig,
+                     args: argparse.Namespace) -> int:
+    """Each frame of ``source`` answered by a :class:`SequenceMatcher`: a JSON line (or a text
+    line) a frame, as it comes."""
+    matcher = SequenceMatcher(db, config, query)
+    answered = 0
+    for fr in frames(source, 1):
+        if isinstance(fr.image, ImageError):
+            a = matcher.gap(str(fr.image))
+        else:  # files as query reads them, video frames as decoded
+            a = matcher.process(fr.name if Path(fr.name).is_file() else fr.image)
+        answered += a.match is not None
+        if a.reason:
+            args.out.warning(f"{fr.name}: {a.reason}")
+        if args.json:
+            json_line(a.to_json(fr.name))
+        elif a.match is not None:
+            s = a.single
+            single = "none" if s is None else f"{s.path} ({s.score:.4f})"
+            print(f"{a.frame}\t{fr.name}\t{a.path}\tscore {a.score:.3f}\tspeed {a.speed:+.2f}"
+                  f"\t{a.frames} frames\tsingle {single}")
+    if not answered:
+        args.out.warning(f"{source}: no frame could be answered")
+    return 0 if answered else 1
 
 
 def _why_none(args: argparse.Namespace) -> str:

@@ -13,7 +13,7 @@ from ..config import AddConfig, IndexConfig, QueryConfig, default, updated
 from ..errors import FormatError, ParameterError, describe
 from ..features import Features
 from ..index import top_k
-from ..search import Hit, search
+from ..search import Hit, Trace, search
 from ..storage import Store
 from ..storage.store import VOCABULARY, Exists, kind_of
 from ..vocab import Vocabulary
@@ -105,7 +105,8 @@ class Database(VocabularyUpdate):
     # ------------------------------------------------------------------ querying
 
     def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
-              timings: dict[str, float] | None = None, **changes) -> builtins.list[Hit]:
+              timings: dict[str, float] | None = None, trace: Trace | None = None,
+              **changes) -> builtins.list[Hit]:
         """The ``top`` most similar database images, best first (:class:`QueryConfig`; keyword
         ``changes`` such as ``top=5, verify=True`` are applied to it), through the stages of
         :mod:`vocabtree.search.pipeline`: the bag-of-words shortlist; with float descriptors the
@@ -114,14 +115,15 @@ class Database(VocabularyUpdate):
         geometrically and re-ranked (verified first, by inliers, then the other tried ones by
         score and spatial consensus, then the rest), each tried hit carrying its
         ``verification``; with ``expand`` average query expansion. ``timings``, when given,
-        receives the milliseconds of each stage (extract, quantize, score, embed, verify, expand).
+        receives the milliseconds of each stage (extract, quantize, score, embed, verify, expand);
+        ``trace``, the query's word ids and its shortlist's scores (:class:`~vocabtree.search.Trace`).
         """
         config = updated(config, QueryConfig, changes)
         try:
-            return search(self, image, config, timings)
+            return search(self, image, config, timings, trace)
         except VocabularyMoved:  # an update committed during this query: answer from it
             self.refresh()
-            return search(self, image, config, timings)
+            return search(self, image, config, timings, trace)
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None,
                     **changes) -> builtins.list[Hit]:

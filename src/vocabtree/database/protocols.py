@@ -21,7 +21,7 @@ import numpy as np
 from ..config import AddConfig, IndexConfig, QueryConfig, TreeConfig, VerifyConfig
 from ..features import Features
 from ..features.decode import ImageSources
-from ..search import Hit, Searchable
+from ..search import Hit, Searchable, Trace
 from ..verify import Side
 from ..vocab import Vocabulary
 from .writes import AddReport, BatchItem
@@ -98,7 +98,8 @@ class Index(Shard, Protocol):
     def n_shards(self) -> int: ...
 
     def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
-              timings: dict[str, float] | None = None, **changes) -> builtins.list[Hit]: ...
+              timings: dict[str, float] | None = None, trace: Trace | None = None,
+              **changes) -> builtins.list[Hit]: ...
 
     def add(self, images: ImageSources, config: AddConfig | None = None, *,
             show_progress: bool | None = None, extract: Callable | None = None, **changes) -> AddReport: ...

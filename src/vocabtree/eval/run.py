@@ -131,7 +131,7 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
         "skipped": [r for _, r in report.skipped] + answers.failed,
         "versions": versions(),
     }
-    if answers.sequence:
+    if answers.sequence and settings.sequence is not None:
         out["sequence"] = sequence_figures(protocol, answers.sequence, settings.sequence)
     if answers.corners:
         out["corner_error"] = dict(sorted(answers.corners.items()))

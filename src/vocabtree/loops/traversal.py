@@ -36,9 +36,9 @@ from ..config import QueryConfig, SequenceConfig
 from ..database import Hit, Index
 from ..errors import Error, ParameterError
 from ..features import Features, extract_gray
+from ..search import Trace
 from ..search.pipeline import query_features
 from ..verify import Verification
-from ..vocab.embedding import blend
 
 
 @dataclass(repr=False)
@@ -110,6 +110,7 @@ class SequenceMatcher:
         if len(self.paths) != len(ids):
             missing = sorted(set(ids) - set(self.paths))[:5]
             raise ParameterError(f"reference ids not in the database: {missing}")
+        self._slot = {int(i): k for k, i in enumerate(ids)}
         self._speeds = np.asarray(self.config.speeds, np.float64)
         self._history: deque[np.ndarray] = deque(maxlen=self.config.length)
         self._frame = 0
@@ -117,40 +118,49 @@ class SequenceMatcher:
     def process(self, image: str | os.PathLike | bytes | np.ndarray | Features) -> SequenceAnswer:
         """The answer for the next query frame (a path, encoded bytes, a gray frame or features)."""
         t0 = time.perf_counter()
-        frame = self._frame
-        self._frame += 1
         try:
             feats = self._features(image)
         except Error as e:
-            self._history.appendleft(np.zeros(len(self.ids)))
-            return SequenceAnswer(frame, None, None, None, None, len(self._history), None, [],
-                                  (time.perf_counter() - t0) * 1e3, f"skipped: {e}")
-        hits = self.index.query(feats, self.query)
-        words = self.index.vocabulary.quantize(feats.descriptors, self.index.config.beam)
-        self._history.appendleft(self._zscores(feats, words))
-        return self._decide(frame, feats, words, hits, t0)
+            return self.gap(str(e), t0)
+        frame = self._frame
+        self._frame += 1
+        trace = Trace()
+        hits = self.index.query(feats, self.query, trace=trace)
+        assert trace.words is not None and trace.shortlist is not None
+        self._history.appendleft(self._zscores(trace.words, trace.shortlist))
+        return self._decide(frame, feats, trace.words, hits, t0)
+
+    def gap(self, reason: str, t0: float | None = None) -> SequenceAnswer:
+        """A frame that cannot be read (or has no features): no evidence for any place, no answer;
+        the frame still counts, so the paths of the frames after it keep their speed."""
+        self._history.appendleft(np.zeros(len(self.ids)))
+        frame = self._frame
+        self._frame += 1
+        ms = 0.0 if t0 is None else (time.perf_counter() - t0) * 1e3
+        return SequenceAnswer(frame, None, None, None, None, len(self._history), None, [], ms,
+                              f"skipped: {reason}")
 
     def _features(self, image: str | os.PathLike | bytes | np.ndarray | Features) -> Features:
         if isinstance(image, np.ndarray):
-            return extract_gray(image, self.index.vocabulary.feature, f"frame {self._frame - 1}")
+            return extract_gray(image, self.index.vocabulary.feature, f"frame {self._frame}")
         return query_features(self.index.vocabulary, image, self.query)
 
-    def _zscores(self, feats: Features, words: np.ndarray) -> np.ndarray:
-        """The frame's scores against the reference, blended with the embedding as a query's
-        shortlist is, z-scored over the reference."""
+    def _zscores(self, words: np.ndarray, shortlist: dict[int, float]) -> np.ndarray:
+        """The frame's scores against the reference as its query ranked them (its shortlist's after
+        the embedding, the others' as the embedding stage scores them), z-scored over the reference."""
         row = self.index.scores(words, score=self.query.score)[self.ids].astype(np.float64)
         row[~np.isfinite(row)] = 0.0  # removed since the matcher was made
-        voc = self.index.vocabulary
-        if self.query.embed_top and voc.embedding is not None:
+        if self.query.embed_top and self.index.vocabulary.embedding is not None:
             w = self.query.embed_weight
-            top = np.argsort(-row, kind="stable")[: self.query.embed_top]
-            sig = voc.embedding.signatures(feats.descriptors, words)
-            scores = {int(self.ids[i]): float(row[i]) for i in top}
-            mixed = blend(self.index.embedding_scores(sig, list(scores)), scores, w)
-            row *= w / (1.0 + w)
-            row[top] = [mixed[int(self.ids[i])] for i in top]
+            row *= w / (1.0 + w)  # what the embedding stage gives the images it did not score
+        for i, k in self._slots(shortlist):
+            row[k] = shortlist[i]
         spread = row.std()
         return (row - row.mean()) / spread if spread > 0 else np.zeros_like(row)
+
+    def _slots(self, shortlist: dict[int, float]) -> list[tuple[int, int]]:
+        """(image id, reference position) of the shortlisted images in the reference."""
+        return [(i, self._slot[i]) for i in shortlist if i in self._slot]
 
     def _decide(self, frame: int, feats: Features, words: np.ndarray, hits: list[Hit],
                 t0: float) -> SequenceAnswer:
@@ -163,7 +173,8 @@ class SequenceMatcher:
         away = np.ones(len(evidence), bool)
         away[max(best - cfg.window, 0): best + cfg.window + 1] = False
         score = float(evidence[best] - (evidence[away].max() if away.any() else 0.0))
-        speed = float(self._speeds[int(np.argmax(paths[:, best]))])
+        # one frame has no speed
+        speed = float(self._speeds[int(np.argmax(paths[:, best]))]) if len(self._history) > 1 else None
         ref = int(self.ids[match])
         verification = self._verified(feats, words, ref, hits) if self.query.verify else None
         ms = (time.perf_counter() - t0) * 1e3

@@ -83,11 +83,21 @@ def plan(index: Searchable, config: QueryConfig) -> _Plan:
     return _Plan(config, embedded, shortlist, replace(config, min_score=None) if embedded else config)
 
 
+@dataclass
+class Trace:
+    """What a query computed on its way, for a caller that builds on it (a sequence matcher):
+    the query's word ids, and the score of every shortlisted image id after the embedding stage
+    (the bag-of-words score when there is none)."""
+
+    words: np.ndarray | None = None
+    shortlist: dict[int, float] | None = None
+
+
 def search(index: Searchable, image: str | os.PathLike | bytes | Features, config: QueryConfig,
-           timings: dict[str, float] | None = None) -> list[Hit]:
+           timings: dict[str, float] | None = None, trace: Trace | None = None) -> list[Hit]:
     """The ``config.top`` best images of ``index`` for ``image``, through every stage ``config``
     asks for; ``timings`` (when given) receives each stage's milliseconds (extract, quantize,
-    score, embed, verify, expand)."""
+    score, embed, verify, expand), ``trace`` what the query computed (:class:`Trace`)."""
     clock = Stages(timings)
     feats = query_features(index.vocabulary, image, config)
     if not isinstance(image, Features):
@@ -102,6 +112,8 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
     hits, ranks = embedding(index, sig, hits, p)
     if p.embedded:
         clock.done("embed")
+    if trace is not None:
+        trace.words, trace.shortlist = words, ranks
     if not config.verify:
         return hits[: config.top]
     results = verification(index, feats, words, [h.id for h in hits[: config.verify_top]], config)

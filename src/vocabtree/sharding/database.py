@@ -29,7 +29,7 @@ import numpy as np
 from ..config import INT64_MAX, IndexConfig, QueryConfig, VerifyConfig, updated
 from ..database import Database, Hit
 from ..features import Features
-from ..search import search
+from ..search import Trace, search
 from ..storage.manifest import read_manifest, shard_name
 from ..storage.store import disk_usage
 from ..verify import Side, Verification
@@ -194,14 +194,15 @@ class ShardedDatabase(ShardedWrites):
         return {int(i): out[int(i)] for i in ids}
 
     def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
-              timings: dict[str, float] | None = None, **changes) -> builtins.list[Hit]:
+              timings: dict[str, float] | None = None, trace: Trace | None = None,
+              **changes) -> builtins.list[Hit]:
         """As :meth:`Database.query` (:mod:`vocabtree.search.pipeline`), over the shards; a query
         that a layout change (a vocabulary update) overtook is answered again from the new shards."""
         config = updated(config, QueryConfig, changes)
         try:
-            return search(self, image, config, timings)
+            return search(self, image, config, timings, trace)
         except Exception:
             if not self._layout_changed():
                 raise
             self._reopen()
-            return search(self, image, config, timings)
+            return search(self, image, config, timings, trace)
