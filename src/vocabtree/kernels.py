@@ -1098,3 +1098,71 @@ def sequence_paths(history, speeds):
                     total += history[k, i]
             out[a, j] = total / n
     return out
+
+
+@nb.njit(cache=True, fastmath=True)
+def _margin_shifted(rq, i, off, j, c):
+    """The margin distance (:func:`_margin_distance`) of a rotated descriptor ``rq[i]`` to code
+    ``c[j]``, its margins taken around the code's own node centre ``off[j]`` (rotated)."""
+    s = np.float32(0.0)
+    for w in range(c.shape[1]):
+        word = c[j, w]
+        for b in range(64):
+            v = rq[i, w * 64 + b] - off[j, w * 64 + b]
+            if (v > 0) != (((word >> np.uint64(b)) & np.uint64(1)) == np.uint64(1)):
+                s += abs(v)
+    return s
+
+
+@nb.njit(cache=True)
+def guided_match(proj, dxy, by_x, radius, qd, qnode, dd, dnode, same_node, ratio, rq, off, shifted):
+    """Matches guided by a model: query feature ``i`` (``proj[i]``, its position mapped into the
+    candidate; NaN: none) is paired with the nearest by descriptor (:func:`dist`; with ``shifted``
+    :func:`_margin_shifted` of the rotated ``rq`` to the codes ``dd`` around their centres ``off``)
+    of the candidate's features within ``radius`` of it (``dxy``; ``by_x`` orders them by x), of
+    its own node when ``same_node``, if that is closer than ``ratio`` times the second nearest
+    there (a lone one passes); each candidate feature keeps its nearest such query feature.
+    Returns query and candidate feature indices, in query order."""
+    nq, nd = proj.shape[0], by_x.shape[0]
+    xs = np.empty(nd)
+    for t in range(nd):
+        xs[t] = dxy[by_x[t], 0]
+    r2 = radius * radius
+    pick = np.full(nq, -1, np.int64)
+    pick_d = np.full(nq, np.inf, np.float32)
+    for i in range(nq):
+        px, py = proj[i, 0], proj[i, 1]
+        if not (np.isfinite(px) and np.isfinite(py)):
+            continue
+        lo = np.searchsorted(xs, px - radius)
+        best, second, arg = np.float32(np.inf), np.float32(np.inf), -1
+        t = lo
+        while t < nd and xs[t] <= px + radius:
+            j = by_x[t]
+            t += 1
+            dx, dy = dxy[j, 0] - px, dxy[j, 1] - py
+            if dx * dx + dy * dy > r2 or (same_node and qnode[i] != dnode[j]):
+                continue
+            e = _margin_shifted(rq, i, off, j, dd) if shifted else np.float32(dist(qd, i, dd, j))
+            if e < best:
+                second, best, arg = best, e, j
+            elif e < second:
+                second = e
+        if arg >= 0 and (not np.isfinite(second) or best < ratio * second):
+            pick[i], pick_d[i] = arg, best
+    owner = np.full(dxy.shape[0], -1, np.int64)
+    for i in range(nq):
+        j = pick[i]
+        if j >= 0 and (owner[j] < 0 or pick_d[i] < pick_d[owner[j]]):
+            owner[j] = i
+    n = 0
+    for i in range(nq):
+        if pick[i] >= 0 and owner[pick[i]] == i:
+            n += 1
+    qi, di = np.empty(n, np.int64), np.empty(n, np.int64)
+    n = 0
+    for i in range(nq):
+        if pick[i] >= 0 and owner[pick[i]] == i:
+            qi[n], di[n] = i, pick[i]
+            n += 1
+    return qi, di

@@ -182,6 +182,9 @@ class VerifyConfig:
     min_consensus: matches the best hypothesis must gather, else the pair is rejected unfitted.
     contrast, contrast_cap: a verified candidate needs ``contrast`` times the lower quartile of
     the inliers of the query's candidates, at most ``contrast_cap`` (0: no such rule).
+    guided_radius: once a homography is accepted, every query feature is matched to the
+    candidate's features within this many detection pixels of its projection (ratio test among
+    them) and the model refitted on that consensus (0: off; docs/verification.md).
     """
 
     ratio: float = rule(0.9, 0, 1)
@@ -201,6 +204,7 @@ class VerifyConfig:
     min_consensus: int = rule(6, 1, 1_000_000)
     contrast: float = rule(2.0, 0)
     contrast_cap: int = rule(30, 0, 1_000_000)
+    guided_radius: float = rule(2.0, 0)
 
     def __post_init__(self) -> None:
         checked_fields(self)

@@ -150,8 +150,10 @@ class StoredFeatures(Catalogue):
         d = features.descriptors
         if self.compact and voc.codes is not None:
             # the query's margins against the stored codes (its own codes when only those are given)
-            side = d if d.dtype == np.uint64 else voc.codes.margins(d, words)
-            q = Side(features.xy, side, voc.codes.nodes(words), scale, features.size, features.angle)
+            rotated = None if d.dtype == np.uint64 else voc.codes.rotated(d)
+            side = d if rotated is None else voc.codes.margins(d, words, rotated)
+            q = Side(features.xy, side, voc.codes.nodes(words), scale, features.size, features.angle,
+                     rotated, voc.codes.centres)
         else:
             q = Side(features.xy, extractor(voc.feature.kind).storable(d),
                      voc.nodes_at(words, cfg.match_levels), scale, features.size, features.angle)

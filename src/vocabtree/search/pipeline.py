@@ -172,8 +172,11 @@ def verification(index: Searchable, feats: Features, words: np.ndarray, ids: lis
 def through_views(index: Searchable, views: Sequence[View], results: dict[int, Verification],
                   cfg: VerifyConfig) -> dict[int, Verification]:
     """The candidates the query itself did not verify, verified against each affine view in turn
-    until verified; each keeps its best outcome (:func:`~vocabtree.verify.views.better`)."""
+    until verified; each keeps its best outcome (:func:`~vocabtree.verify.views.better`). Without
+    guided matching: a view's keypoints, squeezed along one axis, guide it to looser matches that
+    moved graf img5's corners (1.59 -> 1.84 px; docs/verification.md)."""
     out = dict(results)
+    cfg = replace(cfg, guided_radius=0.0)
     for k, view in enumerate(views, 1):
         todo = [i for i, v in out.items() if not v.verified]
         if not todo:

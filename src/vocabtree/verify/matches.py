@@ -3,12 +3,14 @@ Lowe's ratio test, compared only within the same tree node."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
 from .. import kernels
+from .geometry import to_work
 
 
 @dataclass(frozen=True, repr=False)
@@ -25,6 +27,10 @@ class Side:
     scale: float
     size: np.ndarray
     angle: np.ndarray
+    #: a compact store's query: its descriptors rotated, and the rotated centre of any matching
+    #: node (so that guided matching compares it with codes of every node)
+    rotated: np.ndarray | None = None
+    centres: Callable[[np.ndarray], np.ndarray] | None = None
 
     def __repr__(self) -> str:
         return f"Side({len(self.xy)} features, scale {self.scale:g})"
@@ -42,14 +48,39 @@ class Side:
         return np.ascontiguousarray(self.descriptors, dtype=np.float32)
 
 
-def tentative_matches(q: Side, d: Side, ratio: float, binary: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (query, candidate) of mutual nearest neighbours within shared nodes (``binary``:
-    Hamming distance, else Euclidean; a query's float margins against match codes: the margin
-    distance, :func:`vocabtree.kernels.dist`)."""
+def metric(q: Side, d: Side, ratio: float, binary: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """The ratio and the two descriptor arrays the match kernels compare (``binary``: Hamming
+    distance, else Euclidean, whose squared distance takes the ratio squared; a query's float
+    margins against match codes: the margin distance, :func:`vocabtree.kernels.dist`)."""
     if d.descriptors.dtype == np.uint64 and q.descriptors.dtype != np.uint64:  # linear, as Hamming
-        r, qd, dd = ratio, q.float_descriptors, d.descriptors
-    elif binary:  # Hamming distance
-        r, qd, dd = ratio, q.descriptors, d.descriptors
-    else:  # squared distance: the ratio squared
-        r, qd, dd = ratio * ratio, q.float_descriptors, d.float_descriptors
+        return ratio, q.float_descriptors, d.descriptors
+    if binary:
+        return ratio, q.descriptors, d.descriptors
+    return ratio * ratio, q.float_descriptors, d.float_descriptors
+
+
+def tentative_matches(q: Side, d: Side, ratio: float, binary: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (query, candidate) of mutual nearest neighbours within shared nodes (:func:`metric`)."""
+    r, qd, dd = metric(q, d, ratio, binary)
     return kernels.match(qd, *q.by_node, dd, *d.by_node, np.float32(r))
+
+
+def guided_matches(q: Side, d: Side, proj: np.ndarray, radius: float, ratio: float,
+                   binary: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (query, candidate) of the matches a model guides: each query feature's nearest
+    candidate feature, by descriptor, within ``radius`` of its projection ``proj`` (candidate
+    pixels at detection resolution, :func:`~.geometry.to_work`), passing the ratio test against
+    the others there, whatever node they are in (codes: the query's rotated descriptor around each
+    code's own node centre; a query given as codes only compares within its nodes)."""
+    r, qd, dd = metric(q, d, ratio, binary)
+    dxy = to_work(d.xy, d.scale).astype(np.float64)
+    by_x = np.argsort(dxy[:, 0], kind="stable")
+    codes = dd.dtype == np.uint64 and qd.dtype != np.uint64
+    shifted = codes and q.rotated is not None and q.centres is not None
+    none = np.zeros((1, 1), np.float32)
+    rq = q.rotated if shifted and q.rotated is not None else none
+    off = q.centres(d.nodes) if shifted and q.centres is not None else none
+    return kernels.guided_match(np.ascontiguousarray(proj, np.float64), dxy, by_x, float(radius), qd,
+                                q.nodes, dd, d.nodes, codes and not shifted, np.float32(r),
+                                np.ascontiguousarray(rq, np.float32), np.ascontiguousarray(off, np.float32),
+                                shifted)

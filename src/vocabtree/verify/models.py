@@ -33,7 +33,7 @@ from .. import kernels
 from ..config import VerifyConfig
 from . import shape
 from .geometry import sampson_sq, to_detection, to_work
-from .matches import Side, tentative_matches
+from .matches import Side, guided_matches, tentative_matches
 
 
 @dataclass(frozen=True, repr=False)
@@ -44,7 +44,8 @@ class Verification:
     matches when no feature shape is known), the spatial evidence of an unverified candidate;
     ``view``: 0 when the query itself was matched, k when its k-th affine view was
     (:mod:`vocabtree.verify.views`), whose features ``pairs[:, 0]`` then index; ``query_xy``:
-    the inliers' query points in the query's pixels (:meth:`query_points`)."""
+    the inliers' query points in the query's pixels (:meth:`query_points`); ``support``: with
+    guided matching, the inliers among the tentative matches, before it (:attr:`evidence`)."""
 
     verified: bool
     inliers: int
@@ -56,6 +57,14 @@ class Verification:
     consensus: int = 0
     view: int = 0
     query_xy: np.ndarray | None = None
+    support: int | None = None
+
+    @property
+    def evidence(self) -> int:
+        """What re-ranking compares: the inliers among the tentative matches. Guided matching adds
+        inliers in proportion to an image's texture, not to how sure the match is: ranked by its
+        count, the corridor's look-alike places overtook the right ones (recall@1 0.685 -> 0.586)."""
+        return self.inliers if self.support is None else self.support
 
     def query_points(self, xy: np.ndarray) -> np.ndarray:
         """The inliers' points in the query (``xy``: the query's own feature coordinates)."""
@@ -106,9 +115,82 @@ def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, s: shape.Sha
     return h, e2, agree
 
 
+def _guided(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: VerifyConfig,
+            binary: bool) -> tuple:
+    """Guided matching after an accepted homography ``h`` (detection pixels): every query feature
+    matched against the candidate's features within ``guided_radius`` of its projection, whatever
+    node they share at the leaves (within the codes' node in a compact store), the model refitted
+    on that larger consensus (:func:`_refine_homography`). Returns (model, inliers, squared
+    errors, query and candidate indices of the matches), the guided ones when they explain at
+    least as many matches as ``fitted``, the same tuple for the tentative matches, did."""
+    pq = to_work(q.xy, q.scale).astype(np.float64)
+    w = pq @ h[:, :2].T + h[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = w[:, :2] / w[:, 2:]
+    gq, gd = guided_matches(q, d, proj, cfg.guided_radius, cfg.ratio, binary)
+    if len(gq) <= int(fitted[1].sum()):
+        return fitted
+    p, r = to_work(q.xy[gq], q.scale), to_work(d.xy[gd], d.scale)
+    sh = shape.shapes(q.size[gq].astype(np.float64) * q.scale, q.angle[gq].astype(np.float64),
+                      d.size[gd].astype(np.float64) * d.scale, d.angle[gd].astype(np.float64))
+    m, e2, agree = _refine_homography(h, p, r, sh, limit, cfg)
+    inl = (e2 <= limit) & agree
+    if inl.sum() < fitted[1].sum():
+        return fitted
+    m = symmetric_fit(m, p[inl].astype(np.float64), r[inl].astype(np.float64))
+    e2, agree = shape.check(m, p, r, sh, cfg)
+    return m, (e2 <= limit) & agree, e2, gq, gd
+
+
+def _transfer(h: np.ndarray, p: np.ndarray) -> np.ndarray:
+    w = p @ h[:, :2].T + h[:, 2]
+    return w[:, :2] / w[:, 2:]
+
+
+def symmetric_fit(h: np.ndarray, p: np.ndarray, r: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """The homography minimising the symmetric transfer error (each match's error mapped forwards
+    in the candidate plus backwards in the query; both sides' keypoints are noisy, and a
+    forward-only fit leans towards the image of smaller scale), by Levenberg-Marquardt from ``h``
+    over its 8 free entries with a forward-difference Jacobian. Returns ``h`` when it cannot
+    improve it (fewer than 8 matches, a singular model)."""
+    if len(p) < 8:
+        return h
+    x = (h / h[2, 2]).ravel()[:8].astype(np.float64)
+
+    def residuals(x: np.ndarray) -> np.ndarray | None:
+        m = np.append(x, 1.0).reshape(3, 3)
+        if abs(np.linalg.det(m)) < 1e-12:
+            return None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.concatenate(((_transfer(m, p) - r).ravel(), (_transfer(np.linalg.inv(m), r) - p).ravel()))
+        return e if np.isfinite(e).all() else None
+
+    e, damping = residuals(x), 1e-3
+    if e is None:
+        return h
+    cost = float(e @ e)
+    for _ in range(iterations):
+        steps = 1e-6 * np.maximum(np.abs(x), 1e-3)
+        cols = [residuals(x + np.eye(8)[k] * steps[k]) for k in range(8)]
+        if any(c is None for c in cols):
+            break
+        jac = np.stack([(c - e) / steps[k] for k, c in enumerate(cols)], axis=1)
+        a, g = jac.T @ jac, jac.T @ e
+        while damping < 1e6:
+            dx = np.linalg.solve(a + damping * np.diag(np.diag(a) + 1e-12), -g)
+            new = residuals(x + dx)
+            if new is not None and float(new @ new) < cost:
+                x, e, cost, damping = x + dx, new, float(new @ new), damping / 10
+                break
+            damping *= 10
+        else:
+            break
+    return np.append(x, 1.0).reshape(3, 3)
+
+
 def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Verification:
     """Match ``q`` against ``d``, find the best single-correspondence hypothesis, fit both
-    models, choose one, decide acceptance."""
+    models, choose one, decide acceptance (then guided matching, :func:`_guided`)."""
     qi, di = tentative_matches(q, d, cfg.ratio, binary)
     none = Verification(False, 0, None, None, float("inf"), len(qi), np.zeros((0, 2), np.int64))
     if len(qi) < cfg.min_inliers:
@@ -155,6 +237,11 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         verified = n >= cfg.min_inliers
     else:
         verified = n >= cfg.min_inliers_fundamental and n >= cfg.min_share_fundamental * len(qi)
+    matches, support = len(qi), None
+    if verified and kind == "homography" and cfg.guided_radius > 0:
+        support = n
+        m, inl, e2, qi, di = _guided(q, d, m, (m, inl, e2, qi, di), limits[kind], cfg, binary)
+        n = int(inl.sum())
     aq, ad = to_detection(q.scale), to_detection(d.scale)
     if kind == "homography":
         m = np.linalg.inv(ad) @ m @ aq
@@ -163,4 +250,5 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         m = ad.T @ m @ aq
         m = m / np.linalg.norm(m)
     err = float(np.sqrt(e2[inl]).mean()) if n else float("inf")
-    return Verification(verified, n, kind, m, err, len(qi), np.stack((qi[inl], di[inl]), axis=1), consensus)
+    return Verification(verified, n, kind, m, err, matches, np.stack((qi[inl], di[inl]), axis=1), consensus,
+                        support=support)

@@ -19,9 +19,9 @@ def contrast(results: dict[int, Verification], cfg: VerifyConfig) -> dict[int, V
     ``cfg.contrast_cap`` is asked. Fewer than 4 candidates are left as they are."""
     if len(results) < 4 or cfg.contrast <= 0:
         return results
-    floor = min(cfg.contrast * float(np.percentile([v.inliers for v in results.values()], 25)),
+    floor = min(cfg.contrast * float(np.percentile([v.evidence for v in results.values()], 25)),
                 cfg.contrast_cap)
-    return {i: replace(v, verified=False) if v.verified and v.inliers < floor else v
+    return {i: replace(v, verified=False) if v.verified and v.evidence < floor else v
             for i, v in results.items()}
 
 
@@ -36,14 +36,15 @@ def spatial_score(score: float, consensus: int) -> float:
 
 
 def rerank(order: list[int], results: dict[int, Verification], scores: dict[int, float]) -> list[int]:
-    """Verified candidates first (most inliers, then smallest error); then the other tried
+    """Verified candidates first (most inliers among the tentative matches,
+    :attr:`~.models.Verification.evidence`, then smallest error); then the other tried
     candidates by :func:`spatial_score` (``scores``: the tried candidates' scores; one without
     a score ranks last among them); then the untried rest in ``order``. Philbin et al. (2007)
     re-rank by the inlier count alone; keeping the score as a factor ranks look-alike places,
     which reach similar counts, better (corridor recall@1 0.66 against 0.55 by the count,
     docs/tuning.md)."""
     verified = [i for i in results if results[i].verified]
-    verified.sort(key=lambda i: (-results[i].inliers, results[i].error))
+    verified.sort(key=lambda i: (-results[i].evidence, results[i].error))
     tried = [i for i in results if not results[i].verified]
     tried.sort(key=lambda i: -spatial_score(scores[i], results[i].consensus) if i in scores
                else float("inf"))

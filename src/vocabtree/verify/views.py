@@ -30,4 +30,4 @@ def through_view(v: Verification, view: View, k: int) -> Verification:
 def better(a: Verification, b: Verification) -> bool:
     """Whether ``a`` is the better outcome: verified before not, then more inliers, then the
     wider consensus."""
-    return (a.verified, a.inliers, a.consensus) > (b.verified, b.inliers, b.consensus)
+    return (a.verified, a.evidence, a.consensus) > (b.verified, b.evidence, b.consensus)
