@@ -11,7 +11,8 @@
   frames driven 9 times, each lap shifted by a few pixels and brightened a little, as
   benchmarks/loops.py builds its long sequence), the 111 query frames in order; per frame, on the
   same features, interleaved: the single-image query (``Database.query``, defaults) and
-  ``SequenceMatcher.process`` (which runs that query too); the sequence step is the difference.
+  ``SequenceMatcher.process`` (which runs that query too); the sequence step is the difference
+  (it includes verifying a match the single query did not try); again without verification.
   Medians and p95 in ms.
 """
 
@@ -69,8 +70,16 @@ def cost(c: Path, n_reference: int) -> dict:
                            show_progress=False)
     db = Database.memory(voc)
     db.add_features(reference, [f"lap{i // len(refs)}/{i % len(refs)}" for i in range(len(reference))])
-    query = QueryConfig()
     feats = [extract_gray(decode(Path(p).read_bytes(), p), feature) for p in queries]
+    out: dict = {"reference_frames": len(reference), "query_frames": len(feats)}
+    for verify in (True, False):
+        out["verified" if verify else "without_verification"] = timed(db, feats, QueryConfig(verify=verify))
+    return out
+
+
+def timed(db: Database, feats: list, query: QueryConfig) -> dict:
+    """Per frame, interleaved: the single-image query, and the matcher's process (that query and
+    the sequence step: scores against the reference, paths, evidence, the match's verification)."""
     matcher = SequenceMatcher(db, SequenceConfig(), query)
     matcher.process(feats[0])  # compiled and warm
     matcher = SequenceMatcher(db, SequenceConfig(), query)
@@ -82,13 +91,12 @@ def cost(c: Path, n_reference: int) -> dict:
         t = time.perf_counter()
         matcher.process(f)
         whole.append((time.perf_counter() - t) * 1e3)
-    step = np.subtract(whole, single)
 
     def stats(x) -> dict:
         return {"median": round(float(np.median(x)), 2), "p95": round(float(np.percentile(x, 95)), 2)}
 
-    return {"reference_frames": len(reference), "query_frames": len(feats), "single_query_ms": stats(single),
-            "sequence_process_ms": stats(whole), "sequence_step_ms": stats(step)}
+    return {"single_query_ms": stats(single), "sequence_process_ms": stats(whole),
+            "sequence_step_ms": stats(np.subtract(whole, single))}
 
 
 def main() -> None:

@@ -474,3 +474,68 @@ def sequence_paths(history: np.ndarray, speeds: np.ndarray) -> np.ndarray:
             ok = (i >= 0) & (i < r)
             out[a, ok] += history[k, i[ok]]
     return out / n
+
+
+def guided_match(proj, dxy, radius, dist, same, ratio):
+    """kernels.guided_match by dense arrays: ``dist`` (nq, nd) the descriptor distances, ``same``
+    (nq, nd) whether a pair may match (its nodes); each query feature's nearest candidate within
+    ``radius`` of its projection passing the ratio test (a lone one passes), each candidate kept
+    by its nearest such query feature."""
+    near = ((dxy[None, :, :] - proj[:, None, :]) ** 2).sum(axis=2) <= radius * radius
+    d = np.where(near & same & np.isfinite(proj).all(axis=1)[:, None], dist, np.inf).astype(np.float32)
+    pick = np.full(len(proj), -1)
+    best = np.full(len(proj), np.inf, np.float32)
+    for i in range(len(proj)):
+        row = d[i]
+        if not np.isfinite(row).any():
+            continue
+        j = int(np.argmin(row))
+        second = np.partition(row, 1)[1] if len(row) > 1 else np.inf
+        if not np.isfinite(second) or row[j] < ratio * second:
+            pick[i], best[i] = j, row[j]
+    keep = [i for i in range(len(proj)) if pick[i] >= 0
+            and i == min((k for k in range(len(proj)) if pick[k] == pick[i]), key=lambda k: (best[k], k))]
+    return np.array(keep, np.int64), pick[keep].astype(np.int64)
+
+
+def _transfer(h: np.ndarray, p: np.ndarray) -> np.ndarray:
+    w = p @ h[:, :2].T + h[:, 2]
+    return w[:, :2] / w[:, 2:]
+
+
+def symmetric_fit(h: np.ndarray, p: np.ndarray, r: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """kernels.symmetric_fit: Levenberg-Marquardt on the symmetric transfer error from ``h`` over
+    its 8 free entries, forward-difference Jacobian, the same steps and damping."""
+    if len(p) < 8:
+        return h
+    x = (h / h[2, 2]).ravel()[:8].astype(np.float64)
+
+    def residuals(x: np.ndarray) -> np.ndarray | None:
+        m = np.append(x, 1.0).reshape(3, 3)
+        if abs(np.linalg.det(m)) < 1e-12:
+            return None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.concatenate(((_transfer(m, p) - r).ravel(), (_transfer(np.linalg.inv(m), r) - p).ravel()))
+        return e if np.isfinite(e).all() else None
+
+    e, damping = residuals(x), 1e-3
+    if e is None:
+        return h
+    cost = float(e @ e)
+    for _ in range(iterations):
+        steps = 1e-6 * np.maximum(np.abs(x), 1e-3)
+        cols = [residuals(x + np.eye(8)[k] * steps[k]) for k in range(8)]
+        if any(c is None for c in cols):
+            break
+        jac = np.stack([(c - e) / steps[k] for k, c in enumerate(cols)], axis=1)
+        a, g = jac.T @ jac, jac.T @ e
+        while damping < 1e6:
+            dx = np.linalg.solve(a + damping * np.diag(np.diag(a) + 1e-12), -g)
+            new = residuals(x + dx)
+            if new is not None and float(new @ new) < cost:
+                x, e, cost, damping = x + dx, new, float(new @ new), damping / 10
+                break
+            damping *= 10
+        else:
+            break
+    return np.append(x, 1.0).reshape(3, 3)

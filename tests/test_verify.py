@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
+import cv2
 import numpy as np
 import pytest
 import reference
@@ -11,6 +14,7 @@ from vocabtree.errors import ParameterError
 from vocabtree.eval import corner_error
 from vocabtree.features import extractor
 from vocabtree.verify import Side, Verification, VerifyConfig, contrast, rerank, verify_pair
+from vocabtree.verify.models import symmetric_fit
 from vocabtree.verify.rerank import spatial_score
 
 
@@ -312,3 +316,86 @@ def test_storable_descriptors():
 def test_bad_config(kw):
     with pytest.raises(ParameterError):
         VerifyConfig(**kw)
+
+
+@pytest.mark.parametrize("shifted", [False, True])
+def test_guided_match_kernel_matches_reference(shifted):
+    rng = np.random.default_rng(5)
+    nq, nd = 80, 90
+    proj = rng.random((nq, 2)) * 60
+    proj[3] = np.nan  # a point the model sends to infinity
+    dxy = rng.random((nd, 2)) * 60
+    qnode, dnode = rng.integers(0, 3, nq).astype(np.int32), rng.integers(0, 3, nd).astype(np.int32)
+    by_x = np.argsort(dxy[:, 0], kind="stable")
+    none = np.zeros((1, 1), np.float32)
+    if shifted:  # rotated query descriptors against codes around their own node centres
+        rq = rng.standard_normal((nq, 128)).astype(np.float32)
+        off = rng.standard_normal((nd, 128)).astype(np.float32) * 0.3
+        codes = reference_codes(rng.standard_normal((nd, 128)) > 0)
+        qd, dd = rq, codes
+        dist = np.stack([reference.margin_distances(rq - off[j], codes[j:j + 1])[:, 0] for j in range(nd)], 1)
+        same = np.ones((nq, nd), bool)
+        got = kernels.guided_match(proj, dxy, by_x, 8.0, qd, qnode, dd, dnode, False, np.float32(0.8),
+                                   rq, off, np.arange(nd), True)
+    else:
+        qd, dd = _descriptors(rng, nq), _descriptors(rng, nd)
+        dist = reference.distances(qd, dd)
+        same = qnode[:, None] == dnode[None, :]
+        got = kernels.guided_match(proj, dxy, by_x, 8.0, qd, qnode, dd, dnode, True, np.float32(0.64),
+                                   none, none, np.zeros(nd, np.int64), False)
+    want = reference.guided_match(proj, dxy, 8.0, dist, same, 0.8 if shifted else 0.64)
+    assert len(want[0]) >= 8
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+
+
+def reference_codes(bits: np.ndarray) -> np.ndarray:
+    return np.packbits(bits, axis=1, bitorder="little").view("<u8").astype(np.uint64)
+
+
+def test_symmetric_fit_kernel_matches_reference():
+    rng = np.random.default_rng(8)
+    for n in (8, 50, 300):
+        xy = rng.random((n, 2)) * [600, 440] + 20
+        r = _apply(TRUE_H, xy) + rng.normal(0, 1.0, (n, 2))
+        start = TRUE_H + np.diag([0.02, -0.01, 0])
+        np.testing.assert_allclose(kernels.symmetric_fit(start, xy, r, 10),
+                                   reference.symmetric_fit(start, xy, r), rtol=1e-6, atol=1e-9)
+
+
+def test_symmetric_fit_recovers_the_homography_from_both_sides_noise():
+    rng = np.random.default_rng(2)
+    xy = rng.random((200, 2)) * [600, 440] + 20
+    r = _apply(TRUE_H, xy)
+    exact = symmetric_fit(np.eye(3), xy, r)
+    assert corner_error(exact, TRUE_H, 640, 480) < 1e-4
+    noisy_p, noisy_r = xy + rng.normal(0, 0.5, xy.shape), r + rng.normal(0, 0.5, r.shape)
+    start = TRUE_H + np.diag([0.01, -0.01, 0])
+    fitted = symmetric_fit(start, noisy_p, noisy_r)
+    forward = cv2.findHomography(noisy_p, noisy_r, 0)[0]
+    assert corner_error(fitted, TRUE_H, 640, 480) < min(0.5, corner_error(forward, TRUE_H, 640, 480) + 0.05)
+    assert symmetric_fit(start, xy[:5], r[:5]) is start  # too few matches: unchanged
+
+
+def test_guided_matching_finds_what_the_ratio_test_in_the_node_dropped():
+    rng = np.random.default_rng(4)
+    xy = rng.random((150, 2)) * [600, 440] + 20
+    q, d = _pair(rng, xy, _apply(TRUE_H, xy) + rng.normal(0, 0.3, (150, 2)), n_out=100, h=TRUE_H)
+    # look-alikes of 110 true matches elsewhere in the candidate: the ratio test within the node
+    # rejects those 110, a model knows where to look
+    twin = np.arange(40, 150)
+
+    def more(a: np.ndarray, extra: np.ndarray) -> np.ndarray:
+        return np.concatenate([a, extra.astype(a.dtype)])
+
+    far = rng.random((len(twin), 2)) * [640, 480]
+    d = replace(d, xy=more(d.xy, far), descriptors=more(d.descriptors, d.descriptors[twin]),
+                nodes=more(d.nodes, d.nodes[twin]), size=more(d.size, d.size[twin]),
+                angle=more(d.angle, d.angle[twin]))
+    plain = verify_pair(q, d, VerifyConfig(guided_radius=0))
+    guided = verify_pair(q, d, VerifyConfig())
+    assert plain.verified and guided.verified
+    assert plain.inliers < 60 and guided.inliers >= 140  # the 110 with a look-alike come back
+    assert guided.support == plain.inliers and guided.evidence == plain.inliers
+    assert plain.support is None and plain.evidence == plain.inliers
+    assert corner_error(guided.matrix, TRUE_H, 640, 480) < 0.5

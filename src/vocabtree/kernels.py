@@ -1101,24 +1101,41 @@ def sequence_paths(history, speeds):
 
 
 @nb.njit(cache=True, fastmath=True)
-def _margin_shifted(rq, i, off, j, c):
+def _margin_shifted(rq, i, off, t, c, j):
     """The margin distance (:func:`_margin_distance`) of a rotated descriptor ``rq[i]`` to code
-    ``c[j]``, its margins taken around the code's own node centre ``off[j]`` (rotated)."""
+    ``c[j]``, its margins taken around the code's own node centre ``off[t]`` (rotated)."""
     s = np.float32(0.0)
     for w in range(c.shape[1]):
         word = c[j, w]
         for b in range(64):
-            v = rq[i, w * 64 + b] - off[j, w * 64 + b]
+            v = rq[i, w * 64 + b] - off[t, w * 64 + b]
             if (v > 0) != (((word >> np.uint64(b)) & np.uint64(1)) == np.uint64(1)):
                 s += abs(v)
     return s
 
 
+def _guided_distance(qd, i, dd, j, rq, off, t, shifted):
+    """The descriptor distance guided matching compares: :func:`_margin_shifted` around centre
+    ``off[t]`` when ``shifted`` (codes ``dd``), else :func:`dist`."""
+    if shifted:
+        return _margin_shifted(rq, i, off, t, dd, j)
+    return np.float32(dist(qd, i, dd, j))
+
+
+@overload(_guided_distance, jit_options={"fastmath": True})
+def _guided_distance_for(qd, i, dd, j, rq, off, t, shifted):
+    if as_dtype(dd.dtype) == np.uint64:  # codes: around their own centres, or as :func:`dist` has it
+        return lambda qd, i, dd, j, rq, off, t, shifted: (
+            _margin_shifted(rq, i, off, t, dd, j) if shifted else np.float32(dist(qd, i, dd, j)))
+    return lambda qd, i, dd, j, rq, off, t, shifted: np.float32(dist(qd, i, dd, j))
+
+
 @nb.njit(cache=True)
-def guided_match(proj, dxy, by_x, radius, qd, qnode, dd, dnode, same_node, ratio, rq, off, shifted):
+def guided_match(proj, dxy, by_x, radius, qd, qnode, dd, dnode, same_node, ratio, rq, off, rows, shifted):
     """Matches guided by a model: query feature ``i`` (``proj[i]``, its position mapped into the
     candidate; NaN: none) is paired with the nearest by descriptor (:func:`dist`; with ``shifted``
-    :func:`_margin_shifted` of the rotated ``rq`` to the codes ``dd`` around their centres ``off``)
+    :func:`_margin_shifted` of the rotated ``rq`` to the codes ``dd``, feature ``j`` around centre
+    ``off[rows[j]]``)
     of the candidate's features within ``radius`` of it (``dxy``; ``by_x`` orders them by x), of
     its own node when ``same_node``, if that is closer than ``ratio`` times the second nearest
     there (a lone one passes); each candidate feature keeps its nearest such query feature.
@@ -1143,7 +1160,7 @@ def guided_match(proj, dxy, by_x, radius, qd, qnode, dd, dnode, same_node, ratio
             dx, dy = dxy[j, 0] - px, dxy[j, 1] - py
             if dx * dx + dy * dy > r2 or (same_node and qnode[i] != dnode[j]):
                 continue
-            e = _margin_shifted(rq, i, off, j, dd) if shifted else np.float32(dist(qd, i, dd, j))
+            e = _guided_distance(qd, i, dd, j, rq, off, rows[j], shifted)
             if e < best:
                 second, best, arg = best, e, j
             elif e < second:
@@ -1166,3 +1183,106 @@ def guided_match(proj, dxy, by_x, radius, qd, qnode, dd, dnode, same_node, ratio
             qi[n], di[n] = i, pick[i]
             n += 1
     return qi, di
+
+
+@nb.njit(cache=True, nogil=True)
+def _symmetric_cost(x, p, r, e):
+    """Residuals ``e`` (4n: forward transfer into ``r``'s image, then backward into ``p``'s) of
+    homography ``x`` (its 8 free entries, h[2, 2] = 1) and their sum of squares; inf when the
+    model is singular or sends a point to infinity."""
+    h = np.empty((3, 3))
+    for k in range(8):
+        h[k // 3, k % 3] = x[k]
+    h[2, 2] = 1.0
+    hi, ok = _inverse3(h)
+    if not ok:
+        return np.inf
+    n, total = len(p), 0.0
+    for i in range(n):
+        for (m, a, b, at) in ((h, p, r, 0), (hi, r, p, 2 * n)):
+            w = m[2, 0] * a[i, 0] + m[2, 1] * a[i, 1] + m[2, 2]
+            if abs(w) < 1e-12:
+                return np.inf
+            ex = (m[0, 0] * a[i, 0] + m[0, 1] * a[i, 1] + m[0, 2]) / w - b[i, 0]
+            ey = (m[1, 0] * a[i, 0] + m[1, 1] * a[i, 1] + m[1, 2]) / w - b[i, 1]
+            e[at + 2 * i], e[at + 2 * i + 1] = ex, ey
+            total += ex * ex + ey * ey
+    return total
+
+
+@nb.njit(cache=True, nogil=True)
+def _solve(a, b):
+    """``a x = b`` for a small square system, Gaussian elimination with partial pivoting; ok False
+    when ``a`` is singular."""
+    n = len(b)
+    m, x = a.copy(), b.copy()
+    for c in range(n):
+        piv = c + np.argmax(np.abs(m[c:, c]))
+        if abs(m[piv, c]) < 1e-300:
+            return x, False
+        for k in range(n):
+            m[c, k], m[piv, k] = m[piv, k], m[c, k]
+        x[c], x[piv] = x[piv], x[c]
+        for rr in range(c + 1, n):
+            f = m[rr, c] / m[c, c]
+            for k in range(c, n):
+                m[rr, k] -= f * m[c, k]
+            x[rr] -= f * x[c]
+    for c in range(n - 1, -1, -1):
+        s = x[c]
+        for k in range(c + 1, n):
+            s -= m[c, k] * x[k]
+        x[c] = s / m[c, c]
+    return x, True
+
+
+@nb.njit(cache=True, nogil=True)
+def symmetric_fit(h, p, r, iterations):
+    """The homography minimising the symmetric transfer error of ``p -> r`` (forward in ``r``'s
+    image plus backward in ``p``'s), by Levenberg-Marquardt from ``h`` over its 8 free entries
+    (h[2, 2] = 1) with a forward-difference Jacobian, at most ``iterations`` steps."""
+    x = np.empty(8)
+    for k in range(8):
+        x[k] = h[k // 3, k % 3] / h[2, 2]
+    n4 = 4 * len(p)
+    e, trial = np.empty(n4), np.empty(n4)
+    jac = np.empty((n4, 8))
+    cost = _symmetric_cost(x, p, r, e)
+    if not np.isfinite(cost):
+        return h / h[2, 2]
+    damping = 1e-3
+    for _ in range(iterations):
+        for k in range(8):
+            step = 1e-6 * max(abs(x[k]), 1e-3)
+            xk = x.copy()
+            xk[k] += step
+            if not np.isfinite(_symmetric_cost(xk, p, r, trial)):
+                return _homography_of(x)
+            for t in range(n4):
+                jac[t, k] = (trial[t] - e[t]) / step
+        a, g = jac.T @ jac, jac.T @ e
+        improved = False
+        while damping < 1e6:
+            lhs = a.copy()
+            for k in range(8):
+                lhs[k, k] += damping * (a[k, k] + 1e-12)
+            dx, ok = _solve(lhs, -g)
+            if ok:
+                new = _symmetric_cost(x + dx, p, r, trial)
+                if new < cost:
+                    x, cost, damping, improved = x + dx, new, damping / 10, True
+                    e[:] = trial
+                    break
+            damping *= 10
+        if not improved:
+            break
+    return _homography_of(x)
+
+
+@nb.njit(cache=True, nogil=True)
+def _homography_of(x):
+    h = np.empty((3, 3))
+    for k in range(8):
+        h[k // 3, k % 3] = x[k]
+    h[2, 2] = 1.0
+    return h

@@ -27,10 +27,11 @@ class Side:
     scale: float
     size: np.ndarray
     angle: np.ndarray
-    #: a compact store's query: its descriptors rotated, and the rotated centre of any matching
-    #: node (so that guided matching compares it with codes of every node)
+    #: a compact store's query: its descriptors rotated, and for any matching nodes the table of
+    #: rotated node centres and each node's row in it (so that guided matching compares the
+    #: query with codes of every node)
     rotated: np.ndarray | None = None
-    centres: Callable[[np.ndarray], np.ndarray] | None = None
+    centres: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
 
     def __repr__(self) -> str:
         return f"Side({len(self.xy)} features, scale {self.scale:g})"
@@ -77,10 +78,10 @@ def guided_matches(q: Side, d: Side, proj: np.ndarray, radius: float, ratio: flo
     by_x = np.argsort(dxy[:, 0], kind="stable")
     codes = dd.dtype == np.uint64 and qd.dtype != np.uint64
     shifted = codes and q.rotated is not None and q.centres is not None
-    none = np.zeros((1, 1), np.float32)
-    rq = q.rotated if shifted and q.rotated is not None else none
-    off = q.centres(d.nodes) if shifted and q.centres is not None else none
+    rq, off, rows = np.zeros((1, 1), np.float32), np.zeros((1, 1), np.float32), np.zeros(len(dd), np.int64)
+    if shifted and q.rotated is not None and q.centres is not None:
+        rq = q.rotated
+        off, rows = q.centres(d.nodes)
     return kernels.guided_match(np.ascontiguousarray(proj, np.float64), dxy, by_x, float(radius), qd,
                                 q.nodes, dd, d.nodes, codes and not shifted, np.float32(r),
-                                np.ascontiguousarray(rq, np.float32), np.ascontiguousarray(off, np.float32),
-                                shifted)
+                                np.ascontiguousarray(rq, np.float32), off, rows, shifted)

@@ -91,11 +91,12 @@ def _fit(kind: str, p: np.ndarray, r: np.ndarray, cfg: VerifyConfig):
 
 
 def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, s: shape.Shapes, limit: float,
-                       cfg: VerifyConfig, rounds: int = 3):
+                       cfg: VerifyConfig, rounds: int = 3, polish: bool = True):
     """Least squares (normalised DLT) on the correspondences within half the threshold, repeated
     until they no longer change, then once more with OpenCV's Levenberg-Marquardt polish of the
     transfer error: the model is counted at the threshold but fitted on the most precise
-    correspondences. Returns the model, its squared distances and shape agreement."""
+    correspondences (without ``polish``: no such step, when guided matching refits the model next).
+    Returns the model, its squared distances and shape agreement."""
     e2, agree = shape.check(h, p, r, s, cfg)
     sel = e2 <= limit / 4
     for _ in range(rounds):
@@ -109,7 +110,7 @@ def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, s: shape.Sha
         if (new == sel).all():
             break
         sel = new
-    polished = cv2.findHomography(p[sel], r[sel], 0)[0] if sel.sum() >= 8 else None
+    polished = cv2.findHomography(p[sel], r[sel], 0)[0] if polish and sel.sum() >= 8 else None
     if polished is not None:
         h, (e2, agree) = polished, shape.check(polished, p, r, s, cfg)
     return h, e2, agree
@@ -119,8 +120,8 @@ def _guided(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: V
             binary: bool) -> tuple:
     """Guided matching after an accepted homography ``h`` (detection pixels): every query feature
     matched against the candidate's features within ``guided_radius`` of its projection, whatever
-    node they share at the leaves (within the codes' node in a compact store), the model refitted
-    on that larger consensus (:func:`_refine_homography`). Returns (model, inliers, squared
+    node they share (a compact store's codes through their own node's centre), the model refitted
+    on that larger consensus by :func:`symmetric_fit`. Returns (model, inliers, squared
     errors, query and candidate indices of the matches), the guided ones when they explain at
     least as many matches as ``fitted``, the same tuple for the tentative matches, did."""
     pq = to_work(q.xy, q.scale).astype(np.float64)
@@ -133,59 +134,24 @@ def _guided(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: V
     p, r = to_work(q.xy[gq], q.scale), to_work(d.xy[gd], d.scale)
     sh = shape.shapes(q.size[gq].astype(np.float64) * q.scale, q.angle[gq].astype(np.float64),
                       d.size[gd].astype(np.float64) * d.scale, d.angle[gd].astype(np.float64))
-    m, e2, agree = _refine_homography(h, p, r, sh, limit, cfg)
+    e2, agree = shape.check(h, p, r, sh, cfg)
     inl = (e2 <= limit) & agree
     if inl.sum() < fitted[1].sum():
         return fitted
-    m = symmetric_fit(m, p[inl].astype(np.float64), r[inl].astype(np.float64))
+    m = symmetric_fit(h, p[inl].astype(np.float64), r[inl].astype(np.float64))
     e2, agree = shape.check(m, p, r, sh, cfg)
     return m, (e2 <= limit) & agree, e2, gq, gd
-
-
-def _transfer(h: np.ndarray, p: np.ndarray) -> np.ndarray:
-    w = p @ h[:, :2].T + h[:, 2]
-    return w[:, :2] / w[:, 2:]
 
 
 def symmetric_fit(h: np.ndarray, p: np.ndarray, r: np.ndarray, iterations: int = 10) -> np.ndarray:
     """The homography minimising the symmetric transfer error (each match's error mapped forwards
     in the candidate plus backwards in the query; both sides' keypoints are noisy, and a
-    forward-only fit leans towards the image of smaller scale), by Levenberg-Marquardt from ``h``
-    over its 8 free entries with a forward-difference Jacobian. Returns ``h`` when it cannot
-    improve it (fewer than 8 matches, a singular model)."""
+    forward-only fit leans towards one image), refined from ``h`` (:func:`kernels.symmetric_fit`,
+    Levenberg-Marquardt). Returns ``h`` when there are fewer than 8 matches."""
     if len(p) < 8:
         return h
-    x = (h / h[2, 2]).ravel()[:8].astype(np.float64)
-
-    def residuals(x: np.ndarray) -> np.ndarray | None:
-        m = np.append(x, 1.0).reshape(3, 3)
-        if abs(np.linalg.det(m)) < 1e-12:
-            return None
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e = np.concatenate(((_transfer(m, p) - r).ravel(), (_transfer(np.linalg.inv(m), r) - p).ravel()))
-        return e if np.isfinite(e).all() else None
-
-    e, damping = residuals(x), 1e-3
-    if e is None:
-        return h
-    cost = float(e @ e)
-    for _ in range(iterations):
-        steps = 1e-6 * np.maximum(np.abs(x), 1e-3)
-        cols = [residuals(x + np.eye(8)[k] * steps[k]) for k in range(8)]
-        if any(c is None for c in cols):
-            break
-        jac = np.stack([(c - e) / steps[k] for k, c in enumerate(cols)], axis=1)
-        a, g = jac.T @ jac, jac.T @ e
-        while damping < 1e6:
-            dx = np.linalg.solve(a + damping * np.diag(np.diag(a) + 1e-12), -g)
-            new = residuals(x + dx)
-            if new is not None and float(new @ new) < cost:
-                x, e, cost, damping = x + dx, new, float(new @ new), damping / 10
-                break
-            damping *= 10
-        else:
-            break
-    return np.append(x, 1.0).reshape(3, 3)
+    return kernels.symmetric_fit(np.asarray(h, np.float64), np.ascontiguousarray(p, np.float64),
+                                 np.ascontiguousarray(r, np.float64), iterations)
 
 
 def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Verification:
@@ -230,7 +196,7 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         return unfit
     m, inl, e2 = fits[kind]
     if kind == "homography":
-        m, e2, agree = _refine_homography(m, p, r, sh, limits[kind], cfg)
+        m, e2, agree = _refine_homography(m, p, r, sh, limits[kind], cfg, polish=cfg.guided_radius <= 0)
         inl = (e2 <= limits[kind]) & agree
     n = int(inl.sum())
     if kind == "homography":

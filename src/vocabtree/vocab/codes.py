@@ -61,9 +61,10 @@ class MatchCodes:
         r = self.rotated(descriptors) if rotated is None else rotated
         return r - self._thresholds[self._row[self.nodes(words)]]
 
-    def centres(self, nodes: np.ndarray) -> np.ndarray:
-        """``(n, dim)`` float32: the rotated centre of each matching node (what codes are signs around)."""
-        return self._thresholds[self._row[np.asarray(nodes)]]
+    def centres(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rotated centres of the matching nodes (what codes are signs around), ``(m, dim)``
+        float32, and the row of each of ``nodes`` in it."""
+        return self._thresholds, self._row[np.asarray(nodes)]
 
     def codes(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
         """The code of each float descriptor quantised to leaf ``words``."""
