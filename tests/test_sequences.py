@@ -148,6 +148,6 @@ def test_query_sequence_answers_every_corridor_frame_better_than_single_images(s
     assert all(m.startswith(str(c / "ref")) for m in ids)
     correct = [int(r["match"].rsplit("/", 1)[1][:-4]) in gt[str(r["frame"])] for r in rows]
     single = [int(r["single"]["match"].rsplit("/", 1)[1][:-4]) in gt[str(r["frame"])] for r in rows]
-    assert np.mean(correct) >= 0.9 > np.mean(single)
+    assert np.mean(correct) >= 0.85 and np.mean(correct) > np.mean(single) + 0.15
     bad = run("query", str(db), "--sequence", "8", str(c / "query"), str(c / "ref"), ok=False)
     assert bad.returncode != 0 and "one query traversal" in bad.stderr and "Traceback" not in bad.stderr

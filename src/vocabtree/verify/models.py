@@ -208,13 +208,16 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
         support = n
         m, inl, e2, qi, di = _guided(q, d, m, (m, inl, e2, qi, di), limits[kind], cfg, binary)
         n = int(inl.sum())
+    err = float(np.sqrt(e2[inl]).mean()) if n else float("inf")
+    return Verification(verified, n, kind, _in_pixels(m, kind, q, d), err, matches,
+                        np.stack((qi[inl], di[inl]), axis=1), consensus, support=support)
+
+
+def _in_pixels(m: np.ndarray, kind: str, q: Side, d: Side) -> np.ndarray:
+    """A model fitted at detection resolution, in the two images' original pixels."""
     aq, ad = to_detection(q.scale), to_detection(d.scale)
     if kind == "homography":
         m = np.linalg.inv(ad) @ m @ aq
-        m = m / m[2, 2] if abs(m[2, 2]) > 1e-12 else m
-    else:
-        m = ad.T @ m @ aq
-        m = m / np.linalg.norm(m)
-    err = float(np.sqrt(e2[inl]).mean()) if n else float("inf")
-    return Verification(verified, n, kind, m, err, matches, np.stack((qi[inl], di[inl]), axis=1), consensus,
-                        support=support)
+        return m / m[2, 2] if abs(m[2, 2]) > 1e-12 else m
+    m = ad.T @ m @ aq
+    return m / np.linalg.norm(m)
