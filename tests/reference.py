@@ -533,7 +533,10 @@ def symmetric_fit(h: np.ndarray, p: np.ndarray, r: np.ndarray, iterations: int =
             dx = np.linalg.solve(a + damping * np.diag(np.diag(a) + 1e-12), -g)
             new = residuals(x + dx)
             if new is not None and float(new @ new) < cost:
+                settled = float(new @ new) > cost * (1 - 1e-6)
                 x, e, cost, damping = x + dx, new, float(new @ new), damping / 10
+                if settled:
+                    return np.append(x, 1.0).reshape(3, 3)
                 break
             damping *= 10
         else:

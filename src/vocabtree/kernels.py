@@ -1240,7 +1240,8 @@ def _solve(a, b):
 def symmetric_fit(h, p, r, iterations):
     """The homography minimising the symmetric transfer error of ``p -> r`` (forward in ``r``'s
     image plus backward in ``p``'s), by Levenberg-Marquardt from ``h`` over its 8 free entries
-    (h[2, 2] = 1) with a forward-difference Jacobian, at most ``iterations`` steps."""
+    (h[2, 2] = 1) with a forward-difference Jacobian, at most ``iterations`` steps, until a step
+    lowers the cost by less than a millionth."""
     x = np.empty(8)
     for k in range(8):
         x[k] = h[k // 3, k % 3] / h[2, 2]
@@ -1270,7 +1271,8 @@ def symmetric_fit(h, p, r, iterations):
             if ok:
                 new = _symmetric_cost(x + dx, p, r, trial)
                 if new < cost:
-                    x, cost, damping, improved = x + dx, new, damping / 10, True
+                    settled = new > cost * (1 - 1e-6)  # a millionth less: converged
+                    x, cost, damping, improved = x + dx, new, damping / 10, not settled
                     e[:] = trial
                     break
             damping *= 10
