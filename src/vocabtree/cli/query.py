@@ -51,11 +51,12 @@ def register(sub, common) -> None:
 
 def run(args: argparse.Namespace) -> int:
     check_database(args.db)
-    if args.sequence and len(args.images) != 1:
-        raise Error(f"--sequence takes one query traversal (a folder, @listfile or video), not "
-                    f"{len(args.images)} arguments")
-    paths = [] if args.sequence else list_images(args.images)
-    if not paths and not args.sequence:
+    paths: list[str] = []
+    if args.sequence:
+        if len(args.images) != 1:
+            raise Error(f"--sequence takes one query traversal (a folder, @listfile or video), not "
+                        f"{len(args.images)} arguments")
+    elif not (paths := list_images(args.images)):
         raise Error(f"{' '.join(args.images)}: no image files found")
     config = QueryConfig(top=args.top, score=args.score, stop_words=args.stop_words, min_score=args.min_score,
                          verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args),

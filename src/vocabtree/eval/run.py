@@ -146,9 +146,7 @@ def _answer(db: Index, protocol: Protocol, settings: Settings, searcher: Index) 
     """Every query's full ranking (database indices), top-1 score, timings and, for homography
     sequences with verification, the corner error of each verified homography; ``searcher``
     answers the queries (``db`` itself, or the same database elsewhere)."""
-    slot: dict[str, int] = {}
-    for r in db.list():
-        slot.setdefault(r["path"], r["id"])
+    slot = _ids_by_path(db)
     index_of = {slot[p]: i for i, p in enumerate(protocol.database) if p in slot}
     query = replace(settings.query, top=max(len(protocol.database), 1))
     a = _Answers()
@@ -186,9 +184,7 @@ def _answer_sequence(db: Index, protocol: Protocol, settings: Settings, searcher
     database order: each query's single-image ranking (as :func:`_answer`) and its sequence answer."""
     if protocol.name != "vpr":
         raise ParameterError(f"sequence queries need two traversals (vpr), not {protocol.name}")
-    slot: dict[str, int] = {}
-    for r in db.list():
-        slot.setdefault(r["path"], r["id"])
+    slot = _ids_by_path(db)
     order = [slot[p] for p in protocol.database if p in slot]
     index_of = {i: k for k, i in enumerate(order)}
     query = replace(settings.query, top=max(len(protocol.database), 1))
@@ -219,6 +215,14 @@ def sequence_figures(protocol: Protocol, answers: list[SequenceAnswer], config: 
             "pr_curve": {"precision": pr["precision"], "recall": pr["recall"]},
             "per_frame": [{**a.to_json(q), "correct": c}
                           for a, q, c in zip(answers, protocol.queries, correct, strict=True)]}
+
+
+def _ids_by_path(db: Index) -> dict[str, int]:
+    """The first image id of each path in the database."""
+    slot: dict[str, int] = {}
+    for r in db.list():
+        slot.setdefault(r["path"], r["id"])
+    return slot
 
 
 def _crop(feats: Features, box: tuple[float, float, float, float]) -> Features:

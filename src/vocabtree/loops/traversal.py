@@ -153,14 +153,11 @@ class SequenceMatcher:
         if self.query.embed_top and self.index.vocabulary.embedding is not None:
             w = self.query.embed_weight
             row *= w / (1.0 + w)  # what the embedding stage gives the images it did not score
-        for i, k in self._slots(shortlist):
-            row[k] = shortlist[i]
+        for i, s in shortlist.items():
+            if i in self._slot:  # a shortlisted image of the reference
+                row[self._slot[i]] = s
         spread = row.std()
         return (row - row.mean()) / spread if spread > 0 else np.zeros_like(row)
-
-    def _slots(self, shortlist: dict[int, float]) -> list[tuple[int, int]]:
-        """(image id, reference position) of the shortlisted images in the reference."""
-        return [(i, self._slot[i]) for i in shortlist if i in self._slot]
 
     def _decide(self, frame: int, feats: Features, words: np.ndarray, hits: list[Hit],
                 t0: float) -> SequenceAnswer:

@@ -77,11 +77,10 @@ def guided_matches(q: Side, d: Side, proj: np.ndarray, radius: float, ratio: flo
     dxy = to_work(d.xy, d.scale).astype(np.float64)
     by_x = np.argsort(dxy[:, 0], kind="stable")
     codes = dd.dtype == np.uint64 and qd.dtype != np.uint64
-    shifted = codes and q.rotated is not None and q.centres is not None
     rq, off, rows = np.zeros((1, 1), np.float32), np.zeros((1, 1), np.float32), np.zeros(len(dd), np.int64)
-    if shifted and q.rotated is not None and q.centres is not None:
-        rq = q.rotated
-        off, rows = q.centres(d.nodes)
+    shifted = False
+    if codes and q.rotated is not None and q.centres is not None:
+        rq, (off, rows), shifted = q.rotated, q.centres(d.nodes), True
     return kernels.guided_match(np.ascontiguousarray(proj, np.float64), dxy, by_x, float(radius), qd,
                                 q.nodes, dd, d.nodes, codes and not shifted, np.float32(r),
                                 np.ascontiguousarray(rq, np.float32), off, rows, shifted)

@@ -32,7 +32,7 @@ import numpy as np
 from .. import kernels
 from ..config import VerifyConfig
 from . import shape
-from .geometry import sampson_sq, to_detection, to_work
+from .geometry import homogeneous, sampson_sq, to_detection, to_work
 from .matches import Side, guided_matches, tentative_matches
 
 
@@ -124,10 +124,9 @@ def _guided(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: V
     on that larger consensus by :func:`symmetric_fit`. Returns (model, inliers, squared
     errors, query and candidate indices of the matches), the guided ones when they explain at
     least as many matches as ``fitted``, the same tuple for the tentative matches, did."""
-    pq = to_work(q.xy, q.scale).astype(np.float64)
-    w = pq @ h[:, :2].T + h[:, 2]
+    u, v, w = homogeneous(h, to_work(q.xy, q.scale))
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = w[:, :2] / w[:, 2:]
+        proj = np.stack((u / w, v / w), axis=1)
     gq, gd = guided_matches(q, d, proj, cfg.guided_radius, cfg.ratio, binary)
     if len(gq) <= int(fitted[1].sum()):
         return fitted

@@ -59,7 +59,8 @@ class MatchCodes:
         if not len(descriptors):
             return np.zeros((0, self.rotation.shape[0]), np.float32)
         r = self.rotated(descriptors) if rotated is None else rotated
-        return r - self._thresholds[self._row[self.nodes(words)]]
+        table, rows = self.centres(self.nodes(words))
+        return r - table[rows]
 
     def centres(self, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The rotated centres of the matching nodes (what codes are signs around), ``(m, dim)``
