@@ -9,6 +9,8 @@ import sqlite3
 import subprocess
 import sys
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -16,7 +18,7 @@ import pytest
 from conftest import textured
 
 from vocabtree import Busy, Database, Error, FormatError, ParameterError, Vocabulary
-from vocabtree.config import IndexConfig
+from vocabtree.config import IndexConfig, QueryConfig
 from vocabtree.eval import corner_error
 from vocabtree.features import extract
 from vocabtree.verify.rerank import spatial_score
@@ -236,6 +238,45 @@ def test_query_expansion_keeps_the_verified_first(ukb56d):
             assert rest == sorted(rest, reverse=True) and len(expanded) == 12
         dis = sorted(ukb56d["distractors"].rglob("*.jpg"))[0]
         assert [h.id for h in db.query(str(dis), expand=5)] == [h.id for h in db.query(str(dis), expand=0)]
+
+
+class _Lifting:
+    """A database whose expanded query (its second ``query_words``) scores ``lift`` above all."""
+
+    def __init__(self, db: Database, lift: int) -> None:
+        self.db, self.lift, self.calls = db, lift, 0
+        self.vocabulary, self.config = db.vocabulary, db.config
+
+    def __getattr__(self, name: str):
+        return getattr(self.db, name)
+
+    def query_words(self, words, config=None, **changes):
+        hits = self.db.query_words(words, config, **changes)
+        self.calls += 1
+        if self.calls == 2:
+            lifted = next(h for h in hits if h.id == self.lift)
+            hits = [replace(lifted, score=2 * hits[0].score)] + [h for h in hits if h.id != self.lift]
+        return hits
+
+
+def test_a_candidate_expansion_lifts_into_the_shortlist_is_verified(ukb56d):
+    """A group mate the query's own shortlist missed, lifted by the expanded query into the best
+    ``verify_top``, is verified then and ranks among the verified (it ranked below every tried
+    candidate, however little they matched: landmarks+d's Sacre-Coeur photos)."""
+    from vocabtree.search import search
+
+    with Database.open(ukb56d["db"]) as db:
+        img = ukb56d["images"][0]
+        q = QueryConfig(verify_top=3, embed_top=0, top=len(db))
+        first = search(db, str(img), q)
+        group = {h.id for h in first if Path(h.path).name in {f"ukbench0000{i}.jpg" for i in range(4)}}
+        untried = [i for i in group if first[[h.id for h in first].index(i)].verification is None]
+        assert len(untried) == 1  # the 4th image of the group was not in the shortlist of 3
+        hits = search(_Lifting(db, untried[0]), str(img), q)
+        lifted = next(h for h in hits if h.id == untried[0])
+        assert lifted.verification is not None and lifted.verification.verified
+        verified = [h.id for h in hits if h.verification is not None and h.verification.verified]
+        assert set(verified) == group and hits[:4] == [h for h in hits if h.id in group]
 
 
 def test_compaction_streams_through_scratch_files_and_leaves_none(vocab, image_dir, tmp_path):

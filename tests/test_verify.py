@@ -13,7 +13,7 @@ from vocabtree import kernels
 from vocabtree.errors import ParameterError
 from vocabtree.eval import corner_error
 from vocabtree.features import extractor
-from vocabtree.verify import Side, Verification, VerifyConfig, contrast, rerank, verify_pair
+from vocabtree.verify import Side, Verification, VerifyConfig, contrast, contrast_floor, rerank, verify_pair
 from vocabtree.verify.models import symmetric_fit
 from vocabtree.verify.rerank import spatial_score
 
@@ -254,16 +254,20 @@ def test_contrast_asks_candidates_to_stand_out_from_the_others():
     def ver(n):
         return _outcome(n >= 12, n)
 
-    photos = contrast({i: ver(n) for i, n in enumerate([40, 13, 3, 4, 2, 5, 3, 4])}, VerifyConfig())
+    def judged(counts):
+        tried = {i: ver(n) for i, n in enumerate(counts)}
+        return contrast(tried, contrast_floor(tried, VerifyConfig()))
+
+    photos = judged([40, 13, 3, 4, 2, 5, 3, 4])
     assert [v.verified for v in photos.values()] == [True, True] + [False] * 6
     # a corridor whose places all look alike: 12-16 inliers everywhere, none stands out
-    corridor = contrast({i: ver(n) for i, n in enumerate([16, 14, 12, 13, 15, 12, 14, 13])}, VerifyConfig())
-    assert not any(v.verified for v in corridor.values())
+    assert not any(v.verified for v in judged([16, 14, 12, 13, 15, 12, 14, 13]).values())
     # near-duplicates all verify: the bar never exceeds contrast_cap
-    dupes = contrast({i: ver(n) for i, n in enumerate([300, 280, 310, 290])}, VerifyConfig())
-    assert all(v.verified for v in dupes.values())
-    few = {0: ver(16), 1: ver(14)}
-    assert contrast(few, VerifyConfig()) == few
+    assert all(v.verified for v in judged([300, 280, 310, 290]).values())
+    assert contrast_floor({0: ver(16), 1: ver(14)}, VerifyConfig()) is None
+    assert all(v.verified for v in judged([16, 14]).values())
+    # a floor set by one query's candidates applies to more of them (those expansion lifts)
+    assert [v.verified for v in contrast({0: ver(13), 1: ver(40)}, 14.0).values()] == [False, True]
 
 
 def test_unrelated_images_are_not_verified():

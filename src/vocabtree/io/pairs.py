@@ -19,7 +19,7 @@ from ..database import Index
 from ..errors import ParameterError
 from ..features import Features
 from ..progress import progress
-from ..verify import Verification, contrast, rerank
+from ..verify import Verification, contrast, contrast_floor, rerank
 
 
 def _neighbours(db: Index, image_id: int, config: PairsConfig) -> list[tuple[int, Verification | None]]:
@@ -36,7 +36,8 @@ def _neighbours(db: Index, image_id: int, config: PairsConfig) -> list[tuple[int
         row = db.entry(image_id)
         desc = kp["desc"] if "desc" in kp else kp["code"]  # a compact store verifies by its codes
         feats = Features(kp["xy"], kp["size"], kp["angle"], desc, row["width"], row["height"])
-        checked = contrast(db.verify(feats, words, order[: q.verify_top], q.verify_config), q.verify_config)
+        tried = db.verify(feats, words, order[: q.verify_top], q.verify_config)
+        checked = contrast(tried, contrast_floor(tried, q.verify_config))
         order = rerank(order, checked, {h.id: h.score for h in hits})
     return [(i, checked.get(i)) for i in order[: config.top]]
 

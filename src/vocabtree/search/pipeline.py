@@ -7,7 +7,8 @@
    ``affine_views`` the unverified ones again against each affine view of the query;
 4. **contrast** — verified only when clearly ahead of the other tried candidates;
 5. **re-rank** — verified first by inliers, then the other tried ones by score and consensus;
-6. **expansion** — average query expansion (Chum et al. 2007) from the best verified results.
+6. **expansion** — average query expansion (Chum et al. 2007) from the best verified results; the
+   candidates it lifts into the best ``verify_top`` are verified too, and all re-ranked.
 
 Each stage is a function of what the previous ones returned; the index answers only the
 :class:`Searchable` calls, so a change to re-ranking never touches a database class.
@@ -27,7 +28,7 @@ from ..config import IndexConfig, QueryConfig, VerifyConfig
 from ..errors import ParameterError
 from ..features import Features
 from ..features.views import View, extract_views
-from ..verify import Verification, contrast, rerank
+from ..verify import Verification, contrast, contrast_floor, rerank
 from ..verify.views import better, through_view
 from ..vocab import Vocabulary
 from ..vocab.embedding import Signatures, blend
@@ -116,13 +117,22 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
         trace.words, trace.shortlist = words, ranks
     if not config.verify:
         return hits[: config.top]
-    results = verification(index, feats, words, [h.id for h in hits[: config.verify_top]], config)
+    raw = verification(index, feats, words, [h.id for h in hits[: config.verify_top]], config)
+    floor = contrast_floor(raw, config.verify_config)
+    results = contrast(raw, floor)
     clock.done("verify")
     by_id = {h.id: h for h in hits}
     order = rerank([h.id for h in hits], results, ranks)
     verified = [i for i in order if results.get(i) is not None and results[i].verified]
     if config.expand and verified:
-        more, order = expansion(index, words, sig, verified, results, p)
+        more, ranks = expansion(index, words, sig, verified, p)
+        # what the expanded query lifts into the shortlist was never tried: verified now, with
+        # the contrast the first candidates set (a mate lifted by expansion ranked below every
+        # tried candidate, however little they matched: landmarks+d's Sacre-Coeur photos)
+        lifted = [h.id for h in more[: config.verify_top] if h.id not in results]
+        if lifted:
+            results |= contrast(verification(index, feats, words, lifted, config), floor)
+        order = rerank([h.id for h in more], results, ranks)
         by_id |= {h.id: h for h in more if h.id not in results or not results[h.id].verified}
         clock.done("expand")
     return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
@@ -160,13 +170,13 @@ def embedding(index: Searchable, sig: Signatures | None, hits: list[Hit],
 
 def verification(index: Searchable, feats: Features, words: np.ndarray, ids: list[int],
                  config: QueryConfig) -> dict[int, Verification]:
-    """The candidates ``ids`` verified (with the affine views the query carries, when asked), then
-    the contrast rule applied."""
+    """The candidates ``ids`` verified (with the affine views the query carries, when asked),
+    before the contrast rule."""
     cfg = config.verify_config
     results = index.verify(feats, words, ids, cfg)
     if feats.views and config.affine_views:
         results = through_views(index, feats.views[: config.affine_views], results, cfg)
-    return contrast(results, cfg)
+    return results
 
 
 def through_views(index: Searchable, views: Sequence[View], results: dict[int, Verification],
@@ -190,17 +200,15 @@ def through_views(index: Searchable, views: Sequence[View], results: dict[int, V
 
 
 def expansion(index: Searchable, words: np.ndarray, sig: Signatures | None, verified: list[int],
-              results: dict[int, Verification], p: _Plan) -> tuple[list[Hit], list[int]]:
+              p: _Plan) -> tuple[list[Hit], dict[int, float]]:
     """Average query expansion: the query's words (and signatures) and those of its best verified
-    results score the index again; returns the new hits and the order (the verified stay first,
-    the rest are re-ranked by the expanded scores)."""
+    results score the index again; returns the new hits and their scores (as :func:`embedding`)."""
     best = verified[: p.config.expand]
     more = index.query_words(np.concatenate([words, *index.words(best)]), p.bags,
                              top=p.wanted + len(verified))
     if sig is not None and index.vocabulary.embedding is not None:
         sig = index.vocabulary.embedding.joined([sig, *index.signatures(best)])
-    more, ranks = embedding(index, sig, more, p)
-    return more, rerank([h.id for h in more], results, ranks)
+    return embedding(index, sig, more, p)
 
 
 class Stages:

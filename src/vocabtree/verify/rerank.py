@@ -11,16 +11,23 @@ from ..config import VerifyConfig
 from .models import Verification
 
 
-def contrast(results: dict[int, Verification], cfg: VerifyConfig) -> dict[int, Verification]:
-    """A query's verified candidates must stand out from its other candidates: at least
-    ``cfg.contrast`` times the lower quartile of the inliers the tried candidates reached (what
-    an unrelated candidate reaches in this query's surroundings: a few in a photo collection,
-    a dozen along a corridor whose places all look alike), and never more than
-    ``cfg.contrast_cap`` is asked. Fewer than 4 candidates are left as they are."""
+def contrast_floor(results: dict[int, Verification], cfg: VerifyConfig) -> float | None:
+    """The inliers a query's verified candidates must reach to stand out from its other
+    candidates: ``cfg.contrast`` times the lower quartile of the inliers the tried candidates
+    reached (what an unrelated candidate reaches in this query's surroundings: a few in a photo
+    collection, a dozen along a corridor whose places all look alike), never more than
+    ``cfg.contrast_cap``. None (no floor) for fewer than 4 candidates."""
     if len(results) < 4 or cfg.contrast <= 0:
+        return None
+    return min(cfg.contrast * float(np.percentile([v.evidence for v in results.values()], 25)),
+               cfg.contrast_cap)
+
+
+def contrast(results: dict[int, Verification], floor: float | None) -> dict[int, Verification]:
+    """``results`` with the verified candidates under ``floor`` inliers (:func:`contrast_floor`)
+    rejected."""
+    if floor is None:
         return results
-    floor = min(cfg.contrast * float(np.percentile([v.evidence for v in results.values()], 25)),
-                cfg.contrast_cap)
     return {i: replace(v, verified=False) if v.verified and v.evidence < floor else v
             for i, v in results.items()}
 
