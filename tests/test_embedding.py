@@ -9,7 +9,7 @@ import pytest
 from vocabtree import Database, FeatureConfig, IndexConfig, QueryConfig, TreeConfig, Vocabulary
 from vocabtree.errors import ParameterError
 from vocabtree.features import extract
-from vocabtree.vocab.embedding import blend
+from vocabtree.vocab.embedding import FUSION_MIN, Fusion, blend
 
 
 def test_each_bit_says_whether_a_coordinate_lies_above_the_node_centres(vocab):
@@ -61,7 +61,7 @@ def test_an_image_is_closest_to_itself_then_to_its_group(ukb56d):
             assert np.median([sims[j] for j in mates]) > np.percentile(list(sims.values()), 90)
 
 
-def test_the_shortlist_is_scored_by_the_blend_and_the_rest_below_it(ukb56d):
+def test_the_shortlist_is_scored_by_the_fusion_and_the_rest_below_it(ukb56d):
     with Database.open(ukb56d["db"]) as db:
         feats = extract(ukb56d["images"][13], db.vocabulary.feature)
         plain = db.query(feats, QueryConfig(top=60, verify=False, embed_top=0))
@@ -73,14 +73,37 @@ def test_the_shortlist_is_scored_by_the_blend_and_the_rest_below_it(ukb56d):
         words = db.vocabulary.quantize(feats.descriptors, db.config.beam)
         sig = db.vocabulary.embedding.signatures(feats.descriptors, words)
         scores = {h.id: h.score for h in plain}
-        want = blend(db.embedding_scores(sig, [h.id for h in plain[:30]]), scores, 0.25)
+        sims = db.embedding_scores(sig, [h.id for h in plain[:30]])
+        fusion = Fusion.of(np.array(list(sims.values())), np.array([scores[i] for i in sims]), 1.0)
+        want = {i: float(fusion(h, scores[i])) for i, h in sims.items()}
         assert {h.id: h.score for h in hits[:30]} == pytest.approx(want)
-        assert {h.id: h.score for h in hits[30:]} == pytest.approx({i: 0.2 * scores[i] for i in scores
-                                                                   if i not in want})
+        assert {h.id: h.score for h in hits[30:]} == pytest.approx({i: float(fusion(0.0, scores[i]))
+                                                                   for i in scores if i not in want})
         assert hits[0].path.endswith(ukb56d["images"][13].name) and hits[0].score == pytest.approx(1.0)
         # min_score applies to the scores the hits carry
         kept = db.query(feats, QueryConfig(top=60, verify=False, embed_top=30, min_score=hits[5].score))
         assert [h.id for h in kept] == [h.id for h in hits[:6]]
+
+
+def test_the_fusion_standardises_each_score_against_the_shortlist():
+    rng = np.random.default_rng(7)
+    h, s = rng.gamma(2.0, 0.0015, 100), 0.075 + rng.normal(0, 0.005, 100)
+    fusion = Fusion.of(h, s, 1.0)
+    assert fusion(1.0, 1.0) == pytest.approx(1.0)  # the same image
+    assert fusion(np.median(h), np.median(s)) == pytest.approx(0.0)  # a typical candidate
+    # a candidate one spread above the median in the similarity ties one a spread above in score
+    mad = [float(np.median(np.abs(x - np.median(x)))) for x in (h, s)]
+    assert fusion(np.median(h) + mad[0], np.median(s)) == pytest.approx(
+        float(fusion(np.median(h), np.median(s) + mad[1])))
+    # the ranking is that of the sum of the two standardised scores, whatever their scales
+    z = (h - np.median(h)) / mad[0] + (s - np.median(s)) / mad[1]
+    assert list(np.argsort(-fusion(h, s))) == list(np.argsort(-z))
+    # too few candidates to tell what an unrelated one scores: the plain blend
+    few = Fusion.of(h[: FUSION_MIN - 1], s[: FUSION_MIN - 1], 0.25)
+    assert few(h[:3], s[:3]) == pytest.approx((h[:3] + 0.25 * s[:3]) / 1.25)
+    assert Fusion.of(np.zeros(20), s[:20], 1.0)(0.0, s[0]) == pytest.approx(
+        float(((s[0] - np.median(s[:20])) / np.median(np.abs(s[:20] - np.median(s[:20])))) /
+              (1 + (1 - np.median(s[:20])) / np.median(np.abs(s[:20] - np.median(s[:20]))))))
 
 
 def test_blend():

@@ -289,7 +289,7 @@ def test_short_reprs_closed_database_and_rounded_scores(vocab, image_dir, tmp_pa
     with pytest.raises(vt.Error, match="closed"):
         len(db)
     for h in json.loads(run("query", tmp_path / "db", imgs[1], "--json").stdout)["results"]:
-        assert len(repr(h["score"]).replace("0.", "").replace(".", "").lstrip("0")) <= 6
+        assert len(repr(abs(h["score"])).replace("0.", "").replace(".", "").lstrip("0")) <= 6
 
 
 def test_plots_show_what_they_measure(graf_vocab, route, tmp_path):

@@ -103,8 +103,8 @@ def embed_options(p: argparse.ArgumentParser) -> None:
     """--embed-top and --embed-weight: the Hamming embedding's re-ranking of the shortlist."""
     option(p, "--embed-top", QueryConfig, "embed_top", "candidates ranked again by Hamming embedding "
            "(float descriptors; 0: off)", metavar="N")
-    option(p, "--embed-weight", QueryConfig, "embed_weight", "share of the bag-of-words score in the "
-           "embedding's ranking", metavar="W")
+    option(p, "--embed-weight", QueryConfig, "embed_weight", "weight of the bag-of-words score beside "
+           "the embedding similarity, both standardised against the shortlist", metavar="W")
 
 
 def views_option(p: argparse.ArgumentParser) -> None:

@@ -251,9 +251,11 @@ class QueryConfig:
     this many verified results join the query's to rank the rest (average query expansion; 0:
     off). embed_top: the best this many candidates (at least ``verify_top`` when verifying)
     are scored again with Hamming embedding when the vocabulary's descriptors are float ones
-    (0: off): ``(h + embed_weight * s) / (1 + embed_weight)`` (h: embedding similarity, s:
-    bag-of-words score; 1 for the same image under l1); the others score as if h were 0. Hits
-    then carry, are ordered by, and ``min_score`` applies to that score. affine_views: the
+    (0: off): h (embedding similarity) and s (bag-of-words score), each standardised against the
+    shortlist (less its median, over its median absolute deviation), summed with ``embed_weight``
+    on s and divided by what a perfect match sums to (1 for the same image under l1, about 0 for a
+    typical candidate; :class:`~vocabtree.vocab.embedding.Fusion`); the others score as if h were
+    0. Hits then carry, are ordered by, and ``min_score`` applies to that score. affine_views: the
     candidates the query does not verify are verified again against this many affine views of
     it (ASIFT's tilts, :mod:`vocabtree.features.views`: photos 45–70° off the query's axis; 0:
     off); the query must then be an image, not :class:`Features` without views.
@@ -269,7 +271,7 @@ class QueryConfig:
     verify_config: VerifyConfig = field(default_factory=VerifyConfig)
     expand: int = rule(5, 0, 1000)
     embed_top: int = rule(100, 0, 1_000_000)
-    embed_weight: float = rule(0.25, 0)
+    embed_weight: float = rule(1.0, 0)
     affine_views: int = rule(0, 0, AFFINE_VIEWS_MAX)
 
     def __post_init__(self) -> None:

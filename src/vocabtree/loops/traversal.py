@@ -5,7 +5,7 @@ frame of a query traversal, online, from the scores of its latest ``length`` fra
 reference traversal held in any :class:`~vocabtree.Index` (docs/sequences.md):
 
 1. **Scores.** The frame's bag-of-words scores against every reference frame, the best
-   ``embed_top`` blended with their Hamming embedding similarity as a query's are, z-scored over
+   ``embed_top`` fused with their Hamming embedding similarity as a query's are, z-scored over
    the reference (a frame that resembles every place gains nothing).
 2. **Paths.** Straight paths over the ``length`` latest frames (newest first) ending at every
    reference frame, at every relative speed of ``speeds`` (negative: the route backwards; 0: a
@@ -39,6 +39,7 @@ from ..features import Features, extract_gray
 from ..search import Trace
 from ..search.pipeline import query_features
 from ..verify import Verification
+from ..vocab.embedding import Fusion
 
 
 @dataclass(repr=False)
@@ -127,7 +128,7 @@ class SequenceMatcher:
         trace = Trace()
         hits = self.index.query(feats, self.query, trace=trace)
         assert trace.words is not None and trace.shortlist is not None
-        self._history.appendleft(self._zscores(trace.words, trace.shortlist))
+        self._history.appendleft(self._zscores(trace.words, trace.shortlist, trace.fusion))
         return self._decide(frame, feats, trace.words, hits, t0)
 
     def gap(self, reason: str, t0: float | None = None) -> SequenceAnswer:
@@ -145,14 +146,13 @@ class SequenceMatcher:
             return extract_gray(image, self.index.vocabulary.feature, f"frame {self._frame}")
         return query_features(self.index.vocabulary, image, self.query)
 
-    def _zscores(self, words: np.ndarray, shortlist: dict[int, float]) -> np.ndarray:
+    def _zscores(self, words: np.ndarray, shortlist: dict[int, float], fusion: Fusion | None) -> np.ndarray:
         """The frame's scores against the reference as its query ranked them (its shortlist's after
         the embedding, the others' as the embedding stage scores them), z-scored over the reference."""
         row = self.index.scores(words, score=self.query.score)[self.ids].astype(np.float64)
         row[~np.isfinite(row)] = 0.0  # removed since the matcher was made
-        if self.query.embed_top and self.index.vocabulary.embedding is not None:
-            w = self.query.embed_weight
-            row *= w / (1.0 + w)  # what the embedding stage gives the images it did not score
+        if fusion is not None:
+            row = fusion(0.0, row)  # what the embedding stage gives the images it did not score
         for i, s in shortlist.items():
             if i in self._slot:  # a shortlisted image of the reference
                 row[self._slot[i]] = s

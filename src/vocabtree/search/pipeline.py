@@ -2,7 +2,7 @@
 
 1. **shortlist** — bag-of-words scores (:meth:`Searchable.query_words`);
 2. **embedding** — the best ``embed_top`` scored again by Hamming embedding similarity (Jégou et al.
-   2008; :mod:`vocabtree.vocab.embedding`), blended with their scores;
+   2008; :mod:`vocabtree.vocab.embedding`), fused with their scores (:class:`~.embedding.Fusion`);
 3. **verification** — RANSAC on the best ``verify_top`` (:mod:`vocabtree.verify`), and with
    ``affine_views`` the unverified ones again against each affine view of the query;
 4. **contrast** — verified only when clearly ahead of the other tried candidates;
@@ -31,7 +31,7 @@ from ..features.views import View, extract_views
 from ..verify import Verification, contrast, contrast_floor, rerank
 from ..verify.views import better, through_view
 from ..vocab import Vocabulary
-from ..vocab.embedding import Signatures, blend
+from ..vocab.embedding import Fusion, Signatures
 from .hits import Hit
 
 
@@ -87,11 +87,13 @@ def plan(index: Searchable, config: QueryConfig) -> _Plan:
 @dataclass
 class Trace:
     """What a query computed on its way, for a caller that builds on it (a sequence matcher):
-    the query's word ids, and the score of every shortlisted image id after the embedding stage
-    (the bag-of-words score when there is none)."""
+    the query's word ids, the score of every shortlisted image id after the embedding stage
+    (the bag-of-words score when there is none), and the :class:`Fusion` it scored them by
+    (None without the embedding; the images it did not shortlist score ``fusion(0, s)``)."""
 
     words: np.ndarray | None = None
     shortlist: dict[int, float] | None = None
+    fusion: Fusion | None = None
 
 
 def search(index: Searchable, image: str | os.PathLike | bytes | Features, config: QueryConfig,
@@ -110,11 +112,11 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
     clock.done("score")
     sig = index.vocabulary.embedding.signatures(feats.descriptors, words) \
         if p.embedded and index.vocabulary.embedding is not None else None
-    hits, ranks = embedding(index, sig, hits, p)
+    hits, ranks, fusion = embedding(index, sig, hits, p)
     if p.embedded:
         clock.done("embed")
     if trace is not None:
-        trace.words, trace.shortlist = words, ranks
+        trace.words, trace.shortlist, trace.fusion = words, ranks, fusion
     if not config.verify:
         return hits[: config.top]
     raw = verification(index, feats, words, [h.id for h in hits[: config.verify_top]], config)
@@ -151,21 +153,24 @@ def query_features(vocabulary: Vocabulary, image: str | os.PathLike | bytes | Fe
 
 
 def embedding(index: Searchable, sig: Signatures | None, hits: list[Hit],
-              p: _Plan) -> tuple[list[Hit], dict[int, float]]:
+              p: _Plan) -> tuple[list[Hit], dict[int, float], Fusion | None]:
     """``hits`` scored again, given the query's signatures ``sig``: the first ``shortlist`` by
-    :func:`blend`, the rest as if no signature matched (``w * s / (1 + w)``, below every blended
-    score), in score order, without those under ``min_score``; and the score of each hit (what
-    verification re-ranks by)."""
+    the :class:`Fusion` of their embedding similarity and score, the rest as if no signature
+    matched (``fusion(0, s)``, below every shortlisted one), in score order, without those under
+    ``min_score``; the score of each hit (what verification re-ranks by), and the fusion."""
     if sig is None or not hits:
-        return hits, {h.id: h.score for h in hits}
-    w = p.config.embed_weight
-    ids = [h.id for h in hits[: p.shortlist]]
-    new = {h.id: w * h.score / (1.0 + w) for h in hits}
-    new |= blend(index.embedding_scores(sig, ids), {h.id: h.score for h in hits}, w)
-    out = sorted((Hit(h.id, h.path, new[h.id]) for h in hits), key=lambda h: (-h.score, h.id))
+        return hits, {h.id: h.score for h in hits}, None
+    shortlist = hits[: p.shortlist]
+    sims = index.embedding_scores(sig, [h.id for h in shortlist])
+    h = np.array([sims[x.id] for x in shortlist])
+    s = np.array([x.score for x in hits])
+    fusion = Fusion.of(h, s[: len(shortlist)], p.config.embed_weight)
+    fused = np.concatenate([fusion(h, s[: len(shortlist)]), fusion(0.0, s[len(shortlist):])])
+    out = sorted((Hit(x.id, x.path, float(f)) for x, f in zip(hits, fused, strict=True)),
+                 key=lambda x: (-x.score, x.id))
     if p.config.min_score is not None:
-        out = [h for h in out if h.score >= p.config.min_score]
-    return out, {h.id: h.score for h in out}
+        out = [x for x in out if x.score >= p.config.min_score]
+    return out, {x.id: x.score for x in out}, fusion
 
 
 def verification(index: Searchable, feats: Features, words: np.ndarray, ids: list[int],
@@ -208,7 +213,8 @@ def expansion(index: Searchable, words: np.ndarray, sig: Signatures | None, veri
                              top=p.wanted + len(verified))
     if sig is not None and index.vocabulary.embedding is not None:
         sig = index.vocabulary.embedding.joined([sig, *index.signatures(best)])
-    return embedding(index, sig, more, p)
+    more, ranks, _ = embedding(index, sig, more, p)
+    return more, ranks
 
 
 class Stages:

@@ -152,3 +152,52 @@ def blend(embedded: Mapping[int, float], scores: Mapping[int, float], weight: fl
     """``(h + weight * s) / (1 + weight)`` for each id of ``embedded`` (h: its embedding
     similarity, s: its bag-of-words score): 1 for the same image under the l1 score."""
     return {i: (h + weight * scores[i]) / (1.0 + weight) for i, h in embedded.items()}
+
+
+#: Fewer shortlisted candidates than this tell too little of what an unrelated image scores: the
+#: :class:`Fusion` then takes 0 for it (and a spread of 1), the plain blend.
+FUSION_MIN = 8
+
+
+@dataclass(frozen=True)
+class Fusion:
+    """One query's score from a shortlisted image's embedding similarity ``h`` and bag-of-words
+    score ``s``: each standardised against the shortlist, less its median over its median absolute
+    deviation (a shortlist is mostly images unrelated to the query: how far a candidate stands out
+    of them, the local contrast normalisation SeqSLAM applies to its rows), then summed with
+    ``weight`` on ``s`` and divided by what a perfect match (h = s = 1) sums to: 1 for the same
+    image under the l1 score, about 0 for a typical candidate. Standardising matters because the
+    two spread so differently: a bag-of-words score that unrelated images reach by 0.075 ± 0.005,
+    an embedding similarity by 0.003 ± 0.0005 (landmarks+d), so that a raw sum ranks by the noise of
+    the first (docs/tuning.md)."""
+
+    h_median: float
+    h_spread: float
+    s_median: float
+    s_spread: float
+    weight: float
+
+    @classmethod
+    def of(cls, h: np.ndarray, s: np.ndarray, weight: float) -> Fusion:
+        """The fusion a shortlist with similarities ``h`` and scores ``s`` sets."""
+        return cls(*_standard(np.asarray(h, np.float64)), *_standard(np.asarray(s, np.float64)), weight)
+
+    def __call__(self, h: np.ndarray | float, s: np.ndarray | float) -> np.ndarray:
+        """The fused score of similarities ``h`` and scores ``s`` (arrays broadcast)."""
+        def z(x, median, spread):
+            return (np.asarray(x, np.float64) - median) / spread
+
+        best = z(1.0, self.h_median, self.h_spread) + self.weight * z(1.0, self.s_median, self.s_spread)
+        return (z(h, self.h_median, self.h_spread) + self.weight * z(s, self.s_median, self.s_spread)) / best
+
+
+def _standard(x: np.ndarray) -> tuple[float, float]:
+    """Median and median absolute deviation of ``x``; (0, 1) when they cannot be told: fewer
+    than :data:`FUSION_MIN` values, no spread, or a median no lower than a perfect match's 1."""
+    if len(x) < FUSION_MIN:
+        return 0.0, 1.0
+    median = float(np.median(x))
+    spread = float(np.median(np.abs(x - median)))
+    if spread <= 1e-12 or median >= 1.0:
+        return 0.0, 1.0
+    return median, spread
