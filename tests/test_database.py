@@ -262,21 +262,26 @@ class _Lifting:
 def test_a_candidate_expansion_lifts_into_the_shortlist_is_verified(ukb56d):
     """A group mate the query's own shortlist missed, lifted by the expanded query into the best
     ``verify_top``, is verified then and ranks among the verified (it ranked below every tried
-    candidate, however little they matched: landmarks+d's Sacre-Coeur photos)."""
+    candidate, however little they matched: landmarks+d's Sacre-Coeur photos), also when the
+    query itself had not returned it."""
     from vocabtree.search import search
 
     with Database.open(ukb56d["db"]) as db:
         img = ukb56d["images"][0]
-        q = QueryConfig(verify_top=3, embed_top=0, top=len(db))
+        q = QueryConfig(verify_top=2, embed_top=0, top=len(db))
         first = search(db, str(img), q)
+        ids = [h.id for h in first]
         group = {h.id for h in first if Path(h.path).name in {f"ukbench0000{i}.jpg" for i in range(4)}}
-        untried = [i for i in group if first[[h.id for h in first].index(i)].verification is None]
-        assert len(untried) == 1  # the 4th image of the group was not in the shortlist of 3
-        hits = search(_Lifting(db, untried[0]), str(img), q)
-        lifted = next(h for h in hits if h.id == untried[0])
-        assert lifted.verification is not None and lifted.verification.verified
-        verified = [h.id for h in hits if h.verification is not None and h.verification.verified]
-        assert set(verified) == group and hits[:4] == [h for h in hits if h.id in group]
+        untried = sorted((i for i in group if first[ids.index(i)].verification is None), key=ids.index)
+        assert len(untried) == 2 and ids.index(untried[1]) >= 3  # beyond the shortlist of 2, and the top 3
+        lifted = untried[1]
+        hits = search(_Lifting(db, lifted), str(img), q)
+        verified = [h for h in hits if h.verification is not None and h.verification.verified]
+        assert lifted in {h.id for h in verified} and {h.id for h in verified} <= group
+        assert hits[: len(verified)] == verified
+        # the query itself returns its best 3 only, the lifted one not among them: verified all the same
+        few = search(_Lifting(db, lifted), str(img), replace(q, top=3))
+        assert [h.id for h in few] == [h.id for h in hits[:3]] and lifted in {h.id for h in few}
 
 
 def test_compaction_streams_through_scratch_files_and_leaves_none(vocab, image_dir, tmp_path):

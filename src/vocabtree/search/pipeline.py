@@ -135,7 +135,9 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
         if lifted:
             results |= contrast(verification(index, feats, words, lifted, config), floor)
         order = rerank([h.id for h in more], results, ranks)
-        by_id |= {h.id: h for h in more if h.id not in results or not results[h.id].verified}
+        # the verified keep the score their query gave them; those only the expansion found, its
+        kept = {i for i, v in results.items() if v.verified and i in by_id}
+        by_id |= {h.id: h for h in more if h.id not in kept}
         clock.done("expand")
     return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
 
