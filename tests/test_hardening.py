@@ -274,6 +274,17 @@ def test_every_argument_is_described(graf_vocab, tmp_path):
     assert reused.digest == vt.Vocabulary.load(voc_path).digest  # not trained again
 
 
+def test_evaluate_extracts_as_its_feature_options_say(graf_vocab, tmp_path):
+    _, seq = graf_vocab
+    out = json.loads(run("evaluate", "homography", seq, "--first-octave", "0", "--depth", "2", "--json",
+                         "--workdir", tmp_path / "evaluation").stdout)
+    assert out["settings"]["first_octave"] == 0
+    assert vt.Vocabulary.load(tmp_path / "evaluation" / "vocabulary.vtv").feature.first_octave == 0
+    bad = run("evaluate", "homography", seq, "--feature", "orb", "--first-octave", "0", ok=False)
+    assert bad.returncode != 0 and len(bad.stderr.strip().splitlines()) == 1
+    assert "first_octave applies to SIFT kinds only" in bad.stderr
+
+
 def test_short_reprs_closed_database_and_rounded_scores(vocab, image_dir, tmp_path):
     imgs = images(image_dir)
     db = vt.Database.create(tmp_path / "db", vocab)

@@ -139,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
     protocol = _protocol(args)
     settings = ev.Settings(
         feature=vocabulary.feature if vocabulary else FeatureConfig(kind=args.feature,
-                                                                     max_features=args.max_features),
+                                                                     max_features=args.max_features,
+                                                                     first_octave=args.first_octave),
         tree=TreeConfig(branching=vocabulary.branching, depth=vocabulary.depth,
                         seed=vocabulary.meta.get("seed", args.seed)) if vocabulary else
         TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed, sample=args.sample,

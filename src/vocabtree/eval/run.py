@@ -47,6 +47,7 @@ class Settings:
     def summary(self) -> dict:
         """The flat, JSON-ready form that results report."""
         return {"feature": self.feature.kind, "max_features": self.feature.max_features,
+                "first_octave": self.feature.first_octave,
                 "branching": self.tree.branching, "depth": self.tree.depth, "seed": self.tree.seed,
                 "sample": self.tree.sample, "max_iter": self.tree.max_iter, "centres": self.tree.centres,
                 "weighting": self.index.weighting, "batch_size": self.add.batch_size,
