@@ -127,15 +127,9 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
     order = rerank([h.id for h in hits], results, ranks)
     verified = [i for i in order if results.get(i) is not None and results[i].verified]
     if config.expand and verified:
-        more, ranks = expansion(index, words, sig, verified, p)
-        # what the expanded query lifts into the shortlist was never tried: verified now, with
-        # the contrast the first candidates set (a mate lifted by expansion ranked below every
-        # tried candidate, however little they matched: landmarks+d's Sacre-Coeur photos)
-        lifted = [h.id for h in more[: config.verify_top] if h.id not in results]
-        if lifted:
-            results |= contrast(verification(index, feats, words, lifted, config), floor)
+        more, ranks, results = expansion(index, feats, words, sig, verified, results, floor, p)
         order = rerank([h.id for h in more], results, ranks)
-        # the verified keep the score their query gave them; those only the expansion found, its
+        # the verified keep the score the query gave them (those only the expansion found: its)
         kept = {i for i, v in results.items() if v.verified and i in by_id}
         by_id |= {h.id: h for h in more if h.id not in kept}
         clock.done("expand")
@@ -206,17 +200,25 @@ def through_views(index: Searchable, views: Sequence[View], results: dict[int, V
     return out
 
 
-def expansion(index: Searchable, words: np.ndarray, sig: Signatures | None, verified: list[int],
-              p: _Plan) -> tuple[list[Hit], dict[int, float]]:
+def expansion(index: Searchable, feats: Features, words: np.ndarray, sig: Signatures | None,
+              verified: list[int], results: dict[int, Verification], floor: float | None,
+              p: _Plan) -> tuple[list[Hit], dict[int, float], dict[int, Verification]]:
     """Average query expansion: the query's words (and signatures) and those of its best verified
-    results score the index again; returns the new hits and their scores (as :func:`embedding`)."""
+    results score the index again; returns the new hits, their scores (as :func:`embedding`) and
+    ``results`` with the candidates the expanded scores lift into the best ``verify_top``
+    verified too, under the contrast ``floor`` the first candidates set. Untried, such a
+    candidate ranked below every tried one, however little those matched (landmarks+d's
+    Sacré-Cœur photos: mAP verified 0.9874 -> 0.9934)."""
     best = verified[: p.config.expand]
     more = index.query_words(np.concatenate([words, *index.words(best)]), p.bags,
                              top=p.wanted + len(verified))
     if sig is not None and index.vocabulary.embedding is not None:
         sig = index.vocabulary.embedding.joined([sig, *index.signatures(best)])
     more, ranks, _ = embedding(index, sig, more, p)
-    return more, ranks
+    lifted = [h.id for h in more[: p.config.verify_top] if h.id not in results]
+    if lifted:
+        results = results | contrast(verification(index, feats, words, lifted, p.config), floor)
+    return more, ranks, results
 
 
 class Stages:
