@@ -381,6 +381,32 @@ def test_symmetric_fit_recovers_the_homography_from_both_sides_noise():
     assert symmetric_fit(start, xy[:5], r[:5]) is start  # too few matches: unchanged
 
 
+def test_guided_matching_rounds_settle_where_the_matches_no_longer_change():
+    """From a model a few pixels off, one round of guided matching finds only the matches near
+    its projections; rounds from each refitted model gather the rest, and from where they settle
+    another round changes nothing."""
+    from vocabtree.verify.models import _guided
+
+    rng = np.random.default_rng(11)
+    xy = rng.random((300, 2)) * [600, 440] + 20
+    q, d = _pair(rng, xy, _apply(TRUE_H, xy) + rng.normal(0, 0.3, (300, 2)), n_out=100, h=TRUE_H)
+    off = TRUE_H @ np.array([[1.01, 0, -2.5], [0, 0.99, 2.0], [0, 0, 1]])  # 1-6 px off
+    none = (off, np.zeros(0, bool), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    limit = VerifyConfig().threshold ** 2 / 2
+
+    def err(m):
+        return corner_error(m, TRUE_H, 640, 480)
+
+    assert 2.0 < err(off) < 6.0
+    one = _guided(q, d, off, none, limit, VerifyConfig(guided_rounds=1), False)
+    settled = _guided(q, d, off, none, limit, VerifyConfig(), False)
+    assert settled[1].sum() > one[1].sum() >= 100
+    assert err(settled[0]) < 0.5 * err(one[0]) and err(settled[0]) < 0.3
+    again = _guided(q, d, settled[0], settled, limit, VerifyConfig(guided_rounds=1), False)
+    np.testing.assert_array_equal(again[3], settled[3])
+    np.testing.assert_array_equal(again[4], settled[4])
+
+
 def test_guided_matching_finds_what_the_ratio_test_in_the_node_dropped():
     rng = np.random.default_rng(4)
     xy = rng.random((150, 2)) * [600, 440] + 20

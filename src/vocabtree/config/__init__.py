@@ -185,6 +185,9 @@ class VerifyConfig:
     guided_radius: once a homography is accepted, every query feature is matched to the
     candidate's features within this many detection pixels of its projection (ratio test among
     them) and the model refitted on that consensus (0: off; docs/verification.md).
+    guided_rounds: at most this many rounds of it, each from the model the last one refitted,
+    until its matches no longer change (one round keeps the first model's errors: the matches
+    are those near its projections).
     """
 
     ratio: float = rule(0.9, 0, 1)
@@ -205,6 +208,7 @@ class VerifyConfig:
     contrast: float = rule(2.0, 0)
     contrast_cap: int = rule(30, 0, 1_000_000)
     guided_radius: float = rule(2.0, 0)
+    guided_rounds: int = rule(5, 1, 100)
 
     def __post_init__(self) -> None:
         checked_fields(self)

@@ -118,12 +118,32 @@ def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, s: shape.Sha
 
 def _guided(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: VerifyConfig,
             binary: bool) -> tuple:
-    """Guided matching after an accepted homography ``h`` (detection pixels): every query feature
-    matched against the candidate's features within ``guided_radius`` of its projection, whatever
-    node they share (a compact store's codes through their own node's centre), the model refitted
-    on that larger consensus by :func:`symmetric_fit`. Returns (model, inliers, squared
-    errors, query and candidate indices of the matches), the guided ones when they explain at
-    least as many matches as ``fitted``, the same tuple for the tentative matches, did."""
+    """Guided matching after an accepted homography ``h`` (detection pixels), in rounds of
+    :func:`_guided_round` from the model the last one refitted, until its matches no longer
+    change (at most ``guided_rounds``): the matches of one round are those near the projections
+    of the model it started from, so that one round keeps much of that model's error (graf img3:
+    0.78 / 1.07 / 1.08 px at seeds 0 / 1 / 2 after one round, 0.49 / 0.46 / 0.66 once they
+    settle). Returns (model, inliers, squared errors, query and candidate indices of the
+    matches); ``fitted``, the same tuple for the tentative matches, when no round explains more."""
+    out = fitted
+    for _ in range(cfg.guided_rounds):
+        new = _guided_round(q, d, out[0], out, limit, cfg, binary)
+        if new is out:
+            break
+        settled = np.array_equal(new[3], out[3]) and np.array_equal(new[4], out[4])
+        out = new
+        if settled:
+            break
+    return out
+
+
+def _guided_round(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: VerifyConfig,
+                  binary: bool) -> tuple:
+    """One round of guided matching from the homography ``h``: every query feature matched
+    against the candidate's features within ``guided_radius`` of its projection, whatever node
+    they share (a compact store's codes through their own node's centre), the model refitted on
+    that larger consensus by :func:`symmetric_fit`. Returns the same tuple as :func:`_guided`,
+    or ``fitted`` itself when the guided matches explain fewer than it does."""
     u, v, w = homogeneous(h, to_work(q.xy, q.scale))
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = np.stack((u / w, v / w), axis=1)
