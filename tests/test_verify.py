@@ -398,11 +398,11 @@ def test_guided_matching_rounds_settle_where_the_matches_no_longer_change():
         return corner_error(m, TRUE_H, 640, 480)
 
     assert 2.0 < err(off) < 6.0
-    one = _guided(q, d, off, none, limit, VerifyConfig(guided_rounds=1), False)
-    settled = _guided(q, d, off, none, limit, VerifyConfig(), False)
+    one = _guided(q, d, none, limit, VerifyConfig(guided_rounds=1), False)
+    settled = _guided(q, d, none, limit, VerifyConfig(), False)
     assert settled[1].sum() > one[1].sum() >= 100
     assert err(settled[0]) < 0.5 * err(one[0]) and err(settled[0]) < 0.3
-    again = _guided(q, d, settled[0], settled, limit, VerifyConfig(guided_rounds=1), False)
+    again = _guided(q, d, settled, limit, VerifyConfig(guided_rounds=1), False)
     np.testing.assert_array_equal(again[3], settled[3])
     np.testing.assert_array_equal(again[4], settled[4])
 

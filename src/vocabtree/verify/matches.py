@@ -44,6 +44,16 @@ class Side:
         return order, self.nodes[order]
 
     @cached_property
+    def work_xy(self) -> np.ndarray:
+        """The keypoints at detection resolution (:func:`~.geometry.to_work`), float64."""
+        return to_work(self.xy, self.scale).astype(np.float64)
+
+    @cached_property
+    def by_x(self) -> np.ndarray:
+        """The features' order by x at detection resolution (guided matching's search)."""
+        return np.argsort(self.work_xy[:, 0], kind="stable")
+
+    @cached_property
     def float_descriptors(self) -> np.ndarray:
         """The descriptors as contiguous float32 rows, which the match kernel compares."""
         return np.ascontiguousarray(self.descriptors, dtype=np.float32)
@@ -74,13 +84,11 @@ def guided_matches(q: Side, d: Side, proj: np.ndarray, radius: float, ratio: flo
     the others there, whatever node they are in (codes: the query's rotated descriptor around each
     code's own node centre; a query given as codes only compares within its nodes)."""
     r, qd, dd = metric(q, d, ratio, binary)
-    dxy = to_work(d.xy, d.scale).astype(np.float64)
-    by_x = np.argsort(dxy[:, 0], kind="stable")
     codes = dd.dtype == np.uint64 and qd.dtype != np.uint64
     rq, off, rows = np.zeros((1, 1), np.float32), np.zeros((1, 1), np.float32), np.zeros(len(dd), np.int64)
     shifted = False
     if codes and q.rotated is not None and q.centres is not None:
         rq, (off, rows), shifted = q.rotated, q.centres(d.nodes), True
-    return kernels.guided_match(np.ascontiguousarray(proj, np.float64), dxy, by_x, float(radius), qd,
+    return kernels.guided_match(np.ascontiguousarray(proj, np.float64), d.work_xy, d.by_x, float(radius), qd,
                                 q.nodes, dd, d.nodes, codes and not shifted, np.float32(r),
                                 np.ascontiguousarray(rq, np.float32), off, rows, shifted)

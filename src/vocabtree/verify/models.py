@@ -116,9 +116,8 @@ def _refine_homography(h: np.ndarray, p: np.ndarray, r: np.ndarray, s: shape.Sha
     return h, e2, agree
 
 
-def _guided(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: VerifyConfig,
-            binary: bool) -> tuple:
-    """Guided matching after an accepted homography ``h`` (detection pixels), in rounds of
+def _guided(q: Side, d: Side, fitted: tuple, limit: float, cfg: VerifyConfig, binary: bool) -> tuple:
+    """Guided matching after an accepted homography ``fitted[0]`` (detection pixels), in rounds of
     :func:`_guided_round` from the model the last one refitted, until its matches no longer
     change (at most ``guided_rounds``): the matches of one round are those near the projections
     of the model it started from, so that one round keeps much of that model's error (graf img3:
@@ -127,7 +126,7 @@ def _guided(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: V
     matches); ``fitted``, the same tuple for the tentative matches, when no round explains more."""
     out = fitted
     for _ in range(cfg.guided_rounds):
-        new = _guided_round(q, d, out[0], out, limit, cfg, binary)
+        new = _guided_round(q, d, out, limit, cfg, binary)
         if new is out:
             break
         settled = np.array_equal(new[3], out[3]) and np.array_equal(new[4], out[4])
@@ -137,14 +136,14 @@ def _guided(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: V
     return out
 
 
-def _guided_round(q: Side, d: Side, h: np.ndarray, fitted: tuple, limit: float, cfg: VerifyConfig,
-                  binary: bool) -> tuple:
-    """One round of guided matching from the homography ``h``: every query feature matched
+def _guided_round(q: Side, d: Side, fitted: tuple, limit: float, cfg: VerifyConfig, binary: bool) -> tuple:
+    """One round of guided matching from the homography ``fitted[0]``: every query feature matched
     against the candidate's features within ``guided_radius`` of its projection, whatever node
     they share (a compact store's codes through their own node's centre), the model refitted on
     that larger consensus by :func:`symmetric_fit`. Returns the same tuple as :func:`_guided`,
     or ``fitted`` itself when the guided matches explain fewer than it does."""
-    u, v, w = homogeneous(h, to_work(q.xy, q.scale))
+    h = fitted[0]
+    u, v, w = homogeneous(h, q.work_xy)
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = np.stack((u / w, v / w), axis=1)
     gq, gd = guided_matches(q, d, proj, cfg.guided_radius, cfg.ratio, binary)
@@ -225,7 +224,7 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
     matches, support = len(qi), None
     if verified and kind == "homography" and cfg.guided_radius > 0:
         support = n
-        m, inl, e2, qi, di = _guided(q, d, m, (m, inl, e2, qi, di), limits[kind], cfg, binary)
+        m, inl, e2, qi, di = _guided(q, d, (m, inl, e2, qi, di), limits[kind], cfg, binary)
         n = int(inl.sum())
     err = float(np.sqrt(e2[inl]).mean()) if n else float("inf")
     return Verification(verified, n, kind, _in_pixels(m, kind, q, d), err, matches,
