@@ -85,3 +85,28 @@ def test_update_vocab_of_a_compact_store_reads_the_images_again(vocab, image_dir
             f.write(b"\0")
         with pytest.raises(Error, match=r"scene1_b\.jpg: changed since it was added"):
             db.update_vocabulary(seed=2, show_progress=False)
+
+
+def test_a_candidate_verified_again_reuses_its_side_until_its_vocabulary_moves(vocab, image_dir, tmp_path,
+                                                                               monkeypatch):
+    import vocabtree.database.stored as stored
+
+    paths = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    with Database.create(tmp_path / "db", vocab) as db:
+        db.add(paths)
+        first = db.query(paths[0], top=3, verify=True)
+        again = db.query(paths[0], top=3, verify=True)  # from the kept sides: the same outcome
+        for a, b in zip(first, again, strict=True):
+            assert (a.id, a.verification.inliers) == (b.id, b.verification.inliers)
+            assert np.array_equal(a.verification.matrix, b.verification.matrix)
+        monkeypatch.setattr(stored, "SIDE_CACHE", 2)
+        side = db.sides([1])[0]
+        assert db.sides([1])[0] is side  # kept, with the node order verification sorted once
+        db.sides([2, 3])
+        assert db.sides([1])[0] is not side  # the least recently used are dropped
+        kept = db.sides([1])[0]
+        db.update_vocabulary(branching=6, depth=3, seed=1, show_progress=False)
+        moved = db.sides([1])[0]
+        assert moved is not kept
+        assert np.array_equal(moved.nodes, db.vocabulary.codes.nodes(db.keypoints(1)["words"]))
+        assert db.query(paths[1], top=1, verify=True)[0].path == paths[1]

@@ -30,6 +30,10 @@ KEYPOINT_BYTES = 16
 XY_STEPS = 65535
 #: Keypoint files kept mapped at once (least recently used ones are dropped).
 KEYPOINT_CACHE = 64
+#: Candidates whose verification data are kept at once (:meth:`StoredFeatures.sides`; about 50 kB
+#: each): an image verified again, by another query or by an expanded one, reuses its positions,
+#: nodes and their orders instead of restoring and sorting them again.
+SIDE_CACHE = 512
 
 
 class VocabularyMoved(Exception):
@@ -41,13 +45,15 @@ class StoredFeatures(Catalogue):
 
     def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
         self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
-        self._keypoint_lock = threading.Lock()  # readers share the cache across threads
+        self._sides: OrderedDict[tuple[str, int, int, int], Side] = OrderedDict()
+        self._keypoint_lock = threading.Lock()  # readers share the caches across threads
         super().__init__(st, vocabulary, idf)
 
     def _forget_keypoints(self) -> None:
         """Drop the mapped keypoint files (their word ids belong to a vocabulary left behind)."""
         with self._keypoint_lock:
             self._keypoint_files.clear()
+            self._sides.clear()
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         """Stored ``xy`` (float32, original pixels), ``size``, ``angle``, ``words`` and ``desc``
@@ -119,19 +125,31 @@ class StoredFeatures(Catalogue):
 
     def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> builtins.list[Side]:
         """The stored data verification needs of database images (no image is read), their rows
-        read in one catalogue query."""
+        read in one catalogue query; the last ``SIDE_CACHE`` are kept, with what verification
+        computed of them (the order of their nodes, positions at detection resolution)."""
         cfg = cfg or VerifyConfig()
-        voc, out = self.vocabulary, []
+        levels = -1 if self.compact else cfg.match_levels  # a compact store's nodes are its codes'
+        out = []
         for row in self._rows(ids):
-            kp = self._keypoints_of(row)
-            scale = work_scale(row.width, row.height, voc.feature)
-            if self.compact and voc.codes is not None:
-                out.append(Side(kp["xy"], kp["code"], voc.codes.nodes(kp["words"]), scale, kp["size"],
-                                kp["angle"]))
-            else:
-                out.append(Side(kp["xy"], self._desc(kp), voc.nodes_at(kp["words"], cfg.match_levels),
-                                scale, kp["size"], kp["angle"]))
+            key = (row.keypoints, row.kp_offset, row.n_features, levels)
+            with self._keypoint_lock:
+                side = self._sides.pop(key, None)
+            if side is None:
+                side = self._side(row, cfg)
+            with self._keypoint_lock:
+                self._sides[key] = side  # the most recently used last
+                while len(self._sides) > SIDE_CACHE:
+                    self._sides.popitem(last=False)
+            out.append(side)
         return out
+
+    def _side(self, row: ImageRow, cfg: VerifyConfig) -> Side:
+        voc, kp = self.vocabulary, self._keypoints_of(row)
+        scale = work_scale(row.width, row.height, voc.feature)
+        if self.compact and voc.codes is not None:
+            return Side(kp["xy"], kp["code"], voc.codes.nodes(kp["words"]), scale, kp["size"], kp["angle"])
+        return Side(kp["xy"], self._desc(kp), voc.nodes_at(kp["words"], cfg.match_levels), scale,
+                    kp["size"], kp["angle"])
 
     @property
     def compact(self) -> bool:
