@@ -318,13 +318,18 @@ class PairsConfig:
 #: Verification of a loop candidate. The sequence evidence has already picked the place, so the
 #: geometry only has to agree: at least 12 inliers of either model, with no share of the matches
 #: required. On the 160x120 corridor frames true revisits give fundamental matrices of 11-25
-#: inliers, short of what a retrieval query needs to be verified (docs/loops.md).
-LOOP_VERIFY = VerifyConfig(min_inliers=12, min_inliers_fundamental=12, min_share_fundamental=0.0)
+#: inliers, short of what a retrieval query needs to be verified (docs/loops.md). No guided
+#: matching: it refines an accepted model, and a loop needs only the verdict, which comes before
+#: it (on the corridor with ORB it took a frame's p95 from 0.79-0.97 to 0.97-1.33 x its ORB
+#: extraction; the same loops either way).
+LOOP_VERIFY = VerifyConfig(min_inliers=12, min_inliers_fundamental=12, min_share_fundamental=0.0,
+                           guided_radius=0.0)
 #: The same for binary descriptors (ORB, BRISK, AKAZE), whose chance matches are more frequent: a
 #: fundamental matrix needs 15 inliers. On the corridor, ORB's wrong loops (to the second
 #: traversal's own frames 45-49 back) had fundamental matrices of 13-14 inliers, SIFT's true
 #: revisits 12 and more; at 15 for both, SIFT's recall fell from 0.40 to 0.24 (docs/loops.md).
-LOOP_VERIFY_BINARY = VerifyConfig(min_inliers=12, min_inliers_fundamental=15, min_share_fundamental=0.0)
+LOOP_VERIFY_BINARY = VerifyConfig(min_inliers=12, min_inliers_fundamental=15, min_share_fundamental=0.0,
+                                  guided_radius=0.0)
 #: Frames a sequence's extraction runs ahead of the detector, on all cores. Frame i's detector
 #: starts at the threshold frame i - LOOKAHEAD settled on: a fixed distance, so that the features
 #: are the same on any machine, however many cores extract them.
