@@ -110,3 +110,24 @@ def test_a_candidate_verified_again_reuses_its_side_until_its_vocabulary_moves(v
         assert moved is not kept
         assert np.array_equal(moved.nodes, db.vocabulary.codes.nodes(db.keypoints(1)["words"]))
         assert db.query(paths[1], top=1, verify=True)[0].path == paths[1]
+
+
+def test_a_query_verified_again_with_the_same_features_is_not_rotated_again(vocab, image_dir, tmp_path,
+                                                                            monkeypatch):
+    from vocabtree import extract
+
+    paths = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    with Database.create(tmp_path / "db", vocab) as db:
+        db.add(paths)
+        codes = type(db.vocabulary.codes)
+        rotations = []
+        rotated = codes.rotated
+        monkeypatch.setattr(codes, "rotated", lambda self, d: rotations.append(len(d)) or rotated(self, d))
+        f = extract(paths[0], db.vocabulary.feature)
+        words = db.vocabulary.quantize(f.descriptors, db.config.beam)
+        first = db.verify(f, words, [1])
+        second = db.verify(f, words, [1, 2])  # as query expansion verifies what it lifts
+        assert len(rotations) == 1
+        assert first[1].inliers == second[1].inliers and first[1].verified
+        db.verify(extract(paths[0], db.vocabulary.feature), words, [1])  # other features: rotated
+        assert len(rotations) == 2

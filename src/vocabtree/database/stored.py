@@ -46,6 +46,7 @@ class StoredFeatures(Catalogue):
     def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
         self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
         self._sides: OrderedDict[tuple[str, int, int, int], Side] = OrderedDict()
+        self._last_query: tuple[Features, np.ndarray, int, Side] | None = None
         self._keypoint_lock = threading.Lock()  # readers share the caches across threads
         super().__init__(st, vocabulary, idf)
 
@@ -54,6 +55,7 @@ class StoredFeatures(Catalogue):
         with self._keypoint_lock:
             self._keypoint_files.clear()
             self._sides.clear()
+            self._last_query = None
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         """Stored ``xy`` (float32, original pixels), ``size``, ``angle``, ``words`` and ``desc``
@@ -163,6 +165,24 @@ class StoredFeatures(Catalogue):
         store the query's descriptors may be given as their match codes (uint64 rows, as
         :meth:`keypoints` has them)."""
         cfg = config or VerifyConfig()
+        q = self._query_side(features, words, cfg)
+        binary = self.vocabulary.binary or self.compact  # codes given for the query: Hamming distance
+        sides = self.sides(ids, cfg)  # SQLite: this thread only
+        if len(sides) == 1:  # one candidate (a loop detector's): no hand-over to a thread
+            done: Iterable[Verification] = [verify_pair(q, sides[0], cfg, binary)]
+        else:
+            done = self._executor().map(lambda d: verify_pair(q, d, cfg, binary), sides)
+        return dict(zip([int(i) for i in ids], done, strict=True))
+
+
+    def _query_side(self, features: Features, words: np.ndarray, cfg: VerifyConfig) -> Side:
+        """The query's side of verification. The last one is kept: the candidates query expansion
+        lifts are verified with the same features and words, which are not rotated and sorted
+        again."""
+        levels = -1 if self.compact else cfg.match_levels
+        last = self._last_query
+        if last is not None and last[0] is features and last[1] is words and last[2] == levels:
+            return last[3]
         voc = self.vocabulary
         scale = work_scale(features.width, features.height, voc.feature)
         d = features.descriptors
@@ -175,13 +195,8 @@ class StoredFeatures(Catalogue):
         else:
             q = Side(features.xy, extractor(voc.feature.kind).storable(d),
                      voc.nodes_at(words, cfg.match_levels), scale, features.size, features.angle)
-        binary = voc.binary or self.compact  # codes given for the query: Hamming distance
-        sides = self.sides(ids, cfg)  # SQLite: this thread only
-        if len(sides) == 1:  # one candidate (a loop detector's): no hand-over to a thread
-            done: Iterable[Verification] = [verify_pair(q, sides[0], cfg, binary)]
-        else:
-            done = self._executor().map(lambda d: verify_pair(q, d, cfg, binary), sides)
-        return dict(zip([int(i) for i in ids], done, strict=True))
+        self._last_query = (features, words, levels, q)  # one assignment: safe across threads
+        return q
 
 
 def keypoint_arrays(feats: Sequence[Features], words: Sequence[np.ndarray], voc: Vocabulary,
