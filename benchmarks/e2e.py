@@ -17,7 +17,8 @@ Then each database is served (``vocabtree serve`` on 127.0.0.1, uvicorn) and its
 posted to ``/api/query`` (default settings) by 1 and by 4 concurrent clients: latency median and
 p95, queries a second. Ingestion: ``Database.add`` of the database's images against the bare
 extraction of the same images on the same threads (``extract_many``), timed before and after it,
-and the keypoint files' bytes a feature.
+and the keypoint files' bytes a feature (numba's kernels loaded by a first ``add`` of one image
+into another database, as the queries are timed after four warm ones).
 Medians and p95 in ms; ratios are of medians measured in this run.
 """
 
@@ -68,6 +69,8 @@ def ingest(db_path: Path, voc: Vocabulary, images: list[str]) -> dict:
             assert not isinstance(r, Exception), r
         return time.perf_counter() - t
 
+    with Database.create(db_path.with_name(db_path.name + "-warm"), voc) as db:
+        db.add(images[:1], show_progress=False)  # load numba's kernels (0.3 s, once a process) first
     before = bare()
     t = time.perf_counter()
     with Database.create(db_path, voc) as db:
