@@ -174,7 +174,6 @@ class StoredFeatures(Catalogue):
             done = self._executor().map(lambda d: verify_pair(q, d, cfg, binary), sides)
         return dict(zip([int(i) for i in ids], done, strict=True))
 
-
     def _query_side(self, features: Features, words: np.ndarray, cfg: VerifyConfig) -> Side:
         """The query's side of verification. The last one is kept: the candidates query expansion
         lifts are verified with the same features and words, which are not rotated and sorted
