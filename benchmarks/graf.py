@@ -26,6 +26,7 @@ import vocabtree as vt
 from vocabtree.eval import corner_error
 from vocabtree.features import list_images
 from vocabtree.features.views import extract_views
+from vocabtree.verify.geometry import homogeneous
 from vocabtree.verify.models import symmetric_fit
 from vocabtree.versions import versions
 
@@ -59,8 +60,8 @@ def errors(db: vt.Database, graf: Path, views: int, diagnose: bool = False) -> d
 
 
 def _mapped(m: np.ndarray, p: np.ndarray) -> np.ndarray:
-    a = np.c_[p, np.ones(len(p))] @ np.asarray(m, float).T
-    return a[:, :2] / a[:, 2:]
+    u, v, w = homogeneous(np.asarray(m, float), p)
+    return np.stack((u / w, v / w), axis=1)
 
 
 def residuals(model: np.ndarray, truth: np.ndarray, q: np.ndarray, r: np.ndarray, width: int,

@@ -130,10 +130,9 @@ class StoredFeatures(Catalogue):
         read in one catalogue query; the last ``SIDE_CACHE`` are kept, with what verification
         computed of them (the order of their nodes, positions at detection resolution)."""
         cfg = cfg or VerifyConfig()
-        levels = -1 if self.compact else cfg.match_levels  # a compact store's nodes are its codes'
         out = []
         for row in self._rows(ids):
-            key = (row.keypoints, row.kp_offset, row.n_features, levels)
+            key = (row.keypoints, row.kp_offset, row.n_features, self._levels(cfg))
             with self._keypoint_lock:
                 side = self._sides.pop(key, None)
             if side is None:
@@ -144,6 +143,11 @@ class StoredFeatures(Catalogue):
                     self._sides.popitem(last=False)
             out.append(side)
         return out
+
+    def _levels(self, cfg: VerifyConfig) -> int:
+        """What a side's nodes depend on besides the vocabulary: the match levels (-1 in a compact
+        store, whose nodes are its codes')."""
+        return -1 if self.compact else cfg.match_levels
 
     def _side(self, row: ImageRow, cfg: VerifyConfig) -> Side:
         voc, kp = self.vocabulary, self._keypoints_of(row)
@@ -178,7 +182,7 @@ class StoredFeatures(Catalogue):
         """The query's side of verification. The last one is kept: the candidates query expansion
         lifts are verified with the same features and words, which are not rotated and sorted
         again."""
-        levels = -1 if self.compact else cfg.match_levels
+        levels = self._levels(cfg)
         last = self._last_query
         if last is not None and last[0] is features and last[1] is words and last[2] == levels:
             return last[3]
