@@ -28,8 +28,10 @@ from .options import (
     embed_options,
     feature_options,
     option,
+    sequence_config,
     tree_options,
     views_option,
+    whole_option,
 )
 
 #: Figures printed, in order, when present.
@@ -104,6 +106,7 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
            "results (see query)", metavar="N")
     embed_options(common)
     views_option(common)
+    whole_option(common)
     common.add_argument("--workdir", metavar="DIR",
                         help="keep the vocabulary and database here (default: a temporary directory)")
     common.add_argument("--json", action="store_true", help="print one JSON object")
@@ -146,9 +149,9 @@ def run(args: argparse.Namespace) -> int:
         TreeConfig(branching=args.branching, depth=args.depth, seed=args.seed, sample=args.sample,
                    max_iter=args.max_iter, centres=args.centres),
         index=IndexConfig(weighting=args.weighting, score=args.score, score_levels=args.score_levels,
-                          beam=args.beam),
+                          beam=args.beam, whole=args.whole != "off"),
         add=AddConfig(batch_size=args.batch_size),
-        sequence=SequenceConfig(length=args.sequence) if getattr(args, "sequence", None) else None,
+        sequence=sequence_config(args.sequence, args.whole) if getattr(args, "sequence", None) else None,
         query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top, expand=args.expand,
                           affine_views=args.affine_views, **embed_config(args)))
     with ExitStack() as stack:

@@ -6,12 +6,16 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from ..config import (
     FEATURE_KINDS,
+    SEQUENCE_WHOLE,
+    WHOLE_MODES,
     FeatureConfig,
     QueryConfig,
+    SequenceConfig,
     TreeConfig,
     VerifyConfig,
     check,
@@ -114,9 +118,18 @@ def views_option(p: argparse.ArgumentParser) -> None:
            "180/N degrees apart; costs N extractions a query (0: off)", metavar="N")
 
 
+def whole_option(p: argparse.ArgumentParser) -> None:
+    """--whole: the whole-image stage of a query (docs/conditions.md)."""
+    option(p, "--whole", QueryConfig, "whole", "whole-image descriptors (HOG + DenseVLAD): 'only' ranks by "
+           "them instead of the bag of words (another season, frames too small for local features), "
+           "'fuse' adds them to its scores; the database must hold them (add --whole)",
+           choices=WHOLE_MODES)
+
+
 def embed_config(args: argparse.Namespace) -> dict:
     """The QueryConfig fields that :func:`embed_options` parsed."""
-    return {"embed_top": args.embed_top, "embed_weight": args.embed_weight}
+    return {"embed_top": args.embed_top, "embed_weight": args.embed_weight,
+            **({"whole": args.whole} if hasattr(args, "whole") else {})}
 
 
 def verify_config(args: argparse.Namespace) -> VerifyConfig:
@@ -177,3 +190,10 @@ def check_output(path: str | os.PathLike, what: str, suffixes: tuple[str, ...] =
         reason = f"unknown extension; use {', '.join(suffixes)}"
     if reason:
         raise Error(describe(p, f"cannot write the {what} ({reason})"))
+
+
+def sequence_config(length: int, whole: str) -> SequenceConfig:
+    """The sequence settings of ``--sequence N``: SeqSLAM's with the route held through stops
+    over whole-image scores (:data:`~vocabtree.config.SEQUENCE_WHOLE`), the measured defaults
+    over the bag of words'."""
+    return replace(SEQUENCE_WHOLE if whole != "off" else SequenceConfig(), length=length)

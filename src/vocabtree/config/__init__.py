@@ -29,6 +29,8 @@ from .rules import (  # noqa: F401 - the checks and builders, used across the ho
 
 #: Descriptor kinds (see :mod:`vocabtree.features.extractors`), float ones first.
 FEATURE_KINDS = ("sift", "rootsift", "orb", "brisk", "akaze")
+#: How a query uses whole-image descriptors (``QueryConfig.whole``).
+WHOLE_MODES = ("off", "fuse", "only")
 #: Word weightings and similarity scores (see :mod:`vocabtree.index.weights`, ``.scores``).
 WEIGHTINGS = ("tf-idf", "tf", "idf", "binary")
 SCORES = ("l1", "l2", "chi2", "kl", "bhattacharyya", "dot")
@@ -146,7 +148,10 @@ class IndexConfig:
     feature for verification (:data:`KEYPOINT_FORMS`): "compact" keeps float descriptors as
     16-byte match codes and positions as 16-bit fractions of the image (40 bytes a SIFT feature;
     ``update-vocab`` then reads the images again), "full" the descriptors themselves (156 bytes);
-    binary descriptors are kept as they are either way (docs/formats.md).
+    binary descriptors are kept as they are either way (docs/formats.md). whole: every image also
+    keeps its whole-image descriptor (HOG and DenseVLAD, :mod:`vocabtree.features.whole`; 16,580
+    bytes an image with a SIFT tree of branching 10), which ``QueryConfig.whole`` queries by:
+    what holds across seasons and on frames too small for local features (docs/conditions.md).
     """
 
     weighting: str = "tf-idf"
@@ -154,6 +159,7 @@ class IndexConfig:
     score_levels: int = rule(4, 1, 12)
     beam: int = rule(3, 1, 64)
     keypoints: str = "compact"
+    whole: bool = False
 
     def __post_init__(self) -> None:
         checked_fields(self)
@@ -262,7 +268,11 @@ class QueryConfig:
     0. Hits then carry, are ordered by, and ``min_score`` applies to that score. affine_views: the
     candidates the query does not verify are verified again against this many affine views of
     it (ASIFT's tilts, :mod:`vocabtree.features.views`: photos 45–70° off the query's axis; 0:
-    off); the query must then be an image, not :class:`Features` without views.
+    off); the query must then be an image, not :class:`Features` without views. whole
+    (:data:`WHOLE_MODES`, a database made with ``IndexConfig.whole``): "only" ranks every image by
+    its whole-image similarity instead of the bag of words; "fuse" adds that similarity (z-scored
+    over the database) to the shortlist's bag-of-words score (standardised against it), the whole
+    image's best candidates joining the shortlist; "off": not used (docs/conditions.md).
     """
 
     top: int = rule(10, 1, INT64_MAX)
@@ -277,11 +287,13 @@ class QueryConfig:
     embed_top: int = rule(100, 0, 1_000_000)
     embed_weight: float = rule(1.0, 0)
     affine_views: int = rule(0, 0, AFFINE_VIEWS_MAX)
+    whole: str = "off"
 
     def __post_init__(self) -> None:
         checked_fields(self)
         if self.score is not None:
             choice("score", self.score, SCORES)
+        choice("whole", self.whole, WHOLE_MODES)
 
 
 @dataclass(frozen=True)
@@ -440,7 +452,10 @@ class SequenceConfig:
     (the mean z-score along each), so that a place many speeds reach beats one a single lucky
     speed reaches (0 would be the best path alone). spread: the match is the evidence-weighted
     centre of the reference frames within this many of the best one. window: a frame's score is
-    its evidence over the best evidence more than this many reference frames away.
+    its evidence over the best evidence more than this many reference frames away. hold: a frame
+    whose best evidence exceeds that of the place the previous answer predicts (its match moved
+    on by its speed) by less than this keeps the prediction (0: off), so a stop in front of a
+    scene that repeats (a station, a tunnel) is crossed at the speed the route was followed at.
     """
 
     length: int = rule(10, 1, 10_000)
@@ -448,12 +463,22 @@ class SequenceConfig:
     temperature: float = rule(0.3, 0)
     spread: int = rule(4, 0, 10_000)
     window: int = rule(5, 0, 10_000)
+    hold: float = rule(0.0, 0)
 
     def __post_init__(self) -> None:
         checked_fields(self)
         need(bool(self.speeds) and all(math.isfinite(v) for v in self.speeds),
              f"speeds must be finite numbers (got {self.speeds})")
         need(self.temperature > 0, f"temperature must be > 0 (got {self.temperature})")
+
+
+#: SeqSLAM's own speeds (Milford & Wyeth 2012: 0.8-1.25 reference frames a query frame).
+SEQSLAM_SPEEDS = tuple(round(0.8 + 0.05 * k, 2) for k in range(10))
+#: Sequences over whole-image scores (``QueryConfig.whole``; docs/conditions.md): SeqSLAM's
+#: speeds forward, the best path's end as the match (its z-scores peak on the place itself, not
+#: around it as the bag of words' do), and the route held through stops. Nordland, 3,340 places:
+#: 0.836 without hold, 0.955 with 0.4.
+SEQUENCE_WHOLE = SequenceConfig(speeds=SEQSLAM_SPEEDS, temperature=0.01, spread=0, hold=0.4)
 
 
 @dataclass(frozen=True)

@@ -270,6 +270,7 @@ def header(vocabulary: Vocabulary, config: IndexConfig) -> dict:
         "score_levels": config.score_levels,
         "beam": config.beam,
         "keypoints": config.keypoints,
+        "whole": config.whole,
         "feature": vocabulary.feature.to_dict(),
         "vocabulary": {**vocabulary.info(), "sha256": vocabulary.digest},
         "created_at": now(),

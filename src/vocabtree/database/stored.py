@@ -13,6 +13,7 @@ import numpy as np
 from ..config import VerifyConfig
 from ..errors import Error, FormatError, ParameterError, describe
 from ..features import Features, extractor, work_scale
+from ..features.whole import WholeImage
 from ..storage import ImageRow, Store
 from ..verify import Side, Verification, verify_pair
 from ..vocab import Vocabulary
@@ -34,6 +35,9 @@ KEYPOINT_CACHE = 64
 #: each): an image verified again, by another query or by an expanded one, reuses its positions,
 #: nodes and their orders instead of restoring and sorting them again.
 SIDE_CACHE = 512
+#: A keypoint file's per-image arrays (the rest are per feature): the ids of the batch's images
+#: that carry a whole-image descriptor, and the descriptors (int8 rows, docs/formats.md).
+WHOLE_ARRAYS = ("whole_ids", "whole")
 
 
 class VocabularyMoved(Exception):
@@ -69,26 +73,65 @@ class StoredFeatures(Catalogue):
         return [self._keypoints_of(row) for row in self._rows(ids)]
 
     def _keypoints_of(self, row: ImageRow) -> dict[str, np.ndarray]:
-        cache = self._keypoint_files
-        with self._keypoint_lock:
-            arrays = cache.get(row.keypoints)
-            if arrays is None:
-                self._check_vocabulary()  # the row's words may be those of a newer vocabulary
-                try:
-                    arrays = self._st.files.read(row.keypoints)
-                except Error:
-                    self._check_vocabulary()  # the update that moved on deleted the file
-                    raise
-                cache[row.keypoints] = arrays
-                if len(cache) > KEYPOINT_CACHE:
-                    cache.popitem(last=False)
-            else:
-                cache.move_to_end(row.keypoints)
+        arrays = self._keypoint_file(row.keypoints)
         n, off = row.n_features, row.kp_offset
-        out = {k: v[off: off + n] for k, v in arrays.items()}
+        out = {k: v[off: off + n] for k, v in arrays.items() if k not in WHOLE_ARRAYS}
         if out["xy"].dtype == np.uint16:
             out["xy"] = restored_xy(out["xy"], row.width, row.height)
         return out
+
+    def _keypoint_file(self, name: str) -> dict[str, np.ndarray]:
+        """The arrays of one keypoint file, mapped (the last ``KEYPOINT_CACHE`` kept)."""
+        cache = self._keypoint_files
+        with self._keypoint_lock:
+            arrays = cache.get(name)
+            if arrays is None:
+                self._check_vocabulary()  # the file's words may be those of a newer vocabulary
+                try:
+                    arrays = self._st.files.read(name)
+                except Error:
+                    self._check_vocabulary()  # the update that moved on deleted the file
+                    raise
+                cache[name] = arrays
+                if len(cache) > KEYPOINT_CACHE:
+                    cache.popitem(last=False)
+            else:
+                cache.move_to_end(name)
+        return arrays
+
+    @property
+    def whole(self) -> WholeImage | None:
+        """How this database describes whole images (None: it does not, ``IndexConfig.whole``)."""
+        return self.vocabulary.whole if self.config.whole else None
+
+    def whole_cosines(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every image's whole-image cosines to a query's descriptor (:attr:`Features.whole`):
+        the image ids (int64, ascending) and the cosines per block (blocks, n); images stored
+        without a descriptor are left out. Raises :class:`ParameterError` for a database made
+        without them (``IndexConfig.whole``)."""
+        if not self.config.whole:
+            raise ParameterError(f"{self.path}: made without whole-image descriptors "
+                                 "(create it with whole=True: vocabtree add --whole)")
+        whole = self.vocabulary.whole
+        rows = self._st.catalog.rows()
+        by_file: dict[str, builtins.list[int]] = {}
+        for r in rows:
+            by_file.setdefault(r.keypoints, []).append(r.id)
+        ids, parts = [], []
+        for name, live in by_file.items():
+            arrays = self._keypoint_file(name)
+            if "whole_ids" not in arrays:
+                continue
+            stored = arrays["whole_ids"]
+            pos = np.searchsorted(stored, live)
+            pos = pos[(pos < len(stored)) & (stored[np.minimum(pos, len(stored) - 1)] == live)]
+            ids.append(stored[pos])
+            parts.append(whole.cosines(query, arrays["whole"][pos]))
+        if not ids:
+            return np.zeros(0, np.int64), np.zeros((len(whole.blocks), 0))
+        all_ids = np.concatenate(ids).astype(np.int64)
+        order = np.argsort(all_ids, kind="stable")
+        return all_ids[order], np.concatenate(parts, axis=1)[:, order]
 
     def _check_vocabulary(self) -> None:
         """Raise :class:`VocabularyMoved` when another process updated the vocabulary since this
@@ -248,3 +291,12 @@ def restored_xy(q: np.ndarray, width: int, height: int) -> np.ndarray:
     """:func:`quantised_xy`'s positions in pixels (to within half a step)."""
     size = np.array([width, height], np.float64)
     return (np.asarray(q, np.float64) / XY_STEPS * size - 0.5).astype(np.float32)
+
+
+def whole_arrays(ids: Sequence[int], feats: Sequence[Features]) -> dict[str, np.ndarray]:
+    """A batch's whole-image descriptors by image id (:data:`WHOLE_ARRAYS`; none: {})."""
+    have = [(int(i), f.whole) for i, f in zip(ids, feats, strict=True) if f.whole is not None]
+    if not have:
+        return {}
+    return {"whole_ids": np.array([i for i, _ in have], np.int64),
+            "whole": np.stack([w for _, w in have]).astype(np.int8)}

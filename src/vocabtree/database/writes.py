@@ -14,11 +14,12 @@ from ..config import AddConfig, updated
 from ..errors import ImageError, NotFound, ParameterError
 from ..features import Extracted, Features, extract_many
 from ..features.decode import ImageSources, Upload, image_list, is_file, read_bytes, source_name
+from ..features.whole import WholeImage
 from ..index import Segment
 from ..progress import progress
 from ..storage import ImageRow
 from ..storage.store import now
-from .stored import StoredFeatures, keypoint_arrays
+from .stored import StoredFeatures, keypoint_arrays, whole_arrays
 
 #: One new image of a batch: its name, what extraction gave, and where it came from.
 BatchItem = tuple[str, Extracted, object]
@@ -67,11 +68,14 @@ def new_content(results: Iterable[tuple[object, Extracted | ImageError]], known:
 
 
 def extracted(images: ImageSources, known: dict[str, int | str], config: AddConfig, feature,
-              extract: Callable | None) -> tuple[builtins.list, Iterable]:
+              extract: Callable | None, whole: WholeImage | None = None) -> tuple[builtins.list, Iterable]:
     """``images`` as a list, and their extraction results in input order (``extract`` or local
-    threads), content in ``known`` recognised by its hash before any decoding."""
+    threads), content in ``known`` recognised by its hash before any decoding, each described
+    whole by ``whole`` when given."""
     images = image_list(images)
-    return images, (extract or extract_many)(images, feature, config.workers, known.__contains__)
+    if whole is None:  # an ``extract`` of before whole-image descriptors is called as it was
+        return images, (extract or extract_many)(images, feature, config.workers, known.__contains__)
+    return images, (extract or extract_many)(images, feature, config.workers, known.__contains__, whole)
 
 
 def check_lengths(features: Sequence, paths: Sequence, words: Sequence | None) -> None:
@@ -98,7 +102,7 @@ class Writes(StoredFeatures):
         st = self._writable()
         report = AddReport()
         known: dict[str, int | str] = dict(st.catalog.hashes())
-        images, results = extracted(images, known, config, self.vocabulary.feature, extract)
+        images, results = extracted(images, known, config, self.vocabulary.feature, extract, self.whole)
         for batch in new_content(results, known, report, config.batch_size, len(images), show_progress):
             ids, changed = self.index_batch(batch)
             report.ids += ids
@@ -152,7 +156,8 @@ class Writes(StoredFeatures):
             inv.refresh()
             names = self._segment_names[:merged[0]] + [merged[1]] if merged else \
                 self._segment_names + [st.write_arrays("seg", inv.segments[-1].arrays())]
-            kp_name = st.write_arrays("kp", keypoint_arrays(feats, words, voc, self.compact))
+            kp_name = st.write_arrays("kp", keypoint_arrays(feats, words, voc, self.compact)
+                                     | whole_arrays(ids, feats))
             state = st.write_arrays("state", inv.state_arrays())
             offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])[:-1]])
             added = now()

@@ -21,6 +21,7 @@ from ..config import IndexConfig, QueryConfig, VerifyConfig
 from ..database import BatchItem, Database, Hit
 from ..errors import FormatError
 from ..features import Features
+from ..features.whole import WholeImage
 from ..sharding import ShardedDatabase
 from ..sharding.files import open_all
 from ..storage.manifest import read_manifest
@@ -137,6 +138,13 @@ class ActorShard:
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         return self._call("keypoints", image_id)
+
+    def whole_cosines(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._call("whole_cosines", query)
+
+    @property
+    def whole(self) -> WholeImage | None:
+        return self.vocabulary.whole if self.config.whole else None
 
     def paths(self, ids: Sequence[int]) -> dict[int, str]:
         return self._call("paths", builtins.list(ids))

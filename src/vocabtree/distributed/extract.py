@@ -20,6 +20,7 @@ import numpy as np
 from ..config import FeatureConfig
 from ..errors import ImageError
 from ..features import Extracted, extract_one, read_bytes
+from ..features.whole import WholeImage
 from ..vocab import Vocabulary
 
 #: Images per task: small, so that the last tasks keep every worker busy (a task costs Dask about a
@@ -38,10 +39,11 @@ def _hash_chunk(sources: list) -> list[str | ImageError]:
 
 
 def _extract_chunk(sources: list, config: FeatureConfig, vocabulary: Vocabulary | None,
-                   beam: int) -> list[Extracted | ImageError]:
+                   beam: int, whole: bool = False) -> list[Extracted | ImageError]:
     # a worker's threads are its share of the cores: OpenCV's own pool would oversubscribe them
     cv2.setNumThreads(1)
-    out = [extract_one(src, config) for src in sources]
+    described = vocabulary.whole if whole and vocabulary is not None else None
+    out = [extract_one(src, config, None, described) for src in sources]
     if vocabulary is None:
         return out
     return [r if isinstance(r, ImageError) or r.features is None else
@@ -71,14 +73,15 @@ def dask_extract(client, vocabulary: Vocabulary, beam: int) -> Callable:
     window = _window(client)
 
     def extract(sources: Iterable, config: FeatureConfig, workers: int | None,
-                skip: Callable[[str], bool] | None) -> Iterator[tuple[object, Extracted | ImageError]]:
+                skip: Callable[[str], bool] | None, whole: WholeImage | None = None
+                ) -> Iterator[tuple[object, Extracted | ImageError]]:
         sources = list(sources)
         chunks = [sources[i: i + CHUNK] for i in range(0, len(sources), CHUNK)]
         hashes = [h for part in _in_order(client, chunks, _hash_chunk, window) for h in part]
         todo = [i for i, h in enumerate(hashes) if isinstance(h, str) and not (skip and skip(h))]
         todo_chunks = [todo[i: i + CHUNK] for i in range(0, len(todo), CHUNK)]
         done = _in_order(client, [[sources[i] for i in c] for c in todo_chunks], _extract_chunk, window,
-                         config=config, vocabulary=voc, beam=beam)
+                         config=config, vocabulary=voc, beam=beam, whole=whole is not None)
         wanted, queue = set(todo), deque(todo_chunks)
         ready: dict[int, Extracted | ImageError] = {}
         for i, (src, h) in enumerate(zip(sources, hashes, strict=True)):

@@ -54,7 +54,7 @@ class Settings:
                 "top": self.query.top, "score": self.index.score, "score_levels": self.index.score_levels,
                 "beam": self.index.beam, "verify": self.query.verify, "verify_top": self.query.verify_top,
                 "expand": self.query.expand, "embed_top": self.query.embed_top,
-                "embed_weight": self.query.embed_weight,
+                "embed_weight": self.query.embed_weight, "whole": self.query.whole,
                 "sequence": None if self.sequence is None else self.sequence.length}
 
 
@@ -154,7 +154,8 @@ def _answer(db: Index, protocol: Protocol, settings: Settings, searcher: Index) 
     for qi, q in enumerate(protocol.queries):
         t = time.perf_counter()
         try:
-            feats = extract_views(q, settings.feature, query.affine_views if query.verify else 0)
+            feats = extract_views(q, settings.feature, query.affine_views if query.verify else 0,
+                                  searcher.whole if query.whole != "off" else None)
             a.feature_s.append(time.perf_counter() - t)
             box = protocol.boxes[qi] if protocol.boxes else None
             if box is not None:

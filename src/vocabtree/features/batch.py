@@ -16,6 +16,7 @@ from ..config import FeatureConfig
 from ..errors import ImageError, describe
 from .decode import decode, read_bytes, source_name
 from .extractors import Features, extract_gray
+from .whole import WholeImage, described
 
 
 @dataclass(frozen=True)
@@ -28,17 +29,19 @@ class Extracted:
     words: np.ndarray | None = None
 
 
-def extract_one(source, config: FeatureConfig,
-                skip: Callable[[str], bool] | None = None) -> Extracted | ImageError:
-    """One image's features and sha256 (features None when ``skip(sha256)``), or the
-    :class:`ImageError` it gave (OpenCV's own failures included)."""
+def extract_one(source, config: FeatureConfig, skip: Callable[[str], bool] | None = None,
+                whole: WholeImage | None = None) -> Extracted | ImageError:
+    """One image's features and sha256 (features None when ``skip(sha256)``), with its whole-image
+    descriptor when ``whole`` is given, or the :class:`ImageError` it gave (OpenCV's own failures
+    included)."""
     try:
         data = read_bytes(source)
         sha = hashlib.sha256(data).hexdigest()
         if skip is not None and skip(sha):
             return Extracted(None, sha)
         name = source_name(source)
-        return Extracted(extract_gray(decode(data, name, config.max_pixels), config, name), sha)
+        gray = decode(data, name, config.max_pixels)
+        return Extracted(described(extract_gray(gray, config, name), gray, whole), sha)
     except ImageError as e:
         return e
     except cv2.error as e:
@@ -50,11 +53,13 @@ def extract_many(
     config: FeatureConfig | None = None,
     workers: int | None = None,
     skip: Callable[[str], bool] | None = None,
+    whole: WholeImage | None = None,
 ) -> Iterator[tuple[object, Extracted | ImageError]]:
     """Extract features of many images on all cores, yielding ``(source, result)`` in input order.
 
     A result is an :class:`Extracted` or the :class:`ImageError` that image raised. Images whose
-    sha256 satisfies ``skip`` are hashed but not decoded (``features`` is None). OpenCV releases
+    sha256 satisfies ``skip`` are hashed but not decoded (``features`` is None); ``whole``: each
+    image's features carry its whole-image descriptor. OpenCV releases
     the GIL, so threads use every core without worker processes (nothing to leave behind if the
     process is killed, no fork-after-OpenCV hang).
     """
@@ -63,7 +68,7 @@ def extract_many(
     pending: deque = deque()
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for src in sources:
-            pending.append((src, pool.submit(extract_one, src, config, skip)))
+            pending.append((src, pool.submit(extract_one, src, config, skip, whole)))
             if len(pending) >= 2 * workers:
                 src, future = pending.popleft()
                 yield src, future.result()

@@ -175,7 +175,8 @@ class Features:
     xy (n, 2) float32 pixel coordinates in the original image; size (n,) and angle (n,) float32
     (diameter in original pixels, degrees); descriptors (n, 128) float32 or (n, B) uint8;
     width, height of the original image; threshold: the detector threshold they were found at;
-    views: affine views of the image (:mod:`vocabtree.features.views`), when extracted with them.
+    views: affine views of the image (:mod:`vocabtree.features.views`), when extracted with them;
+    whole: the image's whole-image descriptor (int8, :mod:`vocabtree.features.whole`), when asked for.
     """
 
     xy: np.ndarray
@@ -186,6 +187,7 @@ class Features:
     height: int
     threshold: float | None = None
     views: tuple[View, ...] = ()
+    whole: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xy)

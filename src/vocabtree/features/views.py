@@ -22,6 +22,7 @@ from ..config import AFFINE_TILT, FeatureConfig
 from ..errors import ImageError
 from .decode import decode, read_bytes, source_name
 from .extractors import Features, extract_gray, to_detection, work_image
+from .whole import WholeImage, described
 
 #: ASIFT's anti-aliasing: a Gaussian of 0.8·sqrt(t² − 1) pixels along the squeezed axis.
 ALIAS_SIGMA = 0.8
@@ -97,9 +98,12 @@ def affine_views(gray: np.ndarray, config: FeatureConfig, count: int, tilt: floa
         return tuple(v for v in pool.map(view, range(count)) if v is not None)
 
 
-def extract_views(source: str | os.PathLike | bytes, config: FeatureConfig, count: int) -> Features:
+def extract_views(source: str | os.PathLike | bytes, config: FeatureConfig, count: int,
+                  whole: WholeImage | None = None) -> Features:
     """Features of one image given as a path or as encoded bytes, with ``count`` affine views
-    (0: none, as :func:`~vocabtree.features.extract`)."""
+    (0: none, as :func:`~vocabtree.features.extract`) and its whole-image descriptor when
+    ``whole`` is given."""
     name = source_name(source)
     gray = decode(read_bytes(source), name, config.max_pixels)
-    return replace(extract_gray(gray, config, name), views=affine_views(gray, config, count, name=name))
+    feats = replace(extract_gray(gray, config, name), views=affine_views(gray, config, count, name=name))
+    return described(feats, gray, whole)

@@ -6,7 +6,8 @@ reference traversal held in any :class:`~vocabtree.Index` (docs/sequences.md):
 
 1. **Scores.** The frame's bag-of-words scores against every reference frame, the best
    ``embed_top`` fused with their Hamming embedding similarity as a query's are, z-scored over
-   the reference (a frame that resembles every place gains nothing).
+   the reference (a frame that resembles every place gains nothing); with ``QueryConfig.whole``
+   its whole-image similarities, z-scored, instead ("only") or added ("fuse").
 2. **Paths.** Straight paths over the ``length`` latest frames (newest first) ending at every
    reference frame, at every relative speed of ``speeds`` (negative: the route backwards; 0: a
    stop); a path's value is the mean z-score along it (:func:`vocabtree.kernels.sequence_paths`).
@@ -15,6 +16,8 @@ reference traversal held in any :class:`~vocabtree.Index` (docs/sequences.md):
    is the evidence-weighted centre of the frames within ``spread`` of the best (the end of a path
    is where its speed matters most; the centre of the peak is steadier than its top), the score
    the best evidence over the best more than ``window`` frames away.
+   With ``hold``, a frame whose best place is barely better than where the previous answer
+   leads keeps that prediction (a stop in front of a scene that does not change).
 4. **Verification** of the frame against its match, as a query verifies (reported, not re-ranked).
 
 The answer for frame t uses frames up to t only; the first frames answer from the frames so far.
@@ -36,6 +39,7 @@ from ..config import QueryConfig, SequenceConfig
 from ..database import Hit, Index
 from ..errors import Error, ParameterError
 from ..features import Features, extract_gray
+from ..features.whole import described
 from ..search import Trace
 from ..search.pipeline import query_features
 from ..verify import Verification
@@ -115,6 +119,7 @@ class SequenceMatcher:
         self._speeds = np.asarray(self.config.speeds, np.float64)
         self._history: deque[np.ndarray] = deque(maxlen=self.config.length)
         self._frame = 0
+        self._last: tuple[int, float | None] | None = None  # the previous answer's match and speed
 
     def process(self, image: str | os.PathLike | bytes | np.ndarray | Features) -> SequenceAnswer:
         """The answer for the next query frame (a path, encoded bytes, a gray frame or features)."""
@@ -128,7 +133,13 @@ class SequenceMatcher:
         trace = Trace()
         hits = self.index.query(feats, self.query, trace=trace)
         assert trace.words is not None and trace.shortlist is not None
-        self._history.appendleft(self._zscores(trace.words, trace.shortlist, trace.fusion))
+        row = None if self.query.whole == "only" else \
+            self._zscores(trace.words, trace.shortlist, trace.fusion)
+        if trace.whole is not None:
+            whole = self._whole_zscores(*trace.whole)
+            row = whole if row is None else row + whole
+        assert row is not None
+        self._history.appendleft(row)
         return self._decide(frame, feats, trace.words, hits, t0)
 
     def gap(self, reason: str, t0: float | None = None) -> SequenceAnswer:
@@ -143,8 +154,10 @@ class SequenceMatcher:
 
     def _features(self, image: str | os.PathLike | bytes | np.ndarray | Features) -> Features:
         if isinstance(image, np.ndarray):
-            return extract_gray(image, self.index.vocabulary.feature, f"frame {self._frame}")
-        return query_features(self.index.vocabulary, image, self.query)
+            whole = self.index.whole if self.query.whole != "off" else None
+            return described(extract_gray(image, self.index.vocabulary.feature, f"frame {self._frame}"),
+                             image, whole)
+        return query_features(self.index.vocabulary, image, self.query, self.index.whole)
 
     def _zscores(self, words: np.ndarray, shortlist: dict[int, float], fusion: Fusion | None) -> np.ndarray:
         """The frame's scores against the reference as its query ranked them (its shortlist's after
@@ -159,6 +172,28 @@ class SequenceMatcher:
         spread = row.std()
         return (row - row.mean()) / spread if spread > 0 else np.zeros_like(row)
 
+    def _predicted(self) -> int:
+        """Where the previous answer's match moves on to at its speed."""
+        assert self._last is not None
+        match, speed = self._last
+        return int(np.clip(np.floor(match + (speed or 0.0) + 0.5), 0, len(self.ids) - 1))
+
+    def _held(self, evidence: np.ndarray, best: int) -> int:
+        """``best``, or the predicted place when its evidence is within ``hold`` of the best's."""
+        if not self.config.hold or self._last is None:
+            return best
+        p = self._predicted()
+        return p if evidence[best] - evidence[p] < self.config.hold else best
+
+    def _whole_zscores(self, ids: np.ndarray, sims: np.ndarray) -> np.ndarray:
+        """The frame's whole-image similarities to the reference frames, z-scored over them."""
+        row = np.zeros(len(self.ids))
+        slots = np.array([self._slot.get(int(i), -1) for i in ids], np.int64)
+        keep = slots >= 0
+        row[slots[keep]] = sims[keep]
+        spread = row.std()
+        return (row - row.mean()) / spread if spread > 0 else np.zeros_like(row)
+
     def _decide(self, frame: int, feats: Features, words: np.ndarray, hits: list[Hit],
                 t0: float) -> SequenceAnswer:
         cfg = self.config
@@ -166,12 +201,16 @@ class SequenceMatcher:
         top = paths.max(axis=0)
         evidence = top + cfg.temperature * np.log(np.exp((paths - top) / cfg.temperature).mean(axis=0))
         best = int(np.argmax(evidence))
+        best = self._held(evidence, best)
         match = centre(evidence, best, cfg.spread)
         away = np.ones(len(evidence), bool)
         away[max(best - cfg.window, 0): best + cfg.window + 1] = False
         score = float(evidence[best] - (evidence[away].max() if away.any() else 0.0))
         # one frame has no speed
         speed = float(self._speeds[int(np.argmax(paths[:, best]))]) if len(self._history) > 1 else None
+        if self._last is not None and best == self._predicted():
+            speed = self._last[1]  # held: the route goes on at the speed it was followed at
+        self._last = (match, speed)
         ref = int(self.ids[match])
         verification = self._verified(feats, words, ref, hits) if self.query.verify else None
         ms = (time.perf_counter() - t0) * 1e3

@@ -1,6 +1,8 @@
 """One query, stage by stage, over any index (a plain database, a sharded one, shards on a cluster):
 
-1. **shortlist** — bag-of-words scores (:meth:`Searchable.query_words`);
+1. **shortlist** — bag-of-words scores (:meth:`Searchable.query_words`); with ``whole`` the
+   whole-image similarity of every image (:mod:`vocabtree.features.whole`) instead ("only") or
+   added to them ("fuse"; docs/conditions.md);
 2. **embedding** — the best ``embed_top`` scored again by Hamming embedding similarity (Jégou et al.
    2008; :mod:`vocabtree.vocab.embedding`), fused with their scores (:class:`~.embedding.Fusion`);
 3. **verification** — RANSAC on the best ``verify_top`` (:mod:`vocabtree.verify`), and with
@@ -28,6 +30,7 @@ from ..config import IndexConfig, QueryConfig, VerifyConfig
 from ..errors import ParameterError
 from ..features import Features
 from ..features.views import View, extract_views
+from ..features.whole import WholeImage, fused
 from ..verify import Verification, contrast, contrast_floor, rerank
 from ..verify.views import better, through_view
 from ..vocab import Vocabulary
@@ -62,6 +65,19 @@ class Searchable(Protocol):
         """Hamming embedding similarity of a query's signatures to images by id."""
         ...
 
+    def paths(self, ids: Sequence[int]) -> dict[int, str]:
+        """The path of each image by id."""
+        ...
+
+    @property
+    def whole(self) -> WholeImage | None:
+        """How the index describes whole images (None: it does not)."""
+        ...
+
+    def whole_cosines(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every image's whole-image cosines per block to a query's descriptor: (ids, (blocks, n))."""
+        ...
+
 
 @dataclass(frozen=True)
 class _Plan:
@@ -79,7 +95,7 @@ class _Plan:
 
 def plan(index: Searchable, config: QueryConfig) -> _Plan:
     """The stages ``config`` runs on ``index``."""
-    embedded = bool(config.embed_top) and index.vocabulary.embedding is not None
+    embedded = bool(config.embed_top) and index.vocabulary.embedding is not None and config.whole != "only"
     shortlist = max(config.embed_top if embedded else 0, config.verify_top if config.verify else 0)
     return _Plan(config, embedded, shortlist, replace(config, min_score=None) if embedded else config)
 
@@ -89,11 +105,14 @@ class Trace:
     """What a query computed on its way, for a caller that builds on it (a sequence matcher):
     the query's word ids, the score of every shortlisted image id after the embedding stage
     (the bag-of-words score when there is none), and the :class:`Fusion` it scored them by
-    (None without the embedding; the images it did not shortlist score ``fusion(0, s)``)."""
+    (None without the embedding; the images it did not shortlist score ``fusion(0, s)``), and
+    with ``QueryConfig.whole`` every image's whole-image similarity."""
 
     words: np.ndarray | None = None
     shortlist: dict[int, float] | None = None
     fusion: Fusion | None = None
+    #: with ``QueryConfig.whole``: every image's id and whole-image similarity (z units)
+    whole: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def search(index: Searchable, image: str | os.PathLike | bytes | Features, config: QueryConfig,
@@ -102,13 +121,16 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
     asks for; ``timings`` (when given) receives each stage's milliseconds (extract, quantize,
     score, embed, verify, expand), ``trace`` what the query computed (:class:`Trace`)."""
     clock = Stages(timings)
-    feats = query_features(index.vocabulary, image, config)
+    feats = query_features(index.vocabulary, image, config, index.whole)
     if not isinstance(image, Features):
         clock.done("extract")
     words = index.vocabulary.quantize(feats.descriptors, index.config.beam)
     clock.done("quantize")
     p = plan(index, config)
-    hits = index.query_words(words, p.bags, top=p.wanted)
+    similar = whole_similarities(index, feats, config)
+    hits = [] if config.whole == "only" else index.query_words(words, p.bags, top=p.wanted)
+    if similar is not None:
+        hits = whole_stage(index, hits, similar, p)
     clock.done("score")
     sig = index.vocabulary.embedding.signatures(feats.descriptors, words) \
         if p.embedded and index.vocabulary.embedding is not None else None
@@ -116,7 +138,7 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
     if p.embedded:
         clock.done("embed")
     if trace is not None:
-        trace.words, trace.shortlist, trace.fusion = words, ranks, fusion
+        trace.words, trace.shortlist, trace.fusion, trace.whole = words, ranks, fusion, similar
     if not config.verify:
         return hits[: config.top]
     raw = verification(index, feats, words, [h.id for h in hits[: config.verify_top]], config)
@@ -137,15 +159,55 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
 
 
 def query_features(vocabulary: Vocabulary, image: str | os.PathLike | bytes | Features,
-                   config: QueryConfig) -> Features:
-    """The query's features, with its affine views when verification asks for them."""
+                   config: QueryConfig, whole: WholeImage | None = None) -> Features:
+    """The query's features, with its affine views when verification asks for them and its
+    whole-image descriptor (by ``whole``, the index's) when ``config.whole`` asks for it."""
     views = config.affine_views if config.verify else 0
     if isinstance(image, Features):
         if views and not image.views:
             raise ParameterError("affine_views needs the query image, or its features from "
                                  "features.views.extract_views")
         return image
-    return extract_views(image, vocabulary.feature, views)
+    return extract_views(image, vocabulary.feature, views, whole if config.whole != "off" else None)
+
+
+def whole_similarities(index: Searchable, feats: Features, config: QueryConfig
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every image's id and whole-image similarity to the query (its blocks' cosines z-scored
+    over the index and summed, :func:`~vocabtree.features.whole.fused`), when ``config.whole``
+    asks for them; None otherwise."""
+    if config.whole == "off":
+        return None
+    if index.whole is None:
+        raise ParameterError(f"{getattr(index, 'path', 'the index')}: made without whole-image "
+                             "descriptors; query it with whole='off' or make it with --whole")
+    if feats.whole is None:
+        raise ParameterError("whole-image queries need the query image, or features carrying "
+                             "their descriptor (Features.whole)")
+    ids, cosines = index.whole_cosines(feats.whole)
+    return ids, fused(cosines)
+
+
+def whole_stage(index: Searchable, hits: list[Hit], similar: tuple[np.ndarray, np.ndarray],
+                p: _Plan) -> list[Hit]:
+    """The shortlist with the whole-image similarity: alone ("only": the best ``wanted`` images
+    by it), or added to the bag-of-words scores standardised against the shortlist ("fuse"; the
+    best ``wanted`` by similarity join the shortlist, scoring as if no word matched)."""
+    ids, sims = similar
+    best = np.argsort(-sims, kind="stable")[: p.wanted]
+    if p.config.whole == "only":
+        paths = index.paths([int(i) for i in ids[best]])
+        return [Hit(int(ids[k]), paths.get(int(ids[k]), ""), float(sims[k])) for k in best]
+    by_id = {h.id: h for h in hits}
+    extra = [int(ids[k]) for k in best if int(ids[k]) not in by_id]
+    paths = index.paths(extra)
+    pool = hits + [Hit(i, paths.get(i, ""), 0.0) for i in extra]
+    bow = np.array([h.score for h in pool])
+    spread = float(np.median(np.abs(bow - np.median(bow)))) or float(bow.std()) or 1.0
+    sim_of = dict(zip(ids.tolist(), sims.tolist(), strict=True))
+    score = (bow - np.median(bow)) / spread + np.array([sim_of.get(h.id, 0.0) for h in pool])
+    out = [Hit(h.id, h.path, float(v)) for h, v in zip(pool, score, strict=True)]
+    return sorted(out, key=lambda x: (-x.score, x.id))[: p.wanted]
 
 
 def embedding(index: Searchable, sig: Signatures | None, hits: list[Hit],

@@ -17,6 +17,7 @@ from ..config import AddConfig, default
 from ..database import Shard
 from ..database.core import differences
 from ..errors import FormatError, NotFound, describe
+from ..features.whole import WholeImage
 from ..index import weights
 from ..storage.manifest import read_manifest
 from ..vocab import Vocabulary
@@ -100,6 +101,18 @@ class ShardsBase:
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.n_shards, thread_name_prefix="vocabtree-shard")
         return builtins.list(self._pool.map(lambda k: fn(k, self.shards[k]), picked))
+
+    @property
+    def whole(self) -> WholeImage | None:
+        """How the shards describe whole images (None: they do not)."""
+        return self.vocabulary.whole if self.config.whole else None
+
+    def whole_cosines(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`Database.whole_cosines`, over every shard (ids global, ascending)."""
+        parts = self._each(lambda k, s: (k, *s.whole_cosines(query)))
+        ids = np.concatenate([self._gid(k, local) for k, local, _ in parts])
+        order = np.argsort(ids, kind="stable")
+        return ids[order], np.concatenate([c for _, _, c in parts], axis=1)[:, order]
 
     def _sizes(self) -> builtins.list[int]:
         return self._each(lambda _, s: len(s))

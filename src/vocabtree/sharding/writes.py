@@ -86,7 +86,7 @@ class ShardedWrites(ShardsBase):
         self._need_writable()
         known: dict[str, int | str] = dict(self.hashes())
         report = AddReport()
-        images, results = extracted(images, known, config, self.vocabulary.feature, extract)
+        images, results = extracted(images, known, config, self.vocabulary.feature, extract, self.whole)
         with self._writers() as writers:
             sizes = self._sizes()
             for batch in new_content(results, known, report, config.batch_size, len(images), show_progress):

@@ -19,12 +19,16 @@ from .. import kernels
 from ..config import FeatureConfig, IndexConfig, TreeConfig, default, updated
 from ..errors import FormatError, ParameterError, describe
 from ..features import extractor
+from ..features.whole import WholeImage
 from ..storage import container
 from ..storage.store import kind_of, not_a
 from . import dbow, dbow_files
 from . import train as training
 from .codes import MatchCodes
 from .embedding import HammingEmbedding
+
+#: The tree level whose centres DenseVLAD aggregates on.
+WHOLE_LEVEL = 2
 
 #: The beam of :meth:`Vocabulary.quantize`: a database's (words quantised by hand match stored ones).
 BEAM = default(IndexConfig, "beam")
@@ -198,6 +202,17 @@ class Vocabulary:
         if self._codes is None and MatchCodes.supports(self) and self.embedding is not None:
             self._codes = MatchCodes(self, self.embedding.rotation)
         return self._codes
+
+    @property
+    def whole(self) -> WholeImage:
+        """How this vocabulary's databases describe whole images (:mod:`vocabtree.features.whole`):
+        HOG, and for float descriptors DenseVLAD over the tree's second level (b² centres; the
+        first level's b = 10 gave Stromovka 0.14 against the second's 0.29)."""
+        if self.binary:
+            return WholeImage()
+        level = min(WHOLE_LEVEL, int(self.level.max()))
+        return WholeImage(np.ascontiguousarray(self.centres[self.level == level], np.float32),
+                          self.feature.kind == "rootsift")
 
     @property
     def n_nodes(self) -> int:
