@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -162,3 +164,12 @@ def test_first_octave_is_checked_and_older_vocabularies_read_as_octave_minus_1()
     assert FeatureConfig.stored(old).first_octave == -1  # what every earlier vocabulary used
     assert FeatureConfig.stored(old).identity() == old  # so their digests stay what they were
     assert FeatureConfig(first_octave=0).identity()["first_octave"] == 0
+
+
+def test_a_folder_of_frames_is_listed_with_the_numbers_in_names_by_value(tmp_path):
+    from vocabtree.features import list_images
+
+    for name in ("1800.png", "180.png", "10430.png", "frame_9.png", "frame_10.png", "a007.png", "a06.png"):
+        (tmp_path / name).write_bytes(b"")
+    names = [Path(p).name for p in list_images([tmp_path])]
+    assert names == ["180.png", "1800.png", "10430.png", "a06.png", "a007.png", "frame_9.png", "frame_10.png"]

@@ -39,6 +39,10 @@ def register(sub, common) -> None:
         option(p, flag, IndexConfig, name, f"{what} of a new database; fixed at creation, so an existing "
                "database refuses a different value", default=None,
                default_text=shown(default(IndexConfig, name)), **kw)
+    p.add_argument("--whole", action="store_true", default=None,
+                   help="a new database also keeps each image's whole-image descriptor (HOG + DenseVLAD, "
+                        "about 16.6 kB an image), which query --whole ranks by: other seasons, frames "
+                        "too small for local features (docs/conditions.md); fixed at creation")
     option(p, "--batch-size", AddConfig, "batch_size", "images per atomic commit", metavar="N")
     option(p, "--wait", AddConfig, "wait", "seconds to wait for another process writing DB; 0: fail "
            "at once", metavar="SECONDS")
@@ -50,7 +54,7 @@ def register(sub, common) -> None:
 
 def _check_fixed(db: Index, args: argparse.Namespace) -> None:
     """Refuse options that differ from what the database was created with (exit status 2)."""
-    given = {name: getattr(args, name) for _, name, _ in FIXED}
+    given = {name: getattr(args, name) for _, name, _ in FIXED} | {"whole": args.whole}
     for name, have, want in db.differences(args.vocab, **given):
         if name == "vocabulary":
             raise ParameterError(f"{args.db}: --vocab {args.vocab} is not this database's vocabulary "
@@ -81,6 +85,8 @@ def run(args: argparse.Namespace) -> int:
     if missing and not args.vocab:
         raise Error(f"{args.db}: no such database; give --vocab VOCAB to create it")
     given = {name: getattr(args, name) for _, name, _ in FIXED if getattr(args, name) is not None}
+    if args.whole:
+        given["whole"] = True
     db = open_or_create(args.db, args.vocab, IndexConfig(**given), shards=args.shards, wait=args.wait)
     t0 = time.perf_counter()
     if args.colmap:

@@ -35,7 +35,7 @@ from .render import json_line, plural
 def register(sub, common) -> None:
     p = sub.add_parser("loops", parents=[common], help="detect loop closures in an image sequence (online)")
     p.add_argument("source", metavar="SOURCE",
-                   help="directory of frames (sorted by name), @listfile, or video file")
+                   help="directory of frames (numbers in names by value), @listfile, or video file")
     train_frames = default(LoopConfig, "train_frames")
     p.add_argument("--vocab", metavar="VOCAB",
                    help=f"vocabulary (default: trained on the first {train_frames} frames)")

@@ -18,9 +18,11 @@ from .options import (
     embed_config,
     embed_options,
     option,
+    sequence_config,
     verify_config,
     verify_options,
     views_option,
+    whole_option,
 )
 from .render import error, hit_lines, json_line
 
@@ -29,8 +31,8 @@ def register(sub, common) -> None:
     p = sub.add_parser("query", parents=[common], help="find the database images most similar to each query")
     p.add_argument("db", metavar="DB", help="database directory")
     p.add_argument("images", nargs="+", metavar="IMAGES",
-                   help="query images; with --sequence one query traversal: a folder of frames (sorted by "
-                        "name), @listfile or video")
+                   help="query images; with --sequence one query traversal: a folder of frames (numbers "
+                        "in names by value), @listfile or video")
     option(p, "--top", QueryConfig, "top", "results per query", metavar="K")
     p.add_argument("--json", action="store_true", help="one JSON object per query and line")
     option(p, "--score", QueryConfig, "score", "score; none: the database's", choices=SCORES)
@@ -41,6 +43,7 @@ def register(sub, common) -> None:
     embed_options(p)
     verify_options(p)
     views_option(p)
+    whole_option(p)
     dask_option(p, "score on shards each opened once on a worker (verification where the keypoints are)")
     option(p, "--sequence", SequenceConfig, "length", "answer each frame of a query traversal from its "
            "latest N frames against the database as the reference traversal, in id order "
@@ -66,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
         if len(db) == 0:
             raise Error(f"{args.db}: the database holds no images; add some first")
         if args.sequence:
-            return sequence_answers(db, args.images[0], SequenceConfig(length=args.sequence), config, args)
+            return sequence_answers(db, args.images[0], sequence_config(args.sequence, args.whole), config,
+                                    args)
         return _answer(db, paths, config, args)
 
 

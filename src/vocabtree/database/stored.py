@@ -293,7 +293,7 @@ def restored_xy(q: np.ndarray, width: int, height: int) -> np.ndarray:
     return (np.asarray(q, np.float64) / XY_STEPS * size - 0.5).astype(np.float32)
 
 
-def whole_arrays(ids: Sequence[int], feats: Sequence[Features]) -> dict[str, np.ndarray]:
+def whole_arrays(ids: Sequence[int] | np.ndarray, feats: Sequence[Features]) -> dict[str, np.ndarray]:
     """A batch's whole-image descriptors by image id (:data:`WHOLE_ARRAYS`; none: {})."""
     have = [(int(i), f.whole) for i, f in zip(ids, feats, strict=True) if f.whole is not None]
     if not have:

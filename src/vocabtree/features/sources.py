@@ -4,6 +4,7 @@ videos."""
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,8 +21,17 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET, read at t
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 
 
+def natural_order(name: str) -> tuple[list, str]:
+    """A sort key that orders the numbers in names by value: frames ``180.png``, ``1800.png``,
+    ``10430.png`` in that order (a traversal's frames numbered without leading zeros, as
+    Nordland's are, were read out of order by name); zero-padded names keep their order."""
+    parts = re.split(r"(\d+)", name)
+    return [int(x) if k % 2 else x for k, x in enumerate(parts)], name
+
+
 def list_images(args: Iterable[str | os.PathLike]) -> list[str]:
-    """Expand files, directories (recursive, image extensions only, sorted) and ``@listfile``s.
+    """Expand files, directories (recursive, image extensions only, in :func:`natural_order`) and
+    ``@listfile``s.
 
     Paths are returned as given (a directory's files joined to the directory as given); a path that
     does not exist is kept so the caller can report it.
@@ -38,13 +48,13 @@ def list_images(args: Iterable[str | os.PathLike]) -> list[str]:
         elif os.path.isdir(s):
             found: list[str] = []
             for root, dirs, files in os.walk(s):
-                dirs.sort()
+                dirs.sort(key=natural_order)
                 found.extend(
                     os.path.join(root, f)
                     for f in files
                     if os.path.splitext(f)[1].lower() in IMAGE_EXTENSIONS
                 )
-            out.extend(sorted(found))
+            out.extend(sorted(found, key=natural_order))
         else:
             out.append(s)
     return out
@@ -66,8 +76,8 @@ class Frame:
 
 
 def frames(source: str, every: int) -> Iterator[Frame]:
-    """The frames of a sequence, in order: a directory (files sorted by name), an ``@listfile``
-    (one path per line), or a video file (every ``every``-th frame, named ``video#index``). A
+    """The frames of a sequence, in order: a directory (files in :func:`natural_order`), an
+    ``@listfile`` (one path per line), or a video file (every ``every``-th frame, named ``video#index``). A
     frame that cannot be read comes with the :class:`ImageError` as its image."""
     if every < 1:
         raise ParameterError(f"every must be >= 1 (got {every})")

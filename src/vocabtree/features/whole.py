@@ -44,7 +44,7 @@ def hog_block(gray: np.ndarray) -> np.ndarray:
     thumb = cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
     c = HOG_CELL
     hog = cv2.HOGDescriptor((w, h), (2 * c, 2 * c), (c, c), (c, c), HOG_BINS)
-    return unit(hog.compute(thumb).ravel())
+    return unit(np.asarray(hog.compute(thumb)).ravel())
 
 
 def hog_length() -> int:
@@ -69,7 +69,7 @@ def dense_sift(gray: np.ndarray) -> np.ndarray:
     h, w = gray.shape[:2]
     height = max(int(round(DENSE_WIDTH * h / w)), DENSE_STEP + int(max(DENSE_SIZES)))
     small = cv2.resize(gray, (DENSE_WIDTH, height), interpolation=cv2.INTER_AREA)
-    _, desc = cv2.SIFT_create().compute(small, dense_keypoints(DENSE_WIDTH, height))
+    _, desc = cv2.SIFT_create().compute(small, dense_keypoints(DENSE_WIDTH, height))  # type: ignore[attr-defined]
     return np.zeros((0, 128), np.float32) if desc is None else desc.astype(np.float32)
 
 

@@ -21,7 +21,7 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 
 from .. import __version__
-from ..config import PAGE_MAX, ListConfig, QueryConfig, default, kind_of_field, rule_of
+from ..config import PAGE_MAX, WHOLE_MODES, ListConfig, QueryConfig, default, kind_of_field, rule_of
 from ..errors import Error, ParameterError, ReadOnly, TooLarge
 from ..features import Upload
 from .service import VIEW_SIDE, Service
@@ -120,14 +120,18 @@ def _reading(app: FastAPI, service: Service) -> None:
                     verify_top: Annotated[int, ranged(QueryConfig, "verify_top", hi=PAGE_MAX)]
                     = default(QueryConfig, "verify_top"),
                     min_score: Annotated[float | None, ranged(QueryConfig, "min_score")]
-                    = default(QueryConfig, "min_score")) -> dict:
+                    = default(QueryConfig, "min_score"),
+                    whole: Annotated[str, Query(description="whole-image stage: " + ", ".join(WHOLE_MODES)
+                                                + " (a database made with --whole)")]
+                    = default(QueryConfig, "whole")) -> dict:
         """The image as multipart field ``image`` or as the raw body. The results are those of
         ``vocabtree query --json``, each with ``width``, ``height``, ``thumbnail`` and ``view``; with
         ``verify`` also ``matches`` (inlier pixel coordinates: query x, y, result x, y) and
         ``polygon`` (the query's corners in the result, through a verified homography, else null) and
-        ``reranked`` (why it ranks above a result that scores more: "inliers", "consensus", or null)."""
+        ``reranked`` (why it ranks above a result that scores more: "inliers", "consensus", or null).
+        ``whole``: rank by whole-image descriptors ("only") or add them ("fuse"), as ``query --whole``."""
         data, name = await _image_of(request)
-        cfg = QueryConfig(top=top, verify=verify, verify_top=verify_top, min_score=min_score)
+        cfg = QueryConfig(top=top, verify=verify, verify_top=verify_top, min_score=min_score, whole=whole)
         return await run_in_threadpool(service.query, data, name, cfg)
 
     @app.get("/api/images", summary="The catalogue, by id")

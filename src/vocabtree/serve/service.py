@@ -31,6 +31,7 @@ from ..database import Hit, Index, reranked
 from ..errors import Busy, ImageError, NotFound
 from ..features import Features, Upload, decode, extract_gray, extractor
 from ..features.decode import read_bytes
+from ..features.whole import described
 from ..layouts import open_database
 from .pictures import cached_jpeg, media_type
 
@@ -111,7 +112,8 @@ class Service:
             gray = decode(data, name, db.vocabulary.feature.max_pixels)
             timings["decode"] = _ms(t)
             t = time.perf_counter()
-            feats = extract_gray(gray, db.vocabulary.feature, name)
+            feats = described(extract_gray(gray, db.vocabulary.feature, name), gray,
+                              db.whole if config.whole != "off" else None)
             timings["extract"] = _ms(t)
             hits = db.query(feats, config, timings=timings)
         results = [{**self._result(db, h, feats, config.verify), "reranked": why}

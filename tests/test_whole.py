@@ -1,0 +1,200 @@
+"""Whole-image descriptors: VLAD and the fused score against plain loops, a database that keeps
+them on every layout, the query modes, the CLI and the service, and sequences held through stops."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from conftest import ROUTE_FRAMES, run
+
+from vocabtree import Database, SequenceMatcher, Vocabulary
+from vocabtree.config import SEQUENCE_WHOLE, QueryConfig, SequenceConfig
+from vocabtree.errors import ParameterError
+from vocabtree.features.whole import WholeImage, fused, hog_length, quantised, vlad
+from vocabtree.sharding import ShardedDatabase
+
+ONLY = QueryConfig(whole="only", verify=False, top=100)
+
+
+def vlad_by_loops(desc: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """VLAD written out: nearest centre by a loop, residuals summed, rows normalised, then the
+    signed square root and the L2 norm."""
+    out = np.zeros(centres.shape, np.float64)
+    for x in desc.astype(np.float64):
+        k = int(np.argmin([np.sum((x - c) ** 2) for c in centres.astype(np.float64)]))
+        out[k] += x - centres[k]
+    for k in range(len(out)):
+        n = np.linalg.norm(out[k])
+        if n > 0:
+            out[k] /= n
+    v = out.ravel()
+    v = np.sign(v) * np.sqrt(np.abs(v))
+    return v / np.linalg.norm(v)
+
+
+def test_vlad_matches_a_loop_over_the_descriptors():
+    rng = np.random.default_rng(0)
+    desc = rng.random((300, 16), dtype=np.float32) * 100
+    centres = rng.random((7, 16), dtype=np.float32) * 100
+    np.testing.assert_allclose(vlad(desc, centres), vlad_by_loops(desc, centres), atol=1e-5)
+
+
+def test_a_block_that_does_not_vary_adds_nothing_to_the_fused_score():
+    cos = np.array([[0.1, 0.5, 0.9], [0.3, 0.3, 0.3]])
+    z = fused(cos)
+    np.testing.assert_allclose(z, (cos[0] - cos[0].mean()) / cos[0].std())
+    assert fused(np.zeros((2, 0))).shape == (0,)
+
+
+def test_a_quantised_block_keeps_its_cosines():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(2, 500)).astype(np.float32)
+    qa, qb = quantised(a).astype(np.float64), quantised(b).astype(np.float64)
+    exact = a @ b / np.linalg.norm(a) / np.linalg.norm(b)
+    assert abs(qa @ qb / np.linalg.norm(qa) / np.linalg.norm(qb) - exact) < 0.01
+    assert quantised(np.zeros(4)).tolist() == [0, 0, 0, 0]
+
+
+def test_a_binary_vocabulary_describes_images_by_hog_alone():
+    gray = np.random.default_rng(2).integers(0, 255, (120, 160), dtype=np.uint8)
+    v = WholeImage().describe(gray)
+    assert v.dtype == np.int8 and v.shape == (hog_length(),)
+
+
+@pytest.fixture(scope="module")
+def whole_voc(vocab) -> Vocabulary:
+    return Vocabulary.load(vocab)
+
+
+def test_the_whole_image_of_a_tree_aggregates_on_its_second_level(whole_voc):
+    w = whole_voc.whole
+    assert w.centres is not None and len(w.centres) == int((whole_voc.level == 2).sum())
+    assert w.blocks == (hog_length(), w.centres.size)
+
+
+def test_each_image_finds_itself_first_by_its_whole_image_descriptor(whole_voc, image_dir, tmp_path):
+    images = sorted(image_dir.glob("*.jpg"))
+    with Database.create(tmp_path / "db", whole_voc, whole=True) as db:
+        report = db.add(images)
+        for i, img in zip(report.ids, images, strict=True):
+            hits = db.query(img, ONLY)
+            assert hits[0].id == i and hits[0].path == str(img)
+            assert len(hits) == len(images)
+
+
+def test_sharded_and_plain_databases_rank_by_the_whole_image_alike(whole_voc, image_dir, tmp_path):
+    images = sorted(image_dir.glob("*.jpg"))
+    with Database.create(tmp_path / "plain", whole_voc, whole=True) as plain, \
+            ShardedDatabase.create(tmp_path / "sharded", whole_voc, 3, whole=True) as sharded:
+        plain.add(images)
+        sharded.add(images)
+        for mode in ("only", "fuse"):
+            cfg = QueryConfig(whole=mode, verify=False, top=8)
+            for img in images[:4]:
+                a = [(h.path, round(h.score, 6)) for h in plain.query(img, cfg)]
+                b = [(h.path, round(h.score, 6)) for h in sharded.query(img, cfg)]
+                assert a == b
+
+
+def test_a_removed_image_leaves_the_whole_image_ranking(whole_voc, image_dir, tmp_path):
+    images = sorted(image_dir.glob("*.jpg"))
+    with Database.create(tmp_path / "db", whole_voc, whole=True) as db:
+        ids = db.add(images).ids
+        db.remove([ids[0]])
+        assert ids[0] not in [h.id for h in db.query(images[0], ONLY)]
+        assert len(db.query(images[0], ONLY)) == len(images) - 1
+
+
+def test_a_database_without_whole_descriptors_answers_as_before_and_refuses_whole_queries(
+        whole_voc, image_dir, tmp_path):
+    images = sorted(image_dir.glob("*.jpg"))
+    with Database.create(tmp_path / "db", whole_voc) as db:
+        db.add(images)
+        before = [(h.id, h.score) for h in db.query(images[0], QueryConfig(verify=False))]
+        with pytest.raises(ParameterError, match="without whole-image descriptors"):
+            db.query(images[0], ONLY)
+        assert [(h.id, h.score) for h in db.query(images[0], QueryConfig(verify=False))] == before
+        assert "whole_ids" not in db.keypoints(0)
+
+
+def test_fuse_keeps_the_bag_of_words_shortlist_and_adds_the_whole_image_best(whole_voc, image_dir, tmp_path):
+    images = sorted(image_dir.glob("*.jpg"))
+    with Database.create(tmp_path / "db", whole_voc, whole=True) as db:
+        db.add(images)
+        fused_hits = db.query(images[1], QueryConfig(whole="fuse", verify=False, top=8))
+        assert fused_hits[0].path == str(images[1])
+        assert len({h.id for h in fused_hits}) == len(images)
+
+
+def test_the_cli_adds_with_whole_descriptors_and_queries_by_them(vocab, image_dir, tmp_path):
+    db = tmp_path / "db"
+    run("add", db, image_dir, "--vocab", vocab, "--whole")
+    out = run("query", db, image_dir / "scene2_a.jpg", "--whole", "only", "--no-verify", "--json").stdout
+    assert json.loads(out.splitlines()[0])["results"][0]["path"].endswith("scene2_a.jpg")
+    bad = run("query", db, image_dir / "scene2_a.jpg", "--whole", "sometimes", ok=False)
+    assert bad.returncode == 2 and "--whole" in bad.stderr
+    plain = tmp_path / "plain"
+    run("add", plain, image_dir, "--vocab", vocab)
+    refused = run("query", plain, image_dir / "scene2_a.jpg", "--whole", "only", ok=False)
+    assert refused.returncode != 0 and "without whole-image descriptors" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
+
+
+def test_the_service_queries_by_whole_image_descriptors(vocab, image_dir, tmp_path):
+    from fastapi.testclient import TestClient
+
+    from vocabtree.serve import Service, create_app
+
+    db = tmp_path / "db"
+    run("add", db, image_dir, "--vocab", vocab, "--whole")
+    service = Service(db)
+    with TestClient(create_app(service)) as client:
+        body = (image_dir / "scene3_b.jpg").read_bytes()
+        r = client.post("/api/query?whole=only&verify=false", content=body)
+        assert r.status_code == 200 and r.json()["results"][0]["path"].endswith("scene3_b.jpg")
+        r = client.post("/api/query?whole=never", content=body)
+        assert r.status_code == 400 and "whole" in r.json()["error"]
+    service.close()
+
+
+def route_database(route, voc: Vocabulary) -> Database:
+    db = Database.memory(voc, whole=True)
+    db.add([route / f"a_{k:02d}.jpg" for k in range(ROUTE_FRAMES)])
+    return db
+
+
+def test_a_whole_image_sequence_follows_the_route(route, whole_voc):
+    db = route_database(route, whole_voc)
+    matcher = SequenceMatcher(db, SEQUENCE_WHOLE, QueryConfig(whole="only", verify=False))
+    answers = [matcher.process(route / f"b_{k:02d}.jpg") for k in range(ROUTE_FRAMES)]
+    assert np.mean([a.match == k for k, a in enumerate(answers)]) >= 0.9
+
+
+def test_hold_crosses_a_stop_at_the_speed_the_route_was_followed(route, whole_voc):
+    """Both traversals stand still for fifteen frames (the same picture each time), longer than the
+    sequence: without hold the standing frames are told apart by chance, with hold the answer
+    moves on frame by frame."""
+    frames = [cv2.imread(str(route / f"a_{k:02d}.jpg"), cv2.IMREAD_GRAYSCALE) for k in range(30)]
+    stop = frames[:10] + [frames[10]] * 15 + frames[11:20]
+    db = Database.memory(whole_voc, whole=True)
+    db.add([cv2.imencode(".png", f)[1].tobytes() for f in stop[:10]])
+    # the standing frames differ by a pixel: content the database has not seen yet
+    for k, f in enumerate(stop[10:]):
+        g = f.copy()
+        g[0, k] = 255 - g[0, k]
+        db.add([cv2.imencode(".png", g)[1].tobytes()])
+    query = [cv2.imread(str(route / f"b_{k:02d}.jpg"), cv2.IMREAD_GRAYSCALE) for k in range(30)]
+    query = query[:10] + [query[10]] * 15 + query[11:20]
+
+    def matches(hold: float) -> list[int | None]:
+        cfg = SequenceConfig(**{**SEQUENCE_WHOLE.__dict__, "hold": hold, "length": 5})
+        m = SequenceMatcher(db, cfg, QueryConfig(whole="only", verify=False))
+        return [m.process(q).match for q in query]
+
+    held = matches(SEQUENCE_WHOLE.hold)
+    assert held[10:25] == list(range(10, 25))
+    assert held[25:] == list(range(25, 34))
+    assert matches(0.0)[10:25] != list(range(10, 25))
