@@ -94,9 +94,10 @@ def test_sharded_and_plain_databases_rank_by_the_whole_image_alike(whole_voc, im
         for mode in ("only", "fuse"):
             cfg = QueryConfig(whole=mode, verify=False, top=8)
             for img in images[:4]:
-                a = [(h.path, round(h.score, 6)) for h in plain.query(img, cfg)]
-                b = [(h.path, round(h.score, 6)) for h in sharded.query(img, cfg)]
-                assert a == b
+                a, b = plain.query(img, cfg), sharded.query(img, cfg)
+                assert [h.path for h in a] == [h.path for h in b]
+                # the same sums, in another order: equal to float32's precision
+                np.testing.assert_allclose([h.score for h in a], [h.score for h in b], atol=1e-5)
 
 
 def test_a_removed_image_leaves_the_whole_image_ranking(whole_voc, image_dir, tmp_path):
@@ -198,3 +199,37 @@ def test_hold_crosses_a_stop_at_the_speed_the_route_was_followed(route, whole_vo
     assert held[10:25] == list(range(10, 25))
     assert held[25:] == list(range(25, 34))
     assert matches(0.0)[10:25] != list(range(10, 25))
+
+
+@pytest.mark.parametrize("shards", [None, 2])
+def test_add_whole_gives_an_old_database_the_descriptors_and_the_same_ranking(vocab, image_dir, tmp_path, shards):
+    old, new = tmp_path / "old", tmp_path / "new"
+    extra = [] if shards is None else ["--shards", str(shards)]
+    run("add", old, image_dir, "--vocab", vocab, *extra)
+    run("add", new, image_dir, "--vocab", vocab, "--whole", *extra)
+    query = ["query", image_dir / "scene1_b.jpg", "--whole", "only", "--no-verify", "--json", "--top", "8"]
+    assert run("query", old, *query[1:], ok=False).returncode != 0
+    assert "described 8 images" in run("add-whole", old).stdout
+    assert "already" in run("add-whole", old).stdout
+    ranked = [[(r["path"], round(r["score"], 3)) for r in json.loads(run(*query[:1], db, *query[1:]).stdout
+                                                                     .splitlines()[0])["results"]]
+              for db in (old, new)]
+    assert ranked[0] == ranked[1]
+    # the bag of words answers as it did
+    bow = ["query", image_dir / "scene1_b.jpg", "--json"]
+    assert json.loads(run(bow[0], old, *bow[1:]).stdout)["results"] == \
+        json.loads(run(bow[0], new, *bow[1:]).stdout)["results"]
+
+
+def test_add_whole_refuses_an_image_that_changed_since_it_was_added(vocab, image_dir, tmp_path):
+    images = tmp_path / "imgs"
+    images.mkdir()
+    for p in sorted(image_dir.glob("scene0*.jpg")):
+        (images / p.name).write_bytes(p.read_bytes())
+    db = tmp_path / "db"
+    run("add", db, images, "--vocab", vocab)
+    cv2.imwrite(str(images / "scene0_a.jpg"), np.zeros((480, 640, 3), np.uint8))
+    r = run("add-whole", db, ok=False)
+    assert r.returncode != 0 and "changed since it was added" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert run("query", db, images / "scene0_b.jpg", "--whole", "only", ok=False).returncode != 0

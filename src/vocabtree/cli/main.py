@@ -14,6 +14,7 @@ from ..progress import notify_compiling
 from ..versions import versions_line
 from . import (
     add,
+    add_whole,
     demo,
     evaluate,
     export_vocab,
@@ -33,7 +34,7 @@ from .render import Output, error
 
 #: Subcommands, in the order ``--help`` lists them.
 COMMANDS = (train, add, query, pairs, show, loops, listing, remove, info, serve, evaluate, demo,
-            import_vocab, export_vocab, update_vocab)
+            import_vocab, export_vocab, update_vocab, add_whole)
 #: Exit status of each error code (others: 1). Parameter errors are usage errors, as argparse's.
 EXIT_STATUS = {"parameter": 2}
 #: Exit status when the reader of our output went away (``| head``): 128 + SIGPIPE, silently.

@@ -270,7 +270,8 @@ class QueryConfig:
     it (ASIFT's tilts, :mod:`vocabtree.features.views`: photos 45–70° off the query's axis; 0:
     off); the query must then be an image, not :class:`Features` without views. whole
     (:data:`WHOLE_MODES`, a database made with ``IndexConfig.whole``): "only" ranks every image by
-    its whole-image similarity instead of the bag of words; "fuse" adds that similarity (z-scored
+    its whole-image similarity instead of the bag of words (no embedding, no expansion: both are
+    the bag of words'); "fuse" adds that similarity (z-scored
     over the database) to the shortlist's bag-of-words score (standardised against it), the whole
     image's best candidates joining the shortlist; "off": not used (docs/conditions.md).
     """

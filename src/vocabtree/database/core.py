@@ -7,6 +7,7 @@ from __future__ import annotations
 import builtins
 import os
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,8 @@ class DatabaseCore:
         self._store: Store | None = st
         self.vocabulary = vocabulary
         # headers older than score levels and beams scored leaves only, with a greedy descent
-        self.config = from_dict(IndexConfig, {"score_levels": 1, "beam": 1, "keypoints": "full", **st.header})
+        self.config = from_dict(IndexConfig, {"score_levels": 1, "beam": 1, "keypoints": "full", **st.header,
+                                              **({"whole": True} if st.generation.get("whole") else {})})
         self._idf = idf
         self._pool: ThreadPoolExecutor | None = None
         self._vocabulary_name = st.generation.get("vocabulary")
@@ -130,6 +132,8 @@ class DatabaseCore:
         """Take ``generation`` as current, with its vocabulary when an update changed it."""
         st = self._st
         st.generation = generation
+        if generation.get("whole") and not self.config.whole:  # add-whole described every image
+            self.config = replace(self.config, whole=True)
         if generation.get("vocabulary") != self._vocabulary_name:
             self.vocabulary = current_vocabulary(st)
             self._vocabulary_name = st.generation.get("vocabulary")

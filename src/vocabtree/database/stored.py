@@ -20,6 +20,7 @@ from ..vocab import Vocabulary
 from ..vocab.codes import packed
 from ..vocab.embedding import HammingEmbedding, Signatures
 from .catalogue import Catalogue
+from .wholes import WholeVectors
 
 #: Bytes stored per feature besides its descriptor, for geometric verification: x, y (float32),
 #: size and angle (float16), word id (int32). The descriptor adds its own size as uint8 (SIFT and
@@ -49,6 +50,7 @@ class StoredFeatures(Catalogue):
 
     def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
         self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+        self._wholes = WholeVectors()
         self._sides: OrderedDict[tuple[str, int, int, int], Side] = OrderedDict()
         self._last_query: tuple[Features, np.ndarray, int, Side] | None = None
         self._keypoint_lock = threading.Lock()  # readers share the caches across threads
@@ -58,6 +60,7 @@ class StoredFeatures(Catalogue):
         """Drop the mapped keypoint files (their word ids belong to a vocabulary left behind)."""
         with self._keypoint_lock:
             self._keypoint_files.clear()
+            self._wholes.forget()
             self._sides.clear()
             self._last_query = None
 
@@ -112,26 +115,11 @@ class StoredFeatures(Catalogue):
         if not self.config.whole:
             raise ParameterError(f"{self.path}: made without whole-image descriptors "
                                  "(create it with whole=True: vocabtree add --whole)")
-        whole = self.vocabulary.whole
-        rows = self._st.catalog.rows()
         by_file: dict[str, builtins.list[int]] = {}
-        for r in rows:
+        for r in self._st.catalog.rows():
             by_file.setdefault(r.keypoints, []).append(r.id)
-        ids, parts = [], []
-        for name, live in by_file.items():
-            arrays = self._keypoint_file(name)
-            if "whole_ids" not in arrays:
-                continue
-            stored = arrays["whole_ids"]
-            pos = np.searchsorted(stored, live)
-            pos = pos[(pos < len(stored)) & (stored[np.minimum(pos, len(stored) - 1)] == live)]
-            ids.append(stored[pos])
-            parts.append(whole.cosines(query, arrays["whole"][pos]))
-        if not ids:
-            return np.zeros(0, np.int64), np.zeros((len(whole.blocks), 0))
-        all_ids = np.concatenate(ids).astype(np.int64)
-        order = np.argsort(all_ids, kind="stable")
-        return all_ids[order], np.concatenate(parts, axis=1)[:, order]
+        files = ((name, self._keypoint_file(name), live) for name, live in by_file.items())
+        return self._wholes.cosines(self.vocabulary.whole, query, files)
 
     def _check_vocabulary(self) -> None:
         """Raise :class:`VocabularyMoved` when another process updated the vocabulary since this

@@ -1,25 +1,33 @@
 """Vocabulary update: retrain on the descriptors the database stores (no image is read), re-quantise
 every stored feature, and switch to the new vocabulary and index in one commit. Readers keep the
-previous generation until they refresh; a crash before the commit leaves the database as it was."""
+previous generation until they refresh; a crash before the commit leaves the database as it was.
+
+Also whole-image descriptors for a database made without them (``vocabtree add-whole``): every
+image read again (where ``add`` found it, or its kept bytes) and described, each keypoint file
+written again with the descriptors beside its arrays, and one commit that switches the rows to
+the new files and marks the generation as holding them."""
 
 from __future__ import annotations
 
 import builtins
+import hashlib
+import os
 import time
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from ..config import AddConfig, FeatureConfig, TreeConfig, default, updated
 from ..errors import Error, FormatError, ImageError, ParameterError, describe
-from ..features import Features, extract_many, extractor
+from ..features import Features, decode, extract_many, extractor, read_bytes
 from ..index import InvertedFile, bag_of_words
 from ..progress import progress
 from ..storage import ImageRow
 from ..storage.manifest import share_file
 from ..vocab import Vocabulary
-from .stored import keypoint_arrays, with_signatures
+from .stored import WHOLE_ARRAYS, keypoint_arrays, with_signatures
 from .writes import Writes
 
 #: Where each image's keypoint rows are after a re-quantisation: (id, file name, offset).
@@ -172,3 +180,42 @@ class VocabularyUpdate(Writes):
             new.remove(dead, [empty] * len(dead))
         new.refresh()
         return new, [st.write_arrays("seg", new.segments[0].arrays())], moved
+
+    def add_whole(self, *, image_root: str | os.PathLike | None = None,
+                  show_progress: bool | None = None) -> int:
+        """Give every image its whole-image descriptor (``IndexConfig.whole``), its file looked up
+        as :meth:`locate` does; returns how many were described (0 when the database holds them
+        already). Raises :class:`Error` naming an
+        image that can no longer be read or has changed since it was added."""
+        st = self._writable()
+        if self.config.whole:
+            return 0
+        whole = self.vocabulary.whole
+        by_file: dict[str, builtins.list[ImageRow]] = {}
+        for r in st.catalog.rows():
+            by_file.setdefault(r.keypoints, []).append(r)
+        moved = []
+        with ThreadPoolExecutor() as pool:
+            for name, rows in progress(by_file.items(), total=len(by_file), desc="describe",
+                                       enabled=show_progress):
+                vectors = list(pool.map(lambda r: whole.describe(self._gray_again(r, image_root)), rows))
+                arrays = {k: v for k, v in self._keypoint_file(name).items() if k not in WHOLE_ARRAYS}
+                arrays |= {"whole_ids": np.array([r.id for r in rows], np.int64), "whole": np.stack(vectors)}
+                new = st.write_arrays("kp", arrays)
+                moved += [(r.id, new, r.kp_offset) for r in rows]
+        st.commit(self._segment_names, st.generation["state"], moved=moved, whole=True)
+        self._follow(st.generation)
+        self._forget_keypoints()
+        return len(moved)
+
+    def _gray_again(self, row: ImageRow, image_root: str | os.PathLike | None) -> np.ndarray:
+        """An indexed image read again, refused when its bytes changed since it was added."""
+        src = self.locate(row.id, image_root)
+        data = read_bytes(src)
+        if row.sha256 and hashlib.sha256(data).hexdigest() != row.sha256:
+            raise Error(describe(src, "changed since it was added; its whole-image descriptor would "
+                                      "describe another picture"))
+        try:
+            return decode(data, src, self.vocabulary.feature.max_pixels)
+        except ImageError as e:
+            raise Error(str(e)) from None

@@ -184,6 +184,12 @@ class ActorShard:
     def remove(self, ids: Iterable[int]) -> None:
         self._call("remove", builtins.list(ids))
 
+    def add_whole(self, *, image_root: str | os.PathLike | None = None,
+                  show_progress: bool | None = None) -> int:
+        done = int(self._call("add_whole", image_root=image_root, show_progress=False))
+        self.vocabulary, self.config, self._digest = self._actor.described().result()
+        return done
+
 
 def dask_database(path: str | os.PathLike, client: Any, writable: bool = False,
                   wait: float | None = None) -> ShardedDatabase:

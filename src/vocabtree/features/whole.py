@@ -131,18 +131,30 @@ class WholeImage:
             parts.append(quantised(vlad(d, self.centres)))
         return np.concatenate(parts)
 
-    def cosines(self, query: np.ndarray, stored: np.ndarray) -> np.ndarray:
-        """Cosine of ``query`` (length,) to each row of ``stored`` (n, length), per block: (blocks, n)."""
-        out = np.zeros((len(self.blocks), len(stored)))
+    def unit_blocks(self, stored: np.ndarray) -> np.ndarray:
+        """Stored rows (n, length) as float32 with each block L2-normalised (zero rows stay zero)."""
+        out = np.asarray(stored, np.float32).copy()
         start = 0
-        for b, size in enumerate(self.blocks):
-            q = query[start: start + size].astype(np.float32)
-            m = stored[:, start: start + size].astype(np.float32)
-            norms = np.linalg.norm(m, axis=1) * float(np.linalg.norm(q))
-            dots = m @ q
-            out[b] = np.divide(dots, norms, out=np.zeros(len(m)), where=norms > 0)
+        for size in self.blocks:
+            block = out[:, start: start + size]
+            norms = np.linalg.norm(block, axis=1, keepdims=True)
+            np.divide(block, norms, out=block, where=norms > 0)
             start += size
         return out
+
+    def block_dots(self, query: np.ndarray, units: np.ndarray) -> np.ndarray:
+        """Per-block dot products (blocks, n) of a unit-block ``query`` with unit-block rows:
+        their cosines."""
+        out = np.zeros((len(self.blocks), len(units)))
+        start = 0
+        for b, size in enumerate(self.blocks):
+            out[b] = units[:, start: start + size] @ query[start: start + size]
+            start += size
+        return out
+
+    def cosines(self, query: np.ndarray, stored: np.ndarray) -> np.ndarray:
+        """Cosine of ``query`` (length,) to each row of ``stored`` (n, length), per block: (blocks, n)."""
+        return self.block_dots(self.unit_blocks(np.asarray(query)[None])[0], self.unit_blocks(stored))
 
 
 def fused(cosines: np.ndarray) -> np.ndarray:

@@ -148,7 +148,7 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
     by_id = {h.id: h for h in hits}
     order = rerank([h.id for h in hits], results, ranks)
     verified = [i for i in order if results.get(i) is not None and results[i].verified]
-    if config.expand and verified:
+    if config.expand and verified and config.whole != "only":  # expansion is the bag of words'
         more, ranks, results = expansion(index, feats, words, sig, verified, results, floor, p)
         order = rerank([h.id for h in more], results, ranks)
         # the verified keep the score the query gave them (those only the expansion found: its)

@@ -8,12 +8,13 @@ import os
 import typing
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 from typing import Self, TypeVar
 
 import numpy as np
 
-from ..config import AddConfig, default
+from ..config import AddConfig, IndexConfig, default
 from ..database import Shard
 from ..database.core import differences
 from ..errors import FormatError, NotFound, describe
@@ -48,7 +49,7 @@ class ShardsBase:
     def _adopt(self) -> None:
         """Take the shards' vocabulary and settings (all alike) and score with their one idf."""
         self.vocabulary = self.shards[0].vocabulary
-        self.config = self.shards[0].config
+        self._settings()
         if len({s.vocabulary_digest for s in self.shards}) != 1:
             raise FormatError(describe(self.path, "its shards have different vocabularies"))
         self._globalise()
@@ -116,6 +117,11 @@ class ShardsBase:
 
     def _sizes(self) -> builtins.list[int]:
         return self._each(lambda _, s: len(s))
+
+    def _settings(self) -> None:
+        """The shards' settings (all alike; whole-image descriptors once every shard has them)."""
+        whole = all(s.config.whole for s in self.shards)
+        self.config: IndexConfig = replace(self.shards[0].config, whole=whole)
 
     def _globalise(self) -> None:
         """One idf from all shards' document frequencies; every shard scores with it."""

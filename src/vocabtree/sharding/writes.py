@@ -4,6 +4,7 @@ file to the shard that holds it, removals to the shards that hold the ids."""
 from __future__ import annotations
 
 import builtins
+import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Self
@@ -158,6 +159,16 @@ class ShardedWrites(ShardsBase):
         with self._writers() as writers:
             for s, local in self._split(ids).items():
                 self._writer(writers, s, self.wait).remove(local)
+
+    def add_whole(self, *, image_root: str | os.PathLike | None = None,
+                  show_progress: bool | None = None) -> int:
+        """As :meth:`Database.add_whole`, shard by shard (one commit each: a run cut short leaves
+        the shards it finished described, and running it again describes the rest)."""
+        self._need_writable()
+        with self._writers() as writers:
+            return sum(self._writer(writers, k, self.wait).add_whole(image_root=image_root,
+                                                                   show_progress=show_progress)
+                       for k in range(self.n_shards))
 
     def update_vocabulary(self, config=None, *, show_progress: bool | None = None,
                           quantize: Callable | None = None, **changes) -> dict:

@@ -285,14 +285,17 @@ class Store:
     def commit(self, segments: list[str], state: str, insert: Sequence[ImageRow] = (),
                delete: Sequence[int] = (), cwd: str | None = None,
                metadata: dict[int, dict] | None = None, moved: Sequence[tuple[int, str, int]] = (),
-               vocabulary: str | None = None) -> None:
+               vocabulary: str | None = None, whole: bool = False) -> None:
         """Make a new generation visible in one transaction, then drop unreferenced files.
-        ``vocabulary`` names a new vocabulary file (default: the current one is kept)."""
+        ``vocabulary`` names a new vocabulary file (default: the current one is kept); ``whole``:
+        from this generation on every image has its whole-image descriptor (kept by later ones)."""
         old = self.referenced()
         gen = {"number": self.generation["number"] + 1, "segments": segments, "state": state}
         vocabulary = vocabulary or self.generation.get("vocabulary")
         if vocabulary:
             gen["vocabulary"] = vocabulary
+        if whole or self.generation.get("whole"):
+            gen["whole"] = True
         self.catalog.commit(gen, insert, delete, cwd, metadata, moved)
         self.generation = gen
         for name in old - self.referenced():

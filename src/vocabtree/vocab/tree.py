@@ -72,6 +72,7 @@ class Vocabulary:
         self._digest: str | None = None
         self._embedding: HammingEmbedding | None = None
         self._codes: MatchCodes | None = None
+        self._whole: WholeImage | None = None
 
     @property
     def binary(self) -> bool:
@@ -208,11 +209,12 @@ class Vocabulary:
         """How this vocabulary's databases describe whole images (:mod:`vocabtree.features.whole`):
         HOG, and for float descriptors DenseVLAD over the tree's second level (b² centres; the
         first level's b = 10 gave Stromovka 0.14 against the second's 0.29)."""
-        if self.binary:
-            return WholeImage()
-        level = min(WHOLE_LEVEL, int(self.level.max()))
-        return WholeImage(np.ascontiguousarray(self.centres[self.level == level], np.float32),
-                          self.feature.kind == "rootsift")
+        if self._whole is None:
+            level = min(WHOLE_LEVEL, int(self.level.max()))
+            self._whole = WholeImage() if self.binary else WholeImage(
+                np.ascontiguousarray(self.centres[self.level == level], np.float32),
+                self.feature.kind == "rootsift")
+        return self._whole
 
     @property
     def n_nodes(self) -> int:
