@@ -202,7 +202,8 @@ def test_hold_crosses_a_stop_at_the_speed_the_route_was_followed(route, whole_vo
 
 
 @pytest.mark.parametrize("shards", [None, 2])
-def test_add_whole_gives_an_old_database_the_descriptors_and_the_same_ranking(vocab, image_dir, tmp_path, shards):
+def test_add_whole_gives_an_old_database_the_descriptors_and_the_same_ranking(vocab, image_dir, tmp_path,
+                                                                              shards):
     old, new = tmp_path / "old", tmp_path / "new"
     extra = [] if shards is None else ["--shards", str(shards)]
     run("add", old, image_dir, "--vocab", vocab, *extra)
