@@ -49,6 +49,23 @@ def test_a_block_that_does_not_vary_adds_nothing_to_the_fused_score():
     assert fused(np.zeros((2, 0))).shape == (0,)
 
 
+def test_the_block_whose_best_image_stands_out_weighs_more():
+    rng = np.random.default_rng(3)
+    flat, peaked = rng.normal(0, 1, 50), rng.normal(0, 1, 50)
+    peaked[7] = 9.0
+    z = fused(np.stack([flat, peaked]))
+    zs = [(b - b.mean()) / b.std() for b in (flat, peaked)]
+    w = np.array([zs[0].max(), zs[1].max()]) ** 2
+    np.testing.assert_allclose(z, (w[0] * zs[0] + w[1] * zs[1]) / w.sum())
+    assert int(np.argmax(z)) == 7
+
+
+def test_an_image_too_narrow_for_the_dense_grid_keeps_a_zero_vlad_block(whole_voc):
+    gray = np.random.default_rng(4).integers(0, 255, (32, 64), dtype=np.uint8)
+    v = whole_voc.whole.describe(gray)
+    assert not v[hog_length():].any() and v[:hog_length()].any()
+
+
 def test_a_quantised_block_keeps_its_cosines():
     rng = np.random.default_rng(1)
     a, b = rng.normal(size=(2, 500)).astype(np.float32)

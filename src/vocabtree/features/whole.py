@@ -13,7 +13,9 @@ One stored int8 vector an image, two blocks measured on ``../shared/data/conditi
   centres to aggregate on: their images keep the HOG block alone.
 
 Each block is compared by cosine; a query's similarities are z-scored per block over the images
-scored and summed (:func:`fused`), so neither block's spread decides for the other.
+scored and averaged, each block weighted by how far its best image stands out (:func:`fused`), so
+neither block's spread decides for the other and a block that sees nothing stays quiet. Images
+too narrow for the dense grid (Nordland's 64×32: DenseVLAD recall 0.04) keep a zero VLAD block.
 """
 
 from __future__ import annotations
@@ -34,6 +36,10 @@ HOG_BINS = 9
 DENSE_WIDTH = 256
 DENSE_STEP = 6
 DENSE_SIZES = (6.0, 10.0, 14.0)
+#: DenseVLAD's grid needs real pixels: an image narrower than ``DENSE_WIDTH / DENSE_UPSCALE`` would be
+#: interpolated more than this to fill it, and keeps a zero block (Nordland's 64×32 frames, 4×:
+#: VLAD recall@1 0.04 where their HOG gives 0.45).
+DENSE_UPSCALE = 2.0
 #: int8 steps of the largest magnitude in a block.
 QUANT = 127
 
@@ -81,9 +87,10 @@ def vlad(descriptors: np.ndarray, centres: np.ndarray) -> np.ndarray:
     c = np.asarray(centres, np.float32)
     out = np.zeros_like(c)
     if len(x):
-        d2 = (x * x).sum(1)[:, None] - 2 * x @ c.T + (c * c).sum(1)[None, :]
-        nearest = np.argmin(d2, axis=1)
-        np.add.at(out, nearest, x - c[nearest])
+        nearest = np.argmin((c * c).sum(1)[None, :] - 2 * x @ c.T, axis=1)
+        member = np.zeros((len(c), len(x)), np.float32)
+        member[nearest, np.arange(len(x))] = 1.0
+        out = member @ x - member.sum(axis=1, keepdims=True) * c  # the residuals summed per centre
     out /= np.linalg.norm(out, axis=1, keepdims=True) + 1e-12
     v = out.ravel()
     return unit(np.sign(v) * np.sqrt(np.abs(v)))
@@ -125,10 +132,13 @@ class WholeImage:
         """The stored vector of an 8-bit gray image: int8 (:attr:`length`,)."""
         parts = [quantised(hog_block(gray))]
         if self.centres is not None:
-            d = dense_sift(gray)
-            if self.root:
-                d = np.sqrt(d / (np.abs(d).sum(axis=1, keepdims=True) + 1e-7))
-            parts.append(quantised(vlad(d, self.centres)))
+            if gray.shape[1] * DENSE_UPSCALE < DENSE_WIDTH:
+                parts.append(np.zeros(self.centres.size, np.int8))
+            else:
+                d = dense_sift(gray)
+                if self.root:
+                    d = np.sqrt(d / (np.abs(d).sum(axis=1, keepdims=True) + 1e-7))
+                parts.append(quantised(vlad(d, self.centres)))
         return np.concatenate(parts)
 
     def unit_blocks(self, stored: np.ndarray) -> np.ndarray:
@@ -158,14 +168,19 @@ class WholeImage:
 
 
 def fused(cosines: np.ndarray) -> np.ndarray:
-    """Per-block cosines (blocks, n) as one similarity a row: each block z-scored over the n images
-    (a block that resembles every image gains nothing), summed."""
+    """Per-block cosines (blocks, n) as one similarity an image: each block z-scored over the n
+    images (a block that resembles every image gains nothing), averaged with weights the square of
+    each block's best z-score (a block whose best image stands out says more; a block without
+    information, all zero, says nothing). Stromovka: 0.297 against 0.218 for the plain sum, the
+    better block alone 0.287; Nordland (HOG alone) unchanged."""
     c = np.asarray(cosines, np.float64)
     if c.shape[1] == 0:
         return np.zeros(0)
     spread = c.std(axis=1, keepdims=True)
     z = np.divide(c - c.mean(axis=1, keepdims=True), spread, out=np.zeros_like(c), where=spread > 0)
-    return z.sum(axis=0)
+    weight = np.maximum(z.max(axis=1), 0.0) ** 2
+    total = float(weight.sum())
+    return (weight / total) @ z if total > 0 else z.mean(axis=0)
 
 
 def described(features: Features, gray: np.ndarray, whole: WholeImage | None) -> Features:

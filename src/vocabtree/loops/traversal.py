@@ -52,7 +52,8 @@ class SequenceAnswer:
     when the frame could not be read), the sequence ``score`` (evidence over the best elsewhere, in
     z units), the path's ``speed``, the query frames it used, the match's verification, the
     single-image results (``hits``, best first: what ``query`` answers for the frame alone), the
-    milliseconds it took and, for a skipped frame, the reason."""
+    milliseconds it took, of them those of the sequence step (``step_ms``) and, for a skipped
+    frame, the reason."""
 
     frame: int
     match: int | None
@@ -64,6 +65,9 @@ class SequenceAnswer:
     hits: list[Hit]
     ms: float
     reason: str = ""
+    #: the sequence step's own milliseconds: the frame's row of scores, the paths and the decision
+    #: (not the single-image query, not verification)
+    step_ms: float = 0.0
 
     @property
     def single(self) -> Hit | None:
@@ -91,6 +95,7 @@ class SequenceAnswer:
         if self.reason:
             out["reason"] = self.reason
         out["ms"] = round(self.ms, 2)
+        out["step_ms"] = round(self.step_ms, 3)
         return out
 
 
@@ -133,6 +138,7 @@ class SequenceMatcher:
         trace = Trace()
         hits = self.index.query(feats, self.query, trace=trace)
         assert trace.words is not None and trace.shortlist is not None
+        step = time.perf_counter()
         row = None if self.query.whole == "only" else \
             self._zscores(trace.words, trace.shortlist, trace.fusion)
         if trace.whole is not None:
@@ -140,7 +146,7 @@ class SequenceMatcher:
             row = whole if row is None else row + whole
         assert row is not None
         self._history.appendleft(row)
-        return self._decide(frame, feats, trace.words, hits, t0)
+        return self._decide(frame, feats, trace.words, hits, t0, step)
 
     def gap(self, reason: str, t0: float | None = None) -> SequenceAnswer:
         """A frame that cannot be read (or has no features): no evidence for any place, no answer;
@@ -195,7 +201,7 @@ class SequenceMatcher:
         return (row - row.mean()) / spread if spread > 0 else np.zeros_like(row)
 
     def _decide(self, frame: int, feats: Features, words: np.ndarray, hits: list[Hit],
-                t0: float) -> SequenceAnswer:
+                t0: float, step: float) -> SequenceAnswer:
         cfg = self.config
         paths = kernels.sequence_paths(np.stack(self._history), self._speeds)
         top = paths.max(axis=0)
@@ -212,10 +218,11 @@ class SequenceMatcher:
             speed = self._last[1]  # held: the route goes on at the speed it was followed at
         self._last = (match, speed)
         ref = int(self.ids[match])
+        step_ms = (time.perf_counter() - step) * 1e3
         verification = self._verified(feats, words, ref, hits) if self.query.verify else None
         ms = (time.perf_counter() - t0) * 1e3
         return SequenceAnswer(frame, ref, self.paths[ref], score, speed, len(self._history),
-                              verification, hits, ms)
+                              verification, hits, ms, step_ms=step_ms)
 
     def _verified(self, feats: Features, words: np.ndarray, ref: int, hits: list[Hit]
                   ) -> Verification | None:
