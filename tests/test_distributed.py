@@ -134,17 +134,18 @@ def test_one_local_worker_adds_and_answers_as_this_process(vocab, image_dir, tmp
     from vocabtree.distributed.cluster import SLOW_MALLOC_SETTING
 
     paths = sorted(str(p) for p in image_dir.glob("*.jpg"))
-    run("add", tmp_path / "local", *paths, "--vocab", vocab, "--shards", "2")
+    run("add", tmp_path / "local", *paths, "--vocab", vocab, "--shards", "2", "--whole")
     with connect("local:1") as client:
         seen = client.run(lambda: __import__("os").environ.get(SLOW_MALLOC_SETTING, ""))
         assert list(seen.values()) == [""]
-        with vt.ShardedDatabase.create(tmp_path / "dask", vocab, 2) as db:
+        with vt.ShardedDatabase.create(tmp_path / "dask", vocab, 2, whole=True) as db:
             db.add(paths, extract=dask_extract(client, db.vocabulary, db.config.beam))
         with vt.open_database(tmp_path / "dask", dask=client) as remote, \
                 vt.open_database(tmp_path / "local") as here:
             for path in paths[:3]:
-                a, b = remote.query(path, top=4), here.query(path, top=4)
-                assert [(h.path, round(h.score, 5)) for h in a] == [(h.path, round(h.score, 5)) for h in b]
+                for whole in ("off", "only"):  # the whole-image descriptors, described on the worker
+                    a, b = remote.query(path, top=4, whole=whole), here.query(path, top=4, whole=whole)
+                    assert [(h.path, round(h.score, 5)) for h in a] == [(h.path, round(h.score, 5)) for h in b]
 
 
 def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path, scheduler):
