@@ -42,10 +42,9 @@ def thumbnail(path: str) -> np.ndarray:
 
 def differences(queries: np.ndarray, refs: np.ndarray) -> np.ndarray:
     """Mean absolute difference of each query thumbnail to each reference one: (nq, nr)."""
-    out = np.empty((len(queries), len(refs)), np.float32)
-    for i in range(0, len(queries), 32):
-        out[i: i + 32] = np.abs(queries[i: i + 32, None, :] - refs[None]).mean(axis=2)
-    return out
+    from scipy.spatial.distance import cdist
+
+    return (cdist(queries, refs, "cityblock") / queries.shape[1]).astype(np.float32)
 
 
 def enhanced(d: np.ndarray, contrast: int) -> np.ndarray:

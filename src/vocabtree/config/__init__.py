@@ -271,7 +271,8 @@ class QueryConfig:
     off); the query must then be an image, not :class:`Features` without views. whole
     (:data:`WHOLE_MODES`, a database made with ``IndexConfig.whole``): "only" ranks every image by
     its whole-image similarity instead of the bag of words (no embedding, no expansion: both are
-    the bag of words'); "fuse" adds that similarity (z-scored
+    the bag of words'; no verification of a query narrower than 128 px, whose local features are
+    interpolated); "fuse" adds that similarity (z-scored
     over the database) to the shortlist's bag-of-words score (standardised against it), the whole
     image's best candidates joining the shortlist; "off": not used (docs/conditions.md).
     """

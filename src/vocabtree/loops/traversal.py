@@ -214,7 +214,7 @@ class SequenceMatcher:
         score = float(evidence[best] - (evidence[away].max() if away.any() else 0.0))
         # one frame has no speed
         speed = float(self._speeds[int(np.argmax(paths[:, best]))]) if len(self._history) > 1 else None
-        if self._last is not None and best == self._predicted():
+        if cfg.hold and self._last is not None and best == self._predicted():
             speed = self._last[1]  # held: the route goes on at the speed it was followed at
         self._last = (match, speed)
         ref = int(self.ids[match])

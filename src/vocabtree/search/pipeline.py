@@ -30,7 +30,7 @@ from ..config import IndexConfig, QueryConfig, VerifyConfig
 from ..errors import ParameterError
 from ..features import Features
 from ..features.views import View, extract_views
-from ..features.whole import WholeImage, fused
+from ..features.whole import DENSE_UPSCALE, DENSE_WIDTH, WholeImage, fused
 from ..verify import Verification, contrast, contrast_floor, rerank
 from ..verify.views import better, through_view
 from ..vocab import Vocabulary
@@ -139,7 +139,7 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
         clock.done("embed")
     if trace is not None:
         trace.words, trace.shortlist, trace.fusion, trace.whole = words, ranks, fusion, similar
-    if not config.verify:
+    if not config.verify or (config.whole == "only" and too_small(feats.width)):
         return hits[: config.top]
     raw = verification(index, feats, words, [h.id for h in hits[: config.verify_top]], config)
     floor = contrast_floor(raw, config.verify_config)
@@ -186,6 +186,14 @@ def whole_similarities(index: Searchable, feats: Features, config: QueryConfig
                              "their descriptor (Features.whole)")
     ids, cosines = index.whole_cosines(feats.whole)
     return ids, fused(cosines)
+
+
+def too_small(width: int) -> bool:
+    """Whether a query ranked by its whole image alone is too small to be verified: its local
+    features come from pixels interpolated more than ``DENSE_UPSCALE`` times (as its DenseVLAD
+    block would). Nordland's 64×32 frames: verification lifted neighbouring places, recall@1
+    0.448 -> 0.326."""
+    return width * DENSE_UPSCALE < DENSE_WIDTH
 
 
 def whole_stage(index: Searchable, hits: list[Hit], similar: tuple[np.ndarray, np.ndarray],
