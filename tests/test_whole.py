@@ -184,6 +184,7 @@ def route_database(route, voc: Vocabulary) -> Database:
     return db
 
 
+@pytest.mark.slow  # a real sequence: every frame extracted and described
 def test_a_whole_image_sequence_follows_the_route(route, whole_voc):
     db = route_database(route, whole_voc)
     matcher = SequenceMatcher(db, SEQUENCE_WHOLE, QueryConfig(whole="only", verify=False))
@@ -191,6 +192,7 @@ def test_a_whole_image_sequence_follows_the_route(route, whole_voc):
     assert np.mean([a.match == k for k, a in enumerate(answers)]) >= 0.9
 
 
+@pytest.mark.slow  # a real sequence: every frame extracted and described
 def test_hold_crosses_a_stop_at_the_speed_the_route_was_followed(route, whole_voc):
     """Both traversals stand still for fifteen frames (the same picture each time), longer than the
     sequence: without hold the standing frames are told apart by chance, with hold the answer
@@ -251,3 +253,14 @@ def test_add_whole_refuses_an_image_that_changed_since_it_was_added(vocab, image
     assert r.returncode != 0 and "changed since it was added" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
     assert run("query", db, images / "scene0_b.jpg", "--whole", "only", ok=False).returncode != 0
+
+
+def test_a_query_too_small_for_local_features_is_ranked_by_its_whole_image_unverified(whole_voc):
+    from conftest import textured
+
+    frames = [cv2.cvtColor(textured(20 + k, (32, 64)), cv2.COLOR_BGR2GRAY) for k in range(4)]
+    db = Database.memory(whole_voc, whole=True)
+    db.add([cv2.imencode(".png", f)[1].tobytes() for f in frames])
+    query = cv2.imencode(".png", frames[2])[1].tobytes()
+    hits = db.query(query, QueryConfig(whole="only"))
+    assert hits[0].id == 2 and all(h.verification is None for h in hits)
