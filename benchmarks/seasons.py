@@ -47,7 +47,8 @@ def vocabtree_run(d: Path, length: int, seed: int, extra: list[str]) -> dict:
     return {"single_recall@1": r["recall@1"], "single_recall@100%precision": r["recall@100%precision"],
             "sequence_recall@1": s["recall@1"], "sequence_recall@100%precision": s["recall@100%precision"],
             "sequence_step_ms_median": round(statistics.median(steps), 3),
-            "frame_ms_median": round(statistics.median(f["ms"] for f in s["per_frame"]), 2), "add_ms": r["add_ms"],
+            "frame_ms_median": round(statistics.median(f["ms"] for f in s["per_frame"]), 2),
+            "add_ms": r["add_ms"],
             "wall_s": round(time.perf_counter() - t, 1)}
 
 

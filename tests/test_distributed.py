@@ -145,7 +145,8 @@ def test_one_local_worker_adds_and_answers_as_this_process(vocab, image_dir, tmp
             for path in paths[:3]:
                 for whole in ("off", "only"):  # the whole-image descriptors, described on the worker
                     a, b = remote.query(path, top=4, whole=whole), here.query(path, top=4, whole=whole)
-                    assert [(h.path, round(h.score, 5)) for h in a] == [(h.path, round(h.score, 5)) for h in b]
+                    assert [(h.path, round(h.score, 5)) for h in a] == \
+                        [(h.path, round(h.score, 5)) for h in b]
 
 
 def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path, scheduler):
