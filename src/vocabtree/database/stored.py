@@ -51,6 +51,7 @@ class StoredFeatures(Catalogue):
     def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
         self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
         self._wholes = WholeVectors()
+        self._by_file: tuple[int, dict[str, builtins.list[int]]] | None = None  # by generation
         self._sides: OrderedDict[tuple[str, int, int, int], Side] = OrderedDict()
         self._last_query: tuple[Features, np.ndarray, int, Side] | None = None
         self._keypoint_lock = threading.Lock()  # readers share the caches across threads
@@ -115,11 +116,20 @@ class StoredFeatures(Catalogue):
         if not self.config.whole:
             raise ParameterError(f"{self.path}: made without whole-image descriptors "
                                  "(create it with whole=True: vocabtree add --whole)")
-        by_file: dict[str, builtins.list[int]] = {}
-        for r in self._st.catalog.rows():
-            by_file.setdefault(r.keypoints, []).append(r.id)
-        files = ((name, self._keypoint_file(name), live) for name, live in by_file.items())
+        files = ((name, self._keypoint_file(name), live) for name, live in self._live_by_file().items())
         return self._wholes.cosines(self.vocabulary.whole, query, files)
+
+    def _live_by_file(self) -> dict[str, builtins.list[int]]:
+        """The live image ids of each keypoint file, read from the catalogue once a generation
+        (not once a query)."""
+        number = self._st.generation["number"]
+        kept = self._by_file
+        if kept is None or kept[0] != number:
+            by_file: dict[str, builtins.list[int]] = {}
+            for r in self._st.catalog.rows():
+                by_file.setdefault(r.keypoints, []).append(r.id)
+            kept = self._by_file = (number, by_file)
+        return kept[1]
 
     def _check_vocabulary(self) -> None:
         """Raise :class:`VocabularyMoved` when another process updated the vocabulary since this

@@ -175,8 +175,7 @@ class SequenceMatcher:
         for i, s in shortlist.items():
             if i in self._slot:  # a shortlisted image of the reference
                 row[self._slot[i]] = s
-        spread = row.std()
-        return (row - row.mean()) / spread if spread > 0 else np.zeros_like(row)
+        return zscored(row)
 
     def _predicted(self) -> int:
         """Where the previous answer's match moves on to at its speed."""
@@ -197,8 +196,7 @@ class SequenceMatcher:
         slots = np.array([self._slot.get(int(i), -1) for i in ids], np.int64)
         keep = slots >= 0
         row[slots[keep]] = sims[keep]
-        spread = row.std()
-        return (row - row.mean()) / spread if spread > 0 else np.zeros_like(row)
+        return zscored(row)
 
     def _decide(self, frame: int, feats: Features, words: np.ndarray, hits: list[Hit],
                 t0: float, step: float) -> SequenceAnswer:
@@ -231,6 +229,12 @@ class SequenceMatcher:
             if h.id == ref and h.verification is not None:
                 return h.verification
         return self.index.verify(feats, words, [ref], self.query.verify_config).get(ref)
+
+
+def zscored(row: np.ndarray) -> np.ndarray:
+    """``row`` less its mean over its spread (zeros when it has none)."""
+    spread = row.std()
+    return (row - row.mean()) / spread if spread > 0 else np.zeros_like(row)
 
 
 def centre(evidence: np.ndarray, best: int, spread: int) -> int:

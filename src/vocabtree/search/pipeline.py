@@ -174,8 +174,8 @@ def query_features(vocabulary: Vocabulary, image: str | os.PathLike | bytes | Fe
 def whole_similarities(index: Searchable, feats: Features, config: QueryConfig
                        ) -> tuple[np.ndarray, np.ndarray] | None:
     """Every image's id and whole-image similarity to the query (its blocks' cosines z-scored
-    over the index and summed, :func:`~vocabtree.features.whole.fused`), when ``config.whole``
-    asks for them; None otherwise."""
+    over the index and weighted by how far each block's best stands out,
+    :func:`~vocabtree.features.whole.fused`), when ``config.whole`` asks for them; None otherwise."""
     if config.whole == "off":
         return None
     if index.whole is None:
