@@ -110,15 +110,28 @@ def test_extract_many_keeps_order_and_reports_errors(tmp_path):
     assert out[0][1].sha256 == out[2][1].sha256
 
 
-def test_list_images(tmp_path):
+def test_list_images_expands_folders_and_lists_read_from_their_own_folder(tmp_path):
     (tmp_path / "sub").mkdir()
     for name in ("b.jpg", "a.PNG", "notes.txt", "sub/c.webp"):
         (tmp_path / name).write_bytes(b"x")
-    lst = tmp_path / "list.txt"
-    lst.write_text("one.jpg\n# comment\n\ntwo.png\n")
+    (tmp_path / "lists").mkdir()
+    lst = tmp_path / "lists" / "list.txt"
+    lst.write_text(f"one.jpg\n# comment\n\n../two.png\n{tmp_path / 'b.jpg'}\n")
     got = list_images([str(tmp_path), "@" + str(lst)])
     assert got == [str(tmp_path / "a.PNG"), str(tmp_path / "b.jpg"), str(tmp_path / "sub" / "c.webp"),
-                   "one.jpg", "two.png"]
+                   str(tmp_path / "lists" / "one.jpg"), str(tmp_path / "lists" / "../two.png"),
+                   str(tmp_path / "b.jpg")]
+
+
+def test_folder_scan_skips_the_databases_inside_it(tmp_path):
+    (tmp_path / "a.jpg").write_bytes(b"x")
+    for db, marker in (("index.vtdb", "vocabtree.json"), ("sharded.vtdb", "shards.json")):
+        (tmp_path / db / "thumbnails").mkdir(parents=True)
+        (tmp_path / db / marker).write_text("{}")
+        (tmp_path / db / "thumbnails" / "0-256.jpg").write_bytes(b"x")
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "plain" / "b.jpg").write_bytes(b"x")
+    assert list_images([tmp_path]) == [str(tmp_path / "a.jpg"), str(tmp_path / "plain" / "b.jpg")]
 
 
 @pytest.mark.parametrize("kind", ["sift", "orb"])

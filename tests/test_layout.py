@@ -42,8 +42,9 @@ LAYERS = [
     {"cli"},
 ]
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
-#: Within a layer, which room may use which (features before vocab and verify; vocab uses storage).
-SAME_LAYER_OK = {("vocab", "features"), ("vocab", "storage"), ("verify", "features"), ("eval", "loops")}
+#: Within a layer, which room may use which (features before vocab and verify; vocab and features
+#: use storage).
+SAME_LAYER_OK = {("vocab", "features"), ("features", "storage"), ("vocab", "storage"), ("verify", "features"), ("eval", "loops")}
 
 
 def modules():

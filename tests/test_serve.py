@@ -201,6 +201,95 @@ def test_parameters_and_unknown_routes_are_one_line_errors(served, ukb56d):
     assert served.get("/docs").status_code == 200
 
 
+@pytest.fixture
+def small(vocab, image_dir, tmp_path):
+    """A database of the eight synthetic images (added from a copy of their folder) behind a
+    TestClient with the default settings, writes with ``KEY``."""
+    shutil.copytree(image_dir, tmp_path / "imgs")
+    db = tmp_path / "srv" / "db"
+    run("add", db, tmp_path / "imgs", "--vocab", vocab)
+    service = Service(db, api_key=KEY)
+    with TestClient(create_app(service)) as client:
+        client.db_path = db
+        yield client
+    service.close()
+
+
+def test_parallel_uploads_all_commit_and_an_outside_add_gets_in(small, image_dir, tmp_path):
+    """16 single-image uploads at once at the default --write-wait: every one 200, the writer
+    lock held only for the commit (``timing_ms.locked``); a ``vocabtree add`` from another
+    process meanwhile succeeds."""
+    shutil.copy(image_dir / "scene0_a.jpg", tmp_path / "outside.jpg")
+    cv2.imwrite(str(tmp_path / "outside.jpg"), cv2.flip(cv2.imread(str(tmp_path / "outside.jpg")), 1))
+    answers: dict[int, object] = {}
+
+    def send(k):
+        answers[k] = upload(small, f"p{k}.jpg", jpeg(textured(100 + k)))
+
+    threads = [threading.Thread(target=send, args=(k,)) for k in range(16)]
+    for t in threads:
+        t.start()
+    outside = run("add", small.db_path, tmp_path / "outside.jpg", process=True, ok=False)
+    for t in threads:
+        t.join()
+    assert outside.returncode == 0 and "added 1" in outside.stdout + outside.stderr, outside.stderr
+    assert sorted(r.status_code for r in answers.values()) == [200] * 16, [r.text for r in answers.values()]
+    ids = sorted(i for r in answers.values() for i in r.json()["ids"])
+    assert len(ids) == 16 and small.get("/api/health").json()["images"] == 8 + 16 + 1
+    for r in answers.values():
+        t = r.json()["timing_ms"]
+        assert set(t) == {"extract", "locked"} and t["locked"] > 0
+    assert upload(small, "again.jpg", jpeg(textured(100))).json()["duplicates"][0]["id"] in ids
+
+
+def test_deep_metadata_and_bad_ids_are_400s_and_change_nothing(small):
+    before = state(small.db_path)
+    for meta in ("[" * 100_000, '{"a": ' * 100_000 + "1" + "}" * 100_000, '{"a": ' + "[" * 40 + "]" * 40 + "}"):
+        r = upload(small, "deep.jpg", jpeg(textured(60)), data={"metadata": meta})
+        assert r.status_code == 400 and "nested deeper than 32 levels" in r.json()["error"], r.text[:200]
+    r = upload(small, "ok.jpg", jpeg(textured(60)), data={"metadata": '{"s": "[[[[", "a": [[[1]]]}'})
+    assert r.status_code == 200 and small.get(f"/api/images/{r.json()['ids'][0]}").json()["metadata"] == {
+        "s": "[[[[", "a": [[[1]]]}
+    for path in ("/api/images/-1", "/api/images/-1/thumbnail"):
+        r = small.get(path)
+        assert r.status_code == 400 and r.json() == {"error": "image id '-1' is not ASCII digits"}
+    assert small.delete("/api/images/-1", headers=AUTH).status_code == 400
+    assert state(small.db_path)[0] == before[0] + 1
+
+
+def test_listed_rows_are_the_rows_one_image_answers(small):
+    r = upload(small, "m.jpg", jpeg(textured(61)), data={"metadata": '{"shop": 7}'})
+    new = r.json()["ids"][0]
+    rows = small.get("/api/images").json()["images"]
+    assert rows == [small.get(f"/api/images/{row['id']}").json() for row in rows]
+    assert rows[-1]["id"] == new and rows[-1]["metadata"] == {"shop": 7} and rows[-1]["kept"]
+    assert rows[0]["metadata"] is None and not rows[0]["kept"]
+
+
+def test_empty_query_parameters_take_their_defaults(small, image_dir):
+    data = (image_dir / "scene1_a.jpg").read_bytes()
+    plain = post_image(small, data).json()["results"]
+    for params in ({"min_score": ""}, {"top": "", "verify": "", "min_score": ""}):
+        r = post_image(small, data, **params)
+        assert r.status_code == 200 and r.json()["results"] == plain, r.text
+    assert small.get("/api/images", params={"offset": "", "limit": ""}).json()["total"] == 8
+
+
+def test_errors_name_image_ids_not_the_servers_folders(small, tmp_path, caplog):
+    (tmp_path / "imgs" / "scene2_b.jpg").unlink()
+    gone = next(r["id"] for r in small.get("/api/images").json()["images"] if r["path"].endswith("scene2_b.jpg"))
+    with caplog.at_level("WARNING"):
+        r = small.get(f"/api/images/{gone}/file")
+    assert r.status_code == 404
+    assert r.json() == {"error": f"image {gone}: its file is not available to this server"}
+    assert str(tmp_path / "imgs" / "scene2_b.jpg") in caplog.text  # the path is in the server's log
+    small.app.state.service.config = ServeConfig(write_wait=0.1)
+    with vt.Database.open(small.db_path, writable=True):
+        r = upload(small, "x.jpg", jpeg(textured(62)))
+    assert r.status_code == 503 and str(tmp_path) not in r.json()["error"], r.text
+    assert r.json()["error"].startswith("db: another"), r.text
+
+
 #: Hostile values for every path and query parameter.
 FUZZ = ["9223372036854775808", "99999999999999999999999", "-1", "-9223372036854775809", "abc", "",
         "1e3", "nan", "inf", "0x10", "%00", "é", "١", "²", " 1", "1.5", "[1]", "true"]

@@ -58,6 +58,28 @@ class Parser(argparse.ArgumentParser):
         where = f"{command}: " if command else ""
         self.exit(2, f"vocabtree: error: {where}{message} (see '{self.prog} --help')\n")
 
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        """As argparse's, and arguments given after options (``add DB --vocab V IMG``) join the
+        command's list of inputs (argparse fills an optional list before the options come)."""
+        ns, extras = super().parse_known_args(args, namespace)
+        lists = [a for a in self._actions if not a.option_strings and a.nargs == "*"]
+        if lists and extras:
+            strays = [a for a in extras if not a.startswith("-")]
+            extras = [a for a in extras if a.startswith("-")]
+            setattr(ns, lists[-1].dest, [*(getattr(ns, lists[-1].dest) or []), *strays])
+        return ns, extras
+
+    def parse_args(self, args=None, namespace=None):  # type: ignore[override]
+        """As argparse's, with what the command did not recognise named by the command's own
+        usage (``see 'vocabtree add --help'``)."""
+        ns, extras = self.parse_known_args(args, namespace)
+        if extras:
+            command = getattr(ns, "command", None)
+            subs = [a for a in self._actions if isinstance(a, argparse._SubParsersAction)]
+            owner = subs[0].choices.get(command, self) if subs and command else self
+            owner.error(f"unrecognized arguments: {' '.join(extras)}")
+        return ns
+
 
 def _verbosity(p: argparse.ArgumentParser, default: object) -> None:
     p.add_argument("-q", "--quiet", action="store_true", default=default,

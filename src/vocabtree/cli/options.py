@@ -176,11 +176,16 @@ def check_plot(path: str | os.PathLike) -> None:
 
 def check_output(path: str | os.PathLike, what: str, suffixes: tuple[str, ...] = ()) -> None:
     """Refuse, before any work, an output file that could not be written: a directory, a missing
-    or read-only folder, or (given ``suffixes``) an extension that is not one of them."""
+    or read-only folder, a file inside a database (whose files only the database writes), or
+    (given ``suffixes``) an extension that is not one of them."""
     p = Path(path)
     parent = p.parent if str(p.parent) else Path(".")
+    inside = next((d for d in (parent, *parent.resolve().parents)
+                   if kind_of(d) in ("database", "sharded")), None)
     reason = None
-    if p.is_dir():
+    if inside is not None:
+        reason = f"inside the database {inside}; write it elsewhere"
+    elif p.is_dir():
         reason = "is a directory; give a file name"
     elif not parent.is_dir():
         reason = f"no such directory {parent}"

@@ -47,6 +47,8 @@ MERGE_CHUNKS = 1
 SEED_MAX = 2**32 - 1
 #: Most images in one page of the service's catalogue.
 PAGE_MAX = 1000
+#: How deeply an upload's metadata may nest (JSON objects and arrays): deeper is refused (400).
+METADATA_DEPTH = 32
 #: Match codes (:mod:`vocabtree.vocab.codes`) are relative to the node this many levels above the
 #: leaves: the direct index verification matches in by default (``VerifyConfig.match_levels``).
 CODE_LEVELS = 4
@@ -302,12 +304,13 @@ class QueryConfig:
 class AddConfig:
     """Adding images. batch_size: images per atomic commit (a killed add keeps its finished
     batches). workers: threads that extract features (None: one per core). wait: seconds a writer
-    waits for another writer's lock before giving up (0: give up at once). shards: an add that
+    waits for another writer's lock before giving up (0: give up at once; the default outlasts
+    a server's commit of an upload, tens of milliseconds). shards: an add that
     creates its database makes it of this many shards (None: one plain database)."""
 
     batch_size: int = rule(256, 1, 1_000_000)
     workers: int | None = rule(None, 1, 4096)
-    wait: float = rule(0.0, 0)
+    wait: float = rule(5.0, 0)
     shards: int | None = rule(None, 1, 1024)
 
     def __post_init__(self) -> None:

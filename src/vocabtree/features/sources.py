@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from ..errors import ImageError, ParameterError, describe
+from ..storage.store import kind_of
 from .decode import IMAGE_EXTENSIONS, decode, read_bytes, to_gray8
 
 # FFmpeg (inside OpenCV) prints its own complaints about broken videos; we report them ourselves
@@ -33,8 +34,10 @@ def list_images(args: Iterable[str | os.PathLike]) -> list[str]:
     """Expand files, directories (recursive, image extensions only, in :func:`natural_order`) and
     ``@listfile``s.
 
-    Paths are returned as given (a directory's files joined to the directory as given); a path that
-    does not exist is kept so the caller can report it.
+    Paths are returned as given (a directory's files joined to the directory as given; a list's
+    relative lines joined to the list's own folder, as FFmpeg's concat lists are); a path that does
+    not exist is kept so the caller can report it. A directory scan skips vocabtree databases inside
+    it (their thumbnails are not images of the collection).
     """
     out: list[str] = []
     for arg in args:
@@ -44,11 +47,15 @@ def list_images(args: Iterable[str | os.PathLike]) -> list[str]:
                 lines = Path(s[1:]).read_text().splitlines()
             except OSError as e:
                 raise ImageError(describe(s[1:], f"cannot read list file ({e.strerror})")) from None
-            out.extend(line.strip() for line in lines if line.strip() and not line.startswith("#"))
+            folder = os.path.dirname(s[1:])
+            out.extend(os.path.join(folder, line.strip()) for line in lines
+                       if line.strip() and not line.startswith("#"))
         elif os.path.isdir(s):
             found: list[str] = []
             for root, dirs, files in os.walk(s):
-                dirs.sort(key=natural_order)
+                dirs[:] = sorted((d for d in dirs
+                                  if kind_of(os.path.join(root, d)) not in ("database", "sharded")),
+                                 key=natural_order)
                 found.extend(
                     os.path.join(root, f)
                     for f in files

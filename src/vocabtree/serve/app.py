@@ -21,7 +21,7 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 
 from .. import __version__
-from ..config import PAGE_MAX, WHOLE_MODES, ListConfig, QueryConfig, default, kind_of_field, rule_of
+from ..config import METADATA_DEPTH, PAGE_MAX, WHOLE_MODES, ListConfig, QueryConfig, default, kind_of_field, rule_of
 from ..errors import Error, ParameterError, ReadOnly, TooLarge
 from ..features import Upload
 from .service import VIEW_SIDE, Service
@@ -61,6 +61,7 @@ def create_app(service: Service) -> FastAPI:
                          description="Image retrieval and place recognition over one vocabtree database.")
     app.state.service = service
     app.add_middleware(BodyLimit, max_bytes=int(service.config.max_upload_mb * 1024 * 1024))
+    app.add_middleware(EmptyParameters)
     _errors(app, service)
     _reading(app, service)
     _writing(app, service)
@@ -84,7 +85,7 @@ def _errors(app: FastAPI, service: Service) -> None:
             {"WWW-Authenticate": "Bearer"} if status == 401 else None)
         if status in (401, 403):
             await _drain(request)  # a client still sending its body reads the answer, not a reset
-        return answer(status, str(e), headers)
+        return answer(status, service.public(str(e)), headers)
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, e: Exception) -> JSONResponse:
@@ -183,15 +184,15 @@ def _writing(app: FastAPI, service: Service) -> None:
         return service.remove(image_id_of(image_id))
 
 
-#: An image id in a path: ASCII digits (with a minus sign), as the ids are written.
+#: An image id in a path: ASCII digits, as the ids are written (ids are never negative).
 ImageId = Annotated[str, FastPath(description="an image id, as query and the catalogue give it")]
 
 
 def image_id_of(text: str) -> int:
-    """The id of a path's ``{image_id}``: ASCII digits only (``" 1"`` or ``"١"`` name no image), any
-    size (an id no image has is not found, never an overflow)."""
-    if not re.fullmatch(r"-?[0-9]+", text):
-        raise ParameterError(f"image id {text!r} is not an integer")
+    """The id of a path's ``{image_id}``: ASCII digits only (``"-1"``, ``" 1"`` or ``"١"`` name no
+    image: 400), any size (an id no image has is not found, never an overflow)."""
+    if not re.fullmatch(r"[0-9]+", text):
+        raise ParameterError(f"image id {text!r} is not ASCII digits")
     return int(text)
 
 
@@ -245,8 +246,11 @@ async def _uploads_of(request: Request) -> list[Upload]:
 
 
 def _metadata(text: str, name: str) -> dict | None:
+    """An upload's metadata: a JSON object nested at most :data:`METADATA_DEPTH` deep."""
     if not text.strip():
         return None
+    if _depth(text) > METADATA_DEPTH:
+        raise ParameterError(f"{name}: metadata nested deeper than {METADATA_DEPTH} levels")
     try:
         value = json.loads(text)
     except json.JSONDecodeError as e:
@@ -256,8 +260,36 @@ def _metadata(text: str, name: str) -> dict | None:
     return value
 
 
+def _depth(text: str) -> int:
+    """The deepest nesting of ``[`` and ``{`` in JSON text, strings skipped (counted before
+    parsing: Python's parser recurses, and 100,000 levels overflow its stack)."""
+    deepest = level = 0
+    for token in re.finditer(r'"(?:[^"\\]|\\.)*"|[\[{]|[\]}]', text):
+        t = token.group()
+        if t in "[{":
+            level += 1
+            deepest = max(deepest, level)
+        elif t in "]}":
+            level -= 1
+    return deepest
+
+
 def _jpeg(data: bytes) -> Response:
     return Response(data, media_type="image/jpeg", headers={"Cache-Control": "max-age=3600"})
+
+
+class EmptyParameters:
+    """ASGI middleware: a query parameter given empty (``min_score=``, as an HTML form sends an
+    unfilled field) is left out, so it takes its default."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] == "http" and scope.get("query_string"):
+            kept = [p for p in scope["query_string"].split(b"&") if p and not p.endswith(b"=")]
+            scope = {**scope, "query_string": b"&".join(kept)}
+        return await self.app(scope, receive, send)
 
 
 class BodyLimit:

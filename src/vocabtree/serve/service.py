@@ -4,8 +4,8 @@ One database of any layout (:func:`vocabtree.open_database`: plain, sharded, or 
 by actors on a Dask cluster) is opened for reading and kept; before each request it picks up what
 any process committed since (:meth:`Database.refresh`, one SQLite read a shard), so a ``vocabtree
 add`` run from cron shows up at once, and readers always see the last committed generation. A
-write takes a writer lock only while it writes (:meth:`Database.writer`, sharing the loaded
-vocabulary; a sharded database locks only the shard it writes to: uploads go to the least filled
+write extracts its uploads' features first, then takes a writer lock only while it commits
+(:meth:`Database.writer`, sharing the loaded vocabulary; a sharded database locks only the shard it writes to: uploads go to the least filled
 one, a delete to the one holding the id), after the service's own write lock: one writer inside
 the server at a time, and none while another process writes beyond ``write_wait`` seconds
 (:class:`~vocabtree.Busy`).
@@ -16,11 +16,13 @@ fitting release the GIL, so threads use every core.
 from __future__ import annotations
 
 import hmac
+import logging
 import os
 import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,11 +31,13 @@ import numpy as np
 from ..config import PAGE_MAX, ListConfig, QueryConfig, ServeConfig
 from ..database import Hit, Index, reranked
 from ..errors import Busy, ImageError, NotFound
-from ..features import Features, Upload, decode, extract_gray, extractor
+from ..features import Features, Upload, decode, extract_gray, extract_many, extractor
 from ..features.decode import read_bytes
 from ..features.whole import described
 from ..layouts import open_database
 from .pictures import cached_jpeg, media_type
+
+log = logging.getLogger(__name__)
 
 #: Longer side of the views the page draws inlier lines on.
 VIEW_SIDE = 1024
@@ -86,6 +90,15 @@ class Service:
         """Whether ``given`` is the configured key (compared in constant time)."""
         return self.api_key is not None and given is not None and hmac.compare_digest(
             given.encode(), self.api_key.encode())
+
+    def public(self, message: str) -> str:
+        """An error message fit for any client: the server's own folders replaced by the
+        database's name (the paths stay in the server's log)."""
+        root = Path(self.db.path)
+        for folder in sorted({str(root.resolve().parent), str(root.parent)}, key=len, reverse=True):
+            if folder not in ("", "."):
+                message = message.replace(folder + os.sep, "")
+        return message
 
     def current(self) -> Index:
         """The reader, at the last committed generation."""
@@ -142,8 +155,8 @@ class Service:
         """A page of the catalogue (at most :data:`~vocabtree.config.PAGE_MAX` images), and the total."""
         db = self.current()
         limit = self.config.page_size if page.limit is None else min(page.limit, PAGE_MAX)
-        return {"images": db.list(page.offset, limit), "total": len(db), "offset": page.offset,
-                "limit": limit}
+        rows = [db.entry(r["id"]) for r in db.list(page.offset, limit)]
+        return {"images": rows, "total": len(db), "offset": page.offset, "limit": limit}
 
     def image(self, image_id: int) -> dict:
         """One image's catalogue row with metadata (raises :class:`NotFound`)."""
@@ -168,22 +181,37 @@ class Service:
         try:
             return read_bytes(path)
         except ImageError:
-            raise NotFound(f"image {image_id}: its file {path} is not available to this server") from None
+            log.warning("image %d: its file %s is not available", image_id, path)
+            raise NotFound(f"image {image_id}: its file is not available to this server") from None
 
     # ------------------------------------------------------------------ writing
 
     def add(self, uploads: list[Upload]) -> dict:
-        """Index uploads (their bytes and metadata are kept): ``{"ids", "skipped", "duplicates"}``.
-        When none could be added or found, the first upload's error is raised instead."""
+        """Index uploads (their bytes and metadata are kept): ``{"ids", "skipped", "duplicates",
+        "timing_ms"}``, where ``timing_ms`` has ``extract`` (before any lock) and ``locked`` (the
+        commit, under the writer lock). When none could be added or found, the first upload's
+        error is raised instead."""
+        db = self.current()
+        start = time.perf_counter()
+        voc, beam = db.vocabulary, db.config.beam
+        with self._compute:  # the features and words first, as a query's: no lock held meanwhile
+            results = [(src, res if isinstance(res, ImageError) or res.features is None else
+                        replace(res, words=voc.quantize(res.features.descriptors, beam)))
+                       for src, res in extract_many(uploads, voc.feature, self.config.workers, None,
+                                                    db.whole)]
+        timings = {"extract": _ms(start)}
         with self._writing() as w:
-            report = w.add(uploads, show_progress=False)
+            locked = time.perf_counter()
+            report = w.add(uploads, show_progress=False, extract=lambda *_: iter(results))
+            timings["locked"] = _ms(locked)
         self.current()
         if report.errors and not report.ids and not report.duplicates:
             raise report.errors[0]
         return {"ids": report.ids,
                 "skipped": [{"name": n, "error": r, "code": e.code}
                             for (n, r), e in zip(report.skipped, report.errors, strict=True)],
-                "duplicates": [{"name": n, "id": i} for n, i in report.duplicates]}
+                "duplicates": [{"name": n, "id": i} for n, i in report.duplicates],
+                "timing_ms": timings}
 
     def remove(self, image_id: int) -> dict:
         """Remove one image (raises :class:`NotFound`)."""

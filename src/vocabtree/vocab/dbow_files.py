@@ -355,7 +355,12 @@ def read_yaml(path: str | os.PathLike) -> Nodes:
     """DBoW2/DBoW3 YAML, read with OpenCV's FileStorage (the parser DBoW itself uses)."""
     import cv2
 
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:  # a truncated file fails inside the constructor (cv2.error, or SystemError around it)
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as e:
+        cause = e.__cause__ if isinstance(e, SystemError) and e.__cause__ is not None else e
+        detail = getattr(cause, "err", "") or "cannot parse it"
+        raise FormatError(f"truncated or damaged YAML (OpenCV: {detail.strip()})") from None
     try:
         if not fs.isOpened():
             raise FormatError("OpenCV cannot read it as YAML")
