@@ -44,3 +44,37 @@ def test_inputs_may_follow_options_and_errors_name_the_command(vocab, image_dir,
         assert out.returncode == 2 and out.stderr.strip() == (
             f"vocabtree: error: {command}: unrecognized arguments: {wrong} "
             f"(see 'vocabtree {command} --help')"), out.stderr
+
+
+def test_quiet_runs_that_fail_still_say_why(vocab, image_dir, tmp_path):
+    (tmp_path / "mixed").mkdir()
+    for k in range(5):
+        (tmp_path / "mixed" / f"bad{k}.jpg").write_text("junk")
+    out = run("add", tmp_path / "db", tmp_path / "mixed", "--vocab", vocab, "-q", ok=False)
+    assert out.returncode == 1 and out.stdout == ""
+    assert out.stderr.count("vocabtree: warning: skipped: ") == 5 and "bad0.jpg: not an image" in out.stderr
+    run("add", tmp_path / "db", images(image_dir)[0], "--vocab", vocab)
+    out = run("query", tmp_path / "db", images(image_dir)[5], "--min-score", "100", "-q", ok=False)
+    assert out.returncode == 1 and "no match" in out.stderr
+    out = run("add", tmp_path / "db", images(image_dir)[1], "-q")  # a quiet success says nothing
+    assert out.stdout == out.stderr == ""
+
+
+def test_loops_refuses_a_feature_or_seed_its_vocabulary_overrides(vocab, route):
+    for extra, says in ((["--feature", "orb"], f"--feature orb, but {vocab} is a vocabulary of sift features"),
+                        (["--seed", "3"], "--seed seeds the vocabulary trained without --vocab")):
+        out = run("loops", route, "--vocab", vocab, *extra, ok=False)
+        assert out.returncode == 2 and out.stderr.count("\n") == 1 and says in out.stderr, out.stderr
+
+
+def test_loops_counts_every_position_and_names_an_empty_folder(route, tmp_path):
+    (tmp_path / "empty").mkdir()
+    out = run("loops", tmp_path / "empty", ok=False)
+    assert out.returncode == 1 and out.stderr.strip() == f"vocabtree: error: {tmp_path / 'empty'}: no image files found"
+    frames = tmp_path / "four"
+    frames.mkdir()
+    for k in range(3):
+        (frames / f"{k}.jpg").write_bytes((route / f"a_{k:02d}.jpg").read_bytes())
+    (frames / "3.jpg").write_text("junk")
+    out = run("loops", frames, "--feature", "orb")
+    assert "4 frames (1 skipped)" in out.stdout and "frame 3 skipped" in out.stderr

@@ -4,6 +4,7 @@ add is the local add; queries through actors; a real ``dask scheduler`` with two
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 
@@ -118,11 +119,16 @@ def test_a_real_scheduler_trains_adds_and_queries_as_locally(ukb56d, tmp_path, s
     assert [line for line in ps if "vocabtree.cli" in line and str(tmp_path) in line] == []
 
 
-def test_dask_addresses_are_checked(tmp_path, ukb56d):
-    out = run("query", ukb56d["db"], ukb56d["images"][0], "--dask", "nowhere", ok=False)
-    assert out.returncode == 2 and "tcp://host:port" in out.stderr
-    out = run("query", ukb56d["db"], ukb56d["images"][0], "--dask", "local:zero", ok=False)
-    assert out.returncode == 2 and "local:N" in out.stderr
+def test_dask_addresses_are_checked_before_any_work(tmp_path):
+    """Before the database is opened or a process started: one line each, exit status 2."""
+    cap = 4 * (os.cpu_count() or 1)
+    for address, says in (("nowhere", "tcp://host:port"), ("localhost:8786", "tcp://host:port"),
+                          ("local:zero", "local:N with N >= 1"), ("local:0", "local:N with N >= 1"),
+                          (f"local:{cap + 1}", f"at most {cap} local workers")):
+        for command in ("query", "add"):
+            out = run(command, tmp_path / "none", "a.jpg", "--dask", address, ok=False)
+            assert out.returncode == 2 and out.stderr.count("\n") == 1 and says in out.stderr, out.stderr
+            assert f"{command}: argument --dask:" in out.stderr
 
 
 def test_one_local_worker_adds_and_answers_as_this_process(vocab, image_dir, tmp_path):

@@ -132,7 +132,7 @@ def test_loop_frames_are_positions_in_the_input(route, tmp_path):
               "--sequence", "10", "--train-frames", str(ROUTE_FRAMES), "--json")
     rows = [json.loads(line) for line in out.stdout.splitlines()]
     loops, summary = rows[:-1], rows[-1]["summary"]
-    assert summary["skipped"] == 1 and summary["frames"] == 2 * ROUTE_FRAMES
+    assert summary["skipped"] == 1 and summary["frames"] == 2 * ROUTE_FRAMES + 1  # every position read
     assert "vocabtree: warning: frame 1 skipped:" in out.stderr
     assert loops and all(listing[r["frame"]] == r["path"] and listing[r["match"]] == r["match_path"]
                          for r in loops)

@@ -44,7 +44,8 @@ LAYERS = [
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
 #: Within a layer, which room may use which (features before vocab and verify; vocab and features
 #: use storage).
-SAME_LAYER_OK = {("vocab", "features"), ("features", "storage"), ("vocab", "storage"), ("verify", "features"), ("eval", "loops")}
+SAME_LAYER_OK = {("vocab", "features"), ("features", "storage"), ("vocab", "storage"), ("verify", "features"),
+                 ("eval", "loops")}
 
 
 def modules():
@@ -129,14 +130,12 @@ CLI_DEFAULTS = [
     (["query", "db", "x"], "min_inliers", VerifyConfig, "min_inliers"),
     (["query", "db", "x"], "min_inliers_fundamental", VerifyConfig, "min_inliers_fundamental"),
     (["show", "db", "x", "-o", "o.png"], "verify_top", QueryConfig, "verify_top"),
-    (["loops", "s"], "feature", FeatureConfig, "kind"),
     (["loops", "s"], "train_frames", LoopConfig, "train_frames"),
     (["loops", "s"], "every", LoopConfig, "every"),
     (["loops", "s"], "sequence", LoopConfig, "sequence"),
     (["loops", "s"], "min_score", LoopConfig, "min_score"),
     (["loops", "s"], "min_ratio", LoopConfig, "min_ratio"),
     (["loops", "s"], "consistency", LoopConfig, "consistency"),
-    (["loops", "s"], "seed", TreeConfig, "seed"),
     (["evaluate", "vpr", "--ref", "r", "--query", "q", "--gt", "g"], "depth", TreeConfig, "depth"),
     (["evaluate", "vpr", "--ref", "r", "--query", "q", "--gt", "g"], "score", IndexConfig, "score"),
     (["evaluate", "vpr", "--ref", "r", "--query", "q", "--gt", "g"], "score_levels", IndexConfig,
@@ -164,8 +163,13 @@ def test_add_settings_fixed_at_creation_default_to_none_and_say_the_config_defau
         assert f"(default {default(IndexConfig, name)})" in text
 
 
-def test_loop_cli_defaults_that_are_not_plain_values():
+def test_loop_cli_defaults_that_are_not_plain_values(capsys):
     args = parser().parse_args(["loops", "s"])
+    assert [args.feature, args.seed] == [None, None]  # given only without --vocab
+    with pytest.raises(SystemExit):
+        parser().parse_args(["loops", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"(default {default(FeatureConfig, 'kind')})" in text and f"(default {default(TreeConfig, 'seed')})" in text
     d = LoopConfig()
     assert int(args.exclude_recent) == d.exclude_recent
     assert tuple(float(v) for v in args.velocities.split(",")) == d.velocities

@@ -118,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     if rep.duplicates:
         out.detail("\n".join(f"already indexed: {name} (image {i})" for name, i in rep.duplicates))
     for _name, reason in rep.skipped:
-        out.warning(f"skipped: {reason}")
+        out.cause(f"skipped: {reason}")
     if missing and total == 0:
         out.info(f"{args.db}: not created, since nothing was indexed")
     return 1 if rep.skipped or not (rep.ids or rep.duplicates) else 0

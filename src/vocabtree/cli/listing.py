@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
         total = len(db)
         rows = db.list(offset=page.offset, limit=page.limit)
     if total == 0:
-        args.out.warning(f"{args.db}: the database holds no images")
+        args.out.cause(f"{args.db}: the database holds no images")
         return 1
     if not args.json and rows:
         print(f"{'id':>7s}  {'features':>8s}  {'added':20s}  path")

@@ -23,7 +23,7 @@ from ..config import (
     VerifyConfig,
     default,
 )
-from ..errors import Error, FormatError, describe
+from ..errors import Error, FormatError, ParameterError, describe
 from ..features import frames_for
 from ..loops import FrameResult, detect
 from ..viz import plot_loops
@@ -39,7 +39,8 @@ def register(sub, common) -> None:
     train_frames = default(LoopConfig, "train_frames")
     p.add_argument("--vocab", metavar="VOCAB",
                    help=f"vocabulary (default: trained on the first {train_frames} frames)")
-    option(p, "--feature", FeatureConfig, "kind", "features when no --vocab is given", choices=FEATURE_KINDS)
+    option(p, "--feature", FeatureConfig, "kind", "features when no --vocab is given (a --vocab's are its "
+           "own)", choices=FEATURE_KINDS, default=None, default_text=shown(default(FeatureConfig, "kind")))
     option(p, "--train-frames", LoopConfig, "train_frames", "frames that train the vocabulary (without "
            "--vocab) and fix the idf weights", metavar="N")
     option(p, "--every", LoopConfig, "every", "use every K-th frame", metavar="K")
@@ -63,7 +64,8 @@ def register(sub, common) -> None:
     option(p, "--min-inliers", VerifyConfig, "min_inliers", "inliers of the geometric check, either model",
            default=None, default_text=f"{LOOP_VERIFY.min_inliers}; a fundamental matrix of binary features "
            f"{LOOP_VERIFY_BINARY.min_inliers_fundamental}", metavar="N")
-    option(p, "--seed", TreeConfig, "seed", "seed of the vocabulary trained without --vocab", metavar="S")
+    option(p, "--seed", TreeConfig, "seed", "seed of the vocabulary trained without --vocab", metavar="S",
+           default=None, default_text=shown(default(TreeConfig, "seed")))
     option(p, "--method", LoopConfig, "method", "the detector: the sequence stages, or FAB-MAP's probability "
            "of a new place (docs/loops.md)", choices=LOOP_METHODS)
     p.add_argument("--train-source", metavar="SOURCE",
@@ -159,10 +161,16 @@ def run(args: argparse.Namespace) -> int:
     truth = read_truth(args.gt) if args.gt else None
     cfg = _config(args)
     voc = Vocabulary.load(args.vocab) if args.vocab else None
+    if voc is not None and args.feature is not None and args.feature != voc.feature.kind:
+        raise ParameterError(f"--feature {args.feature}, but {args.vocab} is a vocabulary of "
+                             f"{voc.feature.kind} features: leave --feature out with --vocab")
+    if voc is not None and args.seed is not None:
+        raise ParameterError("--seed seeds the vocabulary trained without --vocab: leave it out with --vocab")
     names, times, results, loops, skipped = {}, {}, [], [], 0
     t0 = time.perf_counter()
-    for name, r in detect(args.source, voc, cfg, feature=FeatureConfig(kind=args.feature),
-                          keep_scores=bool(args.plot), tree=TreeConfig(seed=args.seed),
+    feature = FeatureConfig() if args.feature is None else FeatureConfig(kind=args.feature)
+    tree = TreeConfig() if args.seed is None else TreeConfig(seed=args.seed)
+    for name, r in detect(args.source, voc, cfg, feature=feature, keep_scores=bool(args.plot), tree=tree,
                           train_source=args.train_source):
         names[r.frame], times[r.frame] = name, r.time_s
         if r.skipped:
@@ -177,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
             json_line({"frame": r.frame, "reason": r.reason, "path": name,
                        **({"p_new": round(r.p_new, 6)} if r.p_new is not None else {})})
     ms = [r.ms for r in results]
-    summary = {"frames": len(results), "loops": len(loops), "skipped": skipped,
+    summary = {"frames": len(results) + skipped, "loops": len(loops), "skipped": skipped,
                "ms_per_frame_median": round(float(np.median(ms)), 2) if ms else None,
                "seconds": round(time.perf_counter() - t0, 2)}
     if truth is not None:

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from ..config import (
+    DASK_LOCAL_PER_CORE,
     FEATURE_KINDS,
     SEQUENCE_WHOLE,
     WHOLE_MODES,
@@ -138,8 +139,22 @@ def verify_config(args: argparse.Namespace) -> VerifyConfig:
 
 
 def dask_option(p: argparse.ArgumentParser, what: str) -> None:
-    p.add_argument("--dask", metavar="ADDRESS", help=f"{what} on a Dask cluster: local (one worker process "
-                   "per core), local:N, or a scheduler's tcp://host:port (default: in this process)")
+    p.add_argument("--dask", metavar="ADDRESS", type=_dask_address,
+                   help=f"{what} on a Dask cluster: local (one worker process per core), local:N (at most "
+                        f"{DASK_LOCAL_PER_CORE} a core), or a scheduler's tcp://host:port (default: in this process)")
+
+
+def _dask_address(text: str) -> str:
+    """``--dask``'s address, its form checked before any work (:func:`local_workers`)."""
+    from ..distributed.cluster import local_workers
+
+    try:
+        local = local_workers(text)
+    except ParameterError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--dask {text}: ")) from None
+    if not local and "://" not in text:
+        raise argparse.ArgumentTypeError("give local, local:N or a scheduler address tcp://host:port")
+    return text
 
 
 def images_or_colmap(args: argparse.Namespace, what: str) -> list[str]:

@@ -91,7 +91,7 @@ def _answer(db: Index, paths: list[str], config: QueryConfig, args: argparse.Nam
             if hits:
                 print("\n".join(hit_lines(hits, args.verify)))
         if not hits:
-            args.out.warning(f"{path}: no match ({_why_none(args)})")
+            args.out.cause(f"{path}: no match ({_why_none(args)})")
     return 1 if failed or not answered else 0
 
 
@@ -117,7 +117,7 @@ def sequence_answers(db: Index, source: str, config: SequenceConfig, query: Quer
             print(f"{a.frame}\t{fr.name}\t{a.path}\tscore {a.score:.3f}\tspeed {a.speed:+.2f}"
                   f"\t{a.frames} frames\tsingle {single}")
     if not answered:
-        args.out.warning(f"{source}: no frame could be answered")
+        args.out.cause(f"{source}: no frame could be answered")
     return 0 if answered else 1
 
 

@@ -1,5 +1,6 @@
 """How results are printed: one JSON object per line (``--json``) or aligned text, and the
-messages around them (``-q`` keeps only results and errors, ``-v`` adds details), each on stderr
+messages around them (``-q`` keeps only results, errors and what makes the exit status non-zero,
+``-v`` adds details), each on stderr
 with the one prefix ``vocabtree: warning:`` or ``vocabtree: error:``."""
 
 from __future__ import annotations
@@ -70,6 +71,11 @@ class Output:
         """A warning on stderr (not with ``-q``)."""
         if not self.quiet:
             print(f"vocabtree: warning: {message}", file=sys.stderr, flush=True)
+
+    def cause(self, message: object) -> None:
+        """A warning that explains a non-zero exit status (a skipped input, no match): shown with
+        ``-q`` too, so that a quiet run that fails still says why."""
+        print(f"vocabtree: warning: {message}", file=sys.stderr, flush=True)
 
     def wrote(self, path: object, what: str = "") -> None:
         """The line every command that writes a file prints: its path (and what it holds)."""

@@ -40,6 +40,6 @@ def run(args: argparse.Namespace) -> int:
         unreadable = draw_results(args.query, hits, args.output, feats.xy,
                                   [db.keypoints(h.id)["xy"] for h in hits], files)
     for reason in unreadable:
-        args.out.warning(f"drawn as a grey box: {reason}")
+        args.out.cause(f"drawn as a grey box: {reason}")
     args.out.wrote(args.output, f"{args.query} and its top {len(hits)} results")
     return 1 if unreadable else 0

@@ -67,5 +67,5 @@ def run(args: argparse.Namespace) -> int:
           f"{m['n_train_items']} images, {size / 1e6:.1f} MB, {time.perf_counter() - t0:.1f} s"
           + (f" ({len(skipped)} skipped)" if skipped else ""))
     for reason in skipped:
-        args.out.warning(f"skipped: {reason}")
+        args.out.cause(f"skipped: {reason}")
     return 1 if skipped else 0

@@ -49,6 +49,9 @@ SEED_MAX = 2**32 - 1
 PAGE_MAX = 1000
 #: How deeply an upload's metadata may nest (JSON objects and arrays): deeper is refused (400).
 METADATA_DEPTH = 32
+#: Most worker processes of ``--dask local:N`` per core (each holds a vocabulary and its own
+#: Python; past this a laptop only swaps: start a scheduler and workers for more).
+DASK_LOCAL_PER_CORE = 4
 #: Match codes (:mod:`vocabtree.vocab.codes`) are relative to the node this many levels above the
 #: leaves: the direct index verification matches in by default (``VerifyConfig.match_levels``).
 CODE_LEVELS = 4

@@ -10,7 +10,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from ..config import FeatureConfig
+from ..config import DASK_LOCAL_PER_CORE, FeatureConfig
 from ..database import Index
 from ..errors import Error, ParameterError
 from ..vocab import Vocabulary
@@ -48,10 +48,26 @@ CONNECT_TIMEOUT = 30
 SLOW_MALLOC_SETTING = "MALLOC_TRIM_THRESHOLD_"
 
 
+def local_workers(address: str) -> int:
+    """The worker processes ``local`` (one a core) or ``local:N`` asks for (0: not a local
+    cluster); refuses N below 1 or above :data:`~vocabtree.config.DASK_LOCAL_PER_CORE` a core."""
+    if not (address == "local" or address.startswith("local:")):
+        return 0
+    cores = os.cpu_count() or 1
+    n = address.partition(":")[2]
+    if n and not (n.isdigit() and int(n) >= 1):
+        raise ParameterError(f"--dask {address}: give local or local:N with N >= 1 workers")
+    if n and int(n) > DASK_LOCAL_PER_CORE * cores:
+        raise ParameterError(f"--dask {address}: at most {DASK_LOCAL_PER_CORE * cores} local workers on "
+                             f"{cores} cores; for more, start a scheduler and workers and give its address")
+    return int(n) if n else cores
+
+
 @contextmanager
 def connect(address: str) -> Iterator:
     """A ``dask.distributed.Client`` for ``address``; a local cluster is started and stopped with
     it (its worker processes end with the block), on 127.0.0.1 only."""
+    workers = local_workers(address)
     try:
         import dask
         from dask.distributed import Client, LocalCluster
@@ -59,11 +75,7 @@ def connect(address: str) -> Iterator:
         raise Error(f"--dask needs the [dask] extra ({e.name} is missing): pip install 'vocabtree[dask]'") \
             from None
     logging.getLogger("distributed").setLevel(logging.WARNING)  # its start and stop lines are noise here
-    if address == "local" or address.startswith("local:"):
-        n = address.partition(":")[2]
-        if n and not (n.isdigit() and int(n) >= 1):
-            raise ParameterError(f"--dask {address}: give local or local:N with N >= 1 workers")
-        workers = int(n) if n else os.cpu_count() or 1
+    if workers:
         environ = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
                    if k != SLOW_MALLOC_SETTING}
         with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):

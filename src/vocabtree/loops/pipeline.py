@@ -57,6 +57,8 @@ def detect(source: str, vocabulary: Vocabulary | None = None, config: LoopConfig
         trained_on = list(itertools.islice(other, config.train_frames))
         other.close()
     sample = [f for _, f, _ in trained_on if isinstance(f, Features)]
+    if not trained_on:
+        raise ImageError(describe(train_source or source, "no image files found"))
     if not sample:
         raise ImageError(describe(train_source or source,
                                   f"no frame with features among the first {config.train_frames}"))
