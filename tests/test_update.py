@@ -1,4 +1,4 @@
-"""update-vocab: a database retrained on its own stored descriptors keeps its images, ids, paths
+"""update-vocab: a database retrained on its own descriptors keeps its images, ids, paths
 and metadata, answers as one made afresh with the new vocabulary (the N-S gain is measured in
 benchmarks/update.py), is read by other processes throughout, and survives kill -9 at any point
 of the update."""
@@ -131,3 +131,22 @@ def test_update_on_dask_workers_is_the_local_update(foreign_db, shared_data, tmp
     with Database.open(tmp_path / "local") as a, Database.open(tmp_path / "dask") as b:
         assert a.vocabulary_digest == b.vocabulary_digest
     assert queries(tmp_path / "dask", shared_data) == queries(tmp_path / "local", shared_data)
+
+
+def test_the_update_says_where_its_descriptors_came_from(vocab, image_dir, tmp_path):
+    """A compact store (the default) keeps codes, not descriptors: its images are read again, and
+    the report says so; a full store's descriptors are read from the database alone."""
+    images = tmp_path / "imgs"
+    shutil.copytree(image_dir, images)
+    for keypoints, says in (("compact", "descriptors read again from 8 images"),
+                            ("full", "stored descriptors of 8 images")):
+        db = tmp_path / keypoints
+        run("add", db, images, "--vocab", vocab, "--keypoints", keypoints)
+        out = run("update-vocab", db, "--depth", "2", "--branching", "4")
+        assert says in out.stdout, out.stdout
+    with Database.open(tmp_path / "full", writable=True) as db:
+        assert db.update_vocabulary(depth=2, branching=4)["descriptors"] == "stored"
+    (images / "scene0_a.jpg").unlink()  # a compact store needs its images; a full one never reads them
+    out = run("update-vocab", tmp_path / "compact", ok=False)
+    assert out.returncode == 1 and out.stderr.count("\n") == 1 and "scene0_a.jpg" in out.stderr
+    assert run("update-vocab", tmp_path / "full", "--depth", "2").returncode == 0

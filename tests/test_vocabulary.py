@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vocabtree import FormatError, ParameterError, Vocabulary
+from vocabtree import Error, FormatError, ParameterError, Vocabulary
 from vocabtree.config import TreeConfig, default
 from vocabtree.vocab.train import Reservoir
 
@@ -148,6 +148,17 @@ def test_training_streams_a_generator_and_refuses_mixed_input():
     np.testing.assert_array_equal(streamed.centres, listed.centres)
     with pytest.raises(ParameterError, match="not both"):
         Vocabulary.train([x, "image.jpg"], branching=4, depth=2)
+
+
+def test_training_errors_name_the_file_and_the_feature_to_give(tmp_path):
+    with pytest.raises(Error, match=r"no descriptors to train on \(1 skipped; first: .*nope.jpg: file not found\)"):
+        Vocabulary.train([tmp_path / "nope.jpg"])
+    binary = np.random.default_rng(0).integers(0, 256, (200, 32)).astype(np.uint8)
+    with pytest.raises(ParameterError, match='binary descriptors train with feature="orb"'):
+        Vocabulary.train(binary, branching=4, depth=2)
+    assert Vocabulary.train(binary, branching=4, depth=2, feature="orb").feature.kind == "orb"
+    with pytest.raises(ParameterError, match='float descriptors train with feature="sift"'):
+        Vocabulary.train(blobs(), branching=4, depth=2, feature="orb")
 
 
 @pytest.mark.parametrize("centres", ["float16", "uint8"])

@@ -12,6 +12,7 @@ from ..config import CENTRES, FeatureConfig, TreeConfig
 from ..io import colmap
 from ..progress import progress
 from ..vocab import Vocabulary
+from .render import plural
 from .options import check_output, dask_option, feature_options, images_or_colmap, option, tree_options
 
 
@@ -64,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     m = voc.meta
     args.out.info(f"{args.output}: {voc.n_words} words (branching {voc.branching}, depth {voc.depth}, "
           f"{voc.feature.kind}) from {m['n_train_descriptors']} descriptors of "
-          f"{m['n_train_items']} images, {size / 1e6:.1f} MB, {time.perf_counter() - t0:.1f} s"
+          f"{plural(m['n_train_items'], 'image')}, {size / 1e6:.1f} MB, {time.perf_counter() - t0:.1f} s"
           + (f" ({len(skipped)} skipped)" if skipped else ""))
     for reason in skipped:
         args.out.cause(f"skipped: {reason}")

@@ -1,4 +1,4 @@
-"""``vocabtree update-vocab``: retrain a database's vocabulary on the features it stores."""
+"""``vocabtree update-vocab``: retrain a database's vocabulary on its own features and re-index."""
 
 from __future__ import annotations
 
@@ -6,13 +6,14 @@ import argparse
 
 from ..config import AddConfig, TreeConfig
 from ..layouts import open_database
+from .render import plural
 from .options import dask_option, option
 
 
 def register(sub, common) -> None:
     p = sub.add_parser("update-vocab", parents=[common],
-                       help="retrain a database's vocabulary on its stored descriptors and re-index "
-                            "(no image is read; queries go on meanwhile)")
+                       help="retrain a database's vocabulary on its descriptors and re-index (stored "
+                            "ones; a compact database's images are read again; queries go on meanwhile)")
     p.add_argument("db", metavar="DB", help="database directory")
     option(p, "--sample", TreeConfig, "sample", "stored descriptors kept for training, sampled "
            "uniformly", metavar="N")
@@ -40,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
                                            quantize=lambda voc: dask_quantize(client, voc, db.config.beam))
         else:
             rep = db.update_vocabulary(tree, show_progress=args.progress)
-    args.out.info(f"{args.db}: vocabulary retrained on {rep['sample']} stored descriptors of "
-                  f"{rep['images']} images ({rep['words_before']} -> {rep['words']} words) in "
+    source = "descriptors read again from" if rep["descriptors"] == "images" else "stored descriptors of"
+    args.out.info(f"{args.db}: vocabulary retrained on {rep['sample']} {source} "
+                  f"{plural(rep['images'], 'image')} ({rep['words_before']} -> {rep['words']} words) in "
                   f"{rep['train_s']:.1f} s, re-indexed in {rep['requantise_s']:.1f} s")
     return 0

@@ -10,7 +10,7 @@ from ..search import SCORE_DIGITS, Hit, reranked
 from .facade import Database
 from .protocols import Index, Shard
 from .stored import KEYPOINT_BYTES, KEYPOINT_CACHE, VocabularyMoved
-from .writes import AddReport, BatchItem, new_content
+from .writes import AddReport, BatchItem, new_content, settle
 
 __all__ = ["KEYPOINT_BYTES", "KEYPOINT_CACHE", "SCORE_DIGITS", "AddReport", "BatchItem", "Database", "Hit",
-           "Index", "Shard", "VocabularyMoved", "new_content", "reranked"]
+           "Index", "Shard", "VocabularyMoved", "new_content", "reranked", "settle"]

@@ -1,5 +1,7 @@
-"""Vocabulary update: retrain on the descriptors the database stores (no image is read), re-quantise
-every stored feature, and switch to the new vocabulary and index in one commit. Readers keep the
+"""Vocabulary update: retrain on the database's descriptors (those it stores, with ``keypoints="full"``
+or binary features: no image is read; the default compact store keeps match codes instead, so its
+images are read again, checked by sha256), re-quantise every feature, and switch to the new
+vocabulary and index in one commit. Readers keep the
 previous generation until they refresh; a crash before the commit leaves the database as it was.
 
 Also whole-image descriptors for a database made without them (``vocabtree add-whole``): every
@@ -49,11 +51,13 @@ def train_on(descriptors: Iterable[np.ndarray], total: int, config: TreeConfig, 
     return voc, time.perf_counter() - t0
 
 
-def figures(images: int, old: Vocabulary, voc: Vocabulary, train_s: float, requantise_s: float) -> dict:
-    """What an update reports."""
+def figures(images: int, old: Vocabulary, voc: Vocabulary, train_s: float, requantise_s: float,
+            read_images: bool) -> dict:
+    """What an update reports; ``descriptors``: where they came from, ``"stored"`` or ``"images"``
+    (a compact store's, extracted again)."""
     return {"images": images, "words_before": old.n_words, "words": voc.n_words,
             "sample": voc.meta["n_train_descriptors"], "train_s": round(train_s, 2),
-            "requantise_s": round(requantise_s, 2)}
+            "requantise_s": round(requantise_s, 2), "descriptors": "images" if read_images else "stored"}
 
 
 class VocabularyUpdate(Writes):
@@ -61,8 +65,9 @@ class VocabularyUpdate(Writes):
 
     def update_vocabulary(self, config: TreeConfig | None = None, *, show_progress: bool | None = None,
                           quantize: Callable | None = None, **changes) -> dict:
-        """Retrain the vocabulary on the descriptors the database stores, re-quantise every stored
-        feature and switch to the new vocabulary and index in one commit.
+        """Retrain the vocabulary on the descriptors the database stores (a compact store's: its
+        images read again), re-quantise every feature and switch to the new vocabulary and index
+        in one commit.
 
         ``config`` (:class:`TreeConfig`; keyword ``changes`` such as ``sample=``, ``seed=``)
         defaults to the current tree's branching and depth. Readers keep querying the previous
@@ -78,7 +83,7 @@ class VocabularyUpdate(Writes):
                                 old.feature, show_progress)
         t1 = time.perf_counter()
         self.switch_vocabulary(voc, show_progress=show_progress, quantize=quantize and quantize(voc))
-        return figures(len(rows), old, voc, train_s, time.perf_counter() - t1)
+        return figures(len(rows), old, voc, train_s, time.perf_counter() - t1, self.compact)
 
     def training_rows(self) -> builtins.list[ImageRow]:
         """The rows of the images with features, checked to store their descriptors."""

@@ -33,7 +33,7 @@ class AddReport:
     ids: list[int] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
     errors: list[ImageError] = field(default_factory=list)
-    duplicates: list[tuple[str, int | str]] = field(default_factory=list)
+    duplicates: list[tuple[str, int]] = field(default_factory=list)
     #: (path, old id, new id) of paths whose file changed: the old entry was replaced
     updated: list[tuple[str, int, int]] = field(default_factory=list)
 
@@ -58,13 +58,19 @@ def new_content(results: Iterable[tuple[object, Extracted | ImageError]], known:
         elif res.features is None or res.sha256 in known:
             report.duplicates.append((name, known[res.sha256]))
         else:
-            known[res.sha256] = f"(this batch: {name})"
+            known[res.sha256] = name  # met first in this call: its id once committed (settle)
             pending.append((name, res, src))
         if len(pending) >= batch_size:
             yield pending
             pending = []
     if pending:
         yield pending
+
+
+def settle(report: AddReport, added: dict[str, int]) -> None:
+    """Give the duplicates of content first met in the same call (``known`` held its name) the
+    id it was committed under (``added``: name -> id)."""
+    report.duplicates = [(n, added.get(i, i) if isinstance(i, str) else i) for n, i in report.duplicates]
 
 
 def extracted(images: ImageSources, known: dict[str, int | str], config: AddConfig, feature,
@@ -103,10 +109,13 @@ class Writes(StoredFeatures):
         report = AddReport()
         known: dict[str, int | str] = dict(st.catalog.hashes())
         images, results = extracted(images, known, config, self.vocabulary.feature, extract, self.whole)
+        added: dict[str, int] = {}
         for batch in new_content(results, known, report, config.batch_size, len(images), show_progress):
             ids, changed = self.index_batch(batch)
+            added.update(zip((name for name, _, _ in batch), ids, strict=True))
             report.ids += ids
             report.updated += changed
+        settle(report, added)
         return report
 
     def index_batch(self, batch: builtins.list[BatchItem]

@@ -65,7 +65,7 @@ def update_sharded(db: ShardsBase, config, changes: dict, show_progress: bool | 
     for n in names:
         remove_dir(root / n, lambda: None)
     db.refresh()
-    return figures(len(rows), old, voc, train_s, time.perf_counter() - t1)
+    return figures(len(rows), old, voc, train_s, time.perf_counter() - t1, writers[0].compact)
 
 
 def _descriptors(writers: Sequence[Database], rows: list[tuple[int, ImageRow]]) -> Iterator[np.ndarray]:

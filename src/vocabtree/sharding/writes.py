@@ -12,7 +12,7 @@ from typing import Self
 import numpy as np
 
 from ..config import AddConfig, updated
-from ..database import AddReport, BatchItem, Shard, new_content
+from ..database import AddReport, BatchItem, Shard, new_content, settle
 from ..database.writes import check_lengths, extracted
 from ..errors import Busy, FormatError, NotFound, ReadOnly, describe
 from ..features import Features
@@ -90,10 +90,13 @@ class ShardedWrites(ShardsBase):
         images, results = extracted(images, known, config, self.vocabulary.feature, extract, self.whole)
         with self._writers() as writers:
             sizes = self._sizes()
+            added: dict[str, int] = {}
             for batch in new_content(results, known, report, config.batch_size, len(images), show_progress):
                 ids, changed = self._index(batch, writers, sizes, config.wait)
+                added.update(zip((name for name, _, _ in batch), ids, strict=True))
                 report.ids += ids
                 report.updated += changed
+        settle(report, added)
         return report
 
     def index_batch(self, batch: builtins.list[BatchItem]

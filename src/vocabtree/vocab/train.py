@@ -60,6 +60,7 @@ class Reservoir:
         self.seen += len(batch)
 
     def sample(self) -> np.ndarray:
+        """The rows kept (raises :class:`Error` when none was offered)."""
         if self.rows is None:
             raise Error("no descriptors to train on")
         return self.rows[: self.filled]
@@ -78,12 +79,17 @@ def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
     for item in _descriptor_stream(data, feature, show_progress, skipped):
         reservoir.add(item)
         n_images += 1
+    if reservoir.rows is None:
+        why = f" ({len(skipped)} skipped; first: {skipped[0]})" if skipped else ""
+        raise Error(f"no descriptors to train on{why}")
     x = reservoir.sample()
     if len(x) < 2:
         raise Error(f"too few descriptors to train on ({len(x)})")
     expected = np.uint8 if feature.binary else np.float32
     if x.dtype != expected:
-        raise ParameterError(f"{feature.kind} descriptors must be {np.dtype(expected)}, got {x.dtype}")
+        hint = ('; binary descriptors train with feature="orb" (or "brisk", "akaze")' if x.dtype == np.uint8
+                else '; float descriptors train with feature="sift" (or "rootsift")')
+        raise ParameterError(f"{feature.kind} descriptors must be {np.dtype(expected)}, got {x.dtype}{hint}")
     t1 = time.perf_counter()
     arrays = _build_tree(x, config, rng, show_progress)
     arrays["centres"] = _compact(arrays["centres"], config.centres, feature)
