@@ -13,7 +13,8 @@ def images(image_dir):
 
 
 def digest(folder):
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
 def test_outputs_inside_a_database_are_refused_and_it_stays_whole(vocab, image_dir, tmp_path):
@@ -61,7 +62,8 @@ def test_quiet_runs_that_fail_still_say_why(vocab, image_dir, tmp_path):
 
 
 def test_loops_refuses_a_feature_or_seed_its_vocabulary_overrides(vocab, route):
-    for extra, says in ((["--feature", "orb"], f"--feature orb, but {vocab} is a vocabulary of sift features"),
+    for extra, says in ((["--feature", "orb"],
+                         f"--feature orb, but {vocab} is a vocabulary of sift features"),
                         (["--seed", "3"], "--seed seeds the vocabulary trained without --vocab")):
         out = run("loops", route, "--vocab", vocab, *extra, ok=False)
         assert out.returncode == 2 and out.stderr.count("\n") == 1 and says in out.stderr, out.stderr
@@ -70,7 +72,8 @@ def test_loops_refuses_a_feature_or_seed_its_vocabulary_overrides(vocab, route):
 def test_loops_counts_every_position_and_names_an_empty_folder(route, tmp_path):
     (tmp_path / "empty").mkdir()
     out = run("loops", tmp_path / "empty", ok=False)
-    assert out.returncode == 1 and out.stderr.strip() == f"vocabtree: error: {tmp_path / 'empty'}: no image files found"
+    assert out.returncode == 1
+    assert out.stderr.strip() == f"vocabtree: error: {tmp_path / 'empty'}: no image files found"
     frames = tmp_path / "four"
     frames.mkdir()
     for k in range(3):
@@ -78,3 +81,24 @@ def test_loops_counts_every_position_and_names_an_empty_folder(route, tmp_path):
     (frames / "3.jpg").write_text("junk")
     out = run("loops", frames, "--feature", "orb")
     assert "4 frames (1 skipped)" in out.stdout and "frame 3 skipped" in out.stderr
+
+
+def test_refused_values_name_their_option(tmp_path):
+    for args, says in ((["serve", tmp_path, "--max-upload-mb", "0"], "serve: argument --max-upload-mb: "),
+                       (["loops", tmp_path, "--velocities", "0"],
+                        "loops: argument --velocities: each speed ratio must be a positive number (got 0)"),
+                       (["loops", tmp_path, "--velocities", "1,x"],
+                        "loops: argument --velocities: not a comma"),
+                       (["loops", tmp_path, "--exclude-recent", "5x"],
+                        "loops: argument --exclude-recent: not a number of frames (40) or seconds (4s)")):
+        out = run(*args, ok=False)
+        assert out.returncode == 2 and out.stderr.count("\n") == 1 and says in out.stderr, out.stderr
+
+
+def test_a_truncated_orbslam_vocabulary_is_named_with_a_hint(tmp_path):
+    lines = ["2 2 0 0"] + [f"{p} {leaf} " + " ".join(["7"] * 32) + f" {w}"
+                           for p, leaf, w in ((0, 0, 0), (0, 0, 0), (1, 1, 0.5), (1, 1, 0.5))]
+    (tmp_path / "cut.txt").write_text("\n".join(lines) + "\n")  # node 2's children are cut off
+    out = run("import-vocab", tmp_path / "cut.txt", "-o", tmp_path / "v.vtv", ok=False)
+    assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr
+    assert f"{tmp_path / 'cut.txt'}: " in out.stderr and "a truncated or damaged file?" in out.stderr

@@ -225,7 +225,8 @@ def test_damaged_and_foreign_files_are_one_line_errors(tmp_path):
     write_yaml(nodes, tmp_path / "v.yml", dbow3_strings=False)
     yml = (tmp_path / "v.yml").read_bytes()
     cases = {"cut.dbow3": data[:40], "cut.yml": yml[:len(yml) // 2],
-             "cut.yml.gz": gzip.compress(yml[:len(yml) // 2]), "torn.yml.gz": gzip.compress(yml)[:200], "junk.txt": b"10 6 0 0\n1 2 3\n",
+             "cut.yml.gz": gzip.compress(yml[:len(yml) // 2]), "torn.yml.gz": gzip.compress(yml)[:200],
+             "junk.txt": b"10 6 0 0\n1 2 3\n",
              "badhead.txt": b"10 6 9 0\n0 1 5 0\n", "orphan.txt": b"3 2 0 0\n5 1 " + b"1 " * 32 + b" 0.5\n",
              "empty.yml": b"%YAML:1.0\n---\nfoo: 1\n"}
     for name, content in cases.items():

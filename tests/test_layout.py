@@ -169,10 +169,11 @@ def test_loop_cli_defaults_that_are_not_plain_values(capsys):
     with pytest.raises(SystemExit):
         parser().parse_args(["loops", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert f"(default {default(FeatureConfig, 'kind')})" in text and f"(default {default(TreeConfig, 'seed')})" in text
+    assert f"(default {default(FeatureConfig, 'kind')})" in text
+    assert f"(default {default(TreeConfig, 'seed')})" in text
     d = LoopConfig()
     assert int(args.exclude_recent) == d.exclude_recent
-    assert tuple(float(v) for v in args.velocities.split(",")) == d.velocities
+    assert args.velocities == d.velocities
     # no --min-inliers: the detector picks LOOP_VERIFY or, for binary features, LOOP_VERIFY_BINARY
     assert args.min_inliers is None and d.verify is None
     assert loops_cli._config(args).verify is None

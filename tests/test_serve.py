@@ -244,7 +244,8 @@ def test_parallel_uploads_all_commit_and_an_outside_add_gets_in(small, image_dir
 
 def test_deep_metadata_and_bad_ids_are_400s_and_change_nothing(small):
     before = state(small.db_path)
-    for meta in ("[" * 100_000, '{"a": ' * 100_000 + "1" + "}" * 100_000, '{"a": ' + "[" * 40 + "]" * 40 + "}"):
+    deep = ("[" * 100_000, '{"a": ' * 100_000 + "1" + "}" * 100_000, '{"a": ' + "[" * 40 + "]" * 40 + "}")
+    for meta in deep:
         r = upload(small, "deep.jpg", jpeg(textured(60)), data={"metadata": meta})
         assert r.status_code == 400 and "nested deeper than 32 levels" in r.json()["error"], r.text[:200]
     r = upload(small, "ok.jpg", jpeg(textured(60)), data={"metadata": '{"s": "[[[[", "a": [[[1]]]}'})
@@ -277,7 +278,8 @@ def test_empty_query_parameters_take_their_defaults(small, image_dir):
 
 def test_errors_name_image_ids_not_the_servers_folders(small, tmp_path, caplog):
     (tmp_path / "imgs" / "scene2_b.jpg").unlink()
-    gone = next(r["id"] for r in small.get("/api/images").json()["images"] if r["path"].endswith("scene2_b.jpg"))
+    gone = next(r["id"] for r in small.get("/api/images").json()["images"]
+                if r["path"].endswith("scene2_b.jpg"))
     with caplog.at_level("WARNING"):
         r = small.get(f"/api/images/{gone}/file")
     assert r.status_code == 404

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
             raise FormatError(f"{args.input} is a vocabtree vocabulary already")
         raise FormatError(f"{args.input}: not a DBoW2/DBoW3 or ORB-SLAM vocabulary")
     t0 = time.perf_counter()
-    voc = Vocabulary.from_dbow(dbow_files.read(args.input), args.feature)
+    voc = Vocabulary.load_dbow(args.input, args.feature)
     read = time.perf_counter() - t0
     size = voc.save(args.output)
     h = voc.dbow or {"k": voc.branching, "L": voc.depth}

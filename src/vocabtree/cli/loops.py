@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from ..config import (
     VerifyConfig,
     default,
 )
-from ..errors import Error, FormatError, ParameterError, describe
+from ..errors import FormatError, ParameterError, describe
 from ..features import frames_for
 from ..loops import FrameResult, detect
 from ..viz import plot_loops
@@ -45,13 +46,14 @@ def register(sub, common) -> None:
            "--vocab) and fix the idf weights", metavar="N")
     option(p, "--every", LoopConfig, "every", "use every K-th frame", metavar="K")
     exclude = default(LoopConfig, "exclude_recent")
-    p.add_argument("--exclude-recent", default=str(exclude), metavar="N|Ts",
+    p.add_argument("--exclude-recent", default=str(exclude), metavar="N|Ts", type=_window,
                    help="latest frames never matched, in frames or (videos) seconds such as 4s "
                         f"(default {exclude} frames)")
     option(p, "--sequence", LoopConfig, "sequence", "frames of sequence evidence; 1 = single-frame "
            "decisions", metavar="L")
     option(p, "--velocities", LoopConfig, "velocities", "speed ratios of revisit to first visit searched",
-           default=shown(default(LoopConfig, "velocities")), metavar="V,V,...")
+           default=default(LoopConfig, "velocities"), default_text=shown(default(LoopConfig, "velocities")),
+           metavar="V,V,...", type=_velocities)
     option(p, "--min-score", LoopConfig, "min_score", "least sequence score, in z units", metavar="S")
     option(p, "--min-ratio", LoopConfig, "min_ratio", "least normalised score with --sequence 1", metavar="R")
     option(p, "--consistency", LoopConfig, "consistency", "frames in a row whose matches must agree",
@@ -94,11 +96,31 @@ def _weight(text: str) -> float | None:
         raise argparse.ArgumentTypeError(f"not a number nor 'none': {text!r}") from None
 
 
-def _config(args: argparse.Namespace) -> LoopConfig:
+def _velocities(text: str) -> tuple[float, ...]:
+    """``--velocities``: positive numbers, comma-separated."""
     try:
-        velocities = tuple(float(v) for v in args.velocities.split(","))
+        values = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise Error(f"--velocities: not a comma-separated list of numbers: {args.velocities!r}") from None
+        raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {text!r}") from None
+    if not all(math.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"each speed ratio must be a positive number (got {text})")
+    return values
+
+
+def _window(text: str) -> str:
+    """``--exclude-recent``: frames (``40``) or seconds (``4s``), its form checked as it is parsed."""
+    number = text.strip().lower().removesuffix("s")
+    try:
+        ok = (float(number) if text.strip().lower().endswith("s") else int(number)) >= 0
+    except ValueError:
+        ok = False
+    if not ok:
+        raise argparse.ArgumentTypeError(f"not a number of frames (40) or seconds (4s): {text!r}")
+    return text
+
+
+def _config(args: argparse.Namespace) -> LoopConfig:
+    velocities = args.velocities
     verify = None if args.min_inliers is None else dataclasses.replace(
         LOOP_VERIFY, min_inliers=args.min_inliers, min_inliers_fundamental=args.min_inliers)
     return LoopConfig(exclude_recent=frames_for(args.exclude_recent, args.source, args.every),

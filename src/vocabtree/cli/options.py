@@ -141,7 +141,8 @@ def verify_config(args: argparse.Namespace) -> VerifyConfig:
 def dask_option(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument("--dask", metavar="ADDRESS", type=_dask_address,
                    help=f"{what} on a Dask cluster: local (one worker process per core), local:N (at most "
-                        f"{DASK_LOCAL_PER_CORE} a core), or a scheduler's tcp://host:port (default: in this process)")
+                        f"{DASK_LOCAL_PER_CORE} a core), or a scheduler's tcp://host:port "
+                        "(default: in this process)")
 
 
 def _dask_address(text: str) -> str:

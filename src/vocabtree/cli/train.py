@@ -12,8 +12,8 @@ from ..config import CENTRES, FeatureConfig, TreeConfig
 from ..io import colmap
 from ..progress import progress
 from ..vocab import Vocabulary
-from .render import plural
 from .options import check_output, dask_option, feature_options, images_or_colmap, option, tree_options
+from .render import plural
 
 
 def register(sub, common) -> None:

@@ -6,8 +6,8 @@ import argparse
 
 from ..config import AddConfig, TreeConfig
 from ..layouts import open_database
-from .render import plural
 from .options import dask_option, option
+from .render import plural
 
 
 def register(sub, common) -> None:

@@ -438,7 +438,7 @@ class LoopConfig:
         checked_fields(self)
         choice("loop method", self.method, LOOP_METHODS)
         need(bool(self.velocities) and all(math.isfinite(v) and v > 0 for v in self.velocities),
-              f"velocities must be positive (got {self.velocities})")
+              f"velocities must be positive (got {', '.join(f'{v:g}' for v in self.velocities) or 'none'})")
 
 
 #: Relative speeds a sequence query searches (reference frames per query frame): 2^(k/6) for
@@ -504,7 +504,7 @@ class ServeConfig:
 
     host: str = "127.0.0.1"
     port: int = rule(8000, 0, 65535)
-    max_upload_mb: float = rule(20.0, 0, 1_000_000)
+    max_upload_mb: float = rule(20.0, 0.001, 1_000_000)
     write_wait: float = rule(2.0, 0)
     retry_after: int = rule(5, 1, 86_400)
     thumbnail_side: int = rule(256, 16, 4096)
@@ -513,7 +513,6 @@ class ServeConfig:
 
     def __post_init__(self) -> None:
         checked_fields(self)
-        need(self.max_upload_mb > 0, f"max_upload_mb must be > 0 (got {self.max_upload_mb})")
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,16 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 
 from .. import __version__
-from ..config import METADATA_DEPTH, PAGE_MAX, WHOLE_MODES, ListConfig, QueryConfig, default, kind_of_field, rule_of
+from ..config import (
+    METADATA_DEPTH,
+    PAGE_MAX,
+    WHOLE_MODES,
+    ListConfig,
+    QueryConfig,
+    default,
+    kind_of_field,
+    rule_of,
+)
 from ..errors import Error, ParameterError, ReadOnly, TooLarge
 from ..features import Upload
 from .service import VIEW_SIDE, Service

@@ -5,10 +5,10 @@ by actors on a Dask cluster) is opened for reading and kept; before each request
 any process committed since (:meth:`Database.refresh`, one SQLite read a shard), so a ``vocabtree
 add`` run from cron shows up at once, and readers always see the last committed generation. A
 write extracts its uploads' features first, then takes a writer lock only while it commits
-(:meth:`Database.writer`, sharing the loaded vocabulary; a sharded database locks only the shard it writes to: uploads go to the least filled
-one, a delete to the one holding the id), after the service's own write lock: one writer inside
-the server at a time, and none while another process writes beyond ``write_wait`` seconds
-(:class:`~vocabtree.Busy`).
+(:meth:`Database.writer`, sharing the loaded vocabulary; a sharded database locks only the shard it
+writes to: uploads go to the least filled one, a delete to the one holding the id), after the
+service's own write lock: one writer inside the server at a time, and none while another process
+writes beyond ``write_wait`` seconds (:class:`~vocabtree.Busy`).
 At most ``workers`` queries compute at once; extraction, the match kernel and OpenCV's model
 fitting release the GIL, so threads use every core.
 """

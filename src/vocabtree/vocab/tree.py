@@ -272,7 +272,7 @@ class Vocabulary:
         feature kind is read from the descriptors unless ``feature`` names it."""
         if kind_of(path) != "vocabulary":
             if kind_of(path) == "other" and dbow_files.sniff(path) is not None:
-                return cls.from_dbow(dbow_files.read(path), feature)
+                return cls.load_dbow(path, feature)
             raise FormatError(not_a(path, "vocabulary"))
         meta, arrays = container.read(path, MAGIC)
         try:
@@ -282,6 +282,17 @@ class Vocabulary:
         if len(voc.first_child) != len(voc.centres) or voc.n_words != int((voc.word_of >= 0).sum()):
             raise FormatError(describe(path, "damaged vocabulary (inconsistent tree arrays)"))
         return voc
+
+    @classmethod
+    def load_dbow(cls, path: str | os.PathLike, feature: str | None = None) -> Vocabulary:
+        """A DBoW2/DBoW3/ORB-SLAM vocabulary file (:func:`~vocabtree.vocab.dbow_files.read`) as
+        a vocabulary; a tree that does not hold together is named with its file."""
+        nodes = dbow_files.read(path)
+        try:
+            return cls.from_dbow(nodes, feature)
+        except FormatError as e:
+            raise FormatError(describe(path, f"{e}: a truncated or damaged file? (compare its size with "
+                                             "the original's)")) from None
 
     @classmethod
     def from_dbow(cls, nodes: dbow_files.Nodes, feature: str | None = None) -> Vocabulary:
