@@ -26,7 +26,8 @@ DATA = Path(os.environ.get("VOCABTREE_DATA", Path(__file__).resolve().parents[2]
 def feature_cache(tmp_path_factory):
     """One feature cache for the run (``VOCABTREE_FEATURE_CACHE``, inherited by the CLI's
     processes, shared by pytest-xdist's workers): each image is extracted once per setting
-    however many tests index or query it."""
+    however many tests index or query it. It lives in the run's temporary folder, which a passing
+    run removes (``tmp_path_retention_policy``), as Dask's scratch folders do."""
     from vocabtree.features.cache import ENV
 
     before = os.environ.get(ENV)
@@ -35,11 +36,15 @@ def feature_cache(tmp_path_factory):
     root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "feature-cache"
     root.mkdir(exist_ok=True)
     os.environ[ENV] = str(root)
+    # Dask's workers' scratch folders (local clusters and the ``dask worker`` processes) go there too
+    dask_before = os.environ.get("DASK_TEMPORARY_DIRECTORY")
+    os.environ["DASK_TEMPORARY_DIRECTORY"] = str(root.parent)
     yield Path(os.environ[ENV])
-    if before is None:
-        del os.environ[ENV]
-    else:
-        os.environ[ENV] = before
+    for name, value in ((ENV, before), ("DASK_TEMPORARY_DIRECTORY", dask_before)):
+        if value is None:
+            del os.environ[name]
+        else:
+            os.environ[name] = value
 
 
 #: The reason of the skips for missing data (counted in the summary).

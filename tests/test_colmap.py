@@ -24,6 +24,7 @@ UKB = [f"ukbench{i:05d}.jpg" for i in range(12)]  # groups 0-2
 @pytest.fixture(scope="module")
 def colmap_db(shared_data, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("colmap")
+    pycolmap.logging.log_dir = str(tmp)  # COLMAP's log files, otherwise left in the system temp folder
     images = tmp / "images"
     images.mkdir()
     for name in GRAF:

@@ -26,6 +26,32 @@ def test_decodes_formats(ext):
     assert gray.shape == (480, 640) and gray.dtype == np.uint8
 
 
+@pytest.mark.parametrize("params", [(), (cv2.IMWRITE_JPEG_QUALITY, 40), (cv2.IMWRITE_JPEG_PROGRESSIVE, 1),
+                                    (cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444)])
+def test_jpegs_decode_to_opencvs_own_pixels(params):
+    for img in (textured(3), cv2.cvtColor(textured(4), cv2.COLOR_BGR2GRAY)):
+        data = encode(img, ".jpg", params)
+        reference = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if reference.ndim == 3:
+            reference = cv2.cvtColor(reference, cv2.COLOR_BGR2GRAY)
+        assert np.array_equal(decode(data), reference)
+
+
+def test_a_damaged_jpeg_decodes_with_a_warning_naming_it(caplog):
+    data = bytearray(encode(textured(5), ".jpg"))
+    rng = np.random.default_rng(0)
+    for pos in rng.integers(len(data) // 4, len(data) - 100, 6):
+        data[pos] ^= 1 << int(rng.integers(0, 8))
+    with caplog.at_level("WARNING"):
+        gray = decode(bytes(data), "flipped.jpg")
+    assert gray.shape == (480, 640)
+    assert "flipped.jpg: damaged JPEG data, decoded as far as it goes (libjpeg: " in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        decode(encode(textured(5), ".jpg"), "clean.jpg")
+    assert caplog.text == ""
+
+
 def test_decodes_16bit_gray_rgba():
     img = textured(2)
     g16 = (cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.uint16) * 64)  # 14-bit range

@@ -195,7 +195,7 @@ def test_cli_errors_are_one_line(route, tmp_path):
     lst.write_text("\n".join([paths[0], str(broken), *paths[1:]]) + "\n")
     out = run("loops", f"@{lst}", "--feature", "orb", "--train-frames", "10", "--json")
     assert "broken.jpg" in out.stderr
-    assert json.loads(out.stdout.splitlines()[-1])["summary"]["frames"] == N
+    assert json.loads(out.stdout.splitlines()[-1])["summary"]["frames"] == N + 1  # every position read
 
 
 def test_corridor_sequence_precision_and_recall(shared_data, tmp_path):

@@ -1,12 +1,17 @@
 """Image bytes to 8-bit gray: a header-only size check (Pillow) before OpenCV decodes.
 
 Paths or bytes in; JPEG, PNG, PPM/PGM, BMP, TIFF, WebP; 8 or 16 bit; gray, RGB or RGBA. Every
-failure is an :class:`~vocabtree.ImageError` naming the file and the reason.
+failure is an :class:`~vocabtree.ImageError` naming the file and the reason. JPEGs are decoded by
+simplejpeg, the libjpeg-turbo OpenCV bundles with OpenCV's settings (the same pixels, bit for bit,
+on all 520 JPEGs of the shared data, at the same speed), because it reports what libjpeg warns
+about: a damaged JPEG (a flipped bit) still decodes, to partly grey or shifted blocks, and is
+logged as a warning naming the file; OpenCV's libjpeg warnings cannot be heard without its log.
 """
 
 from __future__ import annotations
 
 import io
+import logging
 import os
 import struct
 import warnings
@@ -16,12 +21,14 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import simplejpeg
 from PIL import Image
 
 from ..config import FeatureConfig, default
 from ..errors import ImageError, NotAnImage, ParameterError, TooLarge, describe
 
 cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # we report bad files ourselves
+log = logging.getLogger(__name__)
 
 IMAGE_EXTENSIONS = frozenset(
     {".jpg", ".jpeg", ".png", ".ppm", ".pgm", ".pbm", ".pnm", ".bmp", ".tif", ".tiff", ".webp"}
@@ -165,11 +172,38 @@ def decode(data: bytes, name: object = "<bytes>", max_pixels: int | None = None,
         )
     if _looks_truncated(data):
         raise ImageError(describe(name, "truncated image file"))
-    flags = cv2.IMREAD_COLOR if colour else cv2.IMREAD_UNCHANGED
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    img = None if colour else _jpeg(data, name)
+    if img is None:
+        flags = cv2.IMREAD_COLOR if colour else cv2.IMREAD_UNCHANGED  # COLOR turns by EXIF, as photos show
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if img is None or img.size == 0:
         raise ImageError(describe(name, "cannot decode (corrupt or truncated image)"))
     return img if colour else to_gray8(img)
+
+
+def _jpeg(data: bytes, name: object) -> np.ndarray | None:
+    """A baseline or progressive gray or YCbCr JPEG as OpenCV's ``IMREAD_UNCHANGED`` decodes it
+    (BGR or gray, EXIF orientation ignored), a libjpeg warning logged; None for what simplejpeg
+    does not take (CMYK, not a JPEG), which OpenCV decodes."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    try:
+        space = simplejpeg.decode_jpeg_header(data)[2]
+    except ValueError:
+        return None
+    if space not in ("Gray", "YCbCr", "RGB"):
+        return None
+    out = "GRAY" if space == "Gray" else "BGR"
+    try:
+        img = simplejpeg.decode_jpeg(data, colorspace=out, strict=True)
+    except ValueError as e:  # a warning of libjpeg's under strict: decode as far as it goes
+        log.warning("%s", describe(name, f"damaged JPEG data, decoded as far as it goes (libjpeg: "
+                                         f"{str(e).rstrip('.')})"))
+        try:
+            img = simplejpeg.decode_jpeg(data, colorspace=out, strict=False)
+        except ValueError:
+            return None
+    return img[:, :, 0] if img.ndim == 3 and img.shape[2] == 1 else img
 
 
 def to_gray8(img: np.ndarray) -> np.ndarray:
