@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -169,3 +170,28 @@ def test_evaluate_in_shards_on_dask_gives_the_plain_figures(ukb56d, tmp_path, sc
     for key in ("ns_score", "map", "recall@1"):
         assert spread[key] == pytest.approx(plain[key], abs=1e-6), key
     assert [q["top"] for q in spread["per_query"]] == [q["top"] for q in plain["per_query"]]
+
+
+@pytest.mark.slow
+def test_a_script_without_the_main_guard_is_told_why_its_local_cluster_failed(tmp_path):
+    """Dask's local workers import the script again: without ``if __name__ == "__main__":`` the
+    cluster cannot start, and the script gets one vocabtree error saying so (its second run is
+    stopped before it starts a cluster of its own)."""
+    script = tmp_path / "noguard.py"
+    script.write_text("from vocabtree.distributed import connect\n"
+                      "with connect('local:1') as c:\n"
+                      "    print('workers', len(c.scheduler_info()['workers']))\n")
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=180,
+                         cwd=tmp_path)
+    assert out.returncode == 1 and "workers" not in out.stdout
+    last = out.stderr.strip().splitlines()[-1]
+    assert last.startswith("vocabtree.errors.Error: --dask local:1: Dask's worker processes failed to start")
+    assert "if __name__ == '__main__':" in last and out.stderr.count("Traceback") == 1, out.stderr
+    guarded = tmp_path / "guard.py"
+    guarded.write_text("from vocabtree.distributed import connect\n"
+                       "if __name__ == '__main__':\n"
+                       "    with connect('local:1') as c:\n"
+                       "        print('workers', len(c.scheduler_info()['workers']))\n")
+    out = subprocess.run([sys.executable, str(guarded)], capture_output=True, text=True, timeout=180,
+                         cwd=tmp_path)
+    assert out.returncode == 0 and out.stdout.strip() == "workers 1", out.stderr

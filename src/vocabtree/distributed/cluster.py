@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
@@ -76,12 +77,23 @@ def connect(address: str) -> Iterator:
             from None
     logging.getLogger("distributed").setLevel(logging.WARNING)  # its start and stop lines are noise here
     if workers:
+        if sys.modules.get("__mp_main__", sys.modules["__main__"]) is not sys.modules["__main__"]:
+            raise SystemExit(1)  # a worker process running the script again: the parent says why
         environ = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
                    if k != SLOW_MALLOC_SETTING}
-        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                                   silence_logs=logging.ERROR)
+        nanny = logging.getLogger("distributed.nanny")
+        level, nanny.level = nanny.level, logging.CRITICAL  # its start failures: one line below
+        try:
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+                cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                       host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                                       silence_logs=logging.ERROR)
+        except RuntimeError as e:
+            raise Error(f"--dask {address}: Dask's worker processes failed to start ({e}); a script that "
+                        "starts a local cluster keeps its work under if __name__ == '__main__': (each "
+                        "worker imports the script again; docs/distributed.md)") from None
+        finally:
+            nanny.setLevel(level)
         client = Client(cluster)
         try:
             yield client
