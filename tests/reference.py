@@ -183,10 +183,11 @@ def dense_scores(db_bows, q_bow, n_words: int, weighting: str, score: str) -> np
         eps = np.finfo(np.float32).eps
         safe = np.where(d > 0, d, eps)
         qq = np.where(q > 0, q, 1)
-        return -np.where(q > 0, q * np.log(qq / safe), 0).sum(axis=1)
+        return 1 - np.where(q > 0, q * np.log(qq / safe), 0).sum(axis=1)
     if score == "bhattacharyya":
         return np.sqrt(q * d).sum(axis=1)
-    return (q * d).sum(axis=1)
+    own = float((q * q).sum())
+    return (q * d).sum(axis=1) / (own if own > 0 else 1.0)
 
 
 def margin_distances(m, codes):

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import reference
+from conftest import run
 
 from vocabtree.config import SCORES, WEIGHTINGS
 from vocabtree.index import InvertedFile, bag_of_words, idf, top_k
@@ -107,3 +110,17 @@ def test_top_k_orders_and_breaks_ties_by_id():
     assert top_k(s, 3).tolist() == [1, 3, 0]
     assert top_k(s, 10).tolist() == [1, 3, 0, 5, 4]
     assert top_k(np.full(3, -np.inf), 2).tolist() == []
+
+
+@pytest.mark.parametrize("score", list(SCORES))
+def test_the_same_image_scores_1_under_every_score(score, vocab, image_dir, tmp_path):
+    """What docs/cli.md says a perfect match scores, bag of words alone and fused with the
+    embedding, through the real CLI."""
+    db = tmp_path / "db"
+    run("add", db, image_dir, "--vocab", vocab, "--score", score)
+    image = sorted(image_dir.glob("*.jpg"))[2]
+    for extra in (["--embed-top", "0"], []):
+        out = run("query", db, image, "--json", "--no-verify", "--top", "2", *extra)
+        first, second = json.loads(out.stdout)["results"]
+        assert first["path"] == str(image) and first["score"] == pytest.approx(1.0, abs=1e-5), (extra, first)
+        assert second["score"] < first["score"]

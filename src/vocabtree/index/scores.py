@@ -1,7 +1,8 @@
 """The six similarity scores, one object each (DBoW2's ScoringObject): how vectors are
 normalised, which voting rule the kernel applies, and how voted sums become similarities.
 
-Scores are similarities: higher is better. On normalised vectors q (query) and d (image):
+Scores are similarities: higher is better, and the same image scores 1 under every one of them
+(what the fused score of docs/cli.md divides by). On normalised vectors q (query) and d (image):
 
 ====================  =========================================  =======================
 score                 definition                                 computed by voting as
@@ -9,14 +10,17 @@ score                 definition                                 computed by vot
 ``l1`` (default)      ``1 - |q - d|_1 / 2``  (Nistér & Stewénius) ``sum min(q_w, d_w)``
 ``l2``                ``1 - |q - d|_2 / sqrt(2)``                ``1 - sqrt(1 - q.d)``
 ``chi2``              ``1 - sum (q_w - d_w)^2 / (q_w + d_w) / 2`` ``2 sum q_w d_w / (q_w + d_w)``
-``kl``                ``-sum q_w log(q_w / d_w)`` (d_w = 0 -> eps) ``-(base + sum q_w (log eps - log d_w))``
+``kl``                ``1 - sum q_w log(q_w / d_w)`` (d_w = 0 -> eps) ``1 - (base + sum q_w (log eps - log d_w))``
 ``bhattacharyya``     ``sum sqrt(q_w d_w)``                      the same sum
-``dot``               ``sum q_w d_w``                            the same sum
+``dot``               ``sum q_w d_w / sum q_w^2``                the same sum, over the query's own
 ====================  =========================================  =======================
 
 The sums on the right run over the words the query and the image share, so only the postings of
 the query's words are read. l2 normalises by the L2 norm, dot by the number of features (with a
-counting weighting), the others by the L1 norm.
+counting weighting), the others by the L1 norm. KL's divergence is taken from 1 and the dot product
+divided by the query's with itself, so that the same image scores 1: per-query constants, so the
+ranking is DBoW's (whose ``score`` of two BoW vectors,
+:meth:`Vocabulary.score`, keeps DBoW's own values).
 """
 
 from __future__ import annotations
@@ -95,7 +99,7 @@ class KL(Score):
     def finish(self, raw, q):
         q = q[q > 0].astype(np.float64)
         base = float((q * (np.log(q) - np.log(KL_EPS))).sum())
-        return -(base + raw)
+        return 1.0 - (base + raw)
 
 
 class Bhattacharyya(Score):
@@ -104,6 +108,10 @@ class Bhattacharyya(Score):
 
 class Dot(Score):
     name, kernel, norm = "dot", kernels.DOT, "count"
+
+    def finish(self, raw, q):
+        own = float(np.square(q.astype(np.float64)).sum())
+        return raw / own if own > 0 else raw
 
 
 #: The registry: score name -> its scoring object (names as in :data:`vocabtree.config.SCORES`).

@@ -166,7 +166,7 @@ class Fusion:
     deviation (a shortlist is mostly images unrelated to the query: how far a candidate stands out
     of them, the local contrast normalisation SeqSLAM applies to its rows), then summed with
     ``weight`` on ``s`` and divided by what a perfect match (h = s = 1) sums to: 1 for the same
-    image under the l1 score, about 0 for a typical candidate. Standardising matters because the
+    image under every score, about 0 for a typical candidate. Standardising matters because the
     two spread so differently: a bag-of-words score that unrelated images reach by 0.075 ± 0.005,
     an embedding similarity by 0.003 ± 0.0005 (landmarks+d), so that a raw sum ranks by the noise of
     the first (docs/tuning.md)."""
