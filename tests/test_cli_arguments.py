@@ -102,3 +102,25 @@ def test_a_truncated_orbslam_vocabulary_is_named_with_a_hint(tmp_path):
     out = run("import-vocab", tmp_path / "cut.txt", "-o", tmp_path / "v.vtv", ok=False)
     assert out.returncode == 1 and out.stderr.count("\n") == 1, out.stderr
     assert f"{tmp_path / 'cut.txt'}: " in out.stderr and "a truncated or damaged file?" in out.stderr
+
+
+def test_notes_and_warnings_take_their_own_line_beside_a_progress_bar(capsys):
+    """The compile note and log lines clear the bars, print, and draw the bars again below."""
+    import logging
+
+    from vocabtree.cli.main import _BarSafe, _note
+    from vocabtree.progress import progress
+
+    handler = _BarSafe()
+    handler.setFormatter(logging.Formatter("vocabtree: %(levelname)s: %(message)s"))
+    log = logging.getLogger("vocabtree.test.bars")
+    log.addHandler(handler)
+    try:
+        for k in progress(range(3), total=3, desc="adding", enabled=True):
+            if k == 1:
+                _note("compiling")
+                log.warning("a warning")
+    finally:
+        log.removeHandler(handler)
+    lines = capsys.readouterr().err.replace("\r", "\n").splitlines()
+    assert "vocabtree: note: compiling" in lines and "vocabtree: WARNING: a warning" in lines

@@ -22,6 +22,12 @@ def progress(
     return tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True, file=sys.stderr)
 
 
+def say(line: str) -> None:
+    """One line on stderr that clears the progress bars shown first and draws them again below
+    it (a message printed over a bar would share its line)."""
+    tqdm.write(line, file=sys.stderr)
+
+
 class CompileNotice(event.Listener):
     """Says once, when numba first compiles a kernel (nothing for this machine in its disk cache
     yet: a new install or a new numba), that this is happening and roughly how long it takes."""

@@ -10,7 +10,7 @@ import sys
 from typing import NoReturn
 
 from ..errors import Error
-from ..progress import notify_compiling
+from ..progress import notify_compiling, say
 from ..versions import versions_line
 from . import (
     add,
@@ -91,7 +91,17 @@ def _verbosity(p: argparse.ArgumentParser, default: object) -> None:
 
 
 def _note(message: str) -> None:
-    print(f"vocabtree: note: {message}", file=sys.stderr, flush=True)
+    say(f"vocabtree: note: {message}")
+
+
+class _BarSafe(logging.Handler):
+    """Log lines through :func:`~vocabtree.progress.say`, on their own line beside progress bars."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            say(self.format(record))
+        except Exception:  # logging's own contract: a handler never raises
+            self.handleError(record)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -120,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                       json=bool(getattr(args, "json", False)))
     if args.quiet:
         args.progress = False
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _BarSafe()
     handler.setFormatter(_Lowercase("vocabtree: %(levelname)s: %(message)s"))
     level = logging.ERROR if args.quiet else logging.INFO if args.verbose else logging.WARNING
     logging.basicConfig(level=level, handlers=[handler], force=True)  # the command owns its output

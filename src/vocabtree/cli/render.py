@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from ..database import Hit, reranked
+from ..progress import say
 
 
 def plural(n: int, noun: str) -> str:
@@ -70,12 +71,12 @@ class Output:
     def warning(self, message: object) -> None:
         """A warning on stderr (not with ``-q``)."""
         if not self.quiet:
-            print(f"vocabtree: warning: {message}", file=sys.stderr, flush=True)
+            say(f"vocabtree: warning: {message}")
 
     def cause(self, message: object) -> None:
         """A warning that explains a non-zero exit status (a skipped input, no match): shown with
         ``-q`` too, so that a quiet run that fails still says why."""
-        print(f"vocabtree: warning: {message}", file=sys.stderr, flush=True)
+        say(f"vocabtree: warning: {message}")
 
     def wrote(self, path: object, what: str = "") -> None:
         """The line every command that writes a file prints: its path (and what it holds)."""

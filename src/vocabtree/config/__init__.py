@@ -268,8 +268,8 @@ class QueryConfig:
     are scored again with Hamming embedding when the vocabulary's descriptors are float ones
     (0: off): h (embedding similarity) and s (bag-of-words score), each standardised against the
     shortlist (less its median, over its median absolute deviation), summed with ``embed_weight``
-    on s and divided by what a perfect match sums to (1 for the same image under every score, 0 for a
-    typical candidate; :class:`~vocabtree.vocab.embedding.Fusion`); the others score as if h were
+    on s and divided by what a perfect match sums to (1 for the same image under every score, about
+    0 for a typical candidate; :class:`~vocabtree.vocab.embedding.Fusion`); the others score as if h were
     0. Hits then carry, are ordered by, and ``min_score`` applies to that score. affine_views: the
     candidates the query does not verify are verified again against this many affine views of
     it (ASIFT's tilts, :mod:`vocabtree.features.views`: photos 45–70° off the query's axis; 0:
