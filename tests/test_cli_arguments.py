@@ -124,3 +124,19 @@ def test_notes_and_warnings_take_their_own_line_beside_a_progress_bar(capsys):
         log.removeHandler(handler)
     lines = capsys.readouterr().err.replace("\r", "\n").splitlines()
     assert "vocabtree: note: compiling" in lines and "vocabtree: WARNING: a warning" in lines
+
+
+def test_the_option_reference_in_the_docs_is_the_parsers():
+    """docs/cli.md holds what ``python -m vocabtree.cli.reference`` generates: every option of
+    every command, with its help and default (regenerate with ``--write docs/cli.md``)."""
+    from pathlib import Path
+
+    from vocabtree.cli.reference import reference, written
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
+    assert written(doc) == doc
+    text = reference()
+    for command, flag in (("loops", "--embed-weight W"), ("loops", "--seed S"), ("serve", "--dask ADDRESS"),
+                          ("pairs", "--expand N"), ("add", "--wait SECONDS")):
+        section = text.split(f"### `vocabtree {command}`")[1].split("### ")[0]
+        assert f"| `{flag}` |" in section, (command, flag)

@@ -36,8 +36,8 @@ def register(sub, common) -> None:
     for flag, name, what in FIXED:
         choices = {"weighting": WEIGHTINGS, "score": SCORES, "keypoints": KEYPOINT_FORMS}.get(name)
         kw = {"choices": choices} if choices else {"metavar": "N"}
-        option(p, flag, IndexConfig, name, f"{what} of a new database; fixed at creation, so an existing "
-               "database refuses a different value", default=None,
+        option(p, flag, IndexConfig, name, f"{what} (a new database's: fixed at creation, so an existing "
+               "database refuses a different value)", default=None,
                default_text=shown(default(IndexConfig, name)), **kw)
     p.add_argument("--whole", action="store_true", default=None,
                    help="a new database also keeps each image's whole-image descriptor (HOG + DenseVLAD, "

@@ -81,6 +81,10 @@ class Parser(argparse.ArgumentParser):
         return ns
 
 
+#: The options every command takes (``_verbosity``), described once in docs/cli.md.
+COMMON_FLAGS = frozenset({"-q", "--quiet", "-v", "--verbose", "--progress", "--no-progress"})
+
+
 def _verbosity(p: argparse.ArgumentParser, default: object) -> None:
     p.add_argument("-q", "--quiet", action="store_true", default=default,
                    help="print only results and errors (default: off)")
