@@ -58,7 +58,7 @@ class Parser(argparse.ArgumentParser):
         where = f"{command}: " if command else ""
         self.exit(2, f"vocabtree: error: {where}{message} (see '{self.prog} --help')\n")
 
-    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+    def parse_known_args(self, args=None, namespace=None):
         """As argparse's, and arguments given after options (``add DB --vocab V IMG``) join the
         command's list of inputs (argparse fills an optional list before the options come)."""
         ns, extras = super().parse_known_args(args, namespace)
@@ -69,7 +69,7 @@ class Parser(argparse.ArgumentParser):
             setattr(ns, lists[-1].dest, [*(getattr(ns, lists[-1].dest) or []), *strays])
         return ns, extras
 
-    def parse_args(self, args=None, namespace=None):  # type: ignore[override]
+    def parse_args(self, args=None, namespace=None):
         """As argparse's, with what the command did not recognise named by the command's own
         usage (``see 'vocabtree add --help'``)."""
         ns, extras = self.parse_known_args(args, namespace)

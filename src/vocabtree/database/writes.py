@@ -33,7 +33,7 @@ class AddReport:
     ids: list[int] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)
     errors: list[ImageError] = field(default_factory=list)
-    duplicates: list[tuple[str, int]] = field(default_factory=list)
+    duplicates: list[tuple[str, int | str]] = field(default_factory=list)
     #: (path, old id, new id) of paths whose file changed: the old entry was replaced
     updated: list[tuple[str, int, int]] = field(default_factory=list)
 

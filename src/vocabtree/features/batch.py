@@ -14,7 +14,7 @@ import numpy as np
 
 from ..config import FeatureConfig
 from ..errors import ImageError, describe
-from .decode import decode, read_bytes, source_name
+from .decode import Upload, decode, read_bytes, source_name
 from .extractors import Features, extract_gray
 from .whole import WholeImage, described
 
@@ -49,7 +49,7 @@ def extract_one(source, config: FeatureConfig, skip: Callable[[str], bool] | Non
 
 
 def extract_many(
-    sources: Iterable[str | os.PathLike | bytes],
+    sources: Iterable[str | os.PathLike | bytes | Upload],
     config: FeatureConfig | None = None,
     workers: int | None = None,
     skip: Callable[[str], bool] | None = None,

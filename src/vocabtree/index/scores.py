@@ -10,16 +10,16 @@ score                 definition                                 computed by vot
 ``l1`` (default)      ``1 - |q - d|_1 / 2``  (Nistér & Stewénius) ``sum min(q_w, d_w)``
 ``l2``                ``1 - |q - d|_2 / sqrt(2)``                ``1 - sqrt(1 - q.d)``
 ``chi2``              ``1 - sum (q_w - d_w)^2 / (q_w + d_w) / 2`` ``2 sum q_w d_w / (q_w + d_w)``
-``kl``                ``1 - sum q_w log(q_w / d_w)`` (d_w = 0 -> eps) ``1 - (base + sum q_w (log eps - log d_w))``
+``kl``                ``1 - sum q_w log(q_w / d_w)``             ``1 - base - sum q_w (log eps - log d_w)``
 ``bhattacharyya``     ``sum sqrt(q_w d_w)``                      the same sum
 ``dot``               ``sum q_w d_w / sum q_w^2``                the same sum, over the query's own
 ====================  =========================================  =======================
 
 The sums on the right run over the words the query and the image share, so only the postings of
 the query's words are read. l2 normalises by the L2 norm, dot by the number of features (with a
-counting weighting), the others by the L1 norm. KL's divergence is taken from 1 and the dot product
-divided by the query's with itself, so that the same image scores 1: per-query constants, so the
-ranking is DBoW's (whose ``score`` of two BoW vectors,
+counting weighting), the others by the L1 norm; KL takes a missing d_w as eps. KL's divergence is
+taken from 1 and the dot product divided by the query's with itself, so that the same image
+scores 1: per-query constants, so the ranking is DBoW's (whose ``score`` of two BoW vectors,
 :meth:`Vocabulary.score`, keeps DBoW's own values).
 """
 
