@@ -198,14 +198,18 @@ def test_cli_errors_are_one_line(route, tmp_path):
     assert json.loads(out.stdout.splitlines()[-1])["summary"]["frames"] == N + 1  # every position read
 
 
-def test_corridor_sequence_precision_and_recall(shared_data, tmp_path):
-    """The issue's protocol: ref 0-110 then query 0-110; default settings (SIFT)."""
+@pytest.mark.parametrize(("method", "least_recall"), [("default", 0.52), ("fabmap", 0.35)])
+def test_corridor_sequence_precision_and_recall(shared_data, tmp_path, method, least_recall):
+    """The issue's protocol: ref 0-110 then query 0-110; default settings (SIFT), both detectors:
+    no wrong loop (a wrong loop corrupts a SLAM map), and recall above the floor. FAB-MAP's
+    min_p 0.06 alone accepted 3 wrong loops on OpenCV 4.14; min_p 0.09 with 0.03 to carry on an
+    accepted loop gives 1.00 / 0.423 (docs/loops.md)."""
     c = shared_data / "corridor"
     refs, queries = sorted((c / "ref").glob("*.jpg")), sorted((c / "query").glob("*.jpg"))
     gt = {int(k): set(v) for k, v in json.loads((c / "ground_truth.json").read_text()).items()}
     lst = tmp_path / "sequence.txt"
     lst.write_text("\n".join(map(str, refs + queries)) + "\n")
-    out = run("loops", f"@{lst}", "--json", "--all-frames").stdout.splitlines()
+    out = run("loops", f"@{lst}", "--json", "--all-frames", "--method", method).stdout.splitlines()
     rows = [json.loads(line) for line in out[:-1]]
     loops = [r for r in rows if "match" in r]
     n = len(refs)
@@ -215,7 +219,9 @@ def test_corridor_sequence_precision_and_recall(shared_data, tmp_path):
     # 0.604 with OpenCV 4.14 / NumPy 2.4 / numba 0.68 and the compact store's margin distance (0.532
     # with full descriptors; 0.577 on the versions of 2026-11; 0.486 before the continuity stage):
     # the figure moves with OpenCV's SIFT, the precision does not
-    assert len(correct) / len(queries) >= 0.52
+    assert len(correct) / len(queries) >= least_recall
+    if method == "fabmap":
+        return
     # the wrong candidates it turned down jumped from the place just found into the revisit itself
     jumps = [r for r in rows if r.get("reason", "").startswith("does not continue the loop of frame")]
     assert jumps and all(r["frame"] >= n for r in jumps)

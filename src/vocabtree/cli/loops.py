@@ -73,7 +73,9 @@ def register(sub, common) -> None:
     p.add_argument("--train-source", metavar="SOURCE",
                    help="frames that train the vocabulary, idf and FAB-MAP instead of SOURCE's first ones")
     option(p, "--min-p", FabMapConfig, "min_p", "with --method fabmap: least posterior of the matched "
-           "place", metavar="P")
+           "place of a new loop", metavar="P")
+    option(p, "--min-p-continued", FabMapConfig, "min_p_continued", "with --method fabmap: least posterior "
+           "of a place that carries on the last loop (within --continuity frames)", metavar="P")
     option(p, "--new-place", FabMapConfig, "new_place", "with --method fabmap: how p(Z | new place) is "
            "estimated", choices=NEW_PLACE)
     p.add_argument("--json", action="store_true", help="one JSON line per loop, then a summary")
@@ -128,7 +130,8 @@ def _config(args: argparse.Namespace) -> LoopConfig:
                       min_ratio=args.min_ratio, consistency=args.consistency, continuity=args.continuity,
                       train_frames=args.train_frames, every=args.every, verify=verify,
                       method=args.method, embed_weight=args.embed_weight,
-                      fabmap=FabMapConfig(min_p=args.min_p, new_place=args.new_place))
+                      fabmap=FabMapConfig(min_p=args.min_p, min_p_continued=args.min_p_continued,
+                                          new_place=args.new_place))
 
 
 def read_truth(path: str) -> dict[int, set[int]]:

@@ -368,8 +368,12 @@ class FabMapConfig:
     Chow-Liu tree is learned over all pairs of them). p_detect, p_false: the detector model
     p(z=1 | e=1) and p(z=1 | e=0). p_new: prior probability that a frame is a new place. motion:
     share of the remaining prior that follows the last frame's posterior one place on (the rest
-    is uniform over the places). min_p: least posterior of the best place to accept a loop (the
-    temporal consistency of :class:`LoopConfig` and the geometry still apply).
+    is uniform over the places). min_p: least posterior of the best place to accept a new loop;
+    min_p_continued: the least for a place that carries on the last accepted loop within
+    ``continuity`` frames (never more than min_p; hysteresis; the temporal consistency of
+    :class:`LoopConfig` and the geometry apply to both). On the corridor with SIFT, min_p 0.06
+    alone accepted 3 wrong loops (posteriors 0.060-0.083) on OpenCV 4.14; 0.08-0.10 with
+    0.02-0.05 to carry on kept precision 1.00 at recall 0.33-0.43 (docs/loops.md).
     new_place: how p(Z | new place) is estimated. smoothing: pseudo-count of the training
     frequencies. temperature: log-likelihoods are divided by it before the posterior, because
     FAB-MAP's product over thousands of words is over-confident: untempered, one frame's evidence
@@ -381,7 +385,8 @@ class FabMapConfig:
     p_false: float = rule(0.05, 0, 1)
     p_new: float = rule(0.05, 0, 1)
     motion: float = rule(0.99, 0, 1)
-    min_p: float = rule(0.06, 0, 1)
+    min_p: float = rule(0.09, 0, 1)
+    min_p_continued: float = rule(0.03, 0, 1)
     new_place: str = "sampling"
     smoothing: float = rule(0.5, 0)
     temperature: float = rule(70.0, 0)

@@ -23,8 +23,10 @@
 5. **Geometric verification** of ``frame`` against ``match``, which must yield a verified model.
 
 With ``method="fabmap"`` (:mod:`.fabmap`) FAB-MAP's posterior replaces stages 1-3: the best
-earlier place must reach ``fabmap.min_p``, and stages 4 and 5 still gate it. Each frame's result then
-carries ``p_new`` (the probability of a new place) and ``p_match`` (the best place's).
+earlier place must reach ``fabmap.min_p`` (``fabmap.min_p_continued`` when it carries on the
+last accepted loop: a revisit once found is followed through frames of weaker belief), and
+stages 4 and 5 still gate it. Each frame's result then carries ``p_new`` (the probability of a
+new place) and ``p_match`` (the best place's).
 """
 
 from __future__ import annotations
@@ -201,7 +203,9 @@ class LoopDetector:
             lo, hi = max(best - 3, 0), min(best + 4, n_old)  # the belief's centre near its peak
             w = places[lo:hi]
             match = int(round(float((np.arange(lo, hi) * w).sum() / w.sum()))) if w.sum() > 0 else best
-            if p_match < self.config.fabmap.min_p:
+            fab = self.config.fabmap
+            need = min(fab.min_p_continued, fab.min_p) if self._continuing(i, match) else fab.min_p
+            if p_match < need:
                 reason = f"p_match {p_match:.3f} below min_p (p_new {p_new:.3f})"
             else:
                 loop, reason = self._checked(features, words, (i, frame), match, p_match)
@@ -258,6 +262,13 @@ class LoopDetector:
             need, what = cfg.min_ratio, "score ratio below min_ratio"
         match, value = best_island(values, need, cfg.island_gap)
         return match, value, "" if match is not None else what
+
+    def _continuing(self, i: int, match: int) -> bool:
+        """Whether ``match`` carries on the last accepted loop, within ``continuity`` frames of it:
+        FAB-MAP then needs only ``min_p_continued`` (hysteresis: a revisit once accepted is
+        followed through frames of weaker belief, while a new loop needs ``min_p``)."""
+        return self._last is not None and i - self._last[0] <= self.config.continuity \
+            and self._continues(i, match)
 
     def _continues(self, i: int, match: int) -> bool:
         """Stage 4: within ``continuity`` frames of the last loop, ``match`` continues it."""
