@@ -1,6 +1,6 @@
 """Parallel uploads to ``vocabtree serve`` at its default ``--write-wait``, on 127.0.0.1 only.
 
-N clients each upload one new image at the same moment (landmarks photos), while ``vocabtree add``
+N clients each upload one new image at the same moment (landmarks photos, then distractors), while ``vocabtree add``
 adds images from another process. Reports every answer's status, how long each upload held the
 writer lock (the service's ``timing_ms.locked``) against its extraction (``timing_ms.extract``,
 outside any lock), whether the outside ``add`` succeeded, and that every upload is listed once.
@@ -26,14 +26,15 @@ from pathlib import Path
 import httpx
 from serve import ENV, KEY, start_server, vocabtree
 
+from vocabtree.features import list_images
 from vocabtree.versions import versions
 
 
-async def upload_all(url: str, paths: list[Path]) -> list[httpx.Response]:
+async def upload_all(url: str, paths: list) -> list[httpx.Response]:
     async with httpx.AsyncClient(timeout=300) as client:
         return await asyncio.gather(*(client.post(
             f"{url}/api/images", headers={"Authorization": f"Bearer {KEY}"},
-            files=[("images", (p.name, p.read_bytes()))]) for p in paths))
+            files=[("images", (Path(p).name, Path(p).read_bytes()))]) for p in paths))
 
 
 def main() -> None:
@@ -43,8 +44,9 @@ def main() -> None:
     p.add_argument("--json", help="also write the figures to this file")
     args = p.parse_args()
     data = Path(args.data)
-    photos = sorted((data / "landmarks" / "images").rglob("*.jpg"))[: args.uploads]
-    outside = sorted((data / "distractors").glob("*.jpg"))[:4]
+    photos = sorted((data / "landmarks" / "images").rglob("*.jpg"))
+    photos = (photos + list_images([data / "distractors"]))[: args.uploads]
+    outside = sorted(map(Path, list_images([data / "corridor" / "ref"])))[:4]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         ukb = str(data / "ukbench56" / "images")
@@ -75,7 +77,7 @@ def main() -> None:
         "locked_ms_max": round(max(locked), 1) if locked else None,
         "extract_ms_median": round(statistics.median(extract), 1) if extract else None,
         "outside_add_exit": cli.returncode, "outside_add": (cli_out + cli_err).strip(),
-        "every_upload_listed_once": all(paths.count(p.name) == 1 for p in photos),
+        "every_upload_listed_once": all(paths.count(Path(p).name) == 1 for p in photos),
         "images_after": listing["total"],
         "versions": versions(),
     }
