@@ -268,12 +268,15 @@ def test_missing_data_fails_under_ci_and_is_counted_loudly_otherwise(tmp_path):
     """The data fixture: skipped (and counted in the summary) locally, a failure in CI."""
     test = "tests/test_cli.py::test_ukb56_protocol_ns_score"
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = {k: v for k, v in os.environ.items() if k not in ("CI", "VOCABTREE_REQUIRE_DATA")}
+    # the inner runs are not xdist workers, and keep their temporary folders inside this test's
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("CI", "VOCABTREE_REQUIRE_DATA") and not k.startswith("PYTEST_XDIST")}
     env["VOCABTREE_DATA"] = str(tmp_path / "nowhere")
-    local = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-n0", "-q", test],
+    inner = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-n0", "-q", test]
+    local = subprocess.run([*inner, "--basetemp", str(tmp_path / "local")],
                            cwd=root, env=env, capture_output=True, text=True, timeout=300)
     assert local.returncode == 0 and "1 test skipped: the evaluation data is not at" in local.stdout
-    ci = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-n0", "-q", test],
+    ci = subprocess.run([*inner, "--basetemp", str(tmp_path / "ci")],
                         cwd=root, env={**env, "CI": "true"}, capture_output=True, text=True, timeout=300)
     assert ci.returncode == 1 and "evaluation data not found" in ci.stdout, ci.stdout
     shutil.rmtree(tmp_path, ignore_errors=True)
