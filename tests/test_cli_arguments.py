@@ -140,3 +140,14 @@ def test_the_option_reference_in_the_docs_is_the_parsers():
                           ("pairs", "--expand N"), ("add", "--wait SECONDS")):
         section = text.split(f"### `vocabtree {command}`")[1].split("### ")[0]
         assert f"| `{flag}` |" in section, (command, flag)
+
+
+def test_summaries_name_ids_and_count_in_the_singular(vocab, image_dir, tmp_path):
+    """Two new files of one content in one add: the second is a duplicate of the id the first got
+    (not "(image (this batch: ...))"); one image is "1 image"."""
+    for name in ("c.jpg", "d.jpg"):
+        (tmp_path / name).write_bytes((image_dir / "scene3_a.jpg").read_bytes())
+    out = run("add", tmp_path / "db", tmp_path / "c.jpg", tmp_path / "d.jpg", "--vocab", vocab, "-v")
+    assert f"already indexed: {tmp_path / 'd.jpg'} (image 0)" in out.stdout, out.stdout
+    out = run("train", image_dir / "scene0_a.jpg", "-o", tmp_path / "one.vtv", "--depth", "2")
+    assert " descriptors of 1 image, " in out.stdout, out.stdout

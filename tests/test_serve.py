@@ -267,6 +267,13 @@ def test_listed_rows_are_the_rows_one_image_answers(small):
     assert rows[0]["metadata"] is None and not rows[0]["kept"]
 
 
+def test_a_duplicate_within_one_upload_names_the_id_its_twin_got(small):
+    twin = jpeg(textured(63))
+    r = small.post("/api/images", headers=AUTH, files=[("images", ("a.jpg", twin, "image/jpeg")),
+                                                         ("images", ("b.jpg", twin, "image/jpeg"))])
+    assert r.status_code == 200 and r.json()["duplicates"] == [{"name": "b.jpg", "id": r.json()["ids"][0]}]
+
+
 def test_empty_query_parameters_take_their_defaults(small, image_dir):
     data = (image_dir / "scene1_a.jpg").read_bytes()
     plain = post_image(small, data).json()["results"]
