@@ -1,9 +1,10 @@
 """Parallel uploads to ``vocabtree serve`` at its default ``--write-wait``, on 127.0.0.1 only.
 
 N clients each upload one new image at the same moment (landmarks photos, then distractors),
-while ``vocabtree add`` adds images from another process. Reports every answer's status, how long each upload held the
-writer lock (the service's ``timing_ms.locked``) against its extraction (``timing_ms.extract``,
-outside any lock), whether the outside ``add`` succeeded, and that every upload is listed once.
+while ``vocabtree add`` adds images from another process. Reports every answer's status, how long
+each upload held the writer lock (the service's ``timing_ms.locked``) against its extraction
+(``timing_ms.extract``, outside any lock), whether the outside ``add`` succeeded, and that every
+upload is listed once.
 
     python benchmarks/uploads.py [--data ../shared/data] [--uploads 16] [--json OUT.json]
 
