@@ -56,3 +56,34 @@ def test_small_databases_and_names_a_list_cannot_hold(ukb56d, tmp_path):
     bad = run("pairs", db, "-o", tmp_path / "bad.txt", ok=False)
     assert bad.returncode != 0 and "white space" in bad.stderr and len(bad.stderr.splitlines()) == 1
     assert not (tmp_path / "bad.txt").exists()
+
+
+def test_pairs_rank_as_query_does(ukb56d, shared_data, tmp_path):
+    """Through the one pipeline: an image's neighbours are what ``query`` answers for its file,
+    the embedding, verification, re-ranking and expansion included, less the image itself. On a
+    store that keeps the descriptors (``--keypoints full``): unverified, the same lists for all
+    93 images; verified, the same verified neighbours for all and the same lists for all but
+    what the stored keypoints' float16 sizes and angles move among the candidates that match by
+    chance (1 of 93: a third and a fourth chance inlier). A compact store verifies a stored
+    image by its match codes, a query file by its descriptors: the same verified neighbours for
+    87 of 93 images there (docs/interop.md)."""
+    import vocabtree as vt
+    from vocabtree.config import PairsConfig, QueryConfig
+    from vocabtree.io.pairs import pair_results
+
+    run("add", tmp_path / "full", shared_data / "ukbench56" / "images", shared_data / "distractors",
+        "--vocab", ukb56d["vocab"], "--keypoints", "full")
+    with vt.Database.open(tmp_path / "full") as db:
+        ids = {r["path"]: r["id"] for r in db.list()}
+        for verify in (False, True):
+            cfg = QueryConfig(verify=verify)
+            got: dict[int, list[tuple[int, bool]]] = {}
+            for a, b, v in pair_results(db, PairsConfig(top=5, directed=True, query=cfg)):
+                got.setdefault(a, []).append((b, v is not None and v.verified))
+            same = 0
+            for path, me in ids.items():
+                hits = [h for h in db.query(path, cfg, top=6) if h.id != me][:5]
+                expected = [(h.id, h.verification is not None and h.verification.verified) for h in hits]
+                assert [i for i, ok in got[me] if ok] == [i for i, ok in expected if ok], path
+                same += got[me] == expected
+            assert same == len(ids) if not verify else same >= 0.95 * len(ids), (verify, same)

@@ -151,3 +151,23 @@ def test_query_sequence_answers_every_corridor_frame_better_than_single_images(s
     assert np.mean(correct) >= 0.85 and np.mean(correct) > np.mean(single) + 0.15
     bad = run("query", str(db), "--sequence", "8", str(c / "query"), str(c / "ref"), ok=False)
     assert bad.returncode != 0 and "one query traversal" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_each_frames_single_answer_is_its_query_and_its_row_is_not_scored_twice(traversals, monkeypatch):
+    """The matcher builds on the frame's own query (the pipeline's trace): its single-image
+    results are ``query``'s, and the database is scored once a frame."""
+    db, frames_ = traversals
+    matcher = SequenceMatcher(db, SequenceConfig(length=4), QueryConfig(verify=False))
+    calls = []
+    scores = type(db).scores
+
+    def counted(self, *a, **k):
+        calls.append(1)
+        return scores(self, *a, **k)
+
+    monkeypatch.setattr(type(db), "scores", counted)
+    for frame in frames_[:6]:
+        calls.clear()
+        answer = matcher.process(frame)
+        assert len(calls) == 1
+        assert [h.id for h in answer.hits] == [h.id for h in db.query(frame, QueryConfig(verify=False))]

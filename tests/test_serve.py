@@ -519,3 +519,26 @@ def test_the_page_in_headless_chromium(server, ukb56d, tmp_path):
     assert not problems, problems
     assert (tmp_path / "page.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert state(server["db"])[0] == len(ukb56d["images"]) + 37 + 1
+
+
+def test_every_query_option_of_the_cli_is_a_parameter(small, image_dir):
+    """``/api/query`` takes ``vocabtree query``'s options by the same names and rules: affine
+    views, the score, stop words, the embedding, the inlier thresholds, expansion; a value out of
+    its rule is a one-line 400."""
+    data = (image_dir / "scene2_b.jpg").read_bytes()
+    for params in ({"affine_views": 4}, {"score": "l2", "stop_words": 5, "embed_top": 0},
+                   {"embed_weight": 0.5, "min_inliers": 20, "min_inliers_fundamental": 30, "expand": 0}):
+        r = post_image(small, data, top=3, **params)
+        assert r.status_code == 200, (params, r.text)
+        assert r.json()["results"][0]["path"].endswith(("scene2_a.jpg", "scene2_b.jpg")), params
+    spec = small.get("/openapi.json").json()["paths"]["/api/query"]["post"]["parameters"]
+    from vocabtree.cli.main import parser
+
+    query_cli = next(a for a in parser()._actions if a.dest == "command").choices["query"]
+    cli = {a.dest for a in query_cli._actions if a.option_strings} - {"help", "quiet", "verbose", "progress",
+                                                                     "json", "dask", "sequence"}
+    assert cli <= {p["name"] for p in spec}, cli - {p["name"] for p in spec}
+    for params, word in (({"score": "nope"}, "score"), ({"affine_views": 99}, "affine_views"),
+                         ({"min_inliers": 1}, "min_inliers")):
+        r = post_image(small, data, **params)
+        assert r.status_code == 400 and word in r.json()["error"] and "\n" not in r.json()["error"], r.text

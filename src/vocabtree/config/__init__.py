@@ -324,7 +324,8 @@ class AddConfig:
 class PairsConfig:
     """Image pairs for matching (hloc's / COLMAP's pair lists). top: other images kept per image.
     directed: one line per (image, neighbour), else each unordered pair once. query: how each
-    image queries the others (its ``top`` is ``top`` + 1: the image itself is left out)."""
+    image queries the others through the search pipeline (its ``top`` is ``top``; the image itself
+    is left out)."""
 
     top: int = rule(20, 1, 1_000_000)
     directed: bool = False

@@ -12,8 +12,7 @@ import numpy as np
 from ..config import AddConfig, IndexConfig, QueryConfig, default, updated
 from ..errors import FormatError, ParameterError, describe
 from ..features import Features
-from ..index import top_k
-from ..search import Hit, Trace, search
+from ..search import Hit, Query, Trace, ranked, search
 from ..storage import Store
 from ..storage.store import VOCABULARY, Exists, kind_of
 from ..vocab import Vocabulary
@@ -104,10 +103,11 @@ class Database(VocabularyUpdate):
 
     # ------------------------------------------------------------------ querying
 
-    def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
+    def query(self, image: str | os.PathLike | bytes | Features | Query, config: QueryConfig | None = None,
               timings: dict[str, float] | None = None, trace: Trace | None = None,
               **changes) -> builtins.list[Hit]:
-        """The ``top`` most similar database images, best first (:class:`QueryConfig`; keyword
+        """The ``top`` most similar database images to an image (a path, bytes, its features, or a
+        :class:`~vocabtree.search.Query` whose words are known), best first (:class:`QueryConfig`; keyword
         ``changes`` such as ``top=5, verify=True`` are applied to it), through the stages of
         :mod:`vocabtree.search.pipeline`: the bag-of-words shortlist; with float descriptors the
         ``embed_top`` best scored again with their Hamming embedding similarity (every hit's
@@ -116,7 +116,7 @@ class Database(VocabularyUpdate):
         score and spatial consensus, then the rest), each tried hit carrying its
         ``verification``; with ``expand`` average query expansion. ``timings``, when given,
         receives the milliseconds of each stage (extract, quantize, score, embed, verify, expand);
-        ``trace``, the query's word ids and its shortlist's scores (:class:`~vocabtree.search.Trace`).
+        ``trace``, what each stage scored (:class:`~vocabtree.search.Trace`).
         """
         config = updated(config, QueryConfig, changes)
         try:
@@ -132,12 +132,7 @@ class Database(VocabularyUpdate):
         # an image that shares no term with the query is no match, whatever its score
         scores = self.scores(words, score=config.score, stop_words=config.stop_words,
                              max_id=config.max_id, unmatched=-np.inf)
-        best = top_k(scores, config.top)
-        if config.min_score is not None:
-            best = best[scores[best] >= config.min_score]
-        paths = self.paths(best.tolist())
-        # an id without a row was removed by another writer since the index was read
-        return [Hit(int(i), paths[int(i)], float(scores[i])) for i in best if int(i) in paths]
+        return ranked(self, scores, config.top, config.min_score)
 
     def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
                max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 from ..config import AddConfig, IndexConfig, QueryConfig, TreeConfig, VerifyConfig
 from ..features import Features
 from ..features.decode import ImageSources
-from ..search import Hit, Searchable, Trace
+from ..search import Hit, Query, Searchable, Trace
 from ..verify import Side
 from ..vocab import Vocabulary
 from .writes import AddReport, BatchItem
@@ -102,7 +102,7 @@ class Index(Shard, Protocol):
     @property
     def n_shards(self) -> int: ...
 
-    def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
+    def query(self, image: str | os.PathLike | bytes | Features | Query, config: QueryConfig | None = None,
               timings: dict[str, float] | None = None, trace: Trace | None = None,
               **changes) -> builtins.list[Hit]: ...
 

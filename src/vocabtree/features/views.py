@@ -104,6 +104,12 @@ def extract_views(source: str | os.PathLike | bytes, config: FeatureConfig, coun
     (0: none, as :func:`~vocabtree.features.extract`) and its whole-image descriptor when
     ``whole`` is given."""
     name = source_name(source)
-    gray = decode(read_bytes(source), name, config.max_pixels)
+    return gray_views(decode(read_bytes(source), name, config.max_pixels), config, count, whole, name)
+
+
+def gray_views(gray: np.ndarray, config: FeatureConfig, count: int, whole: WholeImage | None = None,
+               name: object = "<image>") -> Features:
+    """Features of a decoded 8-bit gray image with ``count`` affine views and, given ``whole``,
+    its whole-image descriptor: what :func:`extract_views` gives once the image is decoded."""
     feats = replace(extract_gray(gray, config, name), views=affine_views(gray, config, count, name=name))
     return described(feats, gray, whole)

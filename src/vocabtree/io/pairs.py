@@ -2,9 +2,10 @@
 lists hloc (``pairs_from_retrieval``) and COLMAP (``matches_importer --match_type pairs``) read:
 ``name_a name_b`` per line, names as the database holds them.
 
-Each image queries the database with its stored word ids (no image is read); with verification,
-its stored keypoints are verified against the candidates' and the candidates re-ranked, verified
-first, as ``query --verify`` does.
+Each image queries the database through the one search pipeline, entered with what the database
+stores of it (its keypoints, descriptors or a compact store's match codes, word ids and
+signatures; no image is read), so that its neighbours rank as ``query`` ranks them: the
+embedding, verification, re-ranking and expansion stages included, the image itself left out.
 """
 
 from __future__ import annotations
@@ -19,27 +20,27 @@ from ..database import Index
 from ..errors import ParameterError
 from ..features import Features
 from ..progress import progress
-from ..verify import Verification, contrast, contrast_floor, rerank
+from ..search import Query
+from ..verify import Verification
+
+
+def stored_query(db: Index, image_id: int) -> Query:
+    """An image of ``db`` as a query of it, from what the database stores: its keypoints with
+    their descriptors (a compact store's match codes, which verification takes in their place),
+    word ids and signatures; the image itself excluded from the results."""
+    kp = db.keypoints(image_id)
+    row = db.entry(image_id)
+    desc = kp["desc"] if "desc" in kp else kp["code"]
+    feats = Features(kp["xy"], kp["size"], kp["angle"], desc, row["width"], row["height"])
+    sig = db.signatures([image_id])[0] if db.vocabulary.embedding is not None else None
+    return Query(feats, kp["words"], sig, frozenset({image_id}))
 
 
 def _neighbours(db: Index, image_id: int, config: PairsConfig) -> list[tuple[int, Verification | None]]:
     """``image_id``'s best ``top`` other images, best first, each with its verification (None
     without ``--verify``)."""
-    q = config.query
-    kp = db.keypoints(image_id)
-    words = kp["words"]
-    wanted = config.top + 1  # the image finds itself
-    hits = db.query_words(words, replace(q, top=max(wanted, q.verify_top) if q.verify else wanted))
-    order = [h.id for h in hits if h.id != image_id]
-    checked: dict[int, Verification] = {}
-    if q.verify and order:
-        row = db.entry(image_id)
-        desc = kp["desc"] if "desc" in kp else kp["code"]  # a compact store verifies by its codes
-        feats = Features(kp["xy"], kp["size"], kp["angle"], desc, row["width"], row["height"])
-        tried = db.verify(feats, words, order[: q.verify_top], q.verify_config)
-        checked = contrast(tried, contrast_floor(tried, q.verify_config))
-        order = rerank(order, checked, {h.id: h.score for h in hits})
-    return [(i, checked.get(i)) for i in order[: config.top]]
+    hits = db.query(stored_query(db, image_id), replace(config.query, top=config.top))
+    return [(h.id, h.verification) for h in hits]
 
 
 def pair_results(db: Index, config: PairsConfig | None = None, *, show_progress: bool | None = None,

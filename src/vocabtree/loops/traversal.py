@@ -5,7 +5,8 @@ frame of a query traversal, online, from the scores of its latest ``length`` fra
 reference traversal held in any :class:`~vocabtree.Index` (docs/sequences.md):
 
 1. **Scores.** The frame's bag-of-words scores against every reference frame, the best
-   ``embed_top`` fused with their Hamming embedding similarity as a query's are, z-scored over
+   ``embed_top`` fused with their Hamming embedding similarity: what the frame's own query
+   scored on its way (:class:`~vocabtree.search.Trace`, no second scoring), z-scored over
    the reference (a frame that resembles every place gains nothing); with ``QueryConfig.whole``
    its whole-image similarities, z-scored, instead ("only") or added ("fuse").
 2. **Paths.** Straight paths over the ``length`` latest frames (newest first) ending at every
@@ -135,12 +136,11 @@ class SequenceMatcher:
             return self.gap(str(e), t0)
         frame = self._frame
         self._frame += 1
-        trace = Trace()
+        trace = Trace(every_score=True)
         hits = self.index.query(feats, self.query, trace=trace)
         assert trace.words is not None and trace.shortlist is not None
         step = time.perf_counter()
-        row = None if self.query.whole == "only" else \
-            self._zscores(trace.words, trace.shortlist, trace.fusion)
+        row = None if trace.scores is None else self._zscores(trace.scores, trace.shortlist, trace.fusion)
         if trace.whole is not None:
             whole = self._whole_zscores(*trace.whole)
             row = whole if row is None else row + whole
@@ -165,11 +165,11 @@ class SequenceMatcher:
                              image, whole)
         return query_features(self.index.vocabulary, image, self.query, self.index.whole)
 
-    def _zscores(self, words: np.ndarray, shortlist: dict[int, float], fusion: Fusion | None) -> np.ndarray:
+    def _zscores(self, scores: np.ndarray, shortlist: dict[int, float], fusion: Fusion | None) -> np.ndarray:
         """The frame's scores against the reference as its query ranked them (its shortlist's after
         the embedding, the others' as the embedding stage scores them), z-scored over the reference."""
-        row = self.index.scores(words, score=self.query.score)[self.ids].astype(np.float64)
-        row[~np.isfinite(row)] = 0.0  # removed since the matcher was made
+        row = scores[self.ids].astype(np.float64)
+        row[~np.isfinite(row)] = 0.0  # no term shared, or removed since the matcher was made
         if fusion is not None:
             row = fusion(0.0, row)  # what the embedding stage gives the images it did not score
         for i, s in shortlist.items():

@@ -4,6 +4,6 @@ expansion (:mod:`.pipeline`), and what it returns (:mod:`.hits`)."""
 from __future__ import annotations
 
 from .hits import SCORE_DIGITS, Hit, reranked
-from .pipeline import Searchable, Trace, search
+from .pipeline import Query, Searchable, Trace, ranked, search
 
-__all__ = ["SCORE_DIGITS", "Hit", "Searchable", "Trace", "reranked", "search"]
+__all__ = ["SCORE_DIGITS", "Hit", "Query", "Searchable", "Trace", "ranked", "reranked", "search"]

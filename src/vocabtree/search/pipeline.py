@@ -14,6 +14,12 @@
 
 Each stage is a function of what the previous ones returned; the index answers only the
 :class:`Searchable` calls, so a change to re-ranking never touches a database class.
+
+A query enters where its caller stands: from an image (a path or bytes: its features are
+extracted), from :class:`~vocabtree.features.Features` (quantised here), or as a :class:`Query`
+whose word ids and signatures are known already (an image of the index querying it, as ``pairs``
+does from what the index stores). :class:`Trace` keeps what each stage scored, for callers that
+build on a query (the sequence matcher).
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from ..errors import ParameterError
 from ..features import Features
 from ..features.views import View, extract_views
 from ..features.whole import DENSE_UPSCALE, DENSE_WIDTH, WholeImage, fused
+from ..index import top_k
 from ..verify import Verification, contrast, contrast_floor, rerank
 from ..verify.views import better, through_view
 from ..vocab import Vocabulary
@@ -46,6 +53,11 @@ class Searchable(Protocol):
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
         """The best images for a query given as word ids, by bag-of-words score."""
+        ...
+
+    def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
+               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
+        """Every image's bag-of-words score for a query given as word ids (by image id)."""
         ...
 
     def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
@@ -100,40 +112,71 @@ def plan(index: Searchable, config: QueryConfig) -> _Plan:
     return _Plan(config, embedded, shortlist, replace(config, min_score=None) if embedded else config)
 
 
+@dataclass(frozen=True)
+class Query:
+    """A query whose features are at hand with what was computed of them: ``words`` (their word
+    ids, quantised with the index's beam) and ``signatures`` (their Hamming embedding), each
+    computed here when None; a compact store's features may carry its match codes as
+    descriptors when both are given. ``exclude``: image ids left out of the results (the image
+    itself, when an image of the index queries it); they take part in every stage before, as the
+    image does in a query from its file, so the other results rank as that query's."""
+
+    features: Features
+    words: np.ndarray | None = None
+    signatures: Signatures | None = None
+    exclude: frozenset[int] = frozenset()
+
+
 @dataclass
 class Trace:
-    """What a query computed on its way, for a caller that builds on it (a sequence matcher):
-    the query's word ids, the score of every shortlisted image id after the embedding stage
-    (the bag-of-words score when there is none), and the :class:`Fusion` it scored them by
-    (None without the embedding; the images it did not shortlist score ``fusion(0, s)``), and
-    with ``QueryConfig.whole`` every image's whole-image similarity."""
+    """What a query computed on its way, stage by stage, for a caller that builds on it (a
+    sequence matcher): the query's word ids; the bag-of-words score of each shortlisted image
+    id (``bow``) and, asked for with ``every_score``, of every image (``scores``, by id: the
+    row the shortlist was cut from); the score of each shortlisted image after the embedding
+    stage (``shortlist``; the bag-of-words score when there is none) and the :class:`Fusion` it
+    scored them by (None without the embedding; the images it did not shortlist score
+    ``fusion(0, s)``); every candidate's verification (``verified``, after the contrast rule);
+    and with ``QueryConfig.whole`` every image's whole-image similarity."""
 
+    every_score: bool = False
     words: np.ndarray | None = None
+    bow: dict[int, float] | None = None
+    scores: np.ndarray | None = None
     shortlist: dict[int, float] | None = None
     fusion: Fusion | None = None
+    verified: dict[int, Verification] | None = None
     #: with ``QueryConfig.whole``: every image's id and whole-image similarity (z units)
     whole: tuple[np.ndarray, np.ndarray] | None = None
 
 
-def search(index: Searchable, image: str | os.PathLike | bytes | Features, config: QueryConfig,
+def search(index: Searchable, image: str | os.PathLike | bytes | Features | Query, config: QueryConfig,
            timings: dict[str, float] | None = None, trace: Trace | None = None) -> list[Hit]:
-    """The ``config.top`` best images of ``index`` for ``image``, through every stage ``config``
-    asks for; ``timings`` (when given) receives each stage's milliseconds (extract, quantize,
-    score, embed, verify, expand), ``trace`` what the query computed (:class:`Trace`)."""
+    """The ``config.top`` best images of ``index`` for ``image`` (a path, bytes, features or a
+    :class:`Query`), through every stage ``config`` asks for; ``timings`` (when given) receives
+    each stage's milliseconds (extract, quantize, score, embed, verify, expand), ``trace`` what
+    the query computed (:class:`Trace`)."""
     clock = Stages(timings)
-    feats = query_features(index.vocabulary, image, config, index.whole)
-    if not isinstance(image, Features):
+    if isinstance(image, Query) and image.exclude:
+        more = replace(config, top=config.top + len(image.exclude))
+        hits = search(index, replace(image, exclude=frozenset()), more, timings, trace)
+        return [h for h in hits if h.id not in image.exclude][: config.top]
+    q = image if isinstance(image, Query) else \
+        Query(query_features(index.vocabulary, image, config, index.whole))
+    feats = query_features(index.vocabulary, q.features, config)  # a Query's: checked, as features are
+    if not isinstance(image, Features | Query):
         clock.done("extract")
-    words = index.vocabulary.quantize(feats.descriptors, index.config.beam)
+    words = q.words if q.words is not None else \
+        index.vocabulary.quantize(feats.descriptors, index.config.beam)
     clock.done("quantize")
     p = plan(index, config)
     similar = whole_similarities(index, feats, config)
-    hits = [] if config.whole == "only" else index.query_words(words, p.bags, top=p.wanted)
+    hits = [] if config.whole == "only" else shortlist(index, words, p, trace)
     if similar is not None:
         hits = whole_stage(index, hits, similar, p)
     clock.done("score")
-    sig = index.vocabulary.embedding.signatures(feats.descriptors, words) \
-        if p.embedded and index.vocabulary.embedding is not None else None
+    embedder = index.vocabulary.embedding
+    sig = None if not p.embedded or embedder is None else (
+        q.signatures if q.signatures is not None else embedder.signatures(feats.descriptors, words))
     hits, ranks, fusion = embedding(index, sig, hits, p)
     if p.embedded:
         clock.done("embed")
@@ -155,7 +198,39 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features, confi
         kept = {i for i, v in results.items() if v.verified and i in by_id}
         by_id |= {h.id: h for h in more if h.id not in kept}
         clock.done("expand")
+    if trace is not None:
+        trace.verified = results
     return [Hit(i, by_id[i].path, by_id[i].score, results.get(i)) for i in order[: config.top]]
+
+
+def shortlist(index: Searchable, words: np.ndarray, p: _Plan, trace: Trace | None = None) -> list[Hit]:
+    """Stage 1: the best ``p.wanted`` images by bag-of-words score; the trace gets their scores,
+    and every image's when it asks (``Trace.every_score``: the scores are then computed here,
+    whole, and ranked as :meth:`Searchable.query_words` ranks them)."""
+    if trace is not None and trace.every_score:
+        cfg = p.bags
+        scores = index.scores(words, score=cfg.score, stop_words=cfg.stop_words, max_id=cfg.max_id,
+                              unmatched=-np.inf)
+        trace.scores = scores
+        hits = ranked(index, scores, p.wanted, cfg.min_score)
+    else:
+        hits = index.query_words(words, p.bags, top=p.wanted)
+    if trace is not None:
+        trace.bow = {h.id: h.score for h in hits}
+    return hits
+
+
+def ranked(index: Searchable, scores: np.ndarray, top: int, min_score: float | None = None) -> list[Hit]:
+    """The ``top`` best images of a score row (ties by id), at least ``min_score``; an image that
+    shares no term with the query scores ``-inf`` and is no match, nor is one whose catalogue row
+    a writer removed since the index was read."""
+    best = top_k(scores, top)
+    if min_score is not None:
+        best = best[scores[best] >= min_score]
+    paths = index.paths(best.tolist())
+    return [Hit(int(i), paths[int(i)], float(scores[i])) for i in best if int(i) in paths]
+
+
 
 
 def query_features(vocabulary: Vocabulary, image: str | os.PathLike | bytes | Features,

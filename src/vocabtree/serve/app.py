@@ -24,9 +24,11 @@ from .. import __version__
 from ..config import (
     METADATA_DEPTH,
     PAGE_MAX,
+    SCORES,
     WHOLE_MODES,
     ListConfig,
     QueryConfig,
+    VerifyConfig,
     default,
     kind_of_field,
     rule_of,
@@ -123,25 +125,15 @@ def _reading(app: FastAPI, service: Service) -> None:
 
     @app.post("/api/query", summary="The database images most similar to one image",
               openapi_extra={"requestBody": IMAGE_BODY})
-    async def query(request: Request,
-                    top: Annotated[int, ranged(QueryConfig, "top", hi=PAGE_MAX)]
-                    = default(QueryConfig, "top"),
-                    verify: bool = default(QueryConfig, "verify"),
-                    verify_top: Annotated[int, ranged(QueryConfig, "verify_top", hi=PAGE_MAX)]
-                    = default(QueryConfig, "verify_top"),
-                    min_score: Annotated[float | None, ranged(QueryConfig, "min_score")]
-                    = default(QueryConfig, "min_score"),
-                    whole: Annotated[str, Query(description="whole-image stage: " + ", ".join(WHOLE_MODES)
-                                                + " (a database made with --whole)")]
-                    = default(QueryConfig, "whole")) -> dict:
-        """The image as multipart field ``image`` or as the raw body. The results are those of
+    async def query(request: Request, cfg: Annotated[QueryConfig, Depends(query_options)]) -> dict:
+        """The image as multipart field ``image`` or as the raw body; every option of ``vocabtree
+        query`` as a parameter of the same name (its range the same rule). The results are those of
         ``vocabtree query --json``, each with ``width``, ``height``, ``thumbnail`` and ``view``; with
         ``verify`` also ``matches`` (inlier pixel coordinates: query x, y, result x, y) and
         ``polygon`` (the query's corners in the result, through a verified homography, else null) and
         ``reranked`` (why it ranks above a result that scores more: "inliers", "consensus", or null).
         ``whole``: rank by whole-image descriptors ("only") or add them ("fuse"), as ``query --whole``."""
         data, name = await _image_of(request)
-        cfg = QueryConfig(top=top, verify=verify, verify_top=verify_top, min_score=min_score, whole=whole)
         return await run_in_threadpool(service.query, data, name, cfg)
 
     @app.get("/api/images", summary="The catalogue, by id")
@@ -191,6 +183,37 @@ def _writing(app: FastAPI, service: Service) -> None:
                 dependencies=[Depends(key)])
     def remove(image_id: ImageId) -> dict:
         return service.remove(image_id_of(image_id))
+
+
+def query_options(
+        top: Annotated[int, ranged(QueryConfig, "top", hi=PAGE_MAX)] = default(QueryConfig, "top"),
+        score: Annotated[str | None, Query(description="one of " + ", ".join(SCORES) + " (default: the "
+                                           "database's)")] = default(QueryConfig, "score"),
+        stop_words: Annotated[int, ranged(QueryConfig, "stop_words")] = default(QueryConfig, "stop_words"),
+        min_score: Annotated[float | None, ranged(QueryConfig, "min_score")]
+        = default(QueryConfig, "min_score"),
+        embed_top: Annotated[int, ranged(QueryConfig, "embed_top")] = default(QueryConfig, "embed_top"),
+        embed_weight: Annotated[float, ranged(QueryConfig, "embed_weight")]
+        = default(QueryConfig, "embed_weight"),
+        verify: bool = default(QueryConfig, "verify"),
+        verify_top: Annotated[int, ranged(QueryConfig, "verify_top", hi=PAGE_MAX)]
+        = default(QueryConfig, "verify_top"),
+        min_inliers: Annotated[int, ranged(VerifyConfig, "min_inliers")]
+        = default(VerifyConfig, "min_inliers"),
+        min_inliers_fundamental: Annotated[int, ranged(VerifyConfig, "min_inliers_fundamental")]
+        = default(VerifyConfig, "min_inliers_fundamental"),
+        expand: Annotated[int, ranged(QueryConfig, "expand")] = default(QueryConfig, "expand"),
+        affine_views: Annotated[int, ranged(QueryConfig, "affine_views")]
+        = default(QueryConfig, "affine_views"),
+        whole: Annotated[str, Query(description="whole-image stage: " + ", ".join(WHOLE_MODES)
+                                    + " (a database made with --whole)")] = default(QueryConfig, "whole"),
+) -> QueryConfig:
+    """The query's settings from its URL parameters: ``vocabtree query``'s options, one for one
+    (a value out of its setting's rule is a 400)."""
+    verify_config = VerifyConfig(min_inliers=min_inliers, min_inliers_fundamental=min_inliers_fundamental)
+    return QueryConfig(top=top, score=score, stop_words=stop_words, min_score=min_score, embed_top=embed_top,
+                       embed_weight=embed_weight, verify=verify, verify_top=verify_top,
+                       verify_config=verify_config, expand=expand, affine_views=affine_views, whole=whole)
 
 
 #: An image id in a path: ASCII digits, as the ids are written (ids are never negative).

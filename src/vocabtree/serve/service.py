@@ -31,9 +31,9 @@ import numpy as np
 from ..config import PAGE_MAX, ListConfig, QueryConfig, ServeConfig
 from ..database import Hit, Index, reranked
 from ..errors import Busy, ImageError, NotFound
-from ..features import Features, Upload, decode, extract_gray, extract_many, extractor
+from ..features import Features, Upload, decode, extract_many, extractor
 from ..features.decode import read_bytes
-from ..features.whole import described
+from ..features.views import gray_views
 from ..layouts import open_database
 from .pictures import cached_jpeg, media_type
 
@@ -125,8 +125,8 @@ class Service:
             gray = decode(data, name, db.vocabulary.feature.max_pixels)
             timings["decode"] = _ms(t)
             t = time.perf_counter()
-            feats = described(extract_gray(gray, db.vocabulary.feature, name), gray,
-                              db.whole if config.whole != "off" else None)
+            feats = gray_views(gray, db.vocabulary.feature, config.affine_views if config.verify else 0,
+                               db.whole if config.whole != "off" else None, name)
             timings["extract"] = _ms(t)
             hits = db.query(feats, config, timings=timings)
         results = [{**self._result(db, h, feats, config.verify), "reranked": why}

@@ -29,7 +29,7 @@ import numpy as np
 from ..config import INT64_MAX, IndexConfig, QueryConfig, VerifyConfig, updated
 from ..database import Database, Hit
 from ..features import Features
-from ..search import Trace, search
+from ..search import Query, Trace, search
 from ..storage.manifest import read_manifest, shard_name
 from ..storage.store import disk_usage
 from ..verify import Side, Verification
@@ -193,7 +193,7 @@ class ShardedDatabase(ShardedWrites):
         out = self._by_shard(ids, lambda s, local: s.verify(features, words, local, config))
         return {int(i): out[int(i)] for i in ids}
 
-    def query(self, image: str | os.PathLike | bytes | Features, config: QueryConfig | None = None,
+    def query(self, image: str | os.PathLike | bytes | Features | Query, config: QueryConfig | None = None,
               timings: dict[str, float] | None = None, trace: Trace | None = None,
               **changes) -> builtins.list[Hit]:
         """As :meth:`Database.query` (:mod:`vocabtree.search.pipeline`), over the shards; a query
