@@ -14,7 +14,7 @@ import numpy as np
 
 from ..config import AddConfig, IndexConfig, default, from_dict
 from ..errors import Error, FormatError, ParameterError, ReadOnly, describe
-from ..index import InvertedFile, Segment, bag_of_words
+from ..index import InvertedFile, Segment
 from ..storage import Store
 from ..storage.store import now
 from ..vocab import Vocabulary
@@ -179,7 +179,7 @@ class DatabaseCore:
             raise FormatError(describe(st.where, "index does not match its vocabulary"))
 
     def _bag(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return bag_of_words(self.vocabulary.terms(words, self.config.score_levels))
+        return self.vocabulary.bag(words, self.config.score_levels)
 
     # ------------------------------------------------------------------ weights and figures
 

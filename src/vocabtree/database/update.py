@@ -24,7 +24,7 @@ import numpy as np
 from ..config import AddConfig, FeatureConfig, TreeConfig, default, updated
 from ..errors import Error, FormatError, ImageError, ParameterError, describe
 from ..features import Features, decode, extract_many, extractor, read_bytes
-from ..index import InvertedFile, bag_of_words
+from ..index import InvertedFile
 from ..progress import progress
 from ..storage import ImageRow
 from ..storage.manifest import share_file
@@ -167,7 +167,7 @@ class VocabularyUpdate(Writes):
                 descs = [ex.restored(kp["desc"]) for kp in kps]
             words = quantize(descs) if quantize else [voc.quantize(d, beam) for d in descs]
             for r, w in zip(part, words, strict=True):
-                bows[r.id] = bag_of_words(voc.terms(np.asarray(w, np.int32), self.config.score_levels))
+                bows[r.id] = voc.bag(w, self.config.score_levels)
             if self.compact:
                 arrays = keypoint_arrays(feats, words, voc, True)
             else:

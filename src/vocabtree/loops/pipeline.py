@@ -15,7 +15,7 @@ import numpy as np
 from ..config import LOOKAHEAD, FeatureConfig, IndexConfig, LoopConfig, TreeConfig
 from ..errors import ImageError, describe
 from ..features import Features, Frame, extract_gray, frames
-from ..index import bag_of_words, idf
+from ..index import idf
 from ..vocab import Vocabulary
 from .detector import FrameResult, LoopDetector
 
@@ -28,7 +28,7 @@ def sample_idf(vocabulary: Vocabulary, sample: list[Features],
     df = np.zeros(vocabulary.n_nodes, np.int64)
     for f in sample:
         words = vocabulary.quantize(f.descriptors, index.beam)
-        df[bag_of_words(vocabulary.terms(words, index.score_levels))[0]] += 1
+        df[vocabulary.bag(words, index.score_levels)[0]] += 1
     return idf(df, len(sample))
 
 

@@ -20,6 +20,7 @@ from ..config import FeatureConfig, IndexConfig, TreeConfig, default, updated
 from ..errors import FormatError, ParameterError, describe
 from ..features import extractor
 from ..features.whole import WholeImage
+from ..index import bag_of_words
 from ..storage import container
 from ..storage.store import kind_of, not_a
 from . import dbow, dbow_files
@@ -220,12 +221,13 @@ class Vocabulary:
     def n_nodes(self) -> int:
         return int(len(self.centres))
 
-    def terms(self, words: np.ndarray, levels: int = 2) -> np.ndarray:
+    def terms(self, words: np.ndarray, levels: int = default(IndexConfig, "score_levels")) -> np.ndarray:
         """Index terms of features with leaf ``words``: tree node ids, as Nistér & Stewénius score.
 
         Each feature contributes the nodes on its path that lie in the deepest ``levels`` levels
         of the tree (its leaf, the leaf's parent, ...), so that near misses of the greedy descent
-        still meet at a coarser node. ``levels=1`` scores leaves only.
+        still meet at a coarser node. ``levels=1`` scores leaves only; the default is a
+        database's (:class:`IndexConfig` ``score_levels``).
         """
         node = self.nodes_at(words, 0)
         lowest = max(1, self.depth - levels + 1)
@@ -235,6 +237,12 @@ class Vocabulary:
             node = self.parent[node]
             out.append(node)
         return np.concatenate(out).astype(np.int32)
+
+    def bag(self, words: np.ndarray, levels: int = default(IndexConfig, "score_levels")
+            ) -> tuple[np.ndarray, np.ndarray]:
+        """The bag of words of features with leaf ``words``: their index terms (:meth:`terms`)
+        and how often each occurs, what the inverted file stores and a query votes with."""
+        return bag_of_words(self.terms(np.asarray(words, np.int32), levels))
 
     def nodes_at(self, words: np.ndarray, levels_up: int) -> np.ndarray:
         """Node of each leaf word at tree level ``max(1, depth - levels_up)`` (the leaf itself when
