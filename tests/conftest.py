@@ -28,6 +28,7 @@ def feature_cache(tmp_path_factory):
     processes, shared by pytest-xdist's workers): each image is extracted once per setting
     however many tests index or query it. It lives in the run's temporary folder, which a passing
     run removes (``tmp_path_retention_policy``), as Dask's scratch folders do."""
+    from vocabtree import runtime
     from vocabtree.features.cache import ENV
 
     before = os.environ.get(ENV)
@@ -36,10 +37,12 @@ def feature_cache(tmp_path_factory):
     root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "feature-cache"
     root.mkdir(exist_ok=True)
     os.environ[ENV] = str(root)
+    runtime.configure(feature_cache=root)  # this process's API calls; the CLI reads the variable
     # Dask's workers' scratch folders (local clusters and the ``dask worker`` processes) go there too
     dask_before = os.environ.get("DASK_TEMPORARY_DIRECTORY")
     os.environ["DASK_TEMPORARY_DIRECTORY"] = str(root.parent)
     yield Path(os.environ[ENV])
+    runtime.configure(feature_cache=None)
     for name, value in ((ENV, before), ("DASK_TEMPORARY_DIRECTORY", dask_before)):
         if value is None:
             del os.environ[name]

@@ -390,9 +390,9 @@ def test_a_feature_cache_returns_exactly_what_extraction_returns(image_dir, tmp_
 
     gray = vt.features.decode((image_dir / "scene1_a.jpg").read_bytes())
     cfg = vt.FeatureConfig(max_features=300)
-    monkeypatch.delenv(cache.ENV, raising=False)
+    monkeypatch.setattr(cache, "_directory", None)  # restored after the test: the session's cache
     fresh = vt.features.extract_gray(gray, cfg)
-    monkeypatch.setenv(cache.ENV, str(tmp_path / "c"))
+    vt.runtime.configure(feature_cache=tmp_path / "c")
     first, second = vt.features.extract_gray(gray, cfg), vt.features.extract_gray(gray, cfg)
     files = list((tmp_path / "c").rglob("*.npz"))
     assert len(files) == 1

@@ -8,6 +8,7 @@ import reference
 
 from vocabtree import Vocabulary, kernels
 from vocabtree.index.postings import CHUNK
+from vocabtree.kernels.distance import _hamming64
 from vocabtree.vocab import kmeans, kmeans_segments
 
 
@@ -200,8 +201,8 @@ def test_hamming64_is_the_bit_count():
     a64, b64 = a.view(np.uint64), b.view(np.uint64)
     for i in range(50):
         want = int(np.unpackbits(a[i] ^ b[i]).sum())
-        assert kernels._hamming64(a64, i, b64, i) == want
-    assert kernels._hamming64(a64, 0, b64, 0) == 256
+        assert _hamming64(a64, i, b64, i) == want
+    assert _hamming64(a64, 0, b64, 0) == 256
 
 
 def test_distance_by_dtype_matches_reference():

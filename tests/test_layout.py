@@ -31,6 +31,7 @@ LAYERS = [
     {"config"},
     {"kernels", "progress", "versions"},
     {"features", "storage", "index"},
+    {"runtime"},
     {"vocab", "verify"},
     {"search"},
     {"database"},
@@ -107,7 +108,7 @@ def _jitted(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> bool:
 
 def test_no_function_over_60_lines_outside_the_kernels():
     long = [f"{p.relative_to(SRC)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
-            for p, tree in modules() if p.name != "kernels.py" for n in ast.walk(tree)
+            for p, tree in modules() if "kernels" not in p.parts for n in ast.walk(tree)
             if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef) and n.end_lineno - n.lineno >= 60
             and not _jitted(n)]
     assert long == []

@@ -1,5 +1,6 @@
 """vocabtree: visual place recognition and image retrieval with a vocabulary tree."""
 
+from . import runtime
 from .config import (
     AddConfig,
     FeatureConfig,
@@ -35,5 +36,5 @@ __all__ = [
     "Error", "FormatError", "ImageError", "NotAnImage", "TooLarge", "ParameterError", "NotFound", "Busy",
     "ReadOnly", "Features", "Upload", "extract", "extract_many", "list_images",
     "Vocabulary", "Database", "ShardedDatabase", "Index", "open_database", "Hit", "AddReport", "Verification",
-    "LoopDetector", "Loop", "SequenceMatcher",
+    "LoopDetector", "Loop", "SequenceMatcher", "runtime",
 ]

@@ -9,6 +9,7 @@ import os
 import sys
 from typing import NoReturn
 
+from .. import runtime
 from ..errors import Error
 from ..progress import notify_compiling, say
 from ..versions import versions_line
@@ -129,6 +130,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``vocabtree`` console script; returns the exit status."""
+    runtime.from_environment()
     args = parser().parse_args(argv)
     args.out = Output(quiet=bool(args.quiet), verbose=bool(args.verbose),
                       json=bool(getattr(args, "json", False)))

@@ -17,6 +17,7 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
+from .. import runtime
 from ..config import FeatureConfig
 from ..errors import ImageError
 from ..features import Extracted, extract_one, read_bytes
@@ -42,6 +43,7 @@ def _extract_chunk(sources: list, config: FeatureConfig, vocabulary: Vocabulary 
                    beam: int, whole: bool = False) -> list[Extracted | ImageError]:
     # a worker's threads are its share of the cores: OpenCV's own pool would oversubscribe them
     cv2.setNumThreads(1)
+    runtime.from_environment()  # a worker process's entry: as the CLI that started it
     described = vocabulary.whole if whole and vocabulary is not None else None
     out = [extract_one(src, config, None, described) for src in sources]
     if vocabulary is None:

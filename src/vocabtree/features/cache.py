@@ -5,7 +5,8 @@ of the same images, ``loops`` with other thresholds); extraction is most of thei
 environment variable ``VOCABTREE_FEATURE_CACHE=DIR``, features are kept in ``DIR``, one file per
 image and setting, keyed by the sha256 of the decoded gray pixels, the feature settings, the
 detector's starting threshold and the OpenCV version: a hit returns exactly what extraction
-returned. Unset (the default), nothing is cached. A damaged cache file is a miss.
+returned. Off by default; :func:`use` (called by :func:`vocabtree.runtime.configure`, which the
+CLI calls from the environment) switches it on. A damaged cache file is a miss.
 """
 
 from __future__ import annotations
@@ -21,16 +22,23 @@ import numpy as np
 
 from ..config import FeatureConfig
 
-#: The environment variable naming the cache directory.
+#: The environment variable the CLI reads the cache directory from.
 ENV = "VOCABTREE_FEATURE_CACHE"
 #: Bumped when what extraction returns changes for the same settings.
 CACHE_VERSION = 1
 
+_directory: Path | None = None
+
+
+def use(directory: str | os.PathLike | None) -> None:
+    """Cache features in ``directory`` from now on (None: caching off)."""
+    global _directory
+    _directory = Path(directory) if directory else None
+
 
 def cache_dir() -> Path | None:
-    """The cache directory the environment names, or None (caching off)."""
-    value = os.environ.get(ENV, "").strip()
-    return Path(value) if value else None
+    """The cache directory in use, or None (caching off)."""
+    return _directory
 
 
 def cache_key(gray: np.ndarray, config: FeatureConfig, start: float | None) -> str:

@@ -16,9 +16,6 @@ from ..errors import ImageError, ParameterError, describe
 from ..storage.store import kind_of
 from .decode import IMAGE_EXTENSIONS, decode, read_bytes, to_gray8
 
-# FFmpeg (inside OpenCV) prints its own complaints about broken videos; we report them ourselves
-os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET, read at the first VideoCapture
-
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 
 

@@ -157,8 +157,8 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features | Quer
     the query computed (:class:`Trace`)."""
     clock = Stages(timings)
     if isinstance(image, Query) and image.exclude:
-        more = replace(config, top=config.top + len(image.exclude))
-        hits = search(index, replace(image, exclude=frozenset()), more, timings, trace)
+        widened = replace(config, top=config.top + len(image.exclude))
+        hits = search(index, replace(image, exclude=frozenset()), widened, timings, trace)
         return [h for h in hits if h.id not in image.exclude][: config.top]
     q = image if isinstance(image, Query) else \
         Query(query_features(index.vocabulary, image, config, index.whole))
