@@ -145,7 +145,7 @@ def vote(n_images, starts, ends, firsts, qw, gw, ids, counts, img_scale, use_cou
 
 
 def dense_scores(db_bows, q_bow, n_words: int, weighting: str, score: str) -> np.ndarray:
-    """Brute-force definition of every score on dense vectors (see vocabtree.scoring)."""
+    """Brute-force definition of every score on dense vectors (see vocabtree.index.scores)."""
     n = len(db_bows)
 
     def dense(bow):

@@ -303,3 +303,15 @@ def test_compaction_streams_through_scratch_files_and_leaves_none(vocab, image_d
     with Database.open(tmp_path / "db") as db:
         again = [(h.id, round(h.score, 5)) for h in db.query(paths[2], top=4, verify=False)]
         assert [i for i, _ in again] == [i for i, _ in before if i != 5][: len(again)]
+
+
+def test_a_catalogue_only_lacks_what_an_older_version_never_wrote():
+    """An older catalogue opened read-only has no metadata or origins table: empty answers; any
+    other SQLite failure (a locked or damaged database) is raised, never an empty answer."""
+    import sqlite3
+
+    from vocabtree.storage.catalog import _older
+
+    assert _older({}, sqlite3.OperationalError("no such table: metadata")) == {}
+    with pytest.raises(sqlite3.OperationalError, match="locked"):
+        _older({}, sqlite3.OperationalError("database is locked"))

@@ -1,7 +1,7 @@
 """The exception hierarchy: every error names the file (when there is one) and the cause.
 
-Each class has a stable ``code``: the command line maps it to an exit status, the service (later)
-to an HTTP status. The library raises *or* logs, never both.
+Each class has a stable ``code``: the command line maps it to an exit status, the service to an
+HTTP status. The library raises *or* logs, never both.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """A database's life cycle: create, open, close, follow other processes' commits, map the current
-generation's index, and its idf and figures. The other jobs (:mod:`.stored`, :mod:`.catalogue`,
-:mod:`.ingest`, :mod:`.update`) build on this class; :class:`~vocabtree.database.Database` joins them."""
+generation's index, and its idf and figures. The other jobs (:mod:`.catalogue`, :mod:`.stored`,
+:mod:`.writes`, :mod:`.update`) build on this class; :class:`~vocabtree.database.Database` joins them."""
 
 from __future__ import annotations
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-# Score kinds understood by :func:`vote` (see vocabtree.scoring for the formulas).
+# Score kinds understood by :func:`vote` (see :mod:`vocabtree.index.scores` for the formulas).
 L1, L2, CHI2, KL, BHATTACHARYYA, DOT = 0, 1, 2, 3, 4, 5
 
 

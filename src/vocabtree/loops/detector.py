@@ -3,7 +3,7 @@
 :class:`LoopDetector` processes frames in order, online, as a client of an in-memory
 :class:`~vocabtree.Database`: each frame queries the frames seen so far with the candidate filter
 ``max_id`` (the ``exclude_recent`` latest frames never match), then is added. A loop
-``frame -> match`` is accepted in four stages:
+``frame -> match`` is accepted in five stages:
 
 1. **Similarity.** The frame's bag-of-words scores against every old frame are z-scored (mean and
    spread over the old frames), so that a frame that resembles everything, as corridor frames

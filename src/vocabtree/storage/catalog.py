@@ -137,8 +137,8 @@ class Catalog:
                 out.update(self._conn.execute(
                     f"SELECT id, cwd FROM origins WHERE id IN ({','.join('?' * len(part))})", part))
             return out
-        except sqlite3.OperationalError:  # an older catalogue opened read-only
-            return {}
+        except sqlite3.OperationalError as e:
+            return _older({}, e)
 
     def metadata(self, ids: Sequence[int]) -> dict[int, dict]:
         """The metadata stored with each image that has some (the service's uploads)."""
@@ -150,8 +150,8 @@ class Catalog:
                 out.update((i, json.loads(m)) for i, m in self._conn.execute(
                     f"SELECT id, json FROM metadata WHERE id IN ({','.join('?' * len(part))})", part))
             return out
-        except sqlite3.OperationalError:  # an older catalogue opened read-only
-            return {}
+        except sqlite3.OperationalError as e:
+            return _older({}, e)
 
     def has_hash(self, sha256: str) -> bool:
         """Whether an image with this content is indexed."""
@@ -251,3 +251,11 @@ class Catalog:
 def _stored_ids(ids: Iterable[int]) -> list[int]:
     """``ids`` as ints, without those SQLite cannot hold (no image has them: they are not found)."""
     return [i for i in map(int, ids) if -INT64_MAX - 1 <= i <= INT64_MAX]
+
+
+def _older(empty: dict, e: sqlite3.OperationalError) -> dict:
+    """``empty`` for a table an older catalogue, opened read-only, has not got; any other failure
+    (a locked or damaged database) is raised, not turned into an empty answer."""
+    if "no such table" in str(e):
+        return empty
+    raise e
