@@ -13,8 +13,10 @@ from ..errors import ParameterError  # noqa: F401 - what the checks raise
 from .features import (  # noqa: F401
     CENTRES,
     FEATURE_KINDS,
+    FEATURES,
     SEED_MAX,
     FeatureConfig,
+    FeatureKind,
     TreeConfig,
 )
 from .loops import (  # noqa: F401

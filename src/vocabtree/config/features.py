@@ -9,8 +9,28 @@ from typing import ClassVar
 
 from .rules import INT64_MAX, checked_fields, choice, from_dict, need, rule
 
-#: Descriptor kinds (see :mod:`vocabtree.features.extractors`), float ones first.
-FEATURE_KINDS = ("sift", "rootsift", "orb", "brisk", "akaze")
+
+@dataclass(frozen=True)
+class FeatureKind:
+    """A descriptor kind: its ``name``, whether it is ``binary`` (Hamming distance), its ``size``
+    (values, or bytes for binary kinds) and whether it is SIFT's (``sift``: a scale space with
+    an upsampled octave; what a COLMAP database stores)."""
+
+    name: str
+    binary: bool
+    size: int
+    sift: bool = False
+
+
+#: The one table of descriptor kinds, float ones first: the extractors
+#: (:mod:`vocabtree.features.extractors`), :class:`FeatureConfig`, DBoW's imports and COLMAP's
+#: conversions read it.
+FEATURES = {k.name: k for k in (FeatureKind("sift", False, 128, sift=True),
+                                 FeatureKind("rootsift", False, 128, sift=True),
+                                 FeatureKind("orb", True, 32), FeatureKind("brisk", True, 64),
+                                 FeatureKind("akaze", True, 61))}
+#: The descriptor kinds' names, float ones first.
+FEATURE_KINDS = tuple(FEATURES)
 
 
 #: How a vocabulary keeps float centres (see :class:`TreeConfig`).
@@ -50,7 +70,7 @@ class FeatureConfig:
     def __post_init__(self) -> None:
         checked_fields(self)
         choice("feature", self.kind, FEATURE_KINDS)
-        need(self.first_octave == -1 or self.kind in ("sift", "rootsift"),
+        need(self.first_octave == -1 or FEATURES[self.kind].sift,
              f"first_octave applies to SIFT kinds only (got {self.first_octave} with {self.kind})")
         need(self.min_side <= self.max_side,
               f"need min_side <= max_side (got {self.min_side}, {self.max_side})")
@@ -58,7 +78,7 @@ class FeatureConfig:
     @property
     def binary(self) -> bool:
         """True for binary descriptors (Hamming distance)."""
-        return self.kind in ("orb", "brisk", "akaze")
+        return FEATURES[self.kind].binary
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

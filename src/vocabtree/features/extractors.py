@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from ..config import FeatureConfig, updated
+from ..config import FEATURES, FeatureConfig, updated
 from ..errors import ImageError, describe
 from . import cache
 from .decode import decode, read_bytes, source_name
@@ -36,15 +36,24 @@ class Extractor(ABC):
 
     ``thresholds`` are tried in order until ``max_features`` are found; the last is the floor.
     ``describes_on_detect``: the detector describes while it detects (one pyramid) and takes a
-    feature cap; the others detect uncapped and describe only the chosen keypoints. ``size``:
-    values in a descriptor (bytes for binary kinds).
+    feature cap; the others detect uncapped and describe only the chosen keypoints. ``binary``
+    and ``size`` (values in a descriptor, bytes for binary kinds) are the kind's, from
+    :data:`vocabtree.config.FEATURES`.
     """
 
     name = ""
-    binary = False
-    size = 128
     thresholds: tuple[float, ...] = ()
     describes_on_detect = False
+
+    @property
+    def binary(self) -> bool:
+        """Binary descriptors (Hamming distance)."""
+        return FEATURES[self.name].binary
+
+    @property
+    def size(self) -> int:
+        """Values in a descriptor (bytes for binary kinds)."""
+        return FEATURES[self.name].size
 
     @abstractmethod
     def detector(self, threshold: float, n: int, config: FeatureConfig):
@@ -126,8 +135,6 @@ class Orb(Extractor):
     """ORB (Rublee et al. 2011), 32 bytes; the threshold is FAST's."""
 
     name = "orb"
-    binary = True
-    size = 32
     thresholds = (20, 10, 5)
     describes_on_detect = True
 
@@ -139,8 +146,6 @@ class Brisk(Extractor):
     """BRISK (Leutenegger et al. 2011), 64 bytes; the threshold is AGAST's."""
 
     name = "brisk"
-    binary = True
-    size = 64
     thresholds = (30, 15, 8, 4)
 
     def detector(self, threshold: float, n: int, config: FeatureConfig):
@@ -151,8 +156,6 @@ class Akaze(Extractor):
     """AKAZE (Alcantarilla et al. 2013), 61 bytes; the threshold is the detector response's."""
 
     name = "akaze"
-    binary = True
-    size = 61
     thresholds = (1e-3, 5e-4, 2.5e-4, 1e-4)
 
     def detector(self, threshold: float, n: int, config: FeatureConfig):

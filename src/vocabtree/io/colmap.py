@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import FEATURES
 from ..errors import FormatError, ParameterError, describe
 from ..features import Features
 from ..progress import progress
@@ -32,7 +33,7 @@ MAX_IMAGE_ID = 2147483647
 #: COLMAP's TwoViewGeometry configurations written here.
 UNCALIBRATED, PLANAR_OR_PANORAMIC = 3, 6
 #: The feature kinds a COLMAP database's SIFT bytes convert to.
-KINDS = ("rootsift", "sift")
+KINDS = tuple(k for k, f in FEATURES.items() if f.sift)
 
 
 @dataclass
