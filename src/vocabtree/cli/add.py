@@ -7,7 +7,7 @@ import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 
-from ..config import KEYPOINT_FORMS, SCORES, WEIGHTINGS, AddConfig, IndexConfig, default
+from ..config import AddConfig, IndexConfig, choices_of, default
 from ..database import Index
 from ..errors import Error, ParameterError
 from ..io import colmap
@@ -34,8 +34,7 @@ def register(sub, common) -> None:
     p.add_argument("--vocab", metavar="VOCAB",
                    help="vocabulary file: required to create DB; an existing DB accepts only its own")
     for flag, name, what in FIXED:
-        choices = {"weighting": WEIGHTINGS, "score": SCORES, "keypoints": KEYPOINT_FORMS}.get(name)
-        kw = {"choices": choices} if choices else {"metavar": "N"}
+        kw = {} if choices_of(IndexConfig, name) else {"metavar": "N"}
         option(p, flag, IndexConfig, name, f"{what} (a new database's: fixed at creation, so an existing "
                "database refuses a different value)", default=None,
                default_text=shown(default(IndexConfig, name)), **kw)

@@ -8,9 +8,6 @@ from contextlib import ExitStack
 
 from .. import eval as ev
 from ..config import (
-    CENTRES,
-    SCORES,
-    WEIGHTINGS,
     AddConfig,
     FeatureConfig,
     IndexConfig,
@@ -86,14 +83,12 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
     option(common, "--sample", TreeConfig, "sample", "descriptors kept for training, sampled uniformly",
            metavar="N")
     option(common, "--max-iter", TreeConfig, "max_iter", "cap on Lloyd iterations per node", metavar="N")
-    option(common, "--centres", TreeConfig, "centres", "how float centres are stored (see train)",
-           choices=CENTRES)
-    option(common, "--weighting", IndexConfig, "weighting", "word weighting of the database",
-           choices=WEIGHTINGS)
+    option(common, "--centres", TreeConfig, "centres", "how float centres are stored (see train)")
+    option(common, "--weighting", IndexConfig, "weighting", "word weighting of the database")
     option(common, "--batch-size", AddConfig, "batch_size", "images per atomic commit", metavar="N")
     option(common, "--top", QueryConfig, "top", "results listed per query in --json output (metrics use "
            "full rankings)", metavar="K")
-    option(common, "--score", IndexConfig, "score", "score of the database", choices=SCORES)
+    option(common, "--score", IndexConfig, "score", "score of the database")
     option(common, "--score-levels", IndexConfig, "score_levels", "tree levels scored, deepest first",
            metavar="N")
     option(common, "--beam", IndexConfig, "beam", "tree descent beam width", metavar="W")

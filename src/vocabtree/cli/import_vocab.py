@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from ..config import FEATURE_KINDS
+from ..config import FeatureConfig, choices_of
 from ..errors import FormatError
 from ..storage.store import kind_of
 from ..vocab import Vocabulary, dbow_files
@@ -19,7 +19,7 @@ def register(sub, common) -> None:
                        help="convert an ORB-SLAM (ORBvoc.txt), DBoW2/DBoW3 YAML or .dbow3 vocabulary")
     p.add_argument("input", metavar="IN", help="the vocabulary file (format recognised by content)")
     p.add_argument("-o", "--output", required=True, metavar="OUT.vtv", help="vocabtree vocabulary to write")
-    p.add_argument("--feature", choices=FEATURE_KINDS,
+    p.add_argument("--feature", choices=choices_of(FeatureConfig, "kind"),
                    help="feature kind of its descriptors (default: from their type and length: "
                         "32 bytes ORB, 64 BRISK, 61 AKAZE, 128 floats SIFT)")
     p.set_defaults(run=run)

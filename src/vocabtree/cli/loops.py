@@ -12,11 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config import (
-    FEATURE_KINDS,
-    LOOP_METHODS,
     LOOP_VERIFY,
     LOOP_VERIFY_BINARY,
-    NEW_PLACE,
     FabMapConfig,
     FeatureConfig,
     LoopConfig,
@@ -41,7 +38,7 @@ def register(sub, common) -> None:
     p.add_argument("--vocab", metavar="VOCAB",
                    help=f"vocabulary (default: trained on the first {train_frames} frames)")
     option(p, "--feature", FeatureConfig, "kind", "features when no --vocab is given (a --vocab's are its "
-           "own)", choices=FEATURE_KINDS, default=None, default_text=shown(default(FeatureConfig, "kind")))
+           "own)", default=None, default_text=shown(default(FeatureConfig, "kind")))
     option(p, "--train-frames", LoopConfig, "train_frames", "frames that train the vocabulary (without "
            "--vocab) and fix the idf weights", metavar="N")
     option(p, "--every", LoopConfig, "every", "use every K-th frame", metavar="K")
@@ -69,7 +66,7 @@ def register(sub, common) -> None:
     option(p, "--seed", TreeConfig, "seed", "seed of the vocabulary trained without --vocab", metavar="S",
            default=None, default_text=shown(default(TreeConfig, "seed")))
     option(p, "--method", LoopConfig, "method", "the detector: the sequence stages, or FAB-MAP's probability "
-           "of a new place (docs/loops.md)", choices=LOOP_METHODS)
+           "of a new place (docs/loops.md)")
     p.add_argument("--train-source", metavar="SOURCE",
                    help="frames that train the vocabulary, idf and FAB-MAP instead of SOURCE's first ones")
     option(p, "--min-p", FabMapConfig, "min_p", "with --method fabmap: least posterior of the matched "
@@ -77,7 +74,7 @@ def register(sub, common) -> None:
     option(p, "--min-p-continued", FabMapConfig, "min_p_continued", "with --method fabmap: least posterior "
            "of a place that carries on the last loop (within --continuity frames)", metavar="P")
     option(p, "--new-place", FabMapConfig, "new_place", "with --method fabmap: how p(Z | new place) is "
-           "estimated", choices=NEW_PLACE)
+           "estimated")
     p.add_argument("--json", action="store_true", help="one JSON line per loop, then a summary")
     p.add_argument("--all-frames", action="store_true",
                    help="with --json, also one line per frame without a loop ({frame, reason})")

@@ -11,15 +11,14 @@ from pathlib import Path
 
 from ..config import (
     DASK_LOCAL_PER_CORE,
-    FEATURE_KINDS,
     SEQUENCE_WHOLE,
-    WHOLE_MODES,
     FeatureConfig,
     QueryConfig,
     SequenceConfig,
     TreeConfig,
     VerifyConfig,
     check,
+    choices_of,
     default,
     kind_of_field,
 )
@@ -64,8 +63,11 @@ def checked(cls: type, name: str) -> Callable[[str], object]:
 
 def option(p: argparse.ArgumentParser, flag: str, cls: type, name: str, help: str, **kw) -> None:
     """``flag`` whose default is field ``name`` of config class ``cls``, its help ending in it
-    (or in ``default_text``); numbers are checked against the field's rule as they are parsed."""
+    (or in ``default_text``); numbers are checked against the field's rule as they are parsed,
+    and a field with a list of values (:func:`~vocabtree.config.rules.one_of`) offers it."""
     value = kw.pop("default", default(cls, name))
+    if "choices" not in kw and (listed := choices_of(cls, name)) is not None:
+        kw["choices"] = listed
     text = kw.pop("default_text", shown(value))
     numeric = kind_of_field(cls, name) in (int, float)
     if "choices" not in kw and kw.get("type") in (None, int, float) and numeric:
@@ -75,7 +77,7 @@ def option(p: argparse.ArgumentParser, flag: str, cls: type, name: str, help: st
 
 
 def feature_options(p: argparse.ArgumentParser, what: str = "features extracted") -> None:
-    option(p, "--feature", FeatureConfig, "kind", what, choices=FEATURE_KINDS)
+    option(p, "--feature", FeatureConfig, "kind", what)
     option(p, "--max-features", FeatureConfig, "max_features", "features kept per image, strongest and "
            "spread over the image", metavar="N")
     option(p, "--first-octave", FeatureConfig, "first_octave", "where SIFT's scale space starts: -1 at the "
@@ -123,8 +125,7 @@ def whole_option(p: argparse.ArgumentParser) -> None:
     """--whole: the whole-image stage of a query (docs/conditions.md)."""
     option(p, "--whole", QueryConfig, "whole", "whole-image descriptors (HOG + DenseVLAD): 'only' ranks by "
            "them instead of the bag of words (another season, frames too small for local features), "
-           "'fuse' adds them to its scores; the database must hold them (add --whole)",
-           choices=WHOLE_MODES)
+           "'fuse' adds them to its scores; the database must hold them (add --whole)")
 
 
 def embed_config(args: argparse.Namespace) -> dict:

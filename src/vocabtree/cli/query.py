@@ -6,7 +6,7 @@ import argparse
 from contextlib import ExitStack
 from pathlib import Path
 
-from ..config import SCORES, QueryConfig, SequenceConfig
+from ..config import QueryConfig, SequenceConfig
 from ..database import Index
 from ..errors import Error, ImageError
 from ..features import frames, list_images
@@ -35,7 +35,7 @@ def register(sub, common) -> None:
                         "in names by value), @listfile or video")
     option(p, "--top", QueryConfig, "top", "results per query", metavar="K")
     p.add_argument("--json", action="store_true", help="one JSON object per query and line")
-    option(p, "--score", QueryConfig, "score", "score; none: the database's", choices=SCORES)
+    option(p, "--score", QueryConfig, "score", "score; none: the database's")
     option(p, "--stop-words", QueryConfig, "stop_words", "ignore the N most frequent words (faster, "
            "approximate)", metavar="N")
     option(p, "--min-score", QueryConfig, "min_score", "leave out results scoring less; an image that "

@@ -8,7 +8,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from ..config import CENTRES, FeatureConfig, TreeConfig
+from ..config import FeatureConfig, TreeConfig
 from ..io import colmap
 from ..progress import progress
 from ..vocab import Vocabulary
@@ -30,7 +30,7 @@ def register(sub, common) -> None:
     option(p, "--max-iter", TreeConfig, "max_iter", "cap on Lloyd iterations per node", metavar="N")
     option(p, "--centres", TreeConfig, "centres", "how float centres are stored: exact (float32), float16 "
            "(half the room), uint8 (a quarter, SIFT only); rounding costs corridor recall@1 about 0.02 "
-           "(docs/tuning.md)", choices=CENTRES)
+           "(docs/tuning.md)")
     dask_option(p, "extract the sample's features")
     p.set_defaults(run=run)
 

@@ -7,7 +7,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
-from .rules import INT64_MAX, checked_fields, choice, from_dict, need, rule
+from .rules import INT64_MAX, checked_fields, from_dict, need, one_of, rule
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class FeatureConfig:
     (a quarter of the cost, fewer fine features; docs/tuning.md measures both); SIFT kinds only.
     """
 
-    kind: str = "sift"
+    kind: str = one_of("sift", FEATURE_KINDS, "feature")
     max_features: int = rule(1000, 1, 1_000_000)
     max_side: int = rule(1024, 1, 65_536)
     min_side: int = rule(640, 1, 65_536)
@@ -69,7 +69,6 @@ class FeatureConfig:
 
     def __post_init__(self) -> None:
         checked_fields(self)
-        choice("feature", self.kind, FEATURE_KINDS)
         need(self.first_octave == -1 or FEATURES[self.kind].sift,
              f"first_octave applies to SIFT kinds only (got {self.first_octave} with {self.kind})")
         need(self.min_side <= self.max_side,
@@ -114,10 +113,9 @@ class TreeConfig:
     max_iter: int = rule(25, 1, 10_000)
     tol: float = rule(1e-4, 0)
     seed: int = rule(0, 0, SEED_MAX)
-    centres: str = "exact"
+    centres: str = one_of("exact", CENTRES, "centres")
 
     def __post_init__(self) -> None:
         checked_fields(self)
         need(self.sample >= self.branching, f"sample must be >= branching (got {self.sample})")
-        choice("centres", self.centres, CENTRES)
 

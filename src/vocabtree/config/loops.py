@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from .rules import INT64_MAX, checked_fields, choice, need, rule
+from .rules import INT64_MAX, checked_fields, need, one_of, rule
 from .search import VerifyConfig
 
 #: Verification of a loop candidate. The sequence evidence has already picked the place, so the
@@ -69,7 +69,7 @@ class FabMapConfig:
     motion: float = rule(0.99, 0, 1)
     min_p: float = rule(0.09, 0, 1)
     min_p_continued: float = rule(0.03, 0, 1)
-    new_place: str = "sampling"
+    new_place: str = one_of("sampling", NEW_PLACE, "new-place model")
     smoothing: float = rule(0.5, 0)
     temperature: float = rule(70.0, 0)
 
@@ -77,7 +77,6 @@ class FabMapConfig:
         checked_fields(self)
         need(0 < self.p_false < self.p_detect < 1, "need 0 < p_false < p_detect < 1")
         need(0 < self.p_new < 1 and self.min_p > 0, "need 0 < p_new < 1 and min_p > 0")
-        choice("new-place model", self.new_place, NEW_PLACE)
         need(self.smoothing > 0 and self.temperature > 0, "need smoothing > 0 and temperature > 0")
 
 
@@ -117,13 +116,12 @@ class LoopConfig:
     train_frames: int = rule(100, 1, INT64_MAX)
     every: int = rule(1, 1, INT64_MAX)
     verify: VerifyConfig | None = None
-    method: str = "default"
+    method: str = one_of("default", LOOP_METHODS, "loop method")
     fabmap: FabMapConfig = field(default_factory=FabMapConfig)
     embed_weight: float | None = rule(1.0, 0)
 
     def __post_init__(self) -> None:
         checked_fields(self)
-        choice("loop method", self.method, LOOP_METHODS)
         need(bool(self.velocities) and all(math.isfinite(v) and v > 0 for v in self.velocities),
               f"velocities must be positive (got {', '.join(f'{v:g}' for v in self.velocities) or 'none'})")
 

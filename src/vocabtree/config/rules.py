@@ -36,6 +36,18 @@ def rule(default: T, lo: float | None = None, hi: float | None = None) -> T:
     return dataclasses.field(default=default, metadata={"range": (lo, hi)})
 
 
+def one_of(default: T, choices: tuple[str, ...], label: str | None = None) -> T:
+    """A config field with default ``default`` whose values are ``choices`` (or None, where its
+    type allows): the one list of them, checked at construction, offered by the CLI's options
+    and the service's parameters (:func:`choices_of`); ``label`` names it in messages."""
+    return dataclasses.field(default=default, metadata={"choices": tuple(choices), "label": label})
+
+
+def choices_of(cls: type, name: str) -> tuple[str, ...] | None:
+    """The choices of field ``name`` (:func:`one_of`), or None for a field without a list."""
+    return _fields(cls)[name].metadata.get("choices")
+
+
 @functools.cache
 def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
@@ -75,6 +87,9 @@ def check(cls: type, name: str, value: Any) -> None:
     kinds = _kinds(_hints(cls)[name])
     if not any(_of_kind(value, k) for k in kinds):
         raise ParameterError(f"{name} must be {_kind_name(kinds)} (got {value!r})")
+    meta = _fields(cls)[name].metadata
+    if "choices" in meta and value is not None:
+        choice(meta["label"] or name, value, meta["choices"])
     if value is None or not isinstance(value, numbers.Real):
         return
     if not math.isfinite(value):

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from .features import SEED_MAX
-from .rules import INT64_MAX, checked_fields, choice, need, rule
+from .rules import INT64_MAX, checked_fields, need, one_of, rule
 
 #: How a query uses whole-image descriptors (``QueryConfig.whole``).
 WHOLE_MODES = ("off", "fuse", "only")
@@ -60,18 +60,15 @@ class IndexConfig:
     what holds across seasons and on frames too small for local features (docs/conditions.md).
     """
 
-    weighting: str = "tf-idf"
-    score: str = "l1"
+    weighting: str = one_of("tf-idf", WEIGHTINGS, "weighting")
+    score: str = one_of("l1", SCORES, "score")
     score_levels: int = rule(4, 1, 12)
     beam: int = rule(3, 1, 64)
-    keypoints: str = "compact"
+    keypoints: str = one_of("compact", KEYPOINT_FORMS, "keypoints")
     whole: bool = False
 
     def __post_init__(self) -> None:
         checked_fields(self)
-        choice("weighting", self.weighting, WEIGHTINGS)
-        choice("score", self.score, SCORES)
-        choice("keypoints", self.keypoints, KEYPOINT_FORMS)
 
 
 @dataclass(frozen=True)
@@ -184,7 +181,7 @@ class QueryConfig:
     """
 
     top: int = rule(10, 1, INT64_MAX)
-    score: str | None = None
+    score: str | None = one_of(None, SCORES, "score")
     stop_words: int = rule(0, 0, INT64_MAX)
     min_score: float | None = None
     max_id: int | None = rule(None, None, INT64_MAX)
@@ -195,13 +192,10 @@ class QueryConfig:
     embed_top: int = rule(100, 0, 1_000_000)
     embed_weight: float = rule(1.0, 0)
     affine_views: int = rule(0, 0, AFFINE_VIEWS_MAX)
-    whole: str = "off"
+    whole: str = one_of("off", WHOLE_MODES, "whole")
 
     def __post_init__(self) -> None:
         checked_fields(self)
-        if self.score is not None:
-            choice("score", self.score, SCORES)
-        choice("whole", self.whole, WHOLE_MODES)
 
 
 @dataclass(frozen=True)

@@ -24,11 +24,10 @@ from .. import __version__
 from ..config import (
     METADATA_DEPTH,
     PAGE_MAX,
-    SCORES,
-    WHOLE_MODES,
     ListConfig,
     QueryConfig,
     VerifyConfig,
+    choices_of,
     default,
     kind_of_field,
     rule_of,
@@ -185,9 +184,14 @@ def _writing(app: FastAPI, service: Service) -> None:
         return service.remove(image_id_of(image_id))
 
 
+def _listed(cls: type, name: str) -> str:
+    """A parameter's values, from its setting's list (:func:`~vocabtree.config.rules.one_of`)."""
+    return "one of " + ", ".join(choices_of(cls, name) or ())
+
+
 def query_options(
         top: Annotated[int, ranged(QueryConfig, "top", hi=PAGE_MAX)] = default(QueryConfig, "top"),
-        score: Annotated[str | None, Query(description="one of " + ", ".join(SCORES) + " (default: the "
+        score: Annotated[str | None, Query(description=_listed(QueryConfig, "score") + " (default: the "
                                            "database's)")] = default(QueryConfig, "score"),
         stop_words: Annotated[int, ranged(QueryConfig, "stop_words")] = default(QueryConfig, "stop_words"),
         min_score: Annotated[float | None, ranged(QueryConfig, "min_score")]
@@ -205,7 +209,7 @@ def query_options(
         expand: Annotated[int, ranged(QueryConfig, "expand")] = default(QueryConfig, "expand"),
         affine_views: Annotated[int, ranged(QueryConfig, "affine_views")]
         = default(QueryConfig, "affine_views"),
-        whole: Annotated[str, Query(description="whole-image stage: " + ", ".join(WHOLE_MODES)
+        whole: Annotated[str, Query(description="whole-image stage, " + _listed(QueryConfig, "whole")
                                     + " (a database made with --whole)")] = default(QueryConfig, "whole"),
 ) -> QueryConfig:
     """The query's settings from its URL parameters: ``vocabtree query``'s options, one for one
