@@ -12,14 +12,17 @@ import math
 
 import numpy as np
 
+from ..config import SCORES
+from ..config import WEIGHTINGS as CONFIG_WEIGHTINGS
 from ..errors import FormatError, ParameterError
 from ..features import EXTRACTORS
 from .dbow_files import Nodes
 
-SCORINGS = ("l1", "l2", "chi2", "kl", "bhattacharyya", "dot")
-WEIGHTINGS = ("tf-idf", "tf", "idf", "binary")
-TF_IDF, TF, IDF, BINARY = range(4)
-L1, L2, CHI2, KL, BHATTACHARYYA, DOT = range(6)
+#: DBoW's ScoringType and WeightingType enums, by value: vocabtree's scores and weightings are
+#: listed in DBoW's order, so the names are the config's.
+SCORINGS, WEIGHTINGS = SCORES, CONFIG_WEIGHTINGS
+TF_IDF, TF, IDF, BINARY = range(len(WEIGHTINGS))
+L1, L2, CHI2, KL, BHATTACHARYYA, DOT = range(len(SCORINGS))
 #: log of double epsilon, DBoW's stand-in for log(0) in the KL score.
 LOG_EPS = math.log(np.finfo(np.float64).eps)
 #: Feature kind of binary descriptors by length in bytes (float ones of 128 values are SIFT).
