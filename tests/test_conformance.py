@@ -98,7 +98,10 @@ def test_scores_and_stored_features_answer_as_one_database(layout, image_dir):
     mine, theirs = db.embedding_scores(sig, ids), ref.embedding_scores(sig, ids)
     assert mine.keys() == theirs.keys() and all(abs(mine[i] - theirs[i]) < 1e-9 for i in ids)
     v1, v2 = db.verify(feats, words, ids[:4]), ref.verify(feats, words, ids[:4])
-    assert {i: (v.verified, v.inliers) for i, v in v1.items()} == {i: (v.verified, v.inliers) for i, v in v2.items()}
+    def outcome(found):
+        return {i: (v.verified, v.inliers) for i, v in found.items()}
+
+    assert outcome(v1) == outcome(v2)
 
 
 @pytest.mark.parametrize("config", [QueryConfig(verify=False), QueryConfig(), QueryConfig(expand=0, top=3)])
