@@ -20,6 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from vocabtree import runtime
 from vocabtree.versions import versions
 
 ENV = {k: v for k, v in os.environ.items() if k != "VOCABTREE_FEATURE_CACHE"}
@@ -55,6 +56,7 @@ with (connect("local:{workers}") if {workers!r} else nullcontext()) as c:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)

@@ -37,7 +37,7 @@ from pathlib import Path
 import cv2
 import httpx
 
-from vocabtree import Database, Vocabulary, extract_many
+from vocabtree import Database, Vocabulary, extract_many, runtime
 from vocabtree.config import FeatureConfig, QueryConfig, TreeConfig
 from vocabtree.features import decode, extract_gray, list_images
 from vocabtree.versions import versions
@@ -163,6 +163,7 @@ def served(db_path: Path, queries: list[str], clients: list[int]) -> list[dict]:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(HERE.parents[1] / "shared" / "data"))
     p.add_argument("--seed", type=int, default=0)

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 import vocabtree as vt
+from vocabtree import runtime
 from vocabtree.eval import corner_error
 from vocabtree.features import list_images
 from vocabtree.features.views import extract_views
@@ -90,6 +91,7 @@ def residuals(model: np.ndarray, truth: np.ndarray, q: np.ndarray, r: np.ndarray
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=HERE.parents[1] / "shared" / "data")
     p.add_argument("--seed", type=int, default=0)

@@ -28,6 +28,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from vocabtree import runtime
 from vocabtree.versions import versions
 
 BIN = Path(sys.executable).parent
@@ -129,6 +130,7 @@ def ns_score(lines: list[str]) -> float:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--json", action="store_true")

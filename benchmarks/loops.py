@@ -38,7 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vocabtree import Vocabulary
+from vocabtree import Vocabulary, runtime
 from vocabtree.config import LOOKAHEAD, FeatureConfig, LoopConfig, default
 from vocabtree.features import Features, decode, extract_gray, frames, list_images
 from vocabtree.loops import LoopDetector, sample_idf
@@ -149,6 +149,7 @@ def pr_plot(sweep: list[dict], fab: list[dict], path: str) -> None:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--json", action="store_true")

@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from vocabtree import Vocabulary, extract_many
+from vocabtree import Vocabulary, extract_many, runtime
 from vocabtree.config import IndexConfig, default
 from vocabtree.features import list_images
 from vocabtree.versions import versions
@@ -45,6 +45,7 @@ def time_quantize(voc: Vocabulary, q: np.ndarray, beam: int = 1, repeats: int = 
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--descriptors", type=int, default=1_000_000)
     p.add_argument("--branching", type=int, default=10)

@@ -23,6 +23,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from vocabtree import eval as ev  # noqa: E402
+from vocabtree import runtime  # noqa: E402
 from vocabtree.config import IndexConfig, QueryConfig, TreeConfig, default  # noqa: E402
 from vocabtree.versions import versions, versions_line  # noqa: E402
 
@@ -152,6 +153,7 @@ def write_docs(rows: list[dict], out: Path, command: str, elapsed: float) -> Non
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=HERE.parents[1] / "shared" / "data")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])

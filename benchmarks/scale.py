@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vocabtree import runtime
 from vocabtree.index import InvertedFile, Segment, bag_of_words, top_k
 from vocabtree.index.postings import CHUNK
 from vocabtree.index.scores import SCORES
@@ -278,6 +279,7 @@ def sharded(args: argparse.Namespace) -> dict:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--images", type=int, default=100_000)
     p.add_argument("--words-per-image", type=int, default=1000)

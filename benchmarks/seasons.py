@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from peers import seqslam
 
+from vocabtree import runtime
 from vocabtree.eval.metrics import precision_recall
 from vocabtree.features import list_images
 from vocabtree.features.whole import hog_length
@@ -67,6 +68,7 @@ def peer_run(d: Path, length: int) -> dict:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     ap.add_argument("--sets", nargs="+", default=list(LENGTHS), choices=list(LENGTHS))

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 from loops import lap
 
-from vocabtree import Database, SequenceMatcher, Vocabulary
+from vocabtree import Database, SequenceMatcher, Vocabulary, runtime
 from vocabtree.config import FeatureConfig, QueryConfig, SequenceConfig, default
 from vocabtree.features import decode, extract_gray, list_images
 from vocabtree.versions import versions
@@ -100,6 +100,7 @@ def timed(db: Database, feats: list, query: QueryConfig) -> dict:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import httpx
 
+from vocabtree import runtime
 from vocabtree.versions import versions
 
 KEY = "benchmark-key"
@@ -119,6 +120,7 @@ async def load(url: str, queries: list[bytes], uploads: list[Path], args) -> dic
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     p.add_argument("--db", help="database to serve (a copy is served); default: build ukb56+d")

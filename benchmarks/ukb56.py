@@ -20,6 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from vocabtree import runtime
 from vocabtree.versions import versions
 
 
@@ -35,6 +36,7 @@ def group(path: str) -> int | None:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from ukb56 import ns_score
 
+from vocabtree import runtime
 from vocabtree.versions import versions
 
 CLI = [sys.executable, "-m", "vocabtree.cli", "--no-progress"]
@@ -68,6 +69,7 @@ def one_seed(seed: int, depth: str, ukb: str, dis: str) -> dict:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])

@@ -27,6 +27,7 @@ from pathlib import Path
 import httpx
 from serve import ENV, KEY, start_server, vocabtree
 
+from vocabtree import runtime
 from vocabtree.features import list_images
 from vocabtree.versions import versions
 
@@ -39,6 +40,7 @@ async def upload_all(url: str, paths: list) -> list[httpx.Response]:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     p.add_argument("--uploads", type=int, default=16)

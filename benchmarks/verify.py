@@ -27,7 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from vocabtree import Database, Vocabulary, extract_many
+from vocabtree import Database, Vocabulary, extract_many, runtime
 from vocabtree.config import QueryConfig, default
 from vocabtree.features import list_images
 from vocabtree.features.views import extract_views
@@ -104,6 +104,7 @@ def false_verifications(known: list[str], dis: list[str], seed: int, tmp: str, v
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--seed", type=int, default=0)

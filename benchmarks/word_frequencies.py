@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vocabtree import Database, FeatureConfig, TreeConfig, Vocabulary, list_images
+from vocabtree import Database, FeatureConfig, TreeConfig, Vocabulary, list_images, runtime
 from vocabtree.versions import versions
 
 OUT = Path(__file__).with_name("word_frequencies.json")
@@ -88,6 +88,7 @@ def curve(dfs: list[tuple[np.ndarray, int]]) -> dict:
 
 
 def main() -> None:
+    runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     p.add_argument("--json", action="store_true")
