@@ -116,7 +116,7 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
                              "(--feature, --max-features and the tree options then come from it)")
 
 
-def _protocol(args: argparse.Namespace) -> ev.Protocol:
+def _protocol(args: argparse.Namespace) -> ev.Benchmark:
     if args.layout == "ukbench":
         return ev.ukbench(args.root, args.distractors)
     if args.layout == "groups":

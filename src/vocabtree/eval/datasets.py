@@ -1,6 +1,6 @@
 """Dataset layouts for evaluation: UKBench, images in named groups (the shared ``landmarks``),
 INRIA Holidays, Oxford/Paris, two-traversal VPR and homography sequences (Oxford-affine,
-HPatches), each turned into a :class:`Protocol`."""
+HPatches), each turned into a :class:`Benchmark`."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from ..features import list_images
 
 
 @dataclass
-class Protocol:
+class Benchmark:
     """A dataset laid out for evaluation. ``relevant``/``junk`` index into ``database``."""
 
     name: str
@@ -34,7 +34,7 @@ class Protocol:
 _UKB = re.compile(r"ukbench(\d+)\.\w+$", re.IGNORECASE)
 
 
-def ukbench(root: str | os.PathLike, distractors: Sequence[str | os.PathLike] = ()) -> Protocol:
+def ukbench(root: str | os.PathLike, distractors: Sequence[str | os.PathLike] = ()) -> Benchmark:
     """UKBench: ``ukbenchNNNNN.jpg``, group NNNNN // 4; every UKBench image queries (itself included)."""
     ukb = [p for p in list_images([root]) if _UKB.search(p)]
     if not ukb:
@@ -44,11 +44,11 @@ def ukbench(root: str | os.PathLike, distractors: Sequence[str | os.PathLike] = 
     members: dict[int, set[int]] = {}
     for i, g in enumerate(group):
         members.setdefault(g, set()).add(i)
-    return Protocol("ukbench", ukb + extra, ukb, [members[g] for g in group])
+    return Benchmark("ukbench", ukb + extra, ukb, [members[g] for g in group])
 
 
 def groups(root: str | os.PathLike, gt_file: str | os.PathLike,
-           distractors: Sequence[str | os.PathLike] = ()) -> Protocol:
+           distractors: Sequence[str | os.PathLike] = ()) -> Benchmark:
     """Images in groups: ``gt_file`` maps each file name under ``root`` to its group (JSON
     ``{"name.jpg": "group", ...}``); every such image queries, the others of its group are
     relevant, the query itself is junk (it is in the database). ``distractors`` join the
@@ -65,10 +65,10 @@ def groups(root: str | os.PathLike, gt_file: str | os.PathLike,
     extra = list_images(distractors)
     group = [str(gt[Path(p).name]) for p in imgs]
     relevant = [{j for j, h in enumerate(group) if h == g and j != i} for i, g in enumerate(group)]
-    return Protocol("groups", imgs + extra, imgs, relevant, [{i} for i in range(len(imgs))])
+    return Benchmark("groups", imgs + extra, imgs, relevant, [{i} for i in range(len(imgs))])
 
 
-def holidays(root: str | os.PathLike) -> Protocol:
+def holidays(root: str | os.PathLike) -> Benchmark:
     """INRIA Holidays: ``NNNNNN.jpg``; block = NNNNNN // 100; the first image of a block queries,
     the others of its block are relevant; the query itself is junk (it is in the database)."""
     imgs = sorted((p for p in list_images([root]) if re.fullmatch(r"\d+", Path(p).stem)),
@@ -85,10 +85,10 @@ def holidays(root: str | os.PathLike) -> Protocol:
         queries.append(imgs[q])
         relevant.append(set(members[1:]))
         junk.append({q})
-    return Protocol("holidays", imgs, queries, relevant, junk)
+    return Benchmark("holidays", imgs, queries, relevant, junk)
 
 
-def oxford(root: str | os.PathLike, gt_dir: str | os.PathLike) -> Protocol:
+def oxford(root: str | os.PathLike, gt_dir: str | os.PathLike) -> Benchmark:
     """Oxford5k / Paris6k: ``NAME_query.txt`` holds ``image x0 y0 x1 y1`` (image name may carry an
     ``oxc1_`` prefix); relevant = ``_good`` + ``_ok``; ``_junk`` ignored. The query is its box."""
     imgs = list_images([root])
@@ -116,10 +116,10 @@ def oxford(root: str | os.PathLike, gt_dir: str | os.PathLike) -> Protocol:
         boxes.append((x0, y0, x1, y1))
         relevant.append(names(gt_dir / f"{base}_good.txt") | names(gt_dir / f"{base}_ok.txt"))
         junk.append(names(gt_dir / f"{base}_junk.txt"))
-    return Protocol("oxford", imgs, queries, relevant, junk, boxes)
+    return Benchmark("oxford", imgs, queries, relevant, junk, boxes)
 
 
-def vpr(ref: str | os.PathLike, query: str | os.PathLike, gt_file: str | os.PathLike) -> Protocol:
+def vpr(ref: str | os.PathLike, query: str | os.PathLike, gt_file: str | os.PathLike) -> Benchmark:
     """Two traversals: database ``ref``, queries ``query``; ``gt_file`` maps a query's integer file
     stem to the integer stems of its matching ref images (``{"k": [j, ...]}``)."""
     refs, qs = list_images([ref]), list_images([query])
@@ -131,10 +131,10 @@ def vpr(ref: str | os.PathLike, query: str | os.PathLike, gt_file: str | os.Path
     ref_index = {int(Path(p).stem): i for i, p in enumerate(refs)}
     keep = [q for q in qs if int(Path(q).stem) in gt]
     relevant = [{ref_index[j] for j in gt[int(Path(q).stem)] if j in ref_index} for q in keep]
-    return Protocol("vpr", refs, keep, relevant)
+    return Benchmark("vpr", refs, keep, relevant)
 
 
-def traversed(protocol: Protocol, reverse: bool = False, every: int = 1) -> Protocol:
+def traversed(protocol: Benchmark, reverse: bool = False, every: int = 1) -> Benchmark:
     """The query traversal of a two-traversal protocol driven another way: every ``every``-th frame
     (a faster pass, or a lower frame rate), and with ``reverse`` backwards along the route."""
     if every < 1:
@@ -142,11 +142,11 @@ def traversed(protocol: Protocol, reverse: bool = False, every: int = 1) -> Prot
     keep = list(range(len(protocol.queries)))[::every]
     if reverse:
         keep.reverse()
-    return Protocol(protocol.name, protocol.database, [protocol.queries[i] for i in keep],
+    return Benchmark(protocol.name, protocol.database, [protocol.queries[i] for i in keep],
                     [protocol.relevant[i] for i in keep])
 
 
-def homography(seq: str | os.PathLike) -> Protocol:
+def homography(seq: str | os.PathLike) -> Benchmark:
     """Oxford-affine (``img1..imgN`` + ``H1toNp``) or HPatches (``1..N.ppm`` + ``H_1_N``) sequence:
     database = all images, query = the first; relevant = the others, ranked without the query."""
     seq = Path(seq)
@@ -164,5 +164,5 @@ def homography(seq: str | os.PathLike) -> Protocol:
                 truth[i] = np.loadtxt(seq / name).reshape(3, 3)
             except ValueError:
                 raise FormatError(describe(seq / name, "not a 3x3 matrix of numbers")) from None
-    return Protocol("homography", imgs, [imgs[q]], [set(range(len(imgs))) - {q}], junk=[{q}],
+    return Benchmark("homography", imgs, [imgs[q]], [set(range(len(imgs))) - {q}], junk=[{q}],
                     homographies=truth)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .datasets import Protocol
+from .datasets import Benchmark
 
 
 def average_precision(ranked: Sequence[int], relevant: set[int] | frozenset[int],
@@ -81,7 +81,7 @@ def corner_error(estimated: np.ndarray, truth: np.ndarray, width: int, height: i
     return float(np.linalg.norm(a[:, :2] / a[:, 2:] - b[:, :2] / b[:, 2:], axis=1).mean())
 
 
-def metrics(protocol: Protocol, rankings: Sequence[Sequence[int]],
+def metrics(protocol: Benchmark, rankings: Sequence[Sequence[int]],
             top1: Sequence[float | None]) -> dict:
     """The protocol's figures from full rankings (database indices, best first) and the top-1
     scores (``None`` for systems that give none: then no precision-recall figures)."""

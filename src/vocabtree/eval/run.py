@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterable
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Protocol as Interface
+from typing import Protocol
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from ..loops import SequenceAnswer, SequenceMatcher
 from ..sharding import ShardedDatabase
 from ..versions import versions
 from ..vocab import Vocabulary
-from .datasets import Protocol
+from .datasets import Benchmark
 from .metrics import corner_error, metrics, precision_recall
 
 
@@ -58,7 +58,7 @@ class Settings:
                 "sequence": None if self.sequence is None else self.sequence.length}
 
 
-class Cluster(Interface):
+class Cluster(Protocol):
     """Where a run's extraction and queries can go instead of this process."""
 
     def descriptors(self, images: list, feature: FeatureConfig) -> Iterable[np.ndarray]:
@@ -82,7 +82,7 @@ class _Answers:
     sequence: list = field(default_factory=list)
 
 
-def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.PathLike | None = None,
+def run(protocol: Benchmark, settings: Settings | None = None, workdir: str | os.PathLike | None = None,
         show_progress: bool | None = None, vocabulary: Vocabulary | None = None,
         shards: int | None = None, cluster: Cluster | None = None) -> dict:
     """Train (unless ``vocabulary`` is given), index (in ``shards`` shards when given) and query
@@ -143,7 +143,7 @@ def run(protocol: Protocol, settings: Settings | None = None, workdir: str | os.
     return out
 
 
-def _answer(db: Index, protocol: Protocol, settings: Settings, searcher: Index) -> _Answers:
+def _answer(db: Index, protocol: Benchmark, settings: Settings, searcher: Index) -> _Answers:
     """Every query's full ranking (database indices), top-1 score, timings and, for homography
     sequences with verification, the corner error of each verified homography; ``searcher``
     answers the queries (``db`` itself, or the same database elsewhere)."""
@@ -181,7 +181,7 @@ def _answer(db: Index, protocol: Protocol, settings: Settings, searcher: Index) 
     return a
 
 
-def _answer_sequence(db: Index, protocol: Protocol, settings: Settings, searcher: Index) -> _Answers:
+def _answer_sequence(db: Index, protocol: Benchmark, settings: Settings, searcher: Index) -> _Answers:
     """Two traversals answered in query order by a :class:`SequenceMatcher` over the reference in
     database order: each query's single-image ranking (as :func:`_answer`) and its sequence answer."""
     if protocol.name != "vpr":
@@ -205,7 +205,7 @@ def _answer_sequence(db: Index, protocol: Protocol, settings: Settings, searcher
     return a
 
 
-def sequence_figures(protocol: Protocol, answers: list[SequenceAnswer], config: SequenceConfig) -> dict:
+def sequence_figures(protocol: Benchmark, answers: list[SequenceAnswer], config: SequenceConfig) -> dict:
     """recall@1, the precision-recall curve of the sequence scores and recall at 100 % precision of
     sequence answers (database ids as the protocol's reference indices), with each frame's answer."""
     index = {p: i for i, p in enumerate(protocol.database)}
