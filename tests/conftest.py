@@ -132,6 +132,28 @@ def _in_process(argv: list[str]) -> subprocess.CompletedProcess:
     return subprocess.CompletedProcess(["vocabtree", *argv], status, stdout.getvalue(), stderr.getvalue())
 
 
+def writing(db) -> bool:
+    """Whether another process holds ``db``'s writer lock (a plain database, or a shard)."""
+    from vocabtree import Busy, Database
+
+    try:
+        Database.open(db, writable=True, wait=0).close()
+    except Busy:
+        return True
+    return False
+
+
+def wait_until(event, timeout: float = 120.0) -> bool:
+    """Poll ``event()`` until it is true (an event to wait for, not a count in a time window);
+    False when ``timeout`` seconds pass first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if event():
+            return True
+        time.sleep(0.02)
+    return False
+
+
 def kill_after(proc: subprocess.Popen, seconds: float) -> None:
     """``kill -9`` of ``proc`` after ``seconds`` (reaped: nothing is left running)."""
     time.sleep(seconds)

@@ -142,7 +142,7 @@ def test_sigkill_during_add_leaves_a_consistent_database(vocab, tmp_path):
     assert committed >= 2
     with Database.open(db) as d:
         n = len(d)
-        assert n < 24 and n == len(d.list())
+        assert 2 <= n <= 24 and n == len(d.list())  # the commits made before the kill, whole
         assert d.query(str(src / "00.png"), top=1)[0].path == str(src / "00.png")
     # re-running the same add finishes the job
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

@@ -12,7 +12,7 @@ import sys
 import time
 
 import pytest
-from conftest import kill_after, run
+from conftest import kill_after, run, wait_until, writing
 
 from vocabtree import Database
 from vocabtree.storage.store import DATA
@@ -110,14 +110,13 @@ def test_queries_succeed_during_the_update_and_kill_9_keeps_the_database(foreign
         named = set(gen["segments"]) | {gen["state"]} | db._st.catalog.keypoint_files()
         assert set(os.listdir(db_path / DATA)) == named
     proc = _update(db_path)
-    answered = 0
-    while proc.poll() is None:
-        with Database.open(db_path) as db:
-            hits = db.query(probe, top=5)
-            assert hits and hits[0].path.endswith(UKB[9])
-            answered += 1
-    assert proc.returncode == 0, proc.stderr.read()
-    assert answered >= 3
+    assert wait_until(lambda: writing(db_path) or proc.poll() is not None)  # the update is under way
+    answered = []
+    while writing(db_path):  # before its commit: the old generation answers, every time
+        answered.append(_answers(db_path, probe))
+    assert proc.wait() == 0, proc.stderr.read()
+    assert answered and all(a == old for a in answered[:-1])  # the last may follow the commit
+    assert _answers(db_path, probe)[0] != old[0]
     with Database.open(db_path) as db:
         assert db.info()["vocabulary"]["depth"] == 4
 
