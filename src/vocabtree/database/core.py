@@ -16,7 +16,7 @@ from ..config import AddConfig, IndexConfig, default, from_dict
 from ..errors import Error, FormatError, ParameterError, ReadOnly, describe
 from ..index import InvertedFile, Segment
 from ..storage import Store
-from ..storage.store import now
+from ..storage.store import disk_usage, now
 from ..vocab import Vocabulary
 
 
@@ -207,18 +207,13 @@ class DatabaseCore:
         """Counts, sizes and parameters, JSON-ready."""
         st = self._st
         vocab_file = st.vocabulary_path() if st.root is not None else None
+        cfg, inv = self.config, self.index
         return {
-            "path": str(st.where),
-            "format_version": st.header["format_version"],
-            "images": self.index.n_images,
-            "words": self.vocabulary.n_words,
-            "score_levels": self.config.score_levels,
-            "beam": self.config.beam,
-            "postings": self.index.n_postings,
-            "segments": len(self.index.segments),
-            "bytes_on_disk": st.bytes_on_disk(),
-            "weighting": self.config.weighting,
-            "score": self.config.score,
+            "path": str(st.where), "format_version": st.header["format_version"], "images": inv.n_images,
+            "words": self.vocabulary.n_words, "score_levels": cfg.score_levels, "beam": cfg.beam,
+            "postings": inv.n_postings, "segments": len(inv.segments),
+            "bytes_on_disk": 0 if st.root is None else disk_usage(st.root),
+            "weighting": cfg.weighting, "score": cfg.score,
             "vocabulary": {**self.vocabulary.info(vocab_file), "sha256": self.vocabulary_digest,
                            "updated": bool(st.generation.get("vocabulary"))},
         }

@@ -202,32 +202,11 @@ class InvertedFile:
         keep = g > 0
         if stop_words:
             keep &= ~self.stop_mask(stop_words)[words]
-        vw, vq, vg = words[keep], q[keep], g[keep]
         # float64 sums: a score is the same to 1e-12 whatever the order of its votes (shards, segments)
         raw = np.zeros(self.n_slots, np.float64)
-        img_scale = self.scale(score)
-        # one part a thread, each a stretch of every chunk's image ids: every image's votes are
-        # summed in term order, so the scores are the same bit for bit on every machine and
-        # layout, whatever the number of cores
-        parts = kernels.threads()
+        vw, vq, vg, img_scale = words[keep], q[keep], g[keep], self.scale(score)
         for s in self.segments:
-            for b in s.blocks():
-                starts, ends, firsts, i = b.ranges(vw, self.n_words)
-                if parts == 1 or int((ends - starts).sum()) < SERIAL_VOTES:
-                    kernels.vote_serial(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
-                                        counting, sc.kernel)
-                else:
-                    kernels.vote(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
-                                 counting, sc.kernel, parts, CHUNK, max(len(vw), 1))
-            rows, i = s.dense_rows(vw)
-            if not len(rows):
-                continue
-            if parts == 1 or len(rows) * (s.dense.shape[1] if s.dense is not None else 0) < SERIAL_VOTES:
-                kernels.vote_dense_serial(raw, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting,
-                                          sc.kernel)
-            else:
-                kernels.vote_dense(raw, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting,
-                                   sc.kernel, parts)
+            voted(raw, s, self.n_words, vw, vq, vg, img_scale, counting, sc.kernel)
         out = sc.finish(raw, q).astype(np.float32)
         # copyto with a mask writes in one pass (indexing by a mask gathered the indices first:
         # 2.3 ms at 10⁶ images, most of them unmatched)
@@ -237,6 +216,31 @@ class InvertedFile:
         if max_id is not None:
             out[max(int(max_id) + 1, 0):] = -np.inf
         return out
+
+
+def voted(raw: np.ndarray, s: Segment, n_words: int, vw: np.ndarray, vq: np.ndarray, vg: np.ndarray,
+          img_scale: np.ndarray, counting: bool, kind: int) -> None:
+    """Add one segment's votes of a query's terms ``vw`` (weights ``vq``, word factors ``vg``) to
+    ``raw``: its sparse blocks' postings, then its dense rows. One part a thread, each a stretch
+    of every chunk's image ids: every image's votes are summed in term order, so the scores are
+    the same bit for bit on every machine and layout, whatever the number of cores; small work
+    on one thread."""
+    parts = kernels.threads()
+    for b in s.blocks():
+        starts, ends, firsts, i = b.ranges(vw, n_words)
+        if parts == 1 or int((ends - starts).sum()) < SERIAL_VOTES:
+            kernels.vote_serial(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
+                                counting, kind)
+        else:
+            kernels.vote(raw, starts, ends, firsts, vq[i], vg[i], b.ids, b.counts, img_scale,
+                         counting, kind, parts, CHUNK, max(len(vw), 1))
+    rows, i = s.dense_rows(vw)
+    if not len(rows):
+        return
+    if parts == 1 or len(rows) * (s.dense.shape[1] if s.dense is not None else 0) < SERIAL_VOTES:
+        kernels.vote_dense_serial(raw, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting, kind)
+    else:
+        kernels.vote_dense(raw, rows, vq[i], vg[i], s.dense, s.base, img_scale, counting, kind, parts)
 
 
 def _tier(segments: list[Segment]) -> int:

@@ -8,7 +8,7 @@ import os
 import typing
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Self, TypeVar
 
@@ -86,6 +86,11 @@ class ShardsBase:
     def n_shards(self) -> int:
         return len(self.shards)
 
+    @property
+    def ids(self) -> IdMap:
+        """How global ids map to the shards' local ids (:class:`IdMap`)."""
+        return IdMap(self.n_shards)
+
     def __len__(self) -> int:
         return sum(self._sizes())
 
@@ -111,7 +116,7 @@ class ShardsBase:
     def whole_cosines(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """As :meth:`Database.whole_cosines`, over every shard (ids global, ascending)."""
         parts = self._each(lambda k, s: (k, *s.whole_cosines(query)))
-        ids = np.concatenate([self._gid(k, local) for k, local, _ in parts])
+        ids = np.concatenate([self.ids.gid(k, local) for k, local, _ in parts])
         order = np.argsort(ids, kind="stable")
         return ids[order], np.concatenate([c for _, _, c in parts], axis=1)[:, order]
 
@@ -172,57 +177,19 @@ class ShardsBase:
     def vocabulary_digest(self) -> str:
         return self.shards[0].vocabulary_digest
 
-    # ------------------------------------------------------------------ ids
-
-    @typing.overload
-    def _gid(self, shard: int, local: int) -> int: ...
-
-    @typing.overload
-    def _gid(self, shard: int, local: np.ndarray) -> np.ndarray: ...
-
-    def _gid(self, shard: int, local: int | np.ndarray) -> int | np.ndarray:
-        """The global id(s) of local id(s) of ``shard``: ``local * K + shard``, the one place ids
-        are mapped (:meth:`_split` is its inverse)."""
-        if isinstance(local, np.ndarray):
-            return local.astype(np.int64) * self.n_shards + shard
-        return int(local) * self.n_shards + shard
-
-    def _split(self, ids: Iterable[int]) -> dict[int, builtins.list[int]]:
-        """Global ids as local ids by shard (id ``i * K + s`` is local ``i`` of shard ``s``);
-        negative ids (no image has them) are left out."""
-        out: dict[int, builtins.list[int]] = {}
-        for i in ids:
-            if int(i) >= 0:
-                shard, local = self._local(i)
-                out.setdefault(shard, []).append(local)
-        return out
-
-    def _local(self, image_id: int) -> tuple[int, int]:
-        """``(shard, local id)`` of a global id (the inverse of :meth:`_gid`)."""
-        local, shard = divmod(int(image_id), self.n_shards)
-        return shard, local
-
-    def _local_max_id(self, max_id: int | None, shard: int) -> int | None:
-        """The largest local id of ``shard`` whose global id is at most ``max_id`` (-1: none)."""
-        return None if max_id is None else (int(max_id) - shard) // self.n_shards
-
-    def _local_start(self, start: int, shard: int) -> int:
-        """The smallest local id of ``shard`` whose global id is at least ``start``."""
-        return max(0, -(-(int(start) - shard) // self.n_shards))
-
     def _shard_of(self, image_id: int) -> tuple[Shard, int]:
         if int(image_id) < 0:
             raise NotFound(f"{self.path}: no image with id {image_id}")
-        shard, local = self._local(image_id)
+        shard, local = self.ids.local(image_id)
         return self.shards[shard], local
 
     def _by_shard(self, ids: Sequence[int], fn: Callable[[Shard, builtins.list[int]], dict]) -> dict:
         """``fn(shard, local ids)`` (a dict by local id) for the shards holding ``ids``, keyed
         by global id."""
-        parts = self._split(ids)
+        parts = self.ids.split(ids)
         order = sorted(parts)
         done = self._each(lambda k, s: fn(s, parts[k]), order)
-        return {self._gid(k, i): v for k, d in zip(order, done, strict=True) for i, v in d.items()}
+        return {self.ids.gid(k, i): v for k, d in zip(order, done, strict=True) for i, v in d.items()}
 
     def _per_image(self, ids: Sequence[int], fn: Callable[[Shard, builtins.list[int]], builtins.list]
                    ) -> builtins.list:
@@ -236,8 +203,51 @@ class ShardsBase:
 
     def hashes(self) -> dict[str, int]:
         """sha256 -> global id of every image."""
-        return {h: self._gid(s, i) for s, d in enumerate(self._each(lambda _, sh: sh.hashes()))
+        return {h: self.ids.gid(s, i) for s, d in enumerate(self._each(lambda _, sh: sh.hashes()))
                 for h, i in d.items()}
 
     def paths(self, ids: Sequence[int]) -> dict[int, str]:
         return self._by_shard(ids, lambda s, local: s.paths(local))
+
+
+@dataclass(frozen=True)
+class IdMap:
+    """The one mapping of global image ids to shards: id ``i * K + s`` is local id ``i`` of
+    shard ``s`` (K shards)."""
+
+    n_shards: int
+
+    @typing.overload
+    def gid(self, shard: int, local: int) -> int: ...
+
+    @typing.overload
+    def gid(self, shard: int, local: np.ndarray) -> np.ndarray: ...
+
+    def gid(self, shard: int, local: int | np.ndarray) -> int | np.ndarray:
+        """The global id(s) of local id(s) of ``shard``: ``local * K + shard`` (:meth:`split` is
+        its inverse)."""
+        if isinstance(local, np.ndarray):
+            return local.astype(np.int64) * self.n_shards + shard
+        return int(local) * self.n_shards + shard
+
+    def split(self, ids: Iterable[int]) -> dict[int, list[int]]:
+        """Global ids as local ids by shard; negative ids (no image has them) are left out."""
+        out: dict[int, list[int]] = {}
+        for i in ids:
+            if int(i) >= 0:
+                shard, local = self.local(i)
+                out.setdefault(shard, []).append(local)
+        return out
+
+    def local(self, image_id: int) -> tuple[int, int]:
+        """``(shard, local id)`` of a global id (the inverse of :meth:`gid`)."""
+        local, shard = divmod(int(image_id), self.n_shards)
+        return shard, local
+
+    def local_max_id(self, max_id: int | None, shard: int) -> int | None:
+        """The largest local id of ``shard`` whose global id is at most ``max_id`` (-1: none)."""
+        return None if max_id is None else (int(max_id) - shard) // self.n_shards
+
+    def local_start(self, start: int, shard: int) -> int:
+        """The smallest local id of ``shard`` whose global id is at least ``start``."""
+        return max(0, -(-(int(start) - shard) // self.n_shards))

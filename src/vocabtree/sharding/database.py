@@ -101,18 +101,18 @@ class ShardedDatabase(ShardedWrites):
         out: dict[str, builtins.list[int]] = {p: [] for p in paths}
         for s, found in enumerate(self._each(lambda _, sh: sh.ids_of(paths))):
             for p, ids in found.items():
-                out[p] += [self._gid(s, i) for i in ids]
+                out[p] += [self.ids.gid(s, i) for i in ids]
         return {p: sorted(v) for p, v in out.items()}
 
     def count_below(self, image_id: int) -> int:
         """How many images have a global id below ``image_id``."""
-        return sum(self._each(lambda k, s: s.count_below(self._local_start(image_id, k))))
+        return sum(self._each(lambda k, s: s.count_below(self.ids.local_start(image_id, k))))
 
     def rows_from(self, start: int, limit: int) -> builtins.list[dict]:
         """At most ``limit`` catalogue rows of global ids ``start`` and up, by id: each shard's
         first ``limit`` from there, merged."""
-        parts = self._each(lambda k, s: s.rows_from(self._local_start(start, k), limit))
-        rows = [{**r, "id": self._gid(k, r["id"])} for k, part in enumerate(parts) for r in part]
+        parts = self._each(lambda k, s: s.rows_from(self.ids.local_start(start, k), limit))
+        rows = [{**r, "id": self.ids.gid(k, r["id"])} for k, part in enumerate(parts) for r in part]
         return sorted(rows, key=lambda r: r["id"])[:limit]
 
     def list(self, offset: int = 0, limit: int | None = None) -> builtins.list[dict]:
@@ -170,11 +170,12 @@ class ShardedDatabase(ShardedWrites):
     def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
                max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
         """As :meth:`Database.scores`, indexed by global id."""
+        ids = self.ids
         parts = self._each(lambda k, s: s.scores(words, score=score, stop_words=stop_words,
-                                                 unmatched=unmatched, max_id=self._local_max_id(max_id, k)))
+                                                 unmatched=unmatched, max_id=ids.local_max_id(max_id, k)))
         out = np.full(max(len(p) for p in parts) * self.n_shards, -np.inf, np.float32)
         for k, p in enumerate(parts):
-            out[self._gid(k, np.arange(len(p)))] = p
+            out[self.ids.gid(k, np.arange(len(p)))] = p
         return out
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None,
@@ -182,8 +183,8 @@ class ShardedDatabase(ShardedWrites):
         """Each shard's best ``top``, merged (score descending, then id)."""
         config = updated(config, QueryConfig, changes)
         parts = self._each(lambda k, s: s.query_words(
-            words, updated(config, QueryConfig, {"max_id": self._local_max_id(config.max_id, k)})))
-        hits = [Hit(self._gid(k, h.id), h.path, h.score) for k, part in enumerate(parts) for h in part]
+            words, updated(config, QueryConfig, {"max_id": self.ids.local_max_id(config.max_id, k)})))
+        hits = [Hit(self.ids.gid(k, h.id), h.path, h.score) for k, part in enumerate(parts) for h in part]
         hits.sort(key=lambda h: (-h.score, h.id))
         return hits[: config.top]
 

@@ -125,8 +125,8 @@ class ShardedWrites(ShardsBase):
         changed: builtins.list[tuple[str, int, int]] = []
         for s, ks in sorted(parts.items()):
             ids, moved = writers[s].index_batch([batch[k] for k in ks])
-            new.update((k, self._gid(s, i)) for k, i in zip(ks, ids, strict=True))
-            changed += [(n, self._gid(s, o), self._gid(s, i)) for n, o, i in moved]
+            new.update((k, self.ids.gid(s, i)) for k, i in zip(ks, ids, strict=True))
+            changed += [(n, self.ids.gid(s, o), self.ids.gid(s, i)) for n, o, i in moved]
         return [new[k] for k in range(len(batch))], changed
 
     def add_features(self, features: Sequence[Features], paths: Sequence[str],
@@ -148,7 +148,7 @@ class ShardedWrites(ShardsBase):
                 ids = writers[s].add_features([features[k] for k in ks], [paths[k] for k in ks],
                                               [hashes[k] for k in ks],
                                               None if words is None else [words[k] for k in ks])
-                out.update((k, self._gid(s, i)) for k, i in zip(ks, ids, strict=True))
+                out.update((k, self.ids.gid(s, i)) for k, i in zip(ks, ids, strict=True))
         return [out[k] for k in range(len(paths))]
 
     def remove(self, ids: Iterable[int]) -> None:
@@ -160,7 +160,7 @@ class ShardedWrites(ShardsBase):
         if missing:
             raise NotFound(f"{self.path}: no image with id {', '.join(map(str, missing))}")
         with self._writers() as writers:
-            for s, local in self._split(ids).items():
+            for s, local in self.ids.split(ids).items():
                 self._writer(writers, s, self.wait).remove(local)
 
     def add_whole(self, *, image_root: str | os.PathLike | None = None,

@@ -301,9 +301,6 @@ class Store:
         for name in old - self.referenced():
             self.files.delete(name)
 
-    def bytes_on_disk(self) -> int:
-        return 0 if self.root is None else disk_usage(self.root)
-
 
 @contextmanager
 def scratch_arrays(folder: Path | None) -> Iterator[Callable[[str, np.dtype, tuple[int, ...]], np.ndarray]]:
