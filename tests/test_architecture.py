@@ -102,6 +102,17 @@ def test_no_private_name_is_imported_from_another_module():
     assert found == []
 
 
+def test_no_module_over_500_lines_and_no_class_over_200():
+    """Small modules with one job each: a longer one is split by domain, as kernels/ and config/
+    are, a longer class by role, as Vocabulary and its TreeArrays are."""
+    long = [f"{p.relative_to(SRC)} ({len(p.read_text().splitlines())} lines)" for p, _ in modules()
+            if len(p.read_text().splitlines()) > 500]
+    big = [f"{p.relative_to(SRC)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+           for p, tree in modules() for n in ast.walk(tree)
+           if isinstance(n, ast.ClassDef) and n.end_lineno - n.lineno + 1 > 200]
+    assert long == [] and big == []
+
+
 def _jitted(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> bool:
     return any("njit" in ast.unparse(d) for d in fn.decorator_list)
 
