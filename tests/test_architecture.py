@@ -212,3 +212,32 @@ def test_names_of_scores_and_weightings_agree():
     assert tuple(SCORES) == config.SCORES
     with pytest.raises(config.ParameterError, match="unknown weighting"):
         IndexConfig(weighting="bm25")
+
+
+def _members(protocol: type) -> set[str]:
+    """The names a protocol declares, its bases' protocols included (attributes and methods)."""
+    out: set[str] = set()
+    for cls in protocol.__mro__:
+        if cls is object or not getattr(cls, "_is_protocol", False) or cls.__name__ == "Protocol":
+            continue
+        out |= {n for n in vars(cls) if not n.startswith("_") or n in ("__len__", "__enter__", "__exit__")}
+        out |= set(getattr(cls, "__annotations__", {}))
+    return out - {"__annotations__", "__abstractmethods__", "__dict__", "__weakref__", "__parameters__"}
+
+
+def test_every_layout_and_proxy_has_every_member_its_role_names():
+    """The roles are checked, not trusted: a shard (a database, an actor's proxy) has every member
+    of :class:`Shard`, an index (a database, a sharded one) every member of :class:`Index`."""
+    from vocabtree import Database, ShardedDatabase
+    from vocabtree.database import Index, Shard
+    from vocabtree.distributed.actors import ActorShard
+
+    def missing(cls, protocol):
+        return sorted(m for m in _members(protocol) if not hasattr(cls, m)
+                      and m not in getattr(cls, "__annotations__", {}) and m not in ("vocabulary", "config"))
+
+    assert _members(Shard) >= {"scores", "verify", "writer", "refresh", "query_words", "whole"}
+    for cls in (Database, ActorShard):
+        assert missing(cls, Shard) == [], cls
+    for cls in (Database, ShardedDatabase):
+        assert missing(cls, Index) == [], cls

@@ -65,15 +65,20 @@ def hits(found) -> list[tuple]:
              (h.verification.verified, h.verification.inliers)) for h in found]
 
 
+def rows(found) -> list[dict]:
+    """Catalogue rows less the time they were added (each layout was built by its own add)."""
+    return [{k: v for k, v in r.items() if k != "added_at"} for r in found]
+
+
 def test_catalogue_reads_answer_as_one_database(layout):
     db, ref, _ = layout
     assert len(db) == len(ref) == 8
-    assert db.list() == ref.list() and db.list(3, 2) == ref.list(3, 2)
+    assert rows(db.list()) == rows(ref.list()) and rows(db.list(3, 2)) == rows(ref.list(3, 2))
     ids = [r["id"] for r in ref.list()]
     assert db.paths(ids) == ref.paths(ids) and db.hashes() == ref.hashes()
-    assert [db.entry(i) for i in ids] == [ref.entry(i) for i in ids]
+    assert rows(db.entry(i) for i in ids) == rows(ref.entry(i) for i in ids)
     assert [db.locate(i) for i in ids] == [ref.locate(i) for i in ids]
-    assert db.rows_from(2, 3) == ref.rows_from(2, 3) and db.count_below(5) == ref.count_below(5)
+    assert rows(db.rows_from(2, 3)) == rows(ref.rows_from(2, 3)) and db.count_below(5) == ref.count_below(5)
     paths = [r["path"] for r in ref.list()[:3]]
     assert db.ids_of(paths) == ref.ids_of(paths)
     assert db.info()["images"] == ref.info()["images"] and db.vocabulary_digest == ref.vocabulary_digest

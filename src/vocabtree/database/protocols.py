@@ -18,11 +18,10 @@ from typing import Protocol
 
 import numpy as np
 
-from ..config import AddConfig, IndexConfig, QueryConfig, TreeConfig, VerifyConfig
+from ..config import AddConfig, IndexConfig, QueryConfig, TreeConfig
 from ..features import Features
 from ..features.decode import ImageSources
 from ..search import Hit, Query, Searchable, Trace
-from ..verify import Side
 from ..vocab import Vocabulary
 from .writes import AddReport, BatchItem
 
@@ -49,8 +48,6 @@ class Shard(Searchable, Protocol):
 
     def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
                max_id: int | None = None, unmatched: float | None = None) -> np.ndarray: ...
-
-    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> builtins.list[Side]: ...
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]: ...
 

@@ -26,7 +26,7 @@ from ..sharding import ShardedDatabase
 from ..sharding.files import open_all
 from ..storage.manifest import read_manifest
 from ..storage.store import kind_of, not_a
-from ..verify import Side, Verification
+from ..verify import Verification
 from ..vocab import Vocabulary
 from ..vocab.embedding import Signatures
 
@@ -123,9 +123,6 @@ class ActorShard:
     def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
                config: VerifyConfig | None = None) -> dict[int, Verification]:
         return self._call("verify", features, words, builtins.list(ids), config)
-
-    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> builtins.list[Side]:
-        return self._call("sides", builtins.list(ids), cfg)
 
     def words(self, ids: Sequence[int]) -> builtins.list[np.ndarray]:
         return self._call("words", builtins.list(ids))

@@ -22,6 +22,7 @@ from ..features.whole import WholeImage
 from ..index import weights
 from ..storage.manifest import read_manifest
 from ..vocab import Vocabulary
+from .files import open_all
 
 T = TypeVar("T")
 
@@ -154,14 +155,8 @@ class ShardsBase:
         if self.root is None or self._opener is None:
             return
         names = read_manifest(self.root)["shards"]
-        fresh: builtins.list[Shard] = []
-        try:
-            for n in names:
-                fresh.append(self._opener(self.root / n))
-        except BaseException:
-            for s in fresh:
-                s.close()
-            raise
+        fresh: builtins.list[Shard] = open_all([self.root / n for n in names], self._opener,
+                                               lambda s: s.close())
         old, self.shards, self._names = self.shards, fresh, names
         self._adopt()
         if self._owner:

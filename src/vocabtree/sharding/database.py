@@ -32,7 +32,7 @@ from ..features import Features
 from ..search import Query, Trace, search
 from ..storage.manifest import read_manifest, shard_name
 from ..storage.store import disk_usage
-from ..verify import Side, Verification
+from ..verify import Verification
 from ..vocab import Vocabulary
 from ..vocab.embedding import Signatures
 from .files import make_sharded, open_all
@@ -79,9 +79,6 @@ class ShardedDatabase(ShardedWrites):
 
     def signatures(self, ids: Sequence[int]) -> builtins.list[Signatures]:
         return self._per_image(ids, lambda s, local: s.signatures(local))
-
-    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> builtins.list[Side]:
-        return self._per_image(ids, lambda s, local: s.sides(local, cfg))
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
         """By the shard that holds each image (every shard scores with the global idf)."""
