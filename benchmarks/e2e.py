@@ -79,7 +79,7 @@ def ingest(db_path: Path, voc: Vocabulary, images: list[str]) -> dict:
     after = bare()
     extraction = (before + after) / 2
     with Database.open(db_path) as db:
-        features = sum(r["n_features"] for r in db.list())
+        features = sum(r["n_features"] for r in db.rows())
     kp_bytes = sum(p.stat().st_size for p in (db_path / "data").glob("kp-*"))
     return {"images": len(images), "features": features,
             "keypoint_bytes_per_feature": round(kp_bytes / features, 1), "add_s": round(add, 2),

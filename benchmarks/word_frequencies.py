@@ -50,7 +50,7 @@ def document_frequencies(train: list[str], images: list[str],
     voc = Vocabulary.train(train, TreeConfig(seed=0), feature=FeatureConfig(), show_progress=False)
     with Database.create(work, voc) as db:
         db.add(images, show_progress=False)
-        ids = [r["id"] for r in db.list()]
+        ids = [r["id"] for r in db.rows()]
         distinct = [np.unique(w) for w in db.words(ids)]
     df = np.bincount(np.concatenate(distinct), minlength=voc.n_words) if distinct else np.zeros(voc.n_words)
     return df, voc.n_words, [len(d) for d in distinct]

@@ -43,7 +43,7 @@ def colmap_db(shared_data, tmp_path_factory):
 def test_colmap_features_are_indexed_and_pair_the_groups(colmap_db):
     tmp = colmap_db
     with Database.open(tmp / "db") as db:
-        names = sorted(r["path"] for r in db.list())
+        names = sorted(r["path"] for r in db.rows())
         assert names == sorted(GRAF + UKB)
         con = sqlite3.connect(tmp / "database.db")
         first = con.execute("SELECT i.image_id, k.rows, k.data FROM images i "

@@ -73,13 +73,13 @@ def rows(found) -> list[dict]:
 def test_catalogue_reads_answer_as_one_database(layout):
     db, ref, _ = layout
     assert len(db) == len(ref) == 8
-    assert rows(db.list()) == rows(ref.list()) and rows(db.list(3, 2)) == rows(ref.list(3, 2))
-    ids = [r["id"] for r in ref.list()]
+    assert rows(db.rows()) == rows(ref.rows()) and rows(db.rows(3, 2)) == rows(ref.rows(3, 2))
+    ids = [r["id"] for r in ref.rows()]
     assert db.paths(ids) == ref.paths(ids) and db.hashes() == ref.hashes()
     assert rows(db.entry(i) for i in ids) == rows(ref.entry(i) for i in ids)
     assert [db.locate(i) for i in ids] == [ref.locate(i) for i in ids]
     assert rows(db.rows_from(2, 3)) == rows(ref.rows_from(2, 3)) and db.count_below(5) == ref.count_below(5)
-    paths = [r["path"] for r in ref.list()[:3]]
+    paths = [r["path"] for r in ref.rows()[:3]]
     assert db.ids_of(paths) == ref.ids_of(paths)
     assert db.info()["images"] == ref.info()["images"] and db.vocabulary_digest == ref.vocabulary_digest
     np.testing.assert_allclose(db.idf(), ref.idf(), rtol=1e-6)
@@ -94,7 +94,7 @@ def test_scores_and_stored_features_answer_as_one_database(layout, image_dir):
         np.testing.assert_allclose(mine[: len(theirs)], theirs, rtol=1e-5)
         assert np.all(mine[len(theirs):] == -np.inf)  # shards' rows padded: ids no image has
     assert hits(db.query_words(words, top=5)) == hits(ref.query_words(words, top=5))
-    ids = [r["id"] for r in ref.list()]
+    ids = [r["id"] for r in ref.rows()]
     for i in ids:
         a, b = db.keypoints(i), ref.keypoints(i)
         assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a)

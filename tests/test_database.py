@@ -43,7 +43,7 @@ def test_add_query_remove_reopen(vocab, image_dir, tmp_path):
         info = again.info()
         assert info["images"] == 7 and info["postings"] > 0 and info["bytes_on_disk"] > 0
         kp = again.keypoints(1)
-        assert len(kp["xy"]) == len(kp["words"]) == again.list()[0]["n_features"]
+        assert len(kp["xy"]) == len(kp["words"]) == again.rows()[0]["n_features"]
 
 
 def test_duplicates_and_bad_files_are_skipped(vocab, image_dir, tmp_path):
@@ -66,7 +66,7 @@ def test_duplicates_and_bad_files_are_skipped(vocab, image_dir, tmp_path):
 def _idf_by_definition(db):
     """ln(N / N_t) over the images in ``db``, from their stored words (floor 1e-3, unseen: ln N)."""
     df = np.zeros(db.vocabulary.n_nodes)
-    rows = db.list()
+    rows = db.rows()
     for r in rows:
         df[np.unique(db.vocabulary.terms(db.keypoints(r["id"])["words"], db.config.score_levels))] += 1
     return np.maximum(np.log(len(rows) / np.maximum(df, 1)), 1e-3)
@@ -142,14 +142,14 @@ def test_sigkill_during_add_leaves_a_consistent_database(vocab, tmp_path):
     assert committed >= 2
     with Database.open(db) as d:
         n = len(d)
-        assert 2 <= n <= 24 and n == len(d.list())  # the commits made before the kill, whole
+        assert 2 <= n <= 24 and n == len(d.rows())  # the commits made before the kill, whole
         assert d.query(str(src / "00.png"), top=1)[0].path == str(src / "00.png")
     # re-running the same add finishes the job
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     with Database.open(db) as d:
         assert len(d) == 24
-        assert sorted(r["path"] for r in d.list()) == sorted(str(p) for p in src.glob("*.png"))
+        assert sorted(r["path"] for r in d.rows()) == sorted(str(p) for p in src.glob("*.png"))
         for name in ("05.png", "23.png"):
             assert d.query(str(src / name), top=1)[0].path == str(src / name)
     leftovers = [p.name for p in (db / "data").iterdir() if p.suffix == ".part"]
@@ -176,7 +176,7 @@ def test_refresh_picks_up_another_writers_commits(vocab, image_dir, tmp_path):
     assert len(reader) == 1 and reader.query(imgs[0], top=1)[0].path == imgs[0]  # its snapshot
     assert reader.refresh() is True and reader.refresh() is False
     assert len(reader) == 11 and reader.query(imgs[5], top=1)[0].path == imgs[5]
-    assert [r["path"] for r in reader.list(offset=8, limit=2)] == ["a", "b"]
+    assert [r["path"] for r in reader.rows(offset=8, limit=2)] == ["a", "b"]
     reader.close()
     db.close()
     with pytest.raises(Error, match="closed"):
@@ -210,7 +210,7 @@ def test_verify_refuses_a_database_without_descriptors(vocab, image_dir, tmp_pat
     with Database.create(tmp_path / "db", vocab, IndexConfig(keypoints="full")) as db:
         img = str(next(image_dir.glob("*.jpg")))
         db.add([img])
-        stored = db.keypoints(db.list()[0]["id"])
+        stored = db.keypoints(db.rows()[0]["id"])
         assert stored["desc"].dtype == np.uint8 and len(stored["desc"]) == len(stored["xy"])
         read = db._keypoints_of  # as a database of format 1 stores them
         db._keypoints_of = lambda row: {k: v for k, v in read(row).items() if k != "desc"}

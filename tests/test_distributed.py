@@ -48,9 +48,9 @@ def test_sharded_queries_are_the_one_database_queries(ukb56d, sharded):
     with vt.ShardedDatabase.open(sharded) as db, vt.Database.open(ukb56d["db"]) as one:
         assert len(db) == len(one) == 93 and [len(s) for s in db.shards] == [31, 31, 31]
         np.testing.assert_array_equal(db.idf(), one.idf())
-        ids = sorted(r["id"] for r in db.list())
+        ids = sorted(r["id"] for r in db.rows())
         assert ids == list(range(93))  # i * 3 + shard over 31 images a shard
-        assert {r["path"] for r in db.list()} == {r["path"] for r in one.list()}
+        assert {r["path"] for r in db.rows()} == {r["path"] for r in one.rows()}
 
 
 def test_sharded_database_behaves_as_a_database(sharded, tmp_path, image_dir):
@@ -91,8 +91,8 @@ def test_dask_add_writes_the_local_database(ukb56d, tmp_path, scheduler):
             np.testing.assert_array_equal(np.concatenate([getattr(s, key) for s in a.index.segments]),
                                           np.concatenate([getattr(s, key) for s in b.index.segments]))
         np.testing.assert_array_equal(a.index.norm1, b.index.norm1)
-        assert [{k: v for k, v in r.items() if k != "added_at"} for r in a.list()] == \
-               [{k: v for k, v in r.items() if k != "added_at"} for r in b.list()]
+        assert [{k: v for k, v in r.items() if k != "added_at"} for r in a.rows()] == \
+               [{k: v for k, v in r.items() if k != "added_at"} for r in b.rows()]
         for i in range(12):
             ka, kb = a.keypoints(i), b.keypoints(i)
             assert ka.keys() == kb.keys() and "code" in ka

@@ -52,7 +52,7 @@ def test_stored_signatures_are_those_of_the_stored_descriptors(ukb56d, tmp_path,
 
 def test_an_image_is_closest_to_itself_then_to_its_group(ukb56d):
     with Database.open(ukb56d["db"]) as db:
-        ids = [r["id"] for r in db.list()]
+        ids = [r["id"] for r in db.rows()]
         for i in (0, 9, 22):  # UKBench groups of 4 consecutive images
             sims = db.embedding_scores(db.signatures([i])[0], ids)
             assert sims[i] == pytest.approx(1.0)

@@ -135,10 +135,10 @@ def test_sharded_pages_are_read_from_where_they_start(ukb56d, sharded, tmp_path)
     shutil.copytree(sharded, db)
     run("remove", db, "0", "4", "5", "50", "92")
     with vt.open_database(db) as d:
-        everything = d.list()
+        everything = d.rows()
         assert [r["id"] for r in everything] == sorted(set(range(93)) - {0, 4, 5, 50, 92})
         for offset, limit in ((0, 3), (1, 4), (3, 10), (45, 5), (86, 10), (88, 3), (500, 2)):
-            assert d.list(offset, limit) == everything[offset: offset + limit], (offset, limit)
+            assert d.rows(offset, limit) == everything[offset: offset + limit], (offset, limit)
     out = [json.loads(line) for line in
            run("list", db, "--offset", "2", "--limit", "3", "--json").stdout.splitlines()]
     assert [r["id"] for r in out] == [3, 6, 7]

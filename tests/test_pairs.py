@@ -74,7 +74,7 @@ def test_pairs_rank_as_query_does(ukb56d, shared_data, tmp_path):
     run("add", tmp_path / "full", shared_data / "ukbench56" / "images", shared_data / "distractors",
         "--vocab", ukb56d["vocab"], "--keypoints", "full")
     with vt.Database.open(tmp_path / "full") as db:
-        ids = {r["path"]: r["id"] for r in db.list()}
+        ids = {r["path"]: r["id"] for r in db.rows()}
         for verify in (False, True):
             cfg = QueryConfig(verify=verify)
             got: dict[int, list[tuple[int, bool]]] = {}

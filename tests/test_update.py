@@ -40,7 +40,7 @@ def test_update_keeps_the_images_and_answers_as_a_fresh_database(foreign_db, sha
     db_path = tmp_path / "db"
     shutil.copytree(foreign_db / "db", db_path)
     with Database.open(db_path) as db:
-        before = {r["id"]: r["path"] for r in db.list()}
+        before = {r["id"]: r["path"] for r in db.rows()}
         old_digest = db.vocabulary_digest
     reader = Database.open(db_path)  # open across the update: follows it on refresh
     r = run("update-vocab", db_path, "--seed", "1")
@@ -53,7 +53,7 @@ def test_update_keeps_the_images_and_answers_as_a_fresh_database(foreign_db, sha
     assert queries(db_path, shared_data) == [q.replace(str(tmp_path / "fresh"), str(db_path))
                                              for q in queries(tmp_path / "fresh", shared_data)]
     with Database.open(db_path) as db:
-        assert {r["id"]: r["path"] for r in db.list()} == before
+        assert {r["id"]: r["path"] for r in db.rows()} == before
         info = db.info()
         assert info["vocabulary"]["updated"] and db.vocabulary_digest != old_digest
         assert info["vocabulary"]["sha256"] == db.vocabulary.digest

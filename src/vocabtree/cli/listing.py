@@ -23,7 +23,7 @@ def run(args: argparse.Namespace) -> int:
     page = ListConfig(offset=args.offset, limit=args.limit)
     with open_database(args.db) as db:
         total = len(db)
-        rows = db.list(offset=page.offset, limit=page.limit)
+        rows = db.rows(offset=page.offset, limit=page.limit)
     if total == 0:
         args.out.cause(f"{args.db}: the database holds no images")
         return 1

@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
             args.out.info(f"{args.output}: {plural(n, 'pair')} of {plural(len(db), 'image')}")
             return 0
         ids = colmap.image_ids(args.colmap)
-        names = {r["id"]: r["path"] for r in db.list()}
+        names = {r["id"]: r["path"] for r in db.rows()}
         unknown = sorted(set(names.values()) - set(ids))
         if unknown:
             raise Error(f"{args.colmap}: no image named {unknown[0]!r} (of {len(unknown)} in {args.db}); "

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import builtins
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -21,7 +20,7 @@ class Catalogue(DatabaseCore):
             raise NotFound(f"{self.path}: no image with id {image_id}")
         return rows[0]
 
-    def _rows(self, ids: Sequence[int]) -> builtins.list[ImageRow]:
+    def _rows(self, ids: Sequence[int]) -> list[ImageRow]:
         """The catalogue rows of ``ids``, in that order, read in one query."""
         rows = {r.id: r for r in self._st.catalog.rows(ids)}
         missing = [int(i) for i in ids if int(i) not in rows]
@@ -33,7 +32,7 @@ class Catalogue(DatabaseCore):
         """sha256 -> id of every image (the content :meth:`add` recognises as already indexed)."""
         return self._st.catalog.hashes()
 
-    def ids_of(self, paths: Iterable[str]) -> dict[str, builtins.list[int]]:
+    def ids_of(self, paths: Iterable[str]) -> dict[str, list[int]]:
         """The ids of the images added under each path (a path added once has one)."""
         return self._st.catalog.ids_of_paths(paths)
 
@@ -59,11 +58,11 @@ class Catalogue(DatabaseCore):
         """Path (as given to add) of each id."""
         return {r.id: r.path for r in self._st.catalog.rows(ids)}
 
-    def list(self, offset: int = 0, limit: int | None = None) -> builtins.list[dict]:
+    def rows(self, offset: int = 0, limit: int | None = None) -> list[dict]:
         """Catalogue rows (id, path, width, height, n_features, sha256, added_at) by id."""
         return [r.public() for r in self._st.catalog.rows(None, offset, limit)]
 
-    def rows_from(self, start: int, limit: int) -> builtins.list[dict]:
+    def rows_from(self, start: int, limit: int) -> list[dict]:
         """At most ``limit`` catalogue rows of ids ``start`` and up, by id (one range read)."""
         return [r.public() for r in self._st.catalog.rows_from(start, limit)]
 

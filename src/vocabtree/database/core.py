@@ -4,7 +4,6 @@ generation's index, and its idf and figures. The other jobs (:mod:`.catalogue`, 
 
 from __future__ import annotations
 
-import builtins
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
@@ -34,7 +33,7 @@ class DatabaseCore:
         self._idf = idf
         self._pool: ThreadPoolExecutor | None = None
         self._vocabulary_name = st.generation.get("vocabulary")
-        self._segment_names: builtins.list[str] = []
+        self._segment_names: list[str] = []
         self._load_index()
 
     # ------------------------------------------------------------------ state
@@ -83,7 +82,7 @@ class DatabaseCore:
         return self._st.header.get("vocabulary", {}).get("sha256") or self.vocabulary.digest
 
     def differences(self, vocabulary: Vocabulary | str | os.PathLike | None = None,
-                    **settings) -> builtins.list[tuple[str, object, object]]:
+                    **settings) -> list[tuple[str, object, object]]:
         """``(setting, this database's value, given value)`` for each given :class:`IndexConfig`
         setting (and ``vocabulary``, compared by content hash) that differs from what this
         database was created with; None values are not compared."""

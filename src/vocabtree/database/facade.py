@@ -3,7 +3,6 @@ and store tied up. It is also the shard a :class:`~vocabtree.sharding.ShardedDat
 
 from __future__ import annotations
 
-import builtins
 import os
 from pathlib import Path
 
@@ -105,7 +104,7 @@ class Database(VocabularyUpdate):
 
     def query(self, image: str | os.PathLike | bytes | Features | Query, config: QueryConfig | None = None,
               timings: dict[str, float] | None = None, trace: Trace | None = None,
-              **changes) -> builtins.list[Hit]:
+              **changes) -> list[Hit]:
         """The ``top`` most similar database images to an image (a path, bytes, its features, or a
         :class:`~vocabtree.search.Query` whose words are known), best first (:class:`QueryConfig`; keyword
         ``changes`` such as ``top=5, verify=True`` are applied to it), through the stages of
@@ -126,7 +125,7 @@ class Database(VocabularyUpdate):
             return search(self, image, config, timings, trace)
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None,
-                    **changes) -> builtins.list[Hit]:
+                    **changes) -> list[Hit]:
         """Like :meth:`query` (without verification), for a query already quantised to word ids."""
         config = updated(config, QueryConfig, changes)
         # an image that shares no term with the query is no match, whatever its score

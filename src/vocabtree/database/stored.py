@@ -3,7 +3,6 @@ and what verification and the Hamming embedding read from them (docs/formats.md)
 
 from __future__ import annotations
 
-import builtins
 import threading
 from collections import OrderedDict
 from collections.abc import Iterable, Sequence
@@ -51,7 +50,7 @@ class StoredFeatures(Catalogue):
     def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
         self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
         self._wholes = WholeVectors()
-        self._by_file: tuple[int, dict[str, builtins.list[int]]] | None = None  # by generation
+        self._by_file: tuple[int, dict[str, list[int]]] | None = None  # by generation
         self._sides: OrderedDict[tuple[str, int, int, int], Side] = OrderedDict()
         self._last_query: tuple[Features, np.ndarray, int, Side] | None = None
         self._keypoint_lock = threading.Lock()  # readers share the caches across threads
@@ -72,7 +71,7 @@ class StoredFeatures(Catalogue):
         float descriptors their embedding signatures ``sig`` and ``twins`` (docs/formats.md)."""
         return self._keypoints_of(self._row(image_id))
 
-    def _keypoints_many(self, ids: Sequence[int]) -> builtins.list[dict[str, np.ndarray]]:
+    def _keypoints_many(self, ids: Sequence[int]) -> list[dict[str, np.ndarray]]:
         """:meth:`keypoints` of many images, their rows read in one catalogue query."""
         return [self._keypoints_of(row) for row in self._rows(ids)]
 
@@ -119,13 +118,13 @@ class StoredFeatures(Catalogue):
         files = ((name, self._keypoint_file(name), live) for name, live in self._live_by_file().items())
         return self._wholes.cosines(self.vocabulary.whole, query, files)
 
-    def _live_by_file(self) -> dict[str, builtins.list[int]]:
+    def _live_by_file(self) -> dict[str, list[int]]:
         """The live image ids of each keypoint file, read from the catalogue once a generation
         (not once a query)."""
         number = self._st.generation["number"]
         kept = self._by_file
         if kept is None or kept[0] != number:
-            by_file: dict[str, builtins.list[int]] = {}
+            by_file: dict[str, list[int]] = {}
             for r in self._st.catalog.rows():
                 by_file.setdefault(r.keypoints, []).append(r.id)
             kept = self._by_file = (number, by_file)
@@ -137,11 +136,11 @@ class StoredFeatures(Catalogue):
         if not self._st.writable and self._st.catalog.generation().get("vocabulary") != self._vocabulary_name:
             raise VocabularyMoved
 
-    def words(self, ids: Sequence[int]) -> builtins.list[np.ndarray]:
+    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
         """The word ids of each image's features (as indexed), in ``ids`` order."""
         return [self.keypoints(int(i))["words"] for i in ids]
 
-    def signatures(self, ids: Sequence[int]) -> builtins.list[Signatures]:
+    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
         """The embedding signatures of each image's features (stored, or computed from the stored
         descriptors in databases made before signatures were stored)."""
         emb, ex = self._embedding(), extractor(self.vocabulary.feature.kind)
@@ -166,7 +165,7 @@ class StoredFeatures(Catalogue):
                                                   "rebuild it to verify"))
         return kp["desc"]
 
-    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> builtins.list[Side]:
+    def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> list[Side]:
         """The stored data verification needs of database images (no image is read), their rows
         read in one catalogue query; the last ``SIDE_CACHE`` are kept, with what verification
         computed of them (the order of their nodes, positions at detection resolution)."""

@@ -11,7 +11,6 @@ the new files and marks the generation as holding them."""
 
 from __future__ import annotations
 
-import builtins
 import hashlib
 import os
 import time
@@ -33,7 +32,7 @@ from .stored import WHOLE_ARRAYS, keypoint_arrays, with_signatures
 from .writes import Writes
 
 #: Where each image's keypoint rows are after a re-quantisation: (id, file name, offset).
-Moved = builtins.list[tuple[int, str, int]]
+Moved = list[tuple[int, str, int]]
 
 
 def tree_config(old: Vocabulary, config: TreeConfig | None, changes: dict) -> TreeConfig:
@@ -85,7 +84,7 @@ class VocabularyUpdate(Writes):
         self.switch_vocabulary(voc, show_progress=show_progress, quantize=quantize and quantize(voc))
         return figures(len(rows), old, voc, train_s, time.perf_counter() - t1, self.compact)
 
-    def training_rows(self) -> builtins.list[ImageRow]:
+    def training_rows(self) -> list[ImageRow]:
         """The rows of the images with features, checked to store their descriptors."""
         st = self._writable()
         if st.root is None:
@@ -101,11 +100,11 @@ class VocabularyUpdate(Writes):
         """The stored descriptors of each row's image, restored to the extractor's form (a
         compact store's from its images, read again)."""
         if self.compact:
-            return (f.descriptors for _, f in self.reextracted(builtins.list(rows)))
+            return (f.descriptors for _, f in self.reextracted(list(rows)))
         ex = extractor(self.vocabulary.feature.kind)
         return (ex.restored(self._keypoints_of(r)["desc"]) for r in rows)
 
-    def reextracted(self, rows: builtins.list[ImageRow]) -> Iterator[tuple[ImageRow, Features]]:
+    def reextracted(self, rows: list[ImageRow]) -> Iterator[tuple[ImageRow, Features]]:
         """Each row's features extracted again from its image (on all cores): what a compact
         store, which keeps no descriptors, re-quantises. The image must be where ``add`` found
         it (or kept by the database) and unchanged, giving the features it gave then."""
@@ -147,8 +146,8 @@ class VocabularyUpdate(Writes):
         self._vocabulary_name = vocab_name
         self._forget_keypoints()
 
-    def _requantised(self, voc: Vocabulary, rows: builtins.list[ImageRow], show_progress: bool | None,
-                     quantize: Callable | None = None) -> tuple[InvertedFile, builtins.list[str], Moved]:
+    def _requantised(self, voc: Vocabulary, rows: list[ImageRow], show_progress: bool | None,
+                     quantize: Callable | None = None) -> tuple[InvertedFile, list[str], Moved]:
         """Every stored feature quantised by ``voc``: the new index (same ids, dead slots stay
         dead), the names of its segment, and where each image's keypoint rows now are."""
         st, inv = self._st, self.index
@@ -196,7 +195,7 @@ class VocabularyUpdate(Writes):
         if self.config.whole:
             return 0
         whole = self.vocabulary.whole
-        by_file: dict[str, builtins.list[ImageRow]] = {}
+        by_file: dict[str, list[ImageRow]] = {}
         for r in st.catalog.rows():
             by_file.setdefault(r.keypoints, []).append(r)
         moved = []

@@ -3,7 +3,6 @@ leaves the previous one), and an add skips content already indexed before decodi
 
 from __future__ import annotations
 
-import builtins
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -74,7 +73,7 @@ def settle(report: AddReport, added: dict[str, int]) -> None:
 
 
 def extracted(images: ImageSources, known: dict[str, int | str], config: AddConfig, feature,
-              extract: Callable | None, whole: WholeImage | None = None) -> tuple[builtins.list, Iterable]:
+              extract: Callable | None, whole: WholeImage | None = None) -> tuple[list, Iterable]:
     """``images`` as a list, and their extraction results in input order (``extract`` or local
     threads), content in ``known`` recognised by its hash before any decoding, each described
     whole by ``whole`` when given."""
@@ -118,8 +117,8 @@ class Writes(StoredFeatures):
         settle(report, added)
         return report
 
-    def index_batch(self, batch: builtins.list[BatchItem]
-                    ) -> tuple[builtins.list[int], builtins.list[tuple[str, int, int]]]:
+    def index_batch(self, batch: list[BatchItem]
+                    ) -> tuple[list[int], list[tuple[str, int, int]]]:
         """Commit one batch of new content (:func:`new_content`): the new ids, and ``(path, old id,
         new id)`` of the file paths whose earlier entries it replaced in the same commit. Uploads
         are kept (their bytes, their metadata) and never replace another entry."""
@@ -138,7 +137,7 @@ class Writes(StoredFeatures):
 
     def add_features(self, features: Sequence[Features], paths: Sequence[str],
                      sha256: Sequence[str] | None = None,
-                     words: Sequence[np.ndarray] | None = None) -> builtins.list[int]:
+                     words: Sequence[np.ndarray] | None = None) -> list[int]:
         """Index precomputed features (one commit); ``paths`` are what query results report.
         ``words``: the features' word ids when already quantised (with this database's beam)."""
         self._writable()
@@ -147,9 +146,9 @@ class Writes(StoredFeatures):
         batch = [(p, Extracted(f, h)) for p, f, h in zip(paths, features, hashes, strict=True)]
         return self._commit_batch(batch, words)
 
-    def _commit_batch(self, batch: builtins.list[tuple[str, Extracted]],
+    def _commit_batch(self, batch: list[tuple[str, Extracted]],
                       words: Sequence[np.ndarray] | None = None, replace: Sequence[int] = (),
-                      metadata: Sequence[dict | None] = ()) -> builtins.list[int]:
+                      metadata: Sequence[dict | None] = ()) -> list[int]:
         st, inv, voc = self._st, self.index, self.vocabulary
         feats = [_features(e) for _, e in batch]
         if words is None:

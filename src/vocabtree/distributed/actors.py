@@ -9,7 +9,6 @@ writes on the worker that holds the shard (its directory must be visible to that
 
 from __future__ import annotations
 
-import builtins
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -117,21 +116,21 @@ class ActorShard:
                           unmatched=unmatched)
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None,
-                    **changes: Any) -> builtins.list[Hit]:
+                    **changes: Any) -> list[Hit]:
         return self._call("query_words", words, config, **changes)
 
     def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
                config: VerifyConfig | None = None) -> dict[int, Verification]:
-        return self._call("verify", features, words, builtins.list(ids), config)
+        return self._call("verify", features, words, list(ids), config)
 
-    def words(self, ids: Sequence[int]) -> builtins.list[np.ndarray]:
-        return self._call("words", builtins.list(ids))
+    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
+        return self._call("words", list(ids))
 
-    def signatures(self, ids: Sequence[int]) -> builtins.list[Signatures]:
-        return self._call("signatures", builtins.list(ids))
+    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
+        return self._call("signatures", list(ids))
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
-        return self._call("embedding_scores", query, builtins.list(ids))
+        return self._call("embedding_scores", query, list(ids))
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         return self._call("keypoints", image_id)
@@ -144,13 +143,13 @@ class ActorShard:
         return self.vocabulary.whole if self.config.whole else None
 
     def paths(self, ids: Sequence[int]) -> dict[int, str]:
-        return self._call("paths", builtins.list(ids))
+        return self._call("paths", list(ids))
 
     def hashes(self) -> dict[str, int]:
         return self._call("hashes")
 
-    def ids_of(self, paths: Iterable[str]) -> dict[str, builtins.list[int]]:
-        return self._call("ids_of", builtins.list(paths))
+    def ids_of(self, paths: Iterable[str]) -> dict[str, list[int]]:
+        return self._call("ids_of", list(paths))
 
     def entry(self, image_id: int) -> dict:
         return self._call("entry", image_id)
@@ -158,7 +157,7 @@ class ActorShard:
     def locate(self, image_id: int, image_root: str | os.PathLike | None = None) -> Path:
         return self._call("locate", image_id, image_root)
 
-    def rows_from(self, start: int, limit: int) -> builtins.list[dict]:
+    def rows_from(self, start: int, limit: int) -> list[dict]:
         return self._call("rows_from", start, limit)
 
     def count_below(self, image_id: int) -> int:
@@ -167,19 +166,19 @@ class ActorShard:
     def info(self) -> dict:
         return self._call("info")
 
-    def index_batch(self, batch: builtins.list[BatchItem]
-                    ) -> tuple[builtins.list[int], builtins.list[tuple[str, int, int]]]:
+    def index_batch(self, batch: list[BatchItem]
+                    ) -> tuple[list[int], list[tuple[str, int, int]]]:
         return self._call("index_batch", batch)
 
     def add_features(self, features: Sequence[Features], paths: Sequence[str],
                      sha256: Sequence[str] | None = None,
-                     words: Sequence[np.ndarray] | None = None) -> builtins.list[int]:
-        return self._call("add_features", builtins.list(features), builtins.list(paths),
-                          None if sha256 is None else builtins.list(sha256),
-                          None if words is None else builtins.list(words))
+                     words: Sequence[np.ndarray] | None = None) -> list[int]:
+        return self._call("add_features", list(features), list(paths),
+                          None if sha256 is None else list(sha256),
+                          None if words is None else list(words))
 
     def remove(self, ids: Iterable[int]) -> None:
-        self._call("remove", builtins.list(ids))
+        self._call("remove", list(ids))
 
     def add_whole(self, *, image_root: str | os.PathLike | None = None,
                   show_progress: bool | None = None) -> int:

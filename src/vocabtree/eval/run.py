@@ -222,7 +222,7 @@ def sequence_figures(protocol: Benchmark, answers: list[SequenceAnswer], config:
 def _ids_by_path(db: Index) -> dict[str, int]:
     """The first image id of each path in the database."""
     slot: dict[str, int] = {}
-    for r in db.list():
+    for r in db.rows():
         slot.setdefault(r["path"], r["id"])
     return slot
 

@@ -50,7 +50,7 @@ def pair_results(db: Index, config: PairsConfig | None = None, *, show_progress:
     order; otherwise each unordered pair once, where it first appears."""
     config = updated(config, PairsConfig, changes)
     seen: set[tuple[int, int]] = set()
-    for r in progress(db.list(), total=len(db), desc="pairs", enabled=show_progress):
+    for r in progress(db.rows(), total=len(db), desc="pairs", enabled=show_progress):
         for other, result in _neighbours(db, r["id"], config):
             if not config.directed:
                 key = (min(r["id"], other), max(r["id"], other))
@@ -63,7 +63,7 @@ def pair_results(db: Index, config: PairsConfig | None = None, *, show_progress:
 def image_pairs(db: Index, config: PairsConfig | None = None, *, show_progress: bool | None = None,
                 **changes) -> Iterator[tuple[str, str]]:
     """``(name_a, name_b)`` of the pairs of :func:`pair_results`."""
-    names = {r["id"]: r["path"] for r in db.list()}
+    names = {r["id"]: r["path"] for r in db.rows()}
     spaced = next((n for n in names.values() if len(n.split()) != 1), None)
     if spaced is not None:
         raise ParameterError(f"image name {spaced!r} holds white space, which a pair list cannot hold")

@@ -113,7 +113,7 @@ class SequenceMatcher:
         self.index = index
         self.config = config or SequenceConfig()
         self.query = query or QueryConfig()
-        ids = [r["id"] for r in index.list()] if reference is None else [int(i) for i in reference]
+        ids = [r["id"] for r in index.rows()] if reference is None else [int(i) for i in reference]
         if not ids:
             raise ParameterError("the reference traversal holds no images")
         self.ids = np.asarray(ids, np.int64)

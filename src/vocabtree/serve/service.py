@@ -65,7 +65,7 @@ class Service:
         query (scoring, embedding, verification, expansion) of the first image's stored
         features. Without it the first query paid 0.1-0.9 s of loading in its stages."""
         db, voc = self.db, self.db.vocabulary
-        rows = db.list(0, 1)
+        rows = db.rows(0, 1)
         kp = db.keypoints(rows[0]["id"]) if rows else {}
         if "desc" in kp:
             desc = extractor(voc.feature.kind).restored(kp["desc"])
@@ -155,7 +155,7 @@ class Service:
         """A page of the catalogue (at most :data:`~vocabtree.config.PAGE_MAX` images), and the total."""
         db = self.current()
         limit = self.config.page_size if page.limit is None else min(page.limit, PAGE_MAX)
-        rows = [db.entry(r["id"]) for r in db.list(page.offset, limit)]
+        rows = [db.entry(r["id"]) for r in db.rows(page.offset, limit)]
         return {"images": rows, "total": len(db), "offset": page.offset, "limit": limit}
 
     def image(self, image_id: int) -> dict:

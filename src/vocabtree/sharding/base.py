@@ -3,7 +3,6 @@ changes, one global idf, and the one mapping between global and local ids."""
 
 from __future__ import annotations
 
-import builtins
 import os
 import typing
 from collections.abc import Callable, Iterable, Sequence
@@ -37,13 +36,13 @@ class ShardsBase:
         """``shards`` in id order; ``root``, ``names`` and ``opener``: the directory and manifest
         names they were opened from and how to open a shard again (to follow a layout change);
         ``owner``: whether closing this closes the shards (a :meth:`writer` shares them)."""
-        self.root, self.shards = root, builtins.list(shards)
-        self._names = builtins.list(names or [])
+        self.root, self.shards = root, list(shards)
+        self._names = list(names or [])
         self._opener = opener
         self.writable = writable
         self.wait = default(AddConfig, "wait") if wait is None else wait
         self._owner = owner
-        self._on_close = builtins.list(on_close)
+        self._on_close = list(on_close)
         self._pool: ThreadPoolExecutor | None = None
         self._adopt()
 
@@ -99,15 +98,15 @@ class ShardsBase:
         return (f"ShardedDatabase({str(self.path)!r}, shards={self.n_shards}, images={len(self)}, "
                 f"words={self.vocabulary.n_words}, feature={self.vocabulary.feature.kind!r})")
 
-    def _each(self, fn: Callable[[int, Shard], T], shards: Sequence[int] | None = None) -> builtins.list[T]:
+    def _each(self, fn: Callable[[int, Shard], T], shards: Sequence[int] | None = None) -> list[T]:
         """``fn(k, shard k)`` for each shard (of ``shards``), in order; on threads when there are
         several, so that shards on other machines answer at once."""
-        picked = builtins.list(range(self.n_shards) if shards is None else shards)
+        picked = list(range(self.n_shards) if shards is None else shards)
         if len(picked) == 1:
             return [fn(picked[0], self.shards[picked[0]])]
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.n_shards, thread_name_prefix="vocabtree-shard")
-        return builtins.list(self._pool.map(lambda k: fn(k, self.shards[k]), picked))
+        return list(self._pool.map(lambda k: fn(k, self.shards[k]), picked))
 
     @property
     def whole(self) -> WholeImage | None:
@@ -121,7 +120,7 @@ class ShardsBase:
         order = np.argsort(ids, kind="stable")
         return ids[order], np.concatenate([c for _, _, c in parts], axis=1)[:, order]
 
-    def _sizes(self) -> builtins.list[int]:
+    def _sizes(self) -> list[int]:
         return self._each(lambda _, s: len(s))
 
     def _settings(self) -> None:
@@ -155,7 +154,7 @@ class ShardsBase:
         if self.root is None or self._opener is None:
             return
         names = read_manifest(self.root)["shards"]
-        fresh: builtins.list[Shard] = open_all([self.root / n for n in names], self._opener,
+        fresh: list[Shard] = open_all([self.root / n for n in names], self._opener,
                                                lambda s: s.close())
         old, self.shards, self._names = self.shards, fresh, names
         self._adopt()
@@ -164,7 +163,7 @@ class ShardsBase:
                 s.close()
 
     def differences(self, vocabulary: Vocabulary | str | os.PathLike | None = None,
-                    **settings) -> builtins.list[tuple[str, object, object]]:
+                    **settings) -> list[tuple[str, object, object]]:
         """As :meth:`Database.differences` (every shard was created alike)."""
         return differences(self.config, self.vocabulary_digest, vocabulary, settings)
 
@@ -178,7 +177,7 @@ class ShardsBase:
         shard, local = self.ids.local(image_id)
         return self.shards[shard], local
 
-    def _by_shard(self, ids: Sequence[int], fn: Callable[[Shard, builtins.list[int]], dict]) -> dict:
+    def _by_shard(self, ids: Sequence[int], fn: Callable[[Shard, list[int]], dict]) -> dict:
         """``fn(shard, local ids)`` (a dict by local id) for the shards holding ``ids``, keyed
         by global id."""
         parts = self.ids.split(ids)
@@ -186,8 +185,8 @@ class ShardsBase:
         done = self._each(lambda k, s: fn(s, parts[k]), order)
         return {self.ids.gid(k, i): v for k, d in zip(order, done, strict=True) for i, v in d.items()}
 
-    def _per_image(self, ids: Sequence[int], fn: Callable[[Shard, builtins.list[int]], builtins.list]
-                   ) -> builtins.list:
+    def _per_image(self, ids: Sequence[int], fn: Callable[[Shard, list[int]], list]
+                   ) -> list:
         """``fn(shard, local ids)`` (a list in their order) for the shards holding ``ids``, in
         ``ids`` order."""
         got = self._by_shard(ids, lambda s, local: dict(zip(local, fn(s, local), strict=True)))

@@ -19,7 +19,6 @@
 
 from __future__ import annotations
 
-import builtins
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -74,10 +73,10 @@ class ShardedDatabase(ShardedWrites):
         shard, local = self._shard_of(image_id)
         return shard.keypoints(local)
 
-    def words(self, ids: Sequence[int]) -> builtins.list[np.ndarray]:
+    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
         return self._per_image(ids, lambda s, local: s.words(local))
 
-    def signatures(self, ids: Sequence[int]) -> builtins.list[Signatures]:
+    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
         return self._per_image(ids, lambda s, local: s.signatures(local))
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
@@ -93,9 +92,9 @@ class ShardedDatabase(ShardedWrites):
         shard, local = self._shard_of(image_id)
         return shard.locate(local, image_root)
 
-    def ids_of(self, paths: Iterable[str]) -> dict[str, builtins.list[int]]:
-        paths = builtins.list(paths)
-        out: dict[str, builtins.list[int]] = {p: [] for p in paths}
+    def ids_of(self, paths: Iterable[str]) -> dict[str, list[int]]:
+        paths = list(paths)
+        out: dict[str, list[int]] = {p: [] for p in paths}
         for s, found in enumerate(self._each(lambda _, sh: sh.ids_of(paths))):
             for p, ids in found.items():
                 out[p] += [self.ids.gid(s, i) for i in ids]
@@ -105,14 +104,14 @@ class ShardedDatabase(ShardedWrites):
         """How many images have a global id below ``image_id``."""
         return sum(self._each(lambda k, s: s.count_below(self.ids.local_start(image_id, k))))
 
-    def rows_from(self, start: int, limit: int) -> builtins.list[dict]:
+    def rows_from(self, start: int, limit: int) -> list[dict]:
         """At most ``limit`` catalogue rows of global ids ``start`` and up, by id: each shard's
         first ``limit`` from there, merged."""
         parts = self._each(lambda k, s: s.rows_from(self.ids.local_start(start, k), limit))
         rows = [{**r, "id": self.ids.gid(k, r["id"])} for k, part in enumerate(parts) for r in part]
         return sorted(rows, key=lambda r: r["id"])[:limit]
 
-    def list(self, offset: int = 0, limit: int | None = None) -> builtins.list[dict]:
+    def rows(self, offset: int = 0, limit: int | None = None) -> list[dict]:
         """Catalogue rows by global id, from the ``offset``-th, at most ``limit``: the first id of
         the page is found by bisection on :meth:`count_below` (no shard reads a row before it)."""
         limit = INT64_MAX if limit is None else int(limit)
@@ -176,7 +175,7 @@ class ShardedDatabase(ShardedWrites):
         return out
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None,
-                    **changes) -> builtins.list[Hit]:
+                    **changes) -> list[Hit]:
         """Each shard's best ``top``, merged (score descending, then id)."""
         config = updated(config, QueryConfig, changes)
         parts = self._each(lambda k, s: s.query_words(
@@ -193,7 +192,7 @@ class ShardedDatabase(ShardedWrites):
 
     def query(self, image: str | os.PathLike | bytes | Features | Query, config: QueryConfig | None = None,
               timings: dict[str, float] | None = None, trace: Trace | None = None,
-              **changes) -> builtins.list[Hit]:
+              **changes) -> list[Hit]:
         """As :meth:`Database.query` (:mod:`vocabtree.search.pipeline`), over the shards; a query
         that a layout change (a vocabulary update) overtook is answered again from the new shards."""
         config = updated(config, QueryConfig, changes)

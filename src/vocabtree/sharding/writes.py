@@ -3,7 +3,6 @@ file to the shard that holds it, removals to the shards that hold the ids."""
 
 from __future__ import annotations
 
-import builtins
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
@@ -65,7 +64,7 @@ class ShardedWrites(ShardsBase):
             writers[shard] = w
         return writers[shard]
 
-    def _free_shard(self, writers: dict[int, Shard], sizes: builtins.list[int], wait: float) -> int:
+    def _free_shard(self, writers: dict[int, Shard], sizes: list[int], wait: float) -> int:
         """The least filled shard whose lock this process has or can take now; when every one is
         busy, the least filled after waiting ``wait`` seconds for it."""
         order = sorted(range(self.n_shards), key=lambda s: (sizes[s], s))
@@ -99,20 +98,20 @@ class ShardedWrites(ShardsBase):
         settle(report, added)
         return report
 
-    def index_batch(self, batch: builtins.list[BatchItem]
-                    ) -> tuple[builtins.list[int], builtins.list[tuple[str, int, int]]]:
+    def index_batch(self, batch: list[BatchItem]
+                    ) -> tuple[list[int], list[tuple[str, int, int]]]:
         """As :meth:`Database.index_batch`, dealt over the shards (ids global)."""
         self._need_writable()
         with self._writers() as writers:
             return self._index(batch, writers, self._sizes(), self.wait)
 
-    def _index(self, batch: builtins.list[BatchItem], writers: dict[int, Shard], sizes: builtins.list[int],
-               wait: float) -> tuple[builtins.list[int], builtins.list[tuple[str, int, int]]]:
+    def _index(self, batch: list[BatchItem], writers: dict[int, Shard], sizes: list[int],
+               wait: float) -> tuple[list[int], list[tuple[str, int, int]]]:
         """Deal a batch over the shards and commit each shard's part; ids in input order."""
         files = [n for n, _, src in batch if is_file(src)]
         holder = {p: s for s, found in enumerate(self._each(lambda _, sh: sh.ids_of(files)))
                   for p, ids in found.items() if ids}
-        parts: dict[int, builtins.list[int]] = {}
+        parts: dict[int, list[int]] = {}
         for k, (name, _, _) in enumerate(batch):
             s = holder.get(name)
             if s is None:
@@ -122,7 +121,7 @@ class ShardedWrites(ShardsBase):
             sizes[s] += 1
             parts.setdefault(s, []).append(k)
         new: dict[int, int] = {}
-        changed: builtins.list[tuple[str, int, int]] = []
+        changed: list[tuple[str, int, int]] = []
         for s, ks in sorted(parts.items()):
             ids, moved = writers[s].index_batch([batch[k] for k in ks])
             new.update((k, self.ids.gid(s, i)) for k, i in zip(ks, ids, strict=True))
@@ -131,7 +130,7 @@ class ShardedWrites(ShardsBase):
 
     def add_features(self, features: Sequence[Features], paths: Sequence[str],
                      sha256: Sequence[str] | None = None,
-                     words: Sequence[np.ndarray] | None = None) -> builtins.list[int]:
+                     words: Sequence[np.ndarray] | None = None) -> list[int]:
         """As :meth:`Database.add_features`, dealt over the shards; returns global ids."""
         self._need_writable()
         check_lengths(features, paths, words)
@@ -139,7 +138,7 @@ class ShardedWrites(ShardsBase):
         out: dict[int, int] = {}
         with self._writers() as writers:
             sizes = self._sizes()
-            parts: dict[int, builtins.list[int]] = {}
+            parts: dict[int, list[int]] = {}
             for k in range(len(paths)):
                 s = self._free_shard(writers, sizes, self.wait)
                 sizes[s] += 1
