@@ -295,7 +295,7 @@ def test_compaction_streams_through_scratch_files_and_leaves_none(vocab, image_d
         cv2.imwrite(str(paths[-1]), textured(30 + k))
     with Database.create(tmp_path / "db", vocab) as db:
         db.add(paths, batch_size=1)
-        assert len(db.index.segments) < MAX_SEGMENTS < len(paths)
+        assert len(db.inverted.segments) < MAX_SEGMENTS < len(paths)
         before = [(h.id, round(h.score, 5)) for h in db.query(paths[2], top=4, verify=False)]
         db.remove([5])
         assert 5 not in db.paths([5])

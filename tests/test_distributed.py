@@ -88,9 +88,9 @@ def test_dask_add_writes_the_local_database(ukb56d, tmp_path, scheduler):
     assert "added 12 images" in out.stdout
     with vt.Database.open(local) as a, vt.Database.open(dist) as b:
         for key in ("offsets", "ids", "counts"):
-            np.testing.assert_array_equal(np.concatenate([getattr(s, key) for s in a.index.segments]),
-                                          np.concatenate([getattr(s, key) for s in b.index.segments]))
-        np.testing.assert_array_equal(a.index.norm1, b.index.norm1)
+            np.testing.assert_array_equal(np.concatenate([getattr(s, key) for s in a.inverted.segments]),
+                                          np.concatenate([getattr(s, key) for s in b.inverted.segments]))
+        np.testing.assert_array_equal(a.inverted.norm1, b.inverted.norm1)
         assert [{k: v for k, v in r.items() if k != "added_at"} for r in a.rows()] == \
                [{k: v for k, v in r.items() if k != "added_at"} for r in b.rows()]
         for i in range(12):

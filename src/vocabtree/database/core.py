@@ -65,7 +65,7 @@ class DatabaseCore:
 
     def __len__(self) -> int:
         self._alive()
-        return self.index.n_images
+        return self.inverted.n_images
 
     def __repr__(self) -> str:
         if self._store is None:
@@ -164,17 +164,17 @@ class DatabaseCore:
             except ValueError as e:
                 raise FormatError(describe(st.files.path(name), str(e))) from None
         if gen["state"] is None:
-            self.index = InvertedFile(n_words, self.config.weighting, segments, idf=self._idf)
+            self.inverted = InvertedFile(n_words, self.config.weighting, segments, idf=self._idf)
             return
         a = st.files.read(gen["state"])
         try:
             # stored norms follow the database's own idf; with another one they are recomputed
             norms = (a["norm1"], a["norm2"]) if self._idf is None else None
-            self.index = InvertedFile(n_words, self.config.weighting, segments, a["n_features"],
+            self.inverted = InvertedFile(n_words, self.config.weighting, segments, a["n_features"],
                                       a["alive"], a["df"], norms=norms, idf=self._idf)
         except (KeyError, ValueError):
             raise FormatError(describe(st.files.path(gen["state"]), "damaged state file")) from None
-        if len(self.index.df) != n_words:
+        if len(self.inverted.df) != n_words:
             raise FormatError(describe(st.where, "index does not match its vocabulary"))
 
     def _bag(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,7 +186,7 @@ class DatabaseCore:
         """The images indexed and the document frequency of every index term (int64): what a
         collection of shards sums for its one idf."""
         self._alive()
-        return self.index.n_images, self.index.df.astype(np.int64)
+        return self.inverted.n_images, self.inverted.df.astype(np.int64)
 
     def set_idf(self, idf: np.ndarray | None) -> None:
         """Score with this idf (one weight per tree node) instead of the one this database's own
@@ -200,13 +200,13 @@ class DatabaseCore:
         """The current idf of every index term (tree node), float32: ``ln(N / N_t)`` over the N
         images indexed, N_t of which contain term t (or the fixed idf the database was made with)."""
         self._alive()
-        return self.index.idf.copy()
+        return self.inverted.idf.copy()
 
     def info(self) -> dict:
         """Counts, sizes and parameters, JSON-ready."""
         st = self._st
         vocab_file = st.vocabulary_path() if st.root is not None else None
-        cfg, inv = self.config, self.index
+        cfg, inv = self.config, self.inverted
         return {
             "path": str(st.where), "format_version": st.header["format_version"], "images": inv.n_images,
             "words": self.vocabulary.n_words, "score_levels": cfg.score_levels, "beam": cfg.beam,

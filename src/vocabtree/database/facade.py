@@ -140,5 +140,5 @@ class Database(VocabularyUpdate):
         the images that share no term with the query."""
         self._alive()
         query = updated(None, QueryConfig, {"score": score, "stop_words": stop_words})
-        return self.index.scores(*self._bag(words), query.score or self.config.score,
+        return self.inverted.scores(*self._bag(words), query.score or self.config.score,
                                  query.stop_words, max_id, unmatched)

@@ -150,7 +150,7 @@ class StoredFeatures(Catalogue):
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
         """Hamming embedding similarity of a query's signatures to images by id."""
-        sims = self._embedding().similarities(query, self.signatures(ids), self.index.g)
+        sims = self._embedding().similarities(query, self.signatures(ids), self.inverted.g)
         return {int(i): float(v) for i, v in zip(ids, sims, strict=True)}
 
     def _embedding(self) -> HammingEmbedding:

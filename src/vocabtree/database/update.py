@@ -142,7 +142,7 @@ class VocabularyUpdate(Writes):
         except BaseException:
             self._load_index()
             raise
-        self.vocabulary, self.index, self._segment_names = voc, inv, names
+        self.vocabulary, self.inverted, self._segment_names = voc, inv, names
         self._vocabulary_name = vocab_name
         self._forget_keypoints()
 
@@ -150,7 +150,7 @@ class VocabularyUpdate(Writes):
                      quantize: Callable | None = None) -> tuple[InvertedFile, list[str], Moved]:
         """Every stored feature quantised by ``voc``: the new index (same ids, dead slots stay
         dead), the names of its segment, and where each image's keypoint rows now are."""
-        st, inv = self._st, self.index
+        st, inv = self._st, self.inverted
         empty = (np.zeros(0, np.int32), np.zeros(0, np.uint16))
         bows = [empty] * inv.n_slots
         ex, beam, size = extractor(voc.feature.kind), self.config.beam, default(AddConfig, "batch_size")

@@ -149,7 +149,7 @@ class Writes(StoredFeatures):
     def _commit_batch(self, batch: list[tuple[str, Extracted]],
                       words: Sequence[np.ndarray] | None = None, replace: Sequence[int] = (),
                       metadata: Sequence[dict | None] = ()) -> list[int]:
-        st, inv, voc = self._st, self.index, self.vocabulary
+        st, inv, voc = self._st, self.inverted, self.vocabulary
         feats = [_features(e) for _, e in batch]
         if words is None:
             beam = self.config.beam
@@ -185,7 +185,7 @@ class Writes(StoredFeatures):
         ``force``: :meth:`InvertedFile.maybe_compact`), streamed through scratch files
         (:meth:`Store.scratch`), and write the merged one: its position and file name, or None
         when nothing was merged. The index then maps the written file."""
-        st, inv = self._st, self.index
+        st, inv = self._st, self.inverted
         with st.scratch() as allocate:
             k = inv.maybe_compact(force, allocate)
             if k is None:
@@ -206,7 +206,7 @@ class Writes(StoredFeatures):
         if not ids:
             return
         bows = [self._bag(self.keypoints(i)["words"]) for i in ids]
-        inv = self.index
+        inv = self.inverted
         try:
             inv.remove(np.array(ids), bows)
             merged = self._compacted(force=inv.n_slots > 2 * max(inv.n_images, 1))
