@@ -282,3 +282,37 @@ def scheduler():
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+#: The command in a new process (for what only a process shows: a closed pipe, another
+#: library's writes to the stderr file descriptor, signals).
+CLI = [sys.executable, "-m", "vocabtree.cli"]
+
+
+def images(image_dir) -> list[str]:
+    """The synthetic images' paths, sorted."""
+    return sorted(str(p) for p in image_dir.glob("*.jpg"))
+
+
+def debris(folder) -> list[str]:
+    """What an interrupted writer left in ``folder``: hidden or ``.part`` files."""
+    return [p.name for p in folder.iterdir() if p.name.startswith(".") or p.name.endswith(".part")]
+
+
+def one_line_error(out, status=2) -> str:
+    """The error line of a refused command (one line, the right status, no traceback)."""
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == status, out.stderr
+    assert len(lines) == 1 and lines[0].startswith("vocabtree: error: "), out.stderr
+    return lines[0]
+
+
+@pytest.fixture(scope="session")
+def graf_vocab(shared_data, tmp_path_factory):
+    """A small vocabulary of the graf sequence, and the sequence."""
+    from vocabtree import TreeConfig, Vocabulary
+
+    seq = shared_data / "graf"
+    path = tmp_path_factory.mktemp("graf") / "graf.vtv"
+    Vocabulary.train(sorted(str(p) for p in seq.glob("img*.ppm")), TreeConfig(depth=3)).save(path)
+    return path, seq

@@ -5,6 +5,11 @@ imports that only point down the layers."""
 from __future__ import annotations
 
 import ast
+import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -241,3 +246,48 @@ def test_every_layout_and_proxy_has_every_member_its_role_names():
         assert missing(cls, Shard) == [], cls
     for cls in (Database, ShardedDatabase):
         assert missing(cls, Index) == [], cls
+
+
+def test_every_figure_names_its_source_and_the_docs_agree():
+    """Every row of the README's table names the command that measured it, and the side-by-side
+    table's every figure is docs/benchmarks.json's (what benchmarks/run.py wrote): each system's
+    headline figure on each protocol, vocabtree's verified ones, its query and extraction times."""
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    table = readme.split("| what | figure | how |")[1].split("\n\n")[0].splitlines()[2:]
+    assert len(table) >= 10
+    for row in table:
+        cells = [c.strip() for c in row.strip("|").split(" | ")]
+        assert len(cells) == 3 and cells[2], f"no source for: {row}"
+    assert "~" not in "".join(table)
+    suite = {(r["protocol"], r.get("system")): r
+             for r in json.loads((root / "docs" / "benchmarks.json").read_text())}
+    doc = (root / "docs" / "benchmarks.md").read_text()
+    side = readme.split("| protocol | vocabtree `--no-verify` (verified) |")[1].split("\n\n")[0]
+    for protocol, key in (("ukb56+d", "ns_score"), ("corridor", "recall@1"), ("landmarks+d", "map")):
+        for system in ("vocabtree", "vocabtree, verified", "opencv-bow", "pycolmap"):
+            figure = f"{suite[(protocol, system)][key]:.3f}"
+            assert figure in side and figure in doc, (protocol, system, figure)
+    for system, figure in (("vocabtree", "9.8 ms"), ("vocabtree, verified", "45.4 ms"), ("opencv-bow", "76.7 ms")):
+        assert f"{suite[('ukb56+d', system)]['query_ms']:.1f} ms" == figure and figure in side, system
+    assert f"{suite[('ukb56+d', 'pycolmap')]['query_ms'] / 1000:.1f} s" in side
+    assert f"{suite[('ukb56+d', 'vocabtree')]['feat_ms']:.0f} ms" in readme
+
+
+@pytest.mark.slow  # two pytest runs
+def test_missing_data_fails_under_ci_and_is_counted_loudly_otherwise(tmp_path):
+    """The data fixture: skipped (and counted in the summary) locally, a failure in CI."""
+    test = "tests/test_cli.py::test_ukb56_protocol_ns_score"
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    # the inner runs are not xdist workers, and keep their temporary folders inside this test's
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("CI", "VOCABTREE_REQUIRE_DATA") and not k.startswith("PYTEST_XDIST")}
+    env["VOCABTREE_DATA"] = str(tmp_path / "nowhere")
+    inner = [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-n0", "-q", test]
+    local = subprocess.run([*inner, "--basetemp", str(tmp_path / "local")],
+                           cwd=root, env=env, capture_output=True, text=True, timeout=300)
+    assert local.returncode == 0 and "1 test skipped: the evaluation data is not at" in local.stdout
+    ci = subprocess.run([*inner, "--basetemp", str(tmp_path / "ci")],
+                        cwd=root, env={**env, "CI": "true"}, capture_output=True, text=True, timeout=300)
+    assert ci.returncode == 1 and "evaluation data not found" in ci.stdout, ci.stdout
+    shutil.rmtree(tmp_path, ignore_errors=True)

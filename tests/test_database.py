@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -15,10 +17,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import textured
+from conftest import CLI, debris, images, one_line_error, run, textured
 
+import vocabtree as vt
 from vocabtree import Busy, Database, Error, FormatError, ParameterError, Vocabulary
-from vocabtree.config import IndexConfig, QueryConfig
+from vocabtree.config import INT64_MAX, IndexConfig, QueryConfig
 from vocabtree.eval import corner_error
 from vocabtree.features import extract
 from vocabtree.verify.rerank import spatial_score
@@ -315,3 +318,182 @@ def test_a_catalogue_only_lacks_what_an_older_version_never_wrote():
     assert _older({}, sqlite3.OperationalError("no such table: metadata")) == {}
     with pytest.raises(sqlite3.OperationalError, match="locked"):
         _older({}, sqlite3.OperationalError("database is locked"))
+
+
+@pytest.mark.slow  # two add processes
+def test_concurrent_creation_one_creates_the_other_waits(vocab, image_dir, tmp_path):
+    db = tmp_path / "new.vtdb"
+    cmd = [*CLI, "add", str(db), *images(image_dir), "--vocab", str(vocab), "--wait", "120"]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    added = sorted(int(o.split("added ")[1].split()[0]) for o, _ in outs)
+    assert added == [0, 8]  # one indexed them, the other found them indexed
+    assert debris(tmp_path) == [] and len(vt.Database.open(db)) == 8
+
+
+def test_concurrent_creation_without_wait_is_a_second_writer(vocab, image_dir, tmp_path):
+    """Threads racing to create: one creates, the other is refused as a second writer (or, if it
+    came second, opens the finished database); no debris in any outcome."""
+    db = tmp_path / "race.vtdb"
+    barrier = threading.Barrier(2)
+    outcomes = []
+
+    def create():
+        barrier.wait()
+        try:
+            outcomes.append(vt.Database.open_or_create(db, vocab))
+        except vt.Busy as e:
+            outcomes.append(e)
+
+    threads = [threading.Thread(target=create) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    opened = [o for o in outcomes if isinstance(o, vt.Database)]
+    assert len(opened) >= 1 and all(isinstance(o, vt.Database | vt.Busy) for o in outcomes)
+    assert all("another process is writing" in str(o) for o in outcomes if isinstance(o, vt.Busy))
+    for o in opened:
+        o.close()
+    assert debris(tmp_path) == []
+    with vt.Database.open(db, writable=True), pytest.raises(vt.Busy, match=r"waited 0.2 s"):
+        vt.Database.open(db, writable=True, wait=0.2)
+
+
+def test_settings_fixed_at_creation_are_refused(vocab, image_dir, tmp_path):
+    imgs = images(image_dir)
+    run("add", tmp_path / "db", imgs[0], "--vocab", vocab)
+    other = tmp_path / "other.vtv"
+    vt.Vocabulary.train(imgs, vt.TreeConfig(branching=4, depth=2)).save(other)
+    for option, value, have in (("--score", "l2", "l1"), ("--weighting", "tf", "tf-idf"),
+                                ("--score-levels", "2", "4"), ("--beam", "1", "3")):
+        out = run("add", tmp_path / "db", imgs[1], option, value, ok=False)
+        assert out.returncode == 2 and out.stderr.count("\n") == 1, out.stderr
+        expected = f"{option} {value} differs from the database's {have}, which is fixed at creation"
+        assert expected in out.stderr
+    out = run("add", tmp_path / "db", imgs[1], "--vocab", other, ok=False)
+    assert out.returncode == 2 and "is not this database's vocabulary" in out.stderr
+    same = run("add", tmp_path / "db", imgs[1], "--vocab", vocab, "--score", "l1", "--beam", "3")
+    assert same.stderr == "" and "added 1 image " in same.stdout
+    assert len(vt.Database.open(tmp_path / "db")) == 2  # the refused adds added nothing
+
+
+def test_a_changed_file_replaces_its_entry(vocab, image_dir, tmp_path):
+    photo = tmp_path / "photo.jpg"
+    shutil.copy(images(image_dir)[0], photo)
+    run("add", tmp_path / "db", photo, images(image_dir)[2], "--vocab", vocab)
+    shutil.copy(images(image_dir)[4], photo)  # same path, new content
+    out = run("add", tmp_path / "db", photo)
+    assert "1 updated" in out.stdout and "id 0 replaced by 2" in out.stdout
+    rows = [json.loads(line) for line in run("list", tmp_path / "db", "--json").stdout.splitlines()]
+    assert [(r["id"], r["path"]) for r in rows] == [(1, images(image_dir)[2]), (2, str(photo))]
+    hits = json.loads(run("query", tmp_path / "db", photo, "--json").stdout)["results"]
+    assert [h["path"] for h in hits].count(str(photo)) == 1 and hits[0]["id"] == 2
+
+
+def test_short_reprs_closed_database_and_rounded_scores(vocab, image_dir, tmp_path):
+    imgs = images(image_dir)
+    db = vt.Database.create(tmp_path / "db", vocab)
+    db.add(imgs)
+    words = db.vocabulary.n_words
+    assert repr(db) == f"Database({str(tmp_path / 'db')!r}, images=8, words={words}, feature='sift')"
+    hits = db.query(imgs[1], top=2, verify=True, verify_top=2)
+    assert all(len(repr(h)) < 200 for h in hits) and "Verification(verified" in repr(hits[0])
+    assert repr(vt.extract(imgs[0])).startswith("Features(")
+    db.close()
+    with pytest.raises(vt.Error, match="closed"):
+        db.query(imgs[0])
+    with pytest.raises(vt.Error, match="closed"):
+        len(db)
+    for h in json.loads(run("query", tmp_path / "db", imgs[1], "--json").stdout)["results"]:
+        assert len(repr(abs(h["score"])).replace("0.", "").replace(".", "").lstrip("0")) <= 6
+
+
+def test_list_and_remove_by_path(vocab, image_dir, tmp_path):
+    imgs = images(image_dir)
+    run("add", tmp_path / "db", *imgs[:3], "--vocab", vocab)
+    text = run("list", tmp_path / "db").stdout.splitlines()
+    assert text[0].split() == ["id", "features", "added", "path"]  # a header row, then the images
+    assert len(text) == 4 and text[2].split()[0] == "1" and text[2].endswith(imgs[1])
+    rows = [json.loads(line) for line in run("list", tmp_path / "db", "--json").stdout.splitlines()]
+    assert [r["path"] for r in rows] == imgs[:3] and {"id", "n_features", "added_at"} <= set(rows[0])
+    out = run("remove", tmp_path / "db", "--path", imgs[1])
+    assert "removed 1 image; 2 left" in out.stdout
+    out = run("remove", tmp_path / "db", "photo.jpg", ok=False)
+    assert out.returncode == 2
+    assert "photo.jpg: not an image id; to remove by path: --path photo.jpg" in out.stderr
+    out = run("remove", tmp_path / "db", "--path", imgs[1], ok=False)
+    assert out.returncode == 1 and "no image with path" in out.stderr
+
+
+def test_score_levels_beyond_the_tree_depth_are_refused(vocab, image_dir, tmp_path):
+    out = run("add", tmp_path / "db", images(image_dir)[0], "--vocab", vocab, "--score-levels", "10",
+              ok=False)
+    assert "score_levels 10 is more than the vocabulary tree's depth 3" in one_line_error(out)
+    assert not (tmp_path / "db").exists()
+
+
+def test_python_api_takes_keywords_and_refuses_wrong_types(vocab, image_dir, tmp_path):
+    path = images(image_dir)[0]
+    orb = vt.extract(path, feature="orb", max_features=300)
+    assert orb.descriptors.dtype == np.uint8 and orb.descriptors.shape[1] == 32 and len(orb) <= 300
+    with vt.Database.create(tmp_path / "db", vocab) as db:
+        assert len(db.add(path).ids) == 1  # one path, not its characters
+        assert len(db) == 1
+        with pytest.raises(vt.ParameterError, match=r"top must be an integer \(got '3'\)"):
+            db.query(path, top="3")
+        with pytest.raises(vt.ParameterError, match="images must be a path"):
+            db.add(42)
+        # hand-quantised words are the stored ones (the same beam)
+        feats = vt.extract(path, db.vocabulary.feature)
+        assert np.array_equal(db.vocabulary.quantize(feats.descriptors), db.keypoints(0)["words"])
+    detector = vt.LoopDetector(vt.Vocabulary.load(vocab))
+    assert repr(detector).startswith("LoopDetector(0 frames, sift, default, sequence 20")
+
+
+def test_ids_beyond_int64_are_not_found_not_a_crash(vocab, image_dir, tmp_path):
+    run("add", tmp_path / "db", *images(image_dir)[:2], "--vocab", vocab)
+    out = run("remove", tmp_path / "db", "99999999999999999999999", ok=False)
+    assert "no image with id 99999999999999999999999" in one_line_error(out, 1)
+    out = run("remove", tmp_path / "db", "²", ok=False)  # a digit to str.isdigit, not to int()
+    assert "not an image id" in one_line_error(out, 2)
+    rows = run("list", tmp_path / "db", "--offset", str(INT64_MAX), "--json").stdout
+    assert rows == ""
+    with vt.Database.open(tmp_path / "db") as db:
+        with pytest.raises(vt.NotFound):
+            db.entry(2**64)
+        assert db.paths([2**63, -(2**70)]) == {}
+
+
+def test_an_add_that_indexes_nothing_leaves_no_new_database(vocab, image_dir, tmp_path):
+    bad = tmp_path / "bad.jpg"
+    bad.write_bytes(b"\xff\xd8 not really")
+    for extra in ([], ["--shards", "2"]):
+        db = tmp_path / f"db{len(extra)}"
+        out = run("add", db, bad, "--vocab", vocab, *extra, ok=False)
+        assert out.returncode == 1 and "not created, since nothing was indexed" in out.stdout
+        assert not db.exists() and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    run("add", tmp_path / "kept", images(image_dir)[0], "--vocab", vocab)
+    out = run("add", tmp_path / "kept", bad, ok=False)  # an existing database stays, even unchanged
+    assert out.returncode == 1 and (tmp_path / "kept").is_dir()
+
+
+def test_info_counts_the_shared_vocabulary_of_shards_once(vocab, image_dir, tmp_path):
+    run("add", tmp_path / "db", *images(image_dir)[:4], "--vocab", vocab, "--shards", "3")
+    info = json.loads(run("info", tmp_path / "db").stdout)
+    files = [p for p in (tmp_path / "db").rglob("*") if p.is_file()]
+    unique = {(p.stat().st_dev, p.stat().st_ino): p.stat().st_size for p in files}
+    assert info["bytes_on_disk"] == sum(unique.values())
+    assert info["bytes_on_disk"] < sum(p.stat().st_size for p in files)  # hard links counted once
+
+
+def test_empty_databases_say_so(vocab, image_dir, tmp_path):
+    with vt.Database.create(tmp_path / "db", vocab):
+        pass
+    out = run("list", tmp_path / "db", ok=False)
+    assert out.returncode == 1 and "the database holds no images" in out.stderr
+    out = run("export-vocab", vocab, "-o", tmp_path / "v.txt", "--database", tmp_path / "db", ok=False)
+    assert "holds no images, so every word weight (idf) would be 0" in one_line_error(out, 1)
+    assert not (tmp_path / "v.txt").exists()

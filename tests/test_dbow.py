@@ -9,9 +9,10 @@ import struct
 
 import numpy as np
 import pytest
-from conftest import run
+from conftest import one_line_error, run
 from reference import dbow_bow, dbow_word
 
+import vocabtree as vt
 from vocabtree import Vocabulary
 from vocabtree.errors import FormatError
 from vocabtree.vocab import dbow, dbow_files, quicklz
@@ -255,3 +256,23 @@ def test_quicklz_round_trips_and_refuses_damage():
     with pytest.raises(FormatError):
         quicklz.decompress(bytes(chunk[:len(chunk) // 2]))
     assert dbow.feature_kind(np.zeros((1, 61), np.uint8)) == "akaze"
+
+
+def test_import_refuses_a_feature_whose_descriptors_differ_and_reads_gzip_text(tmp_path):
+    from test_dbow import dbow_tree, write_orbslam
+
+    nodes = dbow_tree(4, 2, 32, True, np.random.default_rng(0))
+    write_orbslam(nodes, tmp_path / "ORBvoc.txt")
+    for kind in ("brisk", "akaze"):
+        out = run("import-vocab", tmp_path / "ORBvoc.txt", "-o", tmp_path / "v.vtv", "--feature", kind,
+                  ok=False)
+        assert "this vocabulary's are 32" in one_line_error(out, 1)
+    assert not (tmp_path / "v.vtv").exists()
+    (tmp_path / "ORBvoc.txt.gz").write_bytes(gzip.compress((tmp_path / "ORBvoc.txt").read_bytes()))
+    run("import-vocab", tmp_path / "ORBvoc.txt.gz", "-o", tmp_path / "gz.vtv")
+    run("import-vocab", tmp_path / "ORBvoc.txt", "-o", tmp_path / "plain.vtv")
+    assert vt.Vocabulary.load(tmp_path / "gz.vtv").digest == vt.Vocabulary.load(tmp_path / "plain.vtv").digest
+    (tmp_path / "cut.txt.gz").write_bytes((tmp_path / "ORBvoc.txt.gz").read_bytes()[:200])
+    out = run("import-vocab", tmp_path / "cut.txt.gz", "-o", tmp_path / "c.vtv", ok=False)
+    line = one_line_error(out, 1)
+    assert "cut.txt.gz" in line and "\\x" not in line and len(line) < 300

@@ -1,4 +1,4 @@
-"""Sharded databases and Dask (issue 12): a sharded query is the one-database query; a distributed
+"""Sharded databases and Dask: a sharded query is the one-database query; a distributed
 add is the local add; queries through actors; a real ``dask scheduler`` with two workers."""
 
 from __future__ import annotations

@@ -7,6 +7,7 @@ import json
 import pytest
 from conftest import run
 
+import vocabtree as vt
 from vocabtree import FormatError, Vocabulary
 from vocabtree import eval as ev
 from vocabtree.config import QueryConfig, TreeConfig
@@ -160,3 +161,14 @@ def test_evaluate_ukbench_reproduces_train_add_query(ukb56d, tmp_path):
     assert out["settings"]["depth"] == 4  # the vocabulary was reused, not trained again:
     reused = Vocabulary.load(tmp_path / "work" / "vocabulary.vtv")
     assert reused.digest == Vocabulary.load(ukb56d["vocab"]).digest
+
+
+def test_evaluate_extracts_as_its_feature_options_say(graf_vocab, tmp_path):
+    _, seq = graf_vocab
+    out = json.loads(run("evaluate", "homography", seq, "--first-octave", "0", "--depth", "2", "--json",
+                         "--workdir", tmp_path / "evaluation").stdout)
+    assert out["settings"]["first_octave"] == 0
+    assert vt.Vocabulary.load(tmp_path / "evaluation" / "vocabulary.vtv").feature.first_octave == 0
+    bad = run("evaluate", "homography", seq, "--feature", "orb", "--first-octave", "0", ok=False)
+    assert bad.returncode != 0 and len(bad.stderr.strip().splitlines()) == 1
+    assert "first_octave applies to SIFT kinds only" in bad.stderr

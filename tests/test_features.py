@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -9,6 +11,7 @@ import numpy as np
 import pytest
 from conftest import png_header_only, textured
 
+import vocabtree as vt
 from vocabtree import FeatureConfig, ImageError, extract
 from vocabtree.features import decode, extract_gray, extract_many, extractor, list_images
 
@@ -212,3 +215,59 @@ def test_a_folder_of_frames_is_listed_with_the_numbers_in_names_by_value(tmp_pat
         (tmp_path / name).write_bytes(b"")
     names = [Path(p).name for p in list_images([tmp_path])]
     assert names == ["180.png", "1800.png", "10430.png", "a06.png", "a007.png", "frame_9.png", "frame_10.png"]
+
+
+def test_a_feature_cache_returns_exactly_what_extraction_returns(image_dir, tmp_path, monkeypatch):
+    """The suite's time goes to SIFT; its session-wide feature cache must change no result."""
+    from vocabtree.features import cache
+
+    gray = vt.features.decode((image_dir / "scene1_a.jpg").read_bytes())
+    cfg = vt.FeatureConfig(max_features=300)
+    monkeypatch.setattr(cache, "_directory", None)  # restored after the test: the session's cache
+    fresh = vt.features.extract_gray(gray, cfg)
+    vt.runtime.configure(feature_cache=tmp_path / "c")
+    first, second = vt.features.extract_gray(gray, cfg), vt.features.extract_gray(gray, cfg)
+    files = list((tmp_path / "c").rglob("*.npz"))
+    assert len(files) == 1
+    for f in (first, second):
+        for k in ("xy", "size", "angle", "descriptors"):
+            np.testing.assert_array_equal(getattr(f, k), getattr(fresh, k))
+            assert getattr(f, k).dtype == getattr(fresh, k).dtype
+        assert (f.width, f.height, f.threshold) == (fresh.width, fresh.height, fresh.threshold)
+    # other settings, another ladder start or other pixels are other entries
+    keys = {cache.cache_key(gray, cfg, None), cache.cache_key(gray, vt.FeatureConfig(), None),
+            cache.cache_key(gray, cfg, 0.01), cache.cache_key(gray[:, ::-1].copy(), cfg, None)}
+    assert len(keys) == 4
+    files[0].write_bytes(b"damaged")  # a damaged entry is a miss, and is written anew
+    again = vt.features.extract_gray(gray, cfg)
+    np.testing.assert_array_equal(again.descriptors, fresh.descriptors)
+    assert files[0].stat().st_size > 1000
+
+
+def _chunk(kind: bytes, data: bytes, crc: int | None = None) -> bytes:
+    crc = zlib.crc32(kind + data) if crc is None else crc
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
+
+
+def test_a_damaged_ancillary_png_chunk_is_dropped_as_libpng_does():
+    img = textured(4)
+    png = cv2.imencode(".png", img)[1].tobytes()
+    want = decode(png)
+    for kind, data in ((b"iCCP", b"icc\x00\x00" + zlib.compress(b"\x01" * 64)), (b"tEXt", b"a\x00b")):
+        broken = png[:33] + _chunk(kind, data, crc=0xDEADBEEF) + png[33:]
+        assert np.array_equal(decode(broken, "profile.png"), want)
+    idat = png.index(b"IDAT") - 4  # a damaged critical chunk is still refused
+    (length,) = struct.unpack(">I", png[idat: idat + 4])
+    end = idat + 12 + length
+    bad = png[:end - 4] + b"\x00\x00\x00\x00" + png[end:]
+    with pytest.raises(vt.ImageError, match="profile.png"):
+        decode(bad, "profile.png")
+
+
+def test_demo_photos_are_read_without_libpng_chatter(tmp_path, capfd):
+    from vocabtree.demo import make_views
+
+    db_paths, queries = make_views(tmp_path, 0)
+    assert len(queries) == 2 * len(db_paths)
+    assert cv2.imread(db_paths[0]).ndim == 3  # colour kept
+    assert "libpng" not in capfd.readouterr().err

@@ -8,8 +8,8 @@ from itertools import islice
 import cv2
 import numpy as np
 import pytest
+from conftest import ROUTE_FRAMES, run
 from conftest import ROUTE_FRAMES as N
-from conftest import run
 
 from vocabtree import Vocabulary
 from vocabtree.config import FeatureConfig, LoopConfig, TreeConfig
@@ -225,3 +225,19 @@ def test_corridor_sequence_precision_and_recall(shared_data, tmp_path, method, l
     # the wrong candidates it turned down jumped from the place just found into the revisit itself
     jumps = [r for r in rows if r.get("reason", "").startswith("does not continue the loop of frame")]
     assert jumps and all(r["frame"] >= n for r in jumps)
+
+
+def test_loop_frames_are_positions_in_the_input(route, tmp_path):
+    paths = sorted(str(p) for p in route.glob("*.jpg"))
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"\xff\xd8 not a jpeg")
+    listing = [paths[0], str(broken), *paths[1:]]
+    (tmp_path / "seq.txt").write_text("\n".join(listing) + "\n")
+    out = run("loops", f"@{tmp_path / 'seq.txt'}", "--feature", "orb", "--exclude-recent", "40",
+              "--sequence", "10", "--train-frames", str(ROUTE_FRAMES), "--json")
+    rows = [json.loads(line) for line in out.stdout.splitlines()]
+    loops, summary = rows[:-1], rows[-1]["summary"]
+    assert summary["skipped"] == 1 and summary["frames"] == 2 * ROUTE_FRAMES + 1  # every position read
+    assert "vocabtree: warning: frame 1 skipped:" in out.stderr
+    assert loops and all(listing[r["frame"]] == r["path"] and listing[r["match"]] == r["match_path"]
+                         for r in loops)

@@ -1,4 +1,4 @@
-"""``vocabtree pairs`` (issue 13): every image's top-K other images as a pair list for hloc and
+"""``vocabtree pairs``: every image's top-K other images as a pair list for hloc and
 COLMAP: no self pair, no duplicate line, K lines an image with --directed, each pair once without."""
 
 from __future__ import annotations

@@ -124,3 +124,28 @@ def test_the_same_image_scores_1_under_every_score(score, vocab, image_dir, tmp_
         first, second = json.loads(out.stdout)["results"]
         assert first["path"] == str(image) and first["score"] == pytest.approx(1.0, abs=1e-5), (extra, first)
         assert second["score"] < first["score"]
+
+
+def test_identical_bags_score_exactly_one_whatever_the_voting_order():
+    """The cause of the flaky test: l2 turns the voted dot product q.d (float32, good to about one
+    unit in the last place, 1.2e-7) into 1 - sqrt(1 - q.d), so an image's score against itself was
+    0.99965 or 1.0 depending on the order its postings were summed in (one segment, or one per
+    image). Distances below float32's resolution are now zero: 1.0 in every order, every run."""
+    from vocabtree.index import InvertedFile, idf
+
+    rng = np.random.default_rng(1)
+    bows = [(w := np.unique(rng.integers(0, 200, 60)).astype(np.int32), rng.integers(1, 4, len(w)))
+            for _ in range(30)]
+    dynamic = InvertedFile(200)
+    dynamic.add(bows)
+    dynamic.refresh()
+    fixed = InvertedFile(200, idf=idf(dynamic.df, 30))
+    for b in bows:  # one segment per image: another summation order
+        fixed.add([b])
+        fixed.refresh()
+    for score in ("l1", "l2", "chi2", "bhattacharyya"):
+        for i in range(30):
+            a, d = fixed.scores(*bows[i], score=score), dynamic.scores(*bows[i], score=score)
+            assert a[i] == pytest.approx(1.0, abs=1e-5) and d[i] == pytest.approx(1.0, abs=1e-5), score
+            np.testing.assert_allclose(a, d, rtol=1e-5, atol=1e-6)
+            np.testing.assert_array_equal(dynamic.scores(*bows[i], score=score), d)  # run to run

@@ -1,4 +1,4 @@
-"""``vocabtree serve`` (issue 11): the API through FastAPI's TestClient, the real server on uvicorn
+"""``vocabtree serve``: the API through FastAPI's TestClient, the real server on uvicorn
 as a subprocess, and the page in headless Chromium."""
 
 from __future__ import annotations

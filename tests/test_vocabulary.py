@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+from conftest import run
 
+import vocabtree as vt
 from vocabtree import Error, FormatError, ParameterError, Vocabulary
 from vocabtree.config import TreeConfig, default
 from vocabtree.vocab.train import Reservoir
@@ -180,3 +184,18 @@ def test_compact_centres_descend_as_their_reference(centres, tmp_path):
     assert exact < (tmp_path / "e.vtv").stat().st_size
     with pytest.raises(ParameterError, match="need SIFT"):
         Vocabulary.train([x], TreeConfig(depth=2, centres="uint8"), feature="rootsift")
+
+
+def test_compact_centres_shrink_the_vocabulary_and_every_database(image_dir, tmp_path):
+    sizes = {}
+    for centres in ("exact", "float16", "uint8"):
+        voc = tmp_path / f"{centres}.vtv"
+        run("train", image_dir, "-o", voc, "--max-features", "300", "--centres", centres)
+        info = json.loads(run("info", voc).stdout)
+        assert info["centres"] == {"exact": "float32"}.get(centres, centres)
+        with vt.Database.create(tmp_path / f"{centres}.vtdb", voc) as db:
+            sizes[centres] = db.info()["bytes_on_disk"]
+    assert sizes["float16"] < 0.55 * sizes["exact"] and sizes["uint8"] < 0.3 * sizes["exact"]
+    out = run("train", image_dir, "-o", tmp_path / "x.vtv", "--feature", "orb", "--centres", "uint8",
+              ok=False)
+    assert out.returncode == 2 and "centres 'uint8' need float descriptors (got orb)" in out.stderr
