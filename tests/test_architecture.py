@@ -268,7 +268,8 @@ def test_every_figure_names_its_source_and_the_docs_agree():
         for system in ("vocabtree", "vocabtree, verified", "opencv-bow", "pycolmap"):
             figure = f"{suite[(protocol, system)][key]:.3f}"
             assert figure in side and figure in doc, (protocol, system, figure)
-    for system, figure in (("vocabtree", "9.8 ms"), ("vocabtree, verified", "45.4 ms"), ("opencv-bow", "76.7 ms")):
+    times = (("vocabtree", "9.8 ms"), ("vocabtree, verified", "45.4 ms"), ("opencv-bow", "76.7 ms"))
+    for system, figure in times:
         assert f"{suite[('ukb56+d', system)]['query_ms']:.1f} ms" == figure and figure in side, system
     assert f"{suite[('ukb56+d', 'pycolmap')]['query_ms'] / 1000:.1f} s" in side
     assert f"{suite[('ukb56+d', 'vocabtree')]['feat_ms']:.0f} ms" in readme
