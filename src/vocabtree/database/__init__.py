@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from ..search import SCORE_DIGITS, Hit, reranked
 from .facade import Database
-from .protocols import Index, Shard
+from .protocols import CatalogueReads, FeatureReads, Index, Scoring, Shard, Writing
 from .stored import KEYPOINT_BYTES, KEYPOINT_CACHE, VocabularyMoved
 from .writes import AddReport, BatchItem, new_content, settle
 
-__all__ = ["KEYPOINT_BYTES", "KEYPOINT_CACHE", "SCORE_DIGITS", "AddReport", "BatchItem", "Database", "Hit",
-           "Index", "Shard", "VocabularyMoved", "new_content", "reranked", "settle"]
+__all__ = ["AddReport", "BatchItem", "CatalogueReads", "Database", "FeatureReads", "Hit", "Index",
+           "KEYPOINT_BYTES", "KEYPOINT_CACHE", "SCORE_DIGITS", "Scoring", "Shard", "VocabularyMoved",
+           "Writing", "new_content", "reranked", "settle"]

@@ -1,6 +1,9 @@
-"""The two interfaces of the house, in the shape of faiss's ``Index`` and ``IndexShards``:
+"""The interfaces of the house, in the shape of faiss's ``Index`` and ``IndexShards``:
 
-- :class:`Shard` — what one shard does. :class:`~vocabtree.Database` implements it, and so does
+- the roles, each a protocol a client can name: :class:`CatalogueReads`, :class:`Scoring`,
+  :class:`FeatureReads` (with :class:`~vocabtree.search.Searchable`: what the search pipeline
+  asks) and :class:`Writing`;
+- :class:`Shard` — what one shard does, every role. :class:`~vocabtree.Database` implements it, and so does
   the proxy over a Dask actor (:class:`vocabtree.distributed.ActorShard`);
   :class:`~vocabtree.sharding.ShardedDatabase` holds shards and is the only place that maps their
   ids to global ones and merges their answers.
@@ -25,30 +28,10 @@ from ..vocab import Vocabulary
 from .writes import AddReport, BatchItem
 
 
-class Shard(Searchable, Protocol):
-    """One shard: its own ids, counts and document frequencies, scoring with an idf it is given,
-    verification inputs, catalogue rows, and writes through a writer."""
-
-    vocabulary: Vocabulary
-    config: IndexConfig
+class CatalogueReads(Protocol):
+    """The catalogue's role: rows, paths and hashes by id, where an image's file is."""
 
     def __len__(self) -> int: ...
-
-    @property
-    def vocabulary_digest(self) -> str: ...
-
-    def frequencies(self) -> tuple[int, np.ndarray]:
-        """Images indexed, and the document frequency of every index term."""
-        ...
-
-    def set_idf(self, idf: np.ndarray | None) -> None:
-        """Score with this idf (the collection's) from now on."""
-        ...
-
-    def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
-               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray: ...
-
-    def keypoints(self, image_id: int) -> dict[str, np.ndarray]: ...
 
     def paths(self, ids: Sequence[int]) -> dict[int, str]: ...
 
@@ -64,10 +47,40 @@ class Shard(Searchable, Protocol):
 
     def count_below(self, image_id: int) -> int: ...
 
-    def info(self) -> dict: ...
 
-    def writer(self, wait: float | None = None) -> Shard:
-        """A writable twin holding the shard's writer lock until closed."""
+class Scoring(Protocol):
+    """The inverted file's role: document frequencies, the idf scored with, every image's score."""
+
+    vocabulary: Vocabulary
+    config: IndexConfig
+
+    @property
+    def vocabulary_digest(self) -> str: ...
+
+    def frequencies(self) -> tuple[int, np.ndarray]:
+        """Images indexed, and the document frequency of every index term."""
+        ...
+
+    def set_idf(self, idf: np.ndarray | None) -> None:
+        """Score with this idf (the collection's) from now on."""
+        ...
+
+    def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
+               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray: ...
+
+
+class FeatureReads(Protocol):
+    """The stored features' role (beside :class:`Searchable`'s words, signatures and
+    verification): an image's keypoints and what was stored with them."""
+
+    def keypoints(self, image_id: int) -> dict[str, np.ndarray]: ...
+
+
+class Writing(Protocol):
+    """The writer's role: a writable twin, batches committed, images removed."""
+
+    def writer(self, wait: float | None = None) -> Writing:
+        """A writable twin holding the writer lock until closed."""
         ...
 
     def index_batch(self, batch: list[BatchItem]
@@ -82,6 +95,19 @@ class Shard(Searchable, Protocol):
     def add_whole(self, *, image_root: str | os.PathLike | None = None,
                   show_progress: bool | None = None) -> int:
         """Give every image its whole-image descriptor (a database made without them)."""
+        ...
+
+
+class Shard(Searchable, CatalogueReads, Scoring, FeatureReads, Writing, Protocol):
+    """One shard, every role: its own ids, counts and document frequencies, scoring with an idf
+    it is given, stored features and verification, catalogue rows, and writes through a writer.
+    A client names the role it needs (the sequence matcher :class:`Searchable` and
+    :class:`CatalogueReads`), a layout implements them all."""
+
+    def info(self) -> dict: ...
+
+    def writer(self, wait: float | None = None) -> Shard:
+        """A writable twin holding the shard's writer lock until closed."""
         ...
 
     def refresh(self) -> bool: ...
