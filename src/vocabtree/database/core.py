@@ -17,6 +17,7 @@ from ..index import InvertedFile, Segment
 from ..storage import Store
 from ..storage.store import disk_usage, now
 from ..vocab import Vocabulary
+from .caches import FeatureCaches
 
 
 class DatabaseCore:
@@ -31,6 +32,7 @@ class DatabaseCore:
         self.config = from_dict(IndexConfig, {"score_levels": 1, "beam": 1, "keypoints": "full", **st.header,
                                               **({"whole": True} if st.generation.get("whole") else {})})
         self._idf = idf
+        self._caches = FeatureCaches()
         self._pool: ThreadPoolExecutor | None = None
         self._vocabulary_name = st.generation.get("vocabulary")
         self._segment_names: list[str] = []
@@ -98,7 +100,7 @@ class DatabaseCore:
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
-        self._forget_keypoints()
+        self._caches.forget()
 
     def destroy(self) -> None:
         """Delete this database from disk and close it (a writer only; an in-memory one is
@@ -106,9 +108,6 @@ class DatabaseCore:
         if self._st.root is not None:
             self._st.destroy()
         self.close()
-
-    def _forget_keypoints(self) -> None:
-        """Drop what is cached of the stored features (:mod:`.stored` keeps a cache)."""
 
     def _executor(self) -> ThreadPoolExecutor:
         if self._pool is None:
@@ -136,7 +135,7 @@ class DatabaseCore:
         if generation.get("vocabulary") != self._vocabulary_name:
             self.vocabulary = current_vocabulary(st)
             self._vocabulary_name = st.generation.get("vocabulary")
-            self._forget_keypoints()
+            self._caches.forget()
 
     def _load_index(self) -> None:
         """Map the current generation's arrays; a reader racing a writer's commit retries."""

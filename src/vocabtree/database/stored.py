@@ -3,8 +3,6 @@ and what verification and the Hamming embedding read from them (docs/formats.md)
 
 from __future__ import annotations
 
-import threading
-from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 
 import numpy as np
@@ -13,13 +11,12 @@ from ..config import VerifyConfig
 from ..errors import Error, FormatError, ParameterError, describe
 from ..features import Features, extractor, work_scale
 from ..features.whole import WholeImage
-from ..storage import ImageRow, Store
+from ..storage import ImageRow
 from ..verify import Side, Verification, verify_pair
 from ..vocab import Vocabulary
 from ..vocab.codes import packed
 from ..vocab.embedding import HammingEmbedding, Signatures
 from .catalogue import Catalogue
-from .wholes import WholeVectors
 
 #: Bytes stored per feature besides its descriptor, for geometric verification: x, y (float32),
 #: size and angle (float16), word id (int32). The descriptor adds its own size as uint8 (SIFT and
@@ -47,23 +44,6 @@ class VocabularyMoved(Exception):
 class StoredFeatures(Catalogue):
     """Keypoints, word ids, descriptors and signatures of the indexed images, and verification."""
 
-    def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
-        self._keypoint_files: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
-        self._wholes = WholeVectors()
-        self._by_file: tuple[int, dict[str, list[int]]] | None = None  # by generation
-        self._sides: OrderedDict[tuple[str, int, int, int], Side] = OrderedDict()
-        self._last_query: tuple[Features, np.ndarray, int, Side] | None = None
-        self._keypoint_lock = threading.Lock()  # readers share the caches across threads
-        super().__init__(st, vocabulary, idf)
-
-    def _forget_keypoints(self) -> None:
-        """Drop the mapped keypoint files (their word ids belong to a vocabulary left behind)."""
-        with self._keypoint_lock:
-            self._keypoint_files.clear()
-            self._wholes.forget()
-            self._sides.clear()
-            self._last_query = None
-
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         """Stored ``xy`` (float32, original pixels), ``size``, ``angle``, ``words`` and ``desc``
         (uint8) of an image's features (``desc`` is missing in databases of format version 1, and
@@ -85,8 +65,8 @@ class StoredFeatures(Catalogue):
 
     def _keypoint_file(self, name: str) -> dict[str, np.ndarray]:
         """The arrays of one keypoint file, mapped (the last ``KEYPOINT_CACHE`` kept)."""
-        cache = self._keypoint_files
-        with self._keypoint_lock:
+        cache = self._caches.files
+        with self._caches.lock:
             arrays = cache.get(name)
             if arrays is None:
                 self._check_vocabulary()  # the file's words may be those of a newer vocabulary
@@ -116,18 +96,18 @@ class StoredFeatures(Catalogue):
             raise ParameterError(f"{self.path}: made without whole-image descriptors "
                                  "(create it with whole=True: vocabtree add --whole)")
         files = ((name, self._keypoint_file(name), live) for name, live in self._live_by_file().items())
-        return self._wholes.cosines(self.vocabulary.whole, query, files)
+        return self._caches.wholes.cosines(self.vocabulary.whole, query, files)
 
     def _live_by_file(self) -> dict[str, list[int]]:
         """The live image ids of each keypoint file, read from the catalogue once a generation
         (not once a query)."""
         number = self._st.generation["number"]
-        kept = self._by_file
+        kept = self._caches.by_file
         if kept is None or kept[0] != number:
             by_file: dict[str, list[int]] = {}
             for r in self._st.catalog.rows():
                 by_file.setdefault(r.keypoints, []).append(r.id)
-            kept = self._by_file = (number, by_file)
+            kept = self._caches.by_file = (number, by_file)
         return kept[1]
 
     def _check_vocabulary(self) -> None:
@@ -173,14 +153,14 @@ class StoredFeatures(Catalogue):
         out = []
         for row in self._rows(ids):
             key = (row.keypoints, row.kp_offset, row.n_features, self._levels(cfg))
-            with self._keypoint_lock:
-                side = self._sides.pop(key, None)
+            with self._caches.lock:
+                side = self._caches.sides.pop(key, None)
             if side is None:
                 side = self._side(row, cfg)
-            with self._keypoint_lock:
-                self._sides[key] = side  # the most recently used last
-                while len(self._sides) > SIDE_CACHE:
-                    self._sides.popitem(last=False)
+            with self._caches.lock:
+                self._caches.sides[key] = side  # the most recently used last
+                while len(self._caches.sides) > SIDE_CACHE:
+                    self._caches.sides.popitem(last=False)
             out.append(side)
         return out
 
@@ -223,7 +203,7 @@ class StoredFeatures(Catalogue):
         lifts are verified with the same features and words, which are not rotated and sorted
         again."""
         levels = self._levels(cfg)
-        last = self._last_query
+        last = self._caches.last_query
         if last is not None and last[0] is features and last[1] is words and last[2] == levels:
             return last[3]
         voc = self.vocabulary
@@ -238,7 +218,7 @@ class StoredFeatures(Catalogue):
         else:
             q = Side(features.xy, extractor(voc.feature.kind).storable(d),
                      voc.nodes_at(words, cfg.match_levels), scale, features.size, features.angle)
-        self._last_query = (features, words, levels, q)  # one assignment: safe across threads
+        self._caches.last_query = (features, words, levels, q)  # one assignment: safe across threads
         return q
 
 

@@ -144,7 +144,7 @@ class VocabularyUpdate(Writes):
             raise
         self.vocabulary, self.inverted, self._segment_names = voc, inv, names
         self._vocabulary_name = vocab_name
-        self._forget_keypoints()
+        self._caches.forget()
 
     def _requantised(self, voc: Vocabulary, rows: list[ImageRow], show_progress: bool | None,
                      quantize: Callable | None = None) -> tuple[InvertedFile, list[str], Moved]:
@@ -209,7 +209,7 @@ class VocabularyUpdate(Writes):
                 moved += [(r.id, new, r.kp_offset) for r in rows]
         st.commit(self._segment_names, st.generation["state"], moved=moved, whole=True)
         self._follow(st.generation)
-        self._forget_keypoints()
+        self._caches.forget()
         return len(moved)
 
     def _gray_again(self, row: ImageRow, image_root: str | os.PathLike | None) -> np.ndarray:
