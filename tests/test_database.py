@@ -343,7 +343,7 @@ def test_concurrent_creation_without_wait_is_a_second_writer(vocab, image_dir, t
     def create():
         barrier.wait()
         try:
-            outcomes.append(vt.Database.open_or_create(db, vocab))
+            outcomes.append(vt.Database.open_or_create(db, vocab, wait=0))
         except vt.Busy as e:
             outcomes.append(e)
 
