@@ -10,24 +10,19 @@ writes on the worker that holds the shard (its directory must be visible to that
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from ..config import IndexConfig, QueryConfig, VerifyConfig
-from ..database import BatchItem, Database, Hit
+from ..config import IndexConfig
+from ..database import Database
 from ..errors import FormatError
-from ..features import Features
 from ..features.whole import WholeImage
 from ..sharding import ShardedDatabase
 from ..sharding.files import open_all
 from ..storage.manifest import read_manifest
 from ..storage.store import kind_of, not_a
-from ..verify import Verification
 from ..vocab import Vocabulary
-from ..vocab.embedding import Signatures
 
 
 class ShardActor:
@@ -64,6 +59,17 @@ class ShardActor:
     def close(self) -> None:
         self.close_writer()
         self.reader.close()
+
+
+def forwarded(method: str, *listed: int) -> Callable[..., Any]:
+    """A proxy method that runs ``method`` on the shard's actor, the positional arguments at
+    ``listed`` sent as lists (a range, an array or a generator pickles as the list it holds)."""
+    def call(self: ActorShard, *args: Any, **kwargs: Any) -> Any:
+        sent = tuple(list(a) if k in listed and a is not None else a for k, a in enumerate(args))
+        return self._call(method, *sent, **kwargs)
+
+    call.__name__ = call.__qualname__ = method
+    return call
 
 
 class ActorShard:
@@ -104,81 +110,33 @@ class ActorShard:
         self._actor.open_writer(wait).result()
         return ActorShard(self._actor, writer=True)
 
-    def frequencies(self) -> tuple[int, np.ndarray]:
-        return self._call("frequencies")
-
-    def set_idf(self, idf: np.ndarray | None) -> None:
-        self._call("set_idf", idf)
-
-    def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
-               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
-        return self._call("scores", words, score=score, stop_words=stop_words, max_id=max_id,
-                          unmatched=unmatched)
-
-    def query_words(self, words: np.ndarray, config: QueryConfig | None = None,
-                    **changes: Any) -> list[Hit]:
-        return self._call("query_words", words, config, **changes)
-
-    def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
-               config: VerifyConfig | None = None) -> dict[int, Verification]:
-        return self._call("verify", features, words, list(ids), config)
-
-    def words(self, ids: Sequence[int]) -> list[np.ndarray]:
-        return self._call("words", list(ids))
-
-    def signatures(self, ids: Sequence[int]) -> list[Signatures]:
-        return self._call("signatures", list(ids))
-
-    def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
-        return self._call("embedding_scores", query, list(ids))
-
-    def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
-        return self._call("keypoints", image_id)
-
-    def whole_cosines(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self._call("whole_cosines", query)
-
     @property
     def whole(self) -> WholeImage | None:
         return self.vocabulary.whole if self.config.whole else None
 
-    def paths(self, ids: Sequence[int]) -> dict[int, str]:
-        return self._call("paths", list(ids))
-
-    def hashes(self) -> dict[str, int]:
-        return self._call("hashes")
-
-    def ids_of(self, paths: Iterable[str]) -> dict[str, list[int]]:
-        return self._call("ids_of", list(paths))
-
-    def entry(self, image_id: int) -> dict:
-        return self._call("entry", image_id)
-
-    def locate(self, image_id: int, image_root: str | os.PathLike | None = None) -> Path:
-        return self._call("locate", image_id, image_root)
-
-    def rows_from(self, start: int, limit: int) -> list[dict]:
-        return self._call("rows_from", start, limit)
-
-    def count_below(self, image_id: int) -> int:
-        return self._call("count_below", image_id)
-
-    def info(self) -> dict:
-        return self._call("info")
-
-    def index_batch(self, batch: list[BatchItem]
-                    ) -> tuple[list[int], list[tuple[str, int, int]]]:
-        return self._call("index_batch", batch)
-
-    def add_features(self, features: Sequence[Features], paths: Sequence[str],
-                     sha256: Sequence[str] | None = None,
-                     words: Sequence[np.ndarray] | None = None) -> list[int]:
-        return self._call("add_features", list(features), list(paths),
-                          None if sha256 is None else list(sha256),
-                          None if words is None else list(words))
-
-    def remove(self, ids: Iterable[int]) -> None:
-        self._call("remove", list(ids))
+    # every other call of the Shard roles, forwarded as it is (test_architecture checks that none
+    # is missing): the sequences among their arguments sent as lists
+    frequencies = forwarded("frequencies")
+    set_idf = forwarded("set_idf")
+    scores = forwarded("scores")
+    query_words = forwarded("query_words")
+    verify = forwarded("verify", 2)
+    words = forwarded("words", 0)
+    signatures = forwarded("signatures", 0)
+    embedding_scores = forwarded("embedding_scores", 1)
+    keypoints = forwarded("keypoints")
+    whole_cosines = forwarded("whole_cosines")
+    paths = forwarded("paths", 0)
+    hashes = forwarded("hashes")
+    ids_of = forwarded("ids_of", 0)
+    entry = forwarded("entry")
+    locate = forwarded("locate")
+    rows_from = forwarded("rows_from")
+    count_below = forwarded("count_below")
+    info = forwarded("info")
+    index_batch = forwarded("index_batch")
+    add_features = forwarded("add_features", 0, 1, 2, 3)
+    remove = forwarded("remove", 0)
 
     def add_whole(self, *, image_root: str | os.PathLike | None = None,
                   show_progress: bool | None = None) -> int:
