@@ -160,9 +160,12 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features | Quer
         widened = replace(config, top=config.top + len(image.exclude))
         hits = search(index, replace(image, exclude=frozenset()), widened, timings, trace)
         return [h for h in hits if h.id not in image.exclude][: config.top]
-    q = image if isinstance(image, Query) else \
-        Query(query_features(index.vocabulary, image, config, index.whole))
-    feats = query_features(index.vocabulary, q.features, config)  # a Query's: checked, as features are
+    if isinstance(image, Query):
+        q = image
+        query_features(index.vocabulary, q.features, config)  # refuses what it refuses of features
+    else:
+        q = Query(query_features(index.vocabulary, image, config, index.whole))
+    feats = q.features
     if not isinstance(image, Features | Query):
         clock.done("extract")
     words = q.words if q.words is not None else \

@@ -47,8 +47,11 @@ class ShardsBase:
         self._adopt()
 
     def _adopt(self) -> None:
-        """Take the shards' vocabulary and settings (all alike) and score with their one idf."""
+        """Take the shards' vocabulary and settings (all alike), their id mapping, and score with
+        their one idf."""
         self.vocabulary = self.shards[0].vocabulary
+        #: how global ids map to the shards' local ids (:class:`IdMap`): made once a set of shards
+        self.ids = IdMap(self.n_shards)
         self._settings()
         if len({s.vocabulary_digest for s in self.shards}) != 1:
             raise FormatError(describe(self.path, "its shards have different vocabularies"))
@@ -85,11 +88,6 @@ class ShardsBase:
     @property
     def n_shards(self) -> int:
         return len(self.shards)
-
-    @property
-    def ids(self) -> IdMap:
-        """How global ids map to the shards' local ids (:class:`IdMap`)."""
-        return IdMap(self.n_shards)
 
     def __len__(self) -> int:
         return sum(self._sizes())
