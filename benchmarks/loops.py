@@ -37,6 +37,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from record import record, stamped
 
 from vocabtree import Vocabulary, runtime
 from vocabtree.config import LOOKAHEAD, FeatureConfig, LoopConfig, default
@@ -148,6 +149,20 @@ def pr_plot(sweep: list[dict], fab: list[dict], path: str) -> None:
     fig.savefig(path, dpi=120)
 
 
+def loop_rows(out: dict) -> list[dict]:
+    """The record's rows: each detector's loops on the corridor, and the per-frame timings."""
+    systems = {"defaults": "vocabtree loops, sift", "orb": "vocabtree loops, orb",
+               "fabmap_sift": "vocabtree loops --method fabmap, sift",
+               "fabmap_orb": "vocabtree loops --method fabmap, orb"}
+    rows = [stamped({"protocol": "corridor loops", "system": system, **out[key]})
+            for key, system in systems.items() if key in out]
+    for r in out["per_frame"]:
+        figures = {k: v for k, v in r.items() if not isinstance(v, dict)}
+        system = f"LoopDetector, ORB, {r['frames']} frames"
+        rows.append(stamped({"protocol": "loops per frame", "system": system, **figures}))
+    return rows
+
+
 def main() -> None:
     runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -156,6 +171,7 @@ def main() -> None:
     p.add_argument("--pr-plot", metavar="OUT.png", help="precision-recall of both detectors' sweeps")
     p.add_argument("--long", type=int, default=10_000, help="frames of the long sequence (0: none)")
     p.add_argument("--per-frame-only", action="store_true", help="only the per-frame timings")
+    p.add_argument("--record", action="store_true", help="write the rows into docs/benchmarks.json")
     args = p.parse_args()
     c = args.data / "corridor"
     refs, queries = list_images([c / "ref"]), list_images([c / "query"])
@@ -163,6 +179,8 @@ def main() -> None:
     out = {"per_frame": [per_frame(refs + queries, n) for n in (len(refs + queries), args.long) if n]}
     if args.per_frame_only:
         out["versions"] = versions()
+        if args.record:
+            record(loop_rows(out))
         print(json.dumps(out) if args.json else json.dumps(out, indent=2))
         return
     with tempfile.TemporaryDirectory() as tmp:
@@ -207,6 +225,8 @@ def main() -> None:
         if args.pr_plot:
             pr_plot(sweep, fab, args.pr_plot)
     out["versions"] = versions()  # what the figures were measured with
+    if args.record:
+        record(loop_rows(out))
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 from peers import seqslam
+from record import per_seed, record, stamped
 
 from vocabtree import runtime
 from vocabtree.eval.metrics import precision_recall
@@ -35,6 +36,7 @@ from vocabtree.features.whole import hog_length
 from vocabtree.versions import versions
 
 LENGTHS = {"nordland": 10, "stromovka": 5}
+RECALLS = ("single_recall@1", "sequence_recall@1")
 
 
 def vocabtree_run(d: Path, length: int, seed: int, extra: list[str]) -> dict:
@@ -67,6 +69,22 @@ def peer_run(d: Path, length: int) -> dict:
             "sequence_ms": r["sequence_ms"], "feat_ms": r["feat_ms"]}
 
 
+def season_rows(out: dict) -> list[dict]:
+    """The record's rows: each set's whole-image mode (seed means, per seed), the bag of words
+    alone and SeqSLAM."""
+    rows = []
+    for name, r in out["sets"].items():
+        seeds = r["whole"]["seeds"]
+        rows += [stamped({"protocol": name, "system": "vocabtree --whole only", "length": r["length"],
+                          **r["whole"]["mean"], "per_seed": per_seed(list(seeds.values()), RECALLS),
+                          "seeds": [int(k) for k in seeds],
+                          "bytes_per_image": out["whole_bytes_per_image"]["sift tree, branching 10"]}),
+                 stamped({"protocol": name, "system": "vocabtree, bag of words", "length": r["length"],
+                          **r["bag_of_words"]}),
+                 stamped({"protocol": name, "system": "seqslam", "length": r["length"], **r["peer_seqslam"]})]
+    return rows
+
+
 def main() -> None:
     runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -74,6 +92,7 @@ def main() -> None:
     ap.add_argument("--sets", nargs="+", default=list(LENGTHS), choices=list(LENGTHS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--json", metavar="OUT.json")
+    ap.add_argument("--record", action="store_true", help="write the rows into docs/benchmarks.json")
     args = ap.parse_args()
     out: dict = {"versions": versions(), "sets": {}}
     for name in args.sets:
@@ -91,6 +110,8 @@ def main() -> None:
         out["sets"][name] = row
     out["whole_bytes_per_image"] = {"sift tree, branching 10": hog_length() + 100 * 128,
                                     "binary tree (HOG only)": hog_length()}
+    if args.record:
+        record(season_rows(out))
     text = json.dumps(out, indent=1)
     if args.json:
         Path(args.json).write_text(text + "\n")

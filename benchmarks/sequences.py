@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 from loops import lap
+from record import per_seed, record, stamped
 
 from vocabtree import Database, SequenceMatcher, Vocabulary, runtime
 from vocabtree.config import FeatureConfig, QueryConfig, SequenceConfig, default
@@ -99,6 +100,23 @@ def timed(db: Database, feats: list, query: QueryConfig) -> dict:
             "sequence_step_ms": stats(np.subtract(whole, single))}
 
 
+def sequence_rows(out: dict) -> list[dict]:
+    """The record's rows: each drive's seed means and per-seed recall@1, and the step's cost."""
+    name, recalls = f"vocabtree --sequence {out['length']}", ("single_recall@1", "sequence_recall@1")
+    rows = [stamped({"protocol": "corridor sequences", "system": f"{name}, {drive}", **r["mean"],
+                     "per_seed": per_seed(list(r["seeds"].values()), recalls),
+                     "seeds": list(r["seeds"])})
+            for drive, r in out.get("figures", {}).items()]
+    c = out.get("cost", {})
+    for mode in ("verified", "without_verification"):
+        if mode in c:
+            rows.append(stamped({"protocol": "corridor sequences", "system": f"the sequence step, {mode}",
+                                 "reference_frames": c["reference_frames"],
+                                 **{f"{k}_{q}": v[q] for k, v in c[mode].items()
+                                    for q in ("median", "p95")}}))
+    return rows
+
+
 def main() -> None:
     runtime.configure()  # as the CLI does: OpenMP's idle threads asleep, FFmpeg quiet
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -109,6 +127,7 @@ def main() -> None:
     p.add_argument("--no-figures", action="store_true", help="only the cost run")
     p.add_argument("--plot", metavar="OUT.png", help="precision-recall curves of the first seed")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--record", action="store_true", help="write the rows into docs/benchmarks.json")
     args = p.parse_args()
     c = args.data / "corridor"
     out: dict = {"length": args.length}
@@ -117,6 +136,8 @@ def main() -> None:
     if not args.no_figures:
         out["figures"] = figures(c, args.seeds, args.length, args.plot)
     out["versions"] = versions()
+    if args.record:
+        record(sequence_rows(out))
     print(json.dumps(out) if args.json else json.dumps(out, indent=2))
 
 

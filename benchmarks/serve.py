@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import httpx
+from record import record, stamped
 
 from vocabtree import runtime
 from vocabtree.versions import versions
@@ -129,6 +130,7 @@ def main() -> None:
     p.add_argument("--max-queries", type=int, default=20_000)
     p.add_argument("--max-uploads", type=int, default=400)
     p.add_argument("--json", help="also write the figures to this file")
+    p.add_argument("--record", action="store_true", help="write the row into docs/benchmarks.json")
     args = p.parse_args()
     data = Path(args.data)
     ukb = sorted((data / "ukbench56" / "images").glob("*.jpg"))
@@ -170,6 +172,9 @@ def main() -> None:
         print("lost uploads:", ", ".join(res["lost"][:10]))
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
+    if args.record:
+        record([stamped({"protocol": "serve", "system": f"vocabtree serve, {args.clients} query clients "
+                         "+ 1 uploader", **{k: v for k, v in figures.items() if k != "versions"}})])
 
 
 if __name__ == "__main__":
