@@ -215,8 +215,8 @@ def test_verify_refuses_a_database_without_descriptors(vocab, image_dir, tmp_pat
         db.add([img])
         stored = db.keypoints(db.rows()[0]["id"])
         assert stored["desc"].dtype == np.uint8 and len(stored["desc"]) == len(stored["xy"])
-        read = db._keypoints_of  # as a database of format 1 stores them
-        db._keypoints_of = lambda row: {k: v for k, v in read(row).items() if k != "desc"}
+        read = db.stored.keypoints_of  # as a database of format 1 stores them
+        db.stored.keypoints_of = lambda row: {k: v for k, v in read(row).items() if k != "desc"}
         with pytest.raises(Error, match="without stored descriptors; rebuild it to verify"):
             db.query(img, verify=True)
 

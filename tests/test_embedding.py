@@ -40,10 +40,10 @@ def test_stored_signatures_are_those_of_the_stored_descriptors(ukb56d, tmp_path,
         db.add(ukb56d["images"][:8], show_progress=False)
         ids = [0, 5, 7]
         stored = db.signatures(ids)
-        many = db._keypoints_many
+        many = db.stored._keypoints_many
         assert all({"sig", "twins"} <= set(db.keypoints(i)) for i in ids)
         # a database written before signatures were stored computes the same ones
-        monkeypatch.setattr(db, "_keypoints_many", lambda ids: [
+        monkeypatch.setattr(db.stored, "_keypoints_many", lambda ids: [
             {k: v for k, v in kp.items() if k not in ("sig", "twins")} for kp in many(ids)])
         for a, b in zip(stored, db.signatures(ids), strict=True):
             for x, y in zip((a.nodes, a.bits, a.twins), (b.nodes, b.bits, b.twins), strict=True):

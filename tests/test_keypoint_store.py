@@ -55,7 +55,7 @@ def test_a_compact_store_keeps_40_bytes_a_sift_feature_and_verifies_like_a_full_
         full.add(imgs)
         kc, kf = compact.keypoints(0), full.keypoints(0)
         assert "desc" not in kc and kc["code"].dtype == np.uint64 and "desc" in kf
-        arrays = compact._st.files.read(compact._row(0).keypoints)
+        arrays = compact.core.st.files.read(compact.catalogue.row(0).keypoints)
         assert sum(a.dtype.itemsize * (a.size // len(a)) for a in arrays.values()) == 40
         assert np.abs(kc["xy"] - kf["xy"]).max() < 640 / XY_STEPS
         for k in ("size", "angle", "words", "sig", "twins"):
@@ -100,13 +100,13 @@ def test_a_candidate_verified_again_reuses_its_side_until_its_vocabulary_moves(v
             assert (a.id, a.verification.inliers) == (b.id, b.verification.inliers)
             assert np.array_equal(a.verification.matrix, b.verification.matrix)
         monkeypatch.setattr(stored, "SIDE_CACHE", 2)
-        side = db.sides([1])[0]
-        assert db.sides([1])[0] is side  # kept, with the node order verification sorted once
-        db.sides([2, 3])
-        assert db.sides([1])[0] is not side  # the least recently used are dropped
-        kept = db.sides([1])[0]
+        side = db.stored.sides([1])[0]
+        assert db.stored.sides([1])[0] is side  # kept, with the node order verification sorted once
+        db.stored.sides([2, 3])
+        assert db.stored.sides([1])[0] is not side  # the least recently used are dropped
+        kept = db.stored.sides([1])[0]
         db.update_vocabulary(branching=6, depth=3, seed=1, show_progress=False)
-        moved = db.sides([1])[0]
+        moved = db.stored.sides([1])[0]
         assert moved is not kept
         assert np.array_equal(moved.nodes, db.vocabulary.codes.nodes(db.keypoints(1)["words"]))
         assert db.query(paths[1], top=1, verify=True)[0].path == paths[1]

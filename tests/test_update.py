@@ -47,7 +47,7 @@ def test_update_keeps_the_images_and_answers_as_a_fresh_database(foreign_db, sha
     assert "retrained on" in r.stdout
     # the same as a database made afresh from the same images with the new vocabulary
     with Database.open(db_path) as db:
-        shutil.copy(db._st.vocabulary_path(), tmp_path / "new.vtv")
+        shutil.copy(db.core.st.vocabulary_path(), tmp_path / "new.vtv")
     run("add", tmp_path / "fresh", *[shared_data / "ukbench56" / "images" / n for n in UKB],
         shared_data / "distractors", "--vocab", tmp_path / "new.vtv")
     assert queries(db_path, shared_data) == [q.replace(str(tmp_path / "fresh"), str(db_path))
@@ -57,8 +57,8 @@ def test_update_keeps_the_images_and_answers_as_a_fresh_database(foreign_db, sha
         info = db.info()
         assert info["vocabulary"]["updated"] and db.vocabulary_digest != old_digest
         assert info["vocabulary"]["sha256"] == db.vocabulary.digest
-        gen = db._st.generation
-        named = set(gen["segments"]) | {gen["state"], gen["vocabulary"]} | db._st.catalog.keypoint_files()
+        gen = db.core.st.generation
+        named = set(gen["segments"]) | {gen["state"], gen["vocabulary"]} | db.core.st.catalog.keypoint_files()
         assert set(os.listdir(db_path / DATA)) == named  # the old generation's files are gone
     assert reader.refresh() and reader.vocabulary.digest != old_digest
     hits = reader.query(shared_data / "ukbench56" / "images" / UKB[5], top=1)
@@ -106,8 +106,8 @@ def test_queries_succeed_during_the_update_and_kill_9_keeps_the_database(foreign
             shutil.rmtree(db_path)
             shutil.copytree(foreign_db / "db", db_path)
     with Database.open(db_path, writable=True) as db:  # a writer clears what the kills left
-        gen = db._st.generation
-        named = set(gen["segments"]) | {gen["state"]} | db._st.catalog.keypoint_files()
+        gen = db.core.st.generation
+        named = set(gen["segments"]) | {gen["state"]} | db.core.st.catalog.keypoint_files()
         assert set(os.listdir(db_path / DATA)) == named
     proc = _update(db_path)
     assert wait_until(lambda: writing(db_path) or proc.poll() is not None)  # the update is under way

@@ -1,8 +1,8 @@
-"""The database: :class:`Database` (one directory or memory), joined from one module per job —
-life cycle (:mod:`.core`), catalogue reads (:mod:`.catalogue`), stored features and verification
-inputs (:mod:`.stored`), adding and removing (:mod:`.writes`), vocabulary update (:mod:`.update`) —
-and the interfaces every layout shares (:mod:`.protocols`). Queries run through
-:mod:`vocabtree.search`."""
+"""The database: :class:`Database` (one directory or memory), composed of one part per job — the
+core (:mod:`.core`: store, vocabulary, inverted file, life cycle and scoring), catalogue reads
+(:mod:`.catalogue`), stored features and verification inputs (:mod:`.stored`), adding and removing
+(:mod:`.writes`), vocabulary update (:mod:`.update`) — and the interfaces every layout shares
+(:mod:`.protocols`). Queries run through :mod:`vocabtree.search`."""
 
 from __future__ import annotations
 

@@ -1,6 +1,8 @@
-"""A database's life cycle: create, open, close, follow other processes' commits, map the current
-generation's index, and its idf and figures. The other jobs (:mod:`.catalogue`, :mod:`.stored`,
-:mod:`.writes`, :mod:`.update`) build on this class; :class:`~vocabtree.database.Database` joins them."""
+"""A database's core part: its store, vocabulary and settings, and the inverted file of the current
+generation — the life cycle (open, close, follow other processes' commits, map the generation's
+index) and the scoring role (document frequencies, idf, every image's score). The other parts
+(:mod:`.catalogue`, :mod:`.stored`, :mod:`.writes`, :mod:`.update`) are given this one;
+:class:`~vocabtree.database.Database` holds them all."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import AddConfig, IndexConfig, default, from_dict
+from ..config import AddConfig, IndexConfig, QueryConfig, default, from_dict, updated
 from ..errors import Error, FormatError, ParameterError, ReadOnly, describe
 from ..index import InvertedFile, Segment
 from ..storage import Store
@@ -20,10 +22,11 @@ from ..vocab import Vocabulary
 from .caches import FeatureCaches
 
 
-class DatabaseCore:
-    """One database directory (or an in-memory one) opened: its store, vocabulary and index."""
+class Core:
+    """One database directory (or an in-memory one) opened: its store, vocabulary and index, and
+    what its parts share (the feature caches, the thread pool)."""
 
-    index: InvertedFile
+    inverted: InvertedFile
 
     def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
         self._store: Store | None = st
@@ -32,25 +35,30 @@ class DatabaseCore:
         self.config = from_dict(IndexConfig, {"score_levels": 1, "beam": 1, "keypoints": "full", **st.header,
                                               **({"whole": True} if st.generation.get("whole") else {})})
         self._idf = idf
-        self._caches = FeatureCaches()
+        self.caches = FeatureCaches()
         self._pool: ThreadPoolExecutor | None = None
-        self._vocabulary_name = st.generation.get("vocabulary")
-        self._segment_names: list[str] = []
-        self._load_index()
+        #: the vocabulary file of the generation read (None: the one the database was made with)
+        self.vocabulary_name = st.generation.get("vocabulary")
+        #: the segment files of the index as mapped
+        self.segment_names: list[str] = []
+        self.load_index()
 
     # ------------------------------------------------------------------ state
 
     @property
-    def _st(self) -> Store:
+    def st(self) -> Store:
+        """The open store; raises :class:`ReadOnly` once closed."""
         if self._store is None:
             raise ReadOnly("database is closed")
         return self._store
 
-    def _alive(self) -> None:
-        self._st  # noqa: B018 - raises when closed
+    def alive(self) -> None:
+        """Raise :class:`ReadOnly` when the database is closed."""
+        self.st  # noqa: B018 - raises when closed
 
-    def _writable(self) -> Store:
-        st = self._st
+    def writable(self) -> Store:
+        """The store, which must hold the writer lock."""
+        st = self.st
         if not st.writable:
             raise ReadOnly(describe(st.where, "opened read-only; use Database.open(path, writable=True)"))
         return st
@@ -58,37 +66,24 @@ class DatabaseCore:
     @property
     def path(self) -> Path | str:
         """The database directory (``"<memory>"`` for an in-memory database)."""
-        return self._st.where
+        return self.st.where
 
     @property
-    def n_shards(self) -> int:
-        """One: a plain database is its own single shard."""
-        return 1
+    def closed(self) -> bool:
+        """Whether :meth:`close` was called."""
+        return self._store is None
 
     def __len__(self) -> int:
-        self._alive()
+        self.alive()
         return self.inverted.n_images
-
-    def __repr__(self) -> str:
-        if self._store is None:
-            return f"{type(self).__name__}(closed)"
-        return (f"{type(self).__name__}({str(self.path)!r}, images={len(self)}, "
-                f"words={self.vocabulary.n_words}, feature={self.vocabulary.feature.kind!r})")
 
     @property
     def vocabulary_digest(self) -> str:
         """The content hash of this database's vocabulary (as recorded at creation, or of the
         one an update made)."""
-        if self._st.generation.get("vocabulary"):
+        if self.st.generation.get("vocabulary"):
             return self.vocabulary.digest
-        return self._st.header.get("vocabulary", {}).get("sha256") or self.vocabulary.digest
-
-    def differences(self, vocabulary: Vocabulary | str | os.PathLike | None = None,
-                    **settings) -> list[tuple[str, object, object]]:
-        """``(setting, this database's value, given value)`` for each given :class:`IndexConfig`
-        setting (and ``vocabulary``, compared by content hash) that differs from what this
-        database was created with; None values are not compared."""
-        return differences(self.config, self.vocabulary_digest, vocabulary, settings)
+        return self.st.header.get("vocabulary", {}).get("sha256") or self.vocabulary.digest
 
     # ------------------------------------------------------------------ closing
 
@@ -100,16 +95,17 @@ class DatabaseCore:
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
-        self._caches.forget()
+        self.caches.forget()
 
     def destroy(self) -> None:
         """Delete this database from disk and close it (a writer only; an in-memory one is
         just closed): what an ``add`` that created a database and indexed nothing does."""
-        if self._st.root is not None:
-            self._st.destroy()
+        if self.st.root is not None:
+            self.st.destroy()
         self.close()
 
-    def _executor(self) -> ThreadPoolExecutor:
+    def executor(self) -> ThreadPoolExecutor:
+        """The threads verification runs on (made at first use, one a core)."""
         if self._pool is None:
             self._pool = ThreadPoolExecutor(os.cpu_count() or 1, thread_name_prefix="vocabtree")
         return self._pool
@@ -118,28 +114,28 @@ class DatabaseCore:
 
     def refresh(self) -> bool:
         """Pick up what other processes committed since this one read; returns whether it changed."""
-        st = self._st
+        st = self.st
         latest = st.catalog.generation()
         if latest["number"] == st.generation["number"]:
             return False
-        self._follow(latest)
-        self._load_index()
+        self.follow(latest)
+        self.load_index()
         return True
 
-    def _follow(self, generation: dict) -> None:
+    def follow(self, generation: dict) -> None:
         """Take ``generation`` as current, with its vocabulary when an update changed it."""
-        st = self._st
+        st = self.st
         st.generation = generation
         if generation.get("whole") and not self.config.whole:  # add-whole described every image
             self.config = replace(self.config, whole=True)
-        if generation.get("vocabulary") != self._vocabulary_name:
+        if generation.get("vocabulary") != self.vocabulary_name:
             self.vocabulary = current_vocabulary(st)
-            self._vocabulary_name = st.generation.get("vocabulary")
-            self._caches.forget()
+            self.vocabulary_name = st.generation.get("vocabulary")
+            self.caches.forget()
 
-    def _load_index(self) -> None:
+    def load_index(self) -> None:
         """Map the current generation's arrays; a reader racing a writer's commit retries."""
-        st = self._st
+        st = self.st
         for attempt in range(3):
             try:
                 return self._map_generation()
@@ -149,15 +145,15 @@ class DatabaseCore:
                 latest = st.catalog.generation()
                 if latest == st.generation:
                     raise  # really damaged, not superseded
-                self._follow(latest)
+                self.follow(latest)
 
     def _map_generation(self) -> None:
-        st = self._st
+        st = self.st
         gen = st.generation
-        self._segment_names = list(gen["segments"])
+        self.segment_names = list(gen["segments"])
         n_words = self.vocabulary.n_nodes
         segments = []
-        for name in self._segment_names:
+        for name in self.segment_names:
             try:
                 segments.append(Segment.from_arrays(st.files.read(name), n_words))
             except ValueError as e:
@@ -176,34 +172,45 @@ class DatabaseCore:
         if len(self.inverted.df) != n_words:
             raise FormatError(describe(st.where, "index does not match its vocabulary"))
 
-    def _bag(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def bag(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The index terms of a feature list's word ids and their counts (the score levels')."""
         return self.vocabulary.bag(words, self.config.score_levels)
+
+    def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
+               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
+        """Similarity (float32) of a query given as word ids to every image id; ``-inf`` for
+        removed ids and, with ``max_id``, for the ids after it; ``unmatched`` (when given) for
+        the images that share no term with the query."""
+        self.alive()
+        query = updated(None, QueryConfig, {"score": score, "stop_words": stop_words})
+        return self.inverted.scores(*self.bag(words), query.score or self.config.score,
+                                    query.stop_words, max_id, unmatched)
 
     # ------------------------------------------------------------------ weights and figures
 
     def frequencies(self) -> tuple[int, np.ndarray]:
         """The images indexed and the document frequency of every index term (int64): what a
         collection of shards sums for its one idf."""
-        self._alive()
+        self.alive()
         return self.inverted.n_images, self.inverted.df.astype(np.int64)
 
     def set_idf(self, idf: np.ndarray | None) -> None:
         """Score with this idf (one weight per tree node) instead of the one this database's own
         images give — a shard of a larger collection scores with the collection's; None goes back
         to its own. The image norms are recomputed from the postings (which are read once)."""
-        self._alive()
+        self.alive()
         self._idf = None if idf is None else np.asarray(idf, np.float32)
-        self._load_index()
+        self.load_index()
 
     def idf(self) -> np.ndarray:
         """The current idf of every index term (tree node), float32: ``ln(N / N_t)`` over the N
         images indexed, N_t of which contain term t (or the fixed idf the database was made with)."""
-        self._alive()
+        self.alive()
         return self.inverted.idf.copy()
 
     def info(self) -> dict:
         """Counts, sizes and parameters, JSON-ready."""
-        st = self._st
+        st = self.st
         vocab_file = st.vocabulary_path() if st.root is not None else None
         cfg, inv = self.config, self.inverted
         return {

@@ -1,28 +1,123 @@
 """``Database``: the one façade. Images in, ranked images out — features, vocabulary, inverted file
-and store tied up. It is also the shard a :class:`~vocabtree.sharding.ShardedDatabase` holds."""
+and store tied up. It is also the shard a :class:`~vocabtree.sharding.ShardedDatabase` holds.
+
+A database is composed of parts, each given only the parts it uses: :attr:`Database.core` (store,
+vocabulary, settings and the inverted file: life cycle and scoring), :attr:`~Database.catalogue`,
+:attr:`~Database.stored` (stored features and verification), :attr:`~Database.writes` and
+:attr:`~Database.updater` (the vocabulary update). The façade forwards the roles' calls to them
+(:func:`forwarded`) and adds the query."""
 
 from __future__ import annotations
 
+import functools
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..config import AddConfig, IndexConfig, QueryConfig, default, updated
 from ..errors import FormatError, ParameterError, describe
 from ..features import Features
+from ..index import InvertedFile
 from ..search import Hit, Query, Trace, ranked, search
 from ..storage import Store
 from ..storage.store import VOCABULARY, Exists, kind_of
 from ..vocab import Vocabulary
-from .core import header, open_store
-from .stored import VocabularyMoved
+from .catalogue import Catalogue
+from .core import Core, differences, header, open_store
+from .stored import StoredFeatures, VocabularyMoved
 from .update import VocabularyUpdate
+from .writes import Writer
 
 
-class Database(VocabularyUpdate):
+def forwarded(part: str, cls: type, name: str) -> Callable[..., Any]:
+    """A façade method that calls the method ``name`` of the part ``part`` (a ``cls``), with that
+    method's signature and docstring."""
+    @functools.wraps(getattr(cls, name))
+    def call(self: Database, *args: Any, **kwargs: Any) -> Any:
+        return getattr(getattr(self, part), name)(*args, **kwargs)
+
+    return call
+
+
+def shown(part: str, cls: type, name: str) -> property:
+    """A façade property that reads the property ``name`` of the part ``part`` (a ``cls``)."""
+    return property(lambda self: getattr(getattr(self, part), name), doc=getattr(cls, name).__doc__)
+
+
+class Database:
     """An image database. Make one with :meth:`create` (on disk) or :meth:`memory`, reopen one
     with :meth:`open`."""
+
+    def __init__(self, st: Store, vocabulary: Vocabulary, idf: np.ndarray | None = None) -> None:
+        self.core = Core(st, vocabulary, idf)
+        self.catalogue = Catalogue(self.core)
+        self.stored = StoredFeatures(self.core, self.catalogue)
+        self.writes = Writer(self.core, self.stored)
+        self.updater = VocabularyUpdate(self.core, self.catalogue, self.stored)
+
+    @property
+    def vocabulary(self) -> Vocabulary:
+        """The vocabulary the database quantises with (a new one after an update)."""
+        return self.core.vocabulary
+
+    @property
+    def config(self) -> IndexConfig:
+        """The index settings the database was made with."""
+        return self.core.config
+
+    @property
+    def inverted(self) -> InvertedFile:
+        """The inverted file of the generation read."""
+        return self.core.inverted
+
+    def __repr__(self) -> str:
+        if self.core.closed:
+            return f"{type(self).__name__}(closed)"
+        return (f"{type(self).__name__}({str(self.path)!r}, images={len(self)}, "
+                f"words={self.vocabulary.n_words}, feature={self.vocabulary.feature.kind!r})")
+
+    @property
+    def n_shards(self) -> int:
+        """One: a plain database is its own single shard."""
+        return 1
+
+    # the roles' calls, forwarded to the part that holds each (test_architecture checks the roles)
+    path = shown("core", Core, "path")
+    vocabulary_digest = shown("core", Core, "vocabulary_digest")
+    __len__ = forwarded("core", Core, "__len__")
+    close = forwarded("core", Core, "close")
+    destroy = forwarded("core", Core, "destroy")
+    refresh = forwarded("core", Core, "refresh")
+    frequencies = forwarded("core", Core, "frequencies")
+    set_idf = forwarded("core", Core, "set_idf")
+    idf = forwarded("core", Core, "idf")
+    info = forwarded("core", Core, "info")
+    scores = forwarded("core", Core, "scores")
+    hashes = forwarded("catalogue", Catalogue, "hashes")
+    ids_of = forwarded("catalogue", Catalogue, "ids_of")
+    locate = forwarded("catalogue", Catalogue, "locate")
+    paths = forwarded("catalogue", Catalogue, "paths")
+    rows = forwarded("catalogue", Catalogue, "rows")
+    rows_from = forwarded("catalogue", Catalogue, "rows_from")
+    count_below = forwarded("catalogue", Catalogue, "count_below")
+    entry = forwarded("catalogue", Catalogue, "entry")
+    whole = shown("stored", StoredFeatures, "whole")
+    compact = shown("stored", StoredFeatures, "compact")
+    keypoints = forwarded("stored", StoredFeatures, "keypoints")
+    whole_cosines = forwarded("stored", StoredFeatures, "whole_cosines")
+    words = forwarded("stored", StoredFeatures, "words")
+    signatures = forwarded("stored", StoredFeatures, "signatures")
+    embedding_scores = forwarded("stored", StoredFeatures, "embedding_scores")
+    verify = forwarded("stored", StoredFeatures, "verify")
+    add = forwarded("writes", Writer, "add")
+    index_batch = forwarded("writes", Writer, "index_batch")
+    add_features = forwarded("writes", Writer, "add_features")
+    remove = forwarded("writes", Writer, "remove")
+    update_vocabulary = forwarded("updater", VocabularyUpdate, "update_vocabulary")
+    add_whole = forwarded("updater", VocabularyUpdate, "add_whole")
 
     @classmethod
     def create(cls, path: str | os.PathLike, vocabulary: Vocabulary | str | os.PathLike,
@@ -71,10 +166,11 @@ class Database(VocabularyUpdate):
         Close it (or use ``with``) to release the lock; then :meth:`refresh` this one. It scores
         with the database's own idf (what its stored norms follow), whatever :meth:`set_idf` set here."""
         wait = default(AddConfig, "wait") if wait is None else wait
-        if self._st.root is None:
+        own = self.core.st
+        if own.root is None:
             raise ParameterError("an in-memory database is its own writer")
-        st = Store.open(self._st.root, writable=True, wait=wait)
-        if st.header.get("vocabulary") != self._st.header.get("vocabulary"):
+        st = Store.open(own.root, writable=True, wait=wait)
+        if st.header.get("vocabulary") != own.header.get("vocabulary"):
             st.close()
             raise FormatError(describe(st.where, "its vocabulary changed since it was opened; reopen it"))
         return type(self)(st, self.vocabulary)
@@ -93,6 +189,13 @@ class Database(VocabularyUpdate):
             except Exists:
                 pass  # another process created it first
         return cls.open(path, writable=True, wait=wait)
+
+    def differences(self, vocabulary: Vocabulary | str | os.PathLike | None = None,
+                    **settings) -> list[tuple[str, object, object]]:
+        """``(setting, this database's value, given value)`` for each given :class:`IndexConfig`
+        setting (and ``vocabulary``, compared by content hash) that differs from what this
+        database was created with; None values are not compared."""
+        return differences(self.config, self.vocabulary_digest, vocabulary, settings)
 
     def __enter__(self) -> Database:
         return self
@@ -129,16 +232,6 @@ class Database(VocabularyUpdate):
         """Like :meth:`query` (without verification), for a query already quantised to word ids."""
         config = updated(config, QueryConfig, changes)
         # an image that shares no term with the query is no match, whatever its score
-        scores = self.scores(words, score=config.score, stop_words=config.stop_words,
-                             max_id=config.max_id, unmatched=-np.inf)
+        scores = self.core.scores(words, score=config.score, stop_words=config.stop_words,
+                                  max_id=config.max_id, unmatched=-np.inf)
         return ranked(self, scores, config.top, config.min_score)
-
-    def scores(self, words: np.ndarray, *, score: str | None = None, stop_words: int = 0,
-               max_id: int | None = None, unmatched: float | None = None) -> np.ndarray:
-        """Similarity (float32) of a query given as word ids to every image id; ``-inf`` for
-        removed ids and, with ``max_id``, for the ids after it; ``unmatched`` (when given) for
-        the images that share no term with the query."""
-        self._alive()
-        query = updated(None, QueryConfig, {"score": score, "stop_words": stop_words})
-        return self.inverted.scores(*self._bag(words), query.score or self.config.score,
-                                 query.stop_words, max_id, unmatched)

@@ -51,8 +51,11 @@ class CatalogueReads(Protocol):
 class Scoring(Protocol):
     """The inverted file's role: document frequencies, the idf scored with, every image's score."""
 
-    vocabulary: Vocabulary
-    config: IndexConfig
+    @property
+    def vocabulary(self) -> Vocabulary: ...
+
+    @property
+    def config(self) -> IndexConfig: ...
 
     @property
     def vocabulary_digest(self) -> str: ...

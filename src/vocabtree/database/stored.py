@@ -1,4 +1,4 @@
-"""The stored features of the images: the keypoint files (kept mapped, least recently used dropped)
+"""The stored-features part: the images' keypoint files (kept mapped, least recently used dropped)
 and what verification and the Hamming embedding read from them (docs/formats.md)."""
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from ..vocab import Vocabulary
 from ..vocab.codes import packed
 from ..vocab.embedding import HammingEmbedding, Signatures
 from .catalogue import Catalogue
+from .core import Core
 
 #: Bytes stored per feature besides its descriptor, for geometric verification: x, y (float32),
 #: size and angle (float16), word id (int32). The descriptor adds its own size as uint8 (SIFT and
@@ -41,37 +42,41 @@ class VocabularyMoved(Exception):
     """A reader found stored words of a vocabulary newer than its own (another process updated it)."""
 
 
-class StoredFeatures(Catalogue):
+class StoredFeatures:
     """Keypoints, word ids, descriptors and signatures of the indexed images, and verification."""
+
+    def __init__(self, core: Core, catalogue: Catalogue) -> None:
+        self.core, self.catalogue = core, catalogue
 
     def keypoints(self, image_id: int) -> dict[str, np.ndarray]:
         """Stored ``xy`` (float32, original pixels), ``size``, ``angle``, ``words`` and ``desc``
         (uint8) of an image's features (``desc`` is missing in databases of format version 1, and
         in compact ones, which keep float descriptors as their match codes ``code``), and for
         float descriptors their embedding signatures ``sig`` and ``twins`` (docs/formats.md)."""
-        return self._keypoints_of(self._row(image_id))
+        return self.keypoints_of(self.catalogue.row(image_id))
 
     def _keypoints_many(self, ids: Sequence[int]) -> list[dict[str, np.ndarray]]:
         """:meth:`keypoints` of many images, their rows read in one catalogue query."""
-        return [self._keypoints_of(row) for row in self._rows(ids)]
+        return [self.keypoints_of(row) for row in self.catalogue.rows_of(ids)]
 
-    def _keypoints_of(self, row: ImageRow) -> dict[str, np.ndarray]:
-        arrays = self._keypoint_file(row.keypoints)
+    def keypoints_of(self, row: ImageRow) -> dict[str, np.ndarray]:
+        """:meth:`keypoints` of a catalogue row."""
+        arrays = self.keypoint_file(row.keypoints)
         n, off = row.n_features, row.kp_offset
         out = {k: v[off: off + n] for k, v in arrays.items() if k not in WHOLE_ARRAYS}
         if out["xy"].dtype == np.uint16:
             out["xy"] = restored_xy(out["xy"], row.width, row.height)
         return out
 
-    def _keypoint_file(self, name: str) -> dict[str, np.ndarray]:
+    def keypoint_file(self, name: str) -> dict[str, np.ndarray]:
         """The arrays of one keypoint file, mapped (the last ``KEYPOINT_CACHE`` kept)."""
-        cache = self._caches.files
-        with self._caches.lock:
+        cache = self.core.caches.files
+        with self.core.caches.lock:
             arrays = cache.get(name)
             if arrays is None:
                 self._check_vocabulary()  # the file's words may be those of a newer vocabulary
                 try:
-                    arrays = self._st.files.read(name)
+                    arrays = self.core.st.files.read(name)
                 except Error:
                     self._check_vocabulary()  # the update that moved on deleted the file
                     raise
@@ -85,35 +90,36 @@ class StoredFeatures(Catalogue):
     @property
     def whole(self) -> WholeImage | None:
         """How this database describes whole images (None: it does not, ``IndexConfig.whole``)."""
-        return self.vocabulary.whole if self.config.whole else None
+        return self.core.vocabulary.whole if self.core.config.whole else None
 
     def whole_cosines(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every image's whole-image cosines to a query's descriptor (:attr:`Features.whole`):
         the image ids (int64, ascending) and the cosines per block (blocks, n); images stored
         without a descriptor are left out. Raises :class:`ParameterError` for a database made
         without them (``IndexConfig.whole``)."""
-        if not self.config.whole:
-            raise ParameterError(f"{self.path}: made without whole-image descriptors "
+        if not self.core.config.whole:
+            raise ParameterError(f"{self.core.path}: made without whole-image descriptors "
                                  "(create it with whole=True: vocabtree add --whole)")
-        files = ((name, self._keypoint_file(name), live) for name, live in self._live_by_file().items())
-        return self._caches.wholes.cosines(self.vocabulary.whole, query, files)
+        files = ((name, self.keypoint_file(name), live) for name, live in self._live_by_file().items())
+        return self.core.caches.wholes.cosines(self.core.vocabulary.whole, query, files)
 
     def _live_by_file(self) -> dict[str, list[int]]:
         """The live image ids of each keypoint file, read from the catalogue once a generation
         (not once a query)."""
-        number = self._st.generation["number"]
-        kept = self._caches.by_file
+        number = self.core.st.generation["number"]
+        kept = self.core.caches.by_file
         if kept is None or kept[0] != number:
             by_file: dict[str, list[int]] = {}
-            for r in self._st.catalog.rows():
+            for r in self.core.st.catalog.rows():
                 by_file.setdefault(r.keypoints, []).append(r.id)
-            kept = self._caches.by_file = (number, by_file)
+            kept = self.core.caches.by_file = (number, by_file)
         return kept[1]
 
     def _check_vocabulary(self) -> None:
         """Raise :class:`VocabularyMoved` when another process updated the vocabulary since this
         one read: its stored word ids are no longer this reader's."""
-        if not self._st.writable and self._st.catalog.generation().get("vocabulary") != self._vocabulary_name:
+        st = self.core.st
+        if not st.writable and st.catalog.generation().get("vocabulary") != self.core.vocabulary_name:
             raise VocabularyMoved
 
     def words(self, ids: Sequence[int]) -> list[np.ndarray]:
@@ -123,26 +129,26 @@ class StoredFeatures(Catalogue):
     def signatures(self, ids: Sequence[int]) -> list[Signatures]:
         """The embedding signatures of each image's features (stored, or computed from the stored
         descriptors in databases made before signatures were stored)."""
-        emb, ex = self._embedding(), extractor(self.vocabulary.feature.kind)
+        emb, ex = self._embedding(), extractor(self.core.vocabulary.feature.kind)
         return [emb.signatures(None, kp["words"], kp["sig"], kp["twins"]) if "twins" in kp
                 else emb.signatures(ex.restored(self._desc(kp)), kp["words"])
                 for kp in self._keypoints_many(ids)]
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
         """Hamming embedding similarity of a query's signatures to images by id."""
-        sims = self._embedding().similarities(query, self.signatures(ids), self.inverted.g)
+        sims = self._embedding().similarities(query, self.signatures(ids), self.core.inverted.g)
         return {int(i): float(v) for i, v in zip(ids, sims, strict=True)}
 
     def _embedding(self) -> HammingEmbedding:
-        emb = self.vocabulary.embedding
+        emb = self.core.vocabulary.embedding
         if emb is None:
-            raise ParameterError(f"{self.path}: binary descriptors have no Hamming embedding")
+            raise ParameterError(f"{self.core.path}: binary descriptors have no Hamming embedding")
         return emb
 
     def _desc(self, kp: dict[str, np.ndarray]) -> np.ndarray:
         if "desc" not in kp:
-            raise FormatError(describe(self.path, "made by an older vocabtree without stored descriptors; "
-                                                  "rebuild it to verify"))
+            raise FormatError(describe(self.core.path, "made by an older vocabtree without stored "
+                                                       "descriptors; rebuild it to verify"))
         return kp["desc"]
 
     def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> list[Side]:
@@ -151,16 +157,16 @@ class StoredFeatures(Catalogue):
         computed of them (the order of their nodes, positions at detection resolution)."""
         cfg = cfg or VerifyConfig()
         out = []
-        for row in self._rows(ids):
+        for row in self.catalogue.rows_of(ids):
             key = (row.keypoints, row.kp_offset, row.n_features, self._levels(cfg))
-            with self._caches.lock:
-                side = self._caches.sides.pop(key, None)
+            with self.core.caches.lock:
+                side = self.core.caches.sides.pop(key, None)
             if side is None:
                 side = self._side(row, cfg)
-            with self._caches.lock:
-                self._caches.sides[key] = side  # the most recently used last
-                while len(self._caches.sides) > SIDE_CACHE:
-                    self._caches.sides.popitem(last=False)
+            with self.core.caches.lock:
+                self.core.caches.sides[key] = side  # the most recently used last
+                while len(self.core.caches.sides) > SIDE_CACHE:
+                    self.core.caches.sides.popitem(last=False)
             out.append(side)
         return out
 
@@ -170,7 +176,7 @@ class StoredFeatures(Catalogue):
         return -1 if self.compact else cfg.match_levels
 
     def _side(self, row: ImageRow, cfg: VerifyConfig) -> Side:
-        voc, kp = self.vocabulary, self._keypoints_of(row)
+        voc, kp = self.core.vocabulary, self.keypoints_of(row)
         scale = work_scale(row.width, row.height, voc.feature)
         if self.compact and voc.codes is not None:
             return Side(kp["xy"], kp["code"], voc.codes.nodes(kp["words"]), scale, kp["size"], kp["angle"])
@@ -180,7 +186,7 @@ class StoredFeatures(Catalogue):
     @property
     def compact(self) -> bool:
         """Whether float descriptors are kept as match codes (:class:`IndexConfig` ``keypoints``)."""
-        return self.config.keypoints == "compact" and self.vocabulary.codes is not None
+        return self.core.config.keypoints == "compact" and self.core.vocabulary.codes is not None
 
     def verify(self, features: Features, words: np.ndarray, ids: Sequence[int],
                config: VerifyConfig | None = None) -> dict[int, Verification]:
@@ -190,12 +196,12 @@ class StoredFeatures(Catalogue):
         :meth:`keypoints` has them)."""
         cfg = config or VerifyConfig()
         q = self._query_side(features, words, cfg)
-        binary = self.vocabulary.binary or self.compact  # codes given for the query: Hamming distance
+        binary = self.core.vocabulary.binary or self.compact  # codes given for the query: Hamming distance
         sides = self.sides(ids, cfg)  # SQLite: this thread only
         if len(sides) == 1:  # one candidate (a loop detector's): no hand-over to a thread
             done: Iterable[Verification] = [verify_pair(q, sides[0], cfg, binary)]
         else:
-            done = self._executor().map(lambda d: verify_pair(q, d, cfg, binary), sides)
+            done = self.core.executor().map(lambda d: verify_pair(q, d, cfg, binary), sides)
         return dict(zip([int(i) for i in ids], done, strict=True))
 
     def _query_side(self, features: Features, words: np.ndarray, cfg: VerifyConfig) -> Side:
@@ -203,10 +209,10 @@ class StoredFeatures(Catalogue):
         lifts are verified with the same features and words, which are not rotated and sorted
         again."""
         levels = self._levels(cfg)
-        last = self._caches.last_query
+        last = self.core.caches.last_query
         if last is not None and last[0] is features and last[1] is words and last[2] == levels:
             return last[3]
-        voc = self.vocabulary
+        voc = self.core.vocabulary
         scale = work_scale(features.width, features.height, voc.feature)
         d = features.descriptors
         if self.compact and voc.codes is not None:
@@ -218,7 +224,7 @@ class StoredFeatures(Catalogue):
         else:
             q = Side(features.xy, extractor(voc.feature.kind).storable(d),
                      voc.nodes_at(words, cfg.match_levels), scale, features.size, features.angle)
-        self._caches.last_query = (features, words, levels, q)  # one assignment: safe across threads
+        self.core.caches.last_query = (features, words, levels, q)  # one assignment: safe across threads
         return q
 
 

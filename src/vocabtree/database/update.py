@@ -28,8 +28,9 @@ from ..progress import progress
 from ..storage import ImageRow
 from ..storage.manifest import share_file
 from ..vocab import Vocabulary
-from .stored import WHOLE_ARRAYS, keypoint_arrays, with_signatures
-from .writes import Writes
+from .catalogue import Catalogue
+from .core import Core
+from .stored import WHOLE_ARRAYS, StoredFeatures, keypoint_arrays, with_signatures
 
 #: Where each image's keypoint rows are after a re-quantisation: (id, file name, offset).
 Moved = list[tuple[int, str, int]]
@@ -59,8 +60,12 @@ def figures(images: int, old: Vocabulary, voc: Vocabulary, train_s: float, requa
             "requantise_s": round(requantise_s, 2), "descriptors": "images" if read_images else "stored"}
 
 
-class VocabularyUpdate(Writes):
-    """``update_vocabulary`` and the two halves a sharded database runs shard by shard."""
+class VocabularyUpdate:
+    """The vocabulary-update part: ``update_vocabulary``, the two halves a sharded database runs
+    shard by shard, and ``add_whole``."""
+
+    def __init__(self, core: Core, catalogue: Catalogue, stored: StoredFeatures) -> None:
+        self.core, self.catalogue, self.stored = core, catalogue, stored
 
     def update_vocabulary(self, config: TreeConfig | None = None, *, show_progress: bool | None = None,
                           quantize: Callable | None = None, **changes) -> dict:
@@ -75,41 +80,41 @@ class VocabularyUpdate(Writes):
         of descriptor arrays to their word ids that runs elsewhere
         (:func:`vocabtree.distributed.dask_quantize`); default: here. Returns the figures.
         """
-        self._writable()
-        old = self.vocabulary
+        self.core.writable()
+        old = self.core.vocabulary
         rows = self.training_rows()
         voc, train_s = train_on(self.stored_descriptors(rows), len(rows), tree_config(old, config, changes),
                                 old.feature, show_progress)
         t1 = time.perf_counter()
         self.switch_vocabulary(voc, show_progress=show_progress, quantize=quantize and quantize(voc))
-        return figures(len(rows), old, voc, train_s, time.perf_counter() - t1, self.compact)
+        return figures(len(rows), old, voc, train_s, time.perf_counter() - t1, self.stored.compact)
 
     def training_rows(self) -> list[ImageRow]:
         """The rows of the images with features, checked to store their descriptors."""
-        st = self._writable()
+        st = self.core.writable()
         if st.root is None:
             raise ParameterError("an in-memory database cannot update its vocabulary")
         rows = [r for r in st.catalog.rows() if r.n_features]
         if not rows:
             raise Error(f"{st.where}: the database holds no features to train on")
-        if "desc" not in self._keypoints_of(rows[0]) and not self.compact:
+        if "desc" not in self.stored.keypoints_of(rows[0]) and not self.stored.compact:
             raise FormatError(describe(st.where, "format version 1 stores no descriptors; rebuild it"))
         return rows
 
     def stored_descriptors(self, rows: Iterable[ImageRow]) -> Iterator[np.ndarray]:
         """The stored descriptors of each row's image, restored to the extractor's form (a
         compact store's from its images, read again)."""
-        if self.compact:
+        if self.stored.compact:
             return (f.descriptors for _, f in self.reextracted(list(rows)))
-        ex = extractor(self.vocabulary.feature.kind)
-        return (ex.restored(self._keypoints_of(r)["desc"]) for r in rows)
+        ex = extractor(self.core.vocabulary.feature.kind)
+        return (ex.restored(self.stored.keypoints_of(r)["desc"]) for r in rows)
 
     def reextracted(self, rows: list[ImageRow]) -> Iterator[tuple[ImageRow, Features]]:
         """Each row's features extracted again from its image (on all cores): what a compact
         store, which keeps no descriptors, re-quantises. The image must be where ``add`` found
         it (or kept by the database) and unchanged, giving the features it gave then."""
-        sources = [self.locate(row.id) for row in rows]
-        for row, (src, r) in zip(rows, extract_many(sources, self.vocabulary.feature), strict=True):
+        sources = [self.catalogue.locate(row.id) for row in rows]
+        for row, (src, r) in zip(rows, extract_many(sources, self.core.vocabulary.feature), strict=True):
             if isinstance(r, ImageError):
                 raise Error(f"{r}; a compact database reads its images again to update its vocabulary")
             if r.sha256 != row.sha256:
@@ -124,14 +129,14 @@ class VocabularyUpdate(Writes):
     def clone(self, dest: Path) -> None:
         """A copy of this database at ``dest`` (a new directory; a writer's), its files hard-linked:
         what a sharded update re-quantises while the original stays as it was."""
-        self._writable().clone(dest)
+        self.core.writable().clone(dest)
 
     def switch_vocabulary(self, voc: Vocabulary, *, show_progress: bool | None = None,
                           quantize: Callable | None = None, vocabulary_file: Path | None = None) -> None:
         """Re-quantise every stored feature with ``voc`` and commit the new index and vocabulary
         in one generation (``vocabulary_file``: an existing file of ``voc`` to link instead of
         writing another copy)."""
-        st = self._writable()
+        st = self.core.writable()
         rows = st.catalog.rows()
         inv, names, moved = self._requantised(voc, rows, show_progress, quantize)
         vocab_name = st.write_vocabulary(voc.save if vocabulary_file is None else
@@ -140,34 +145,34 @@ class VocabularyUpdate(Writes):
             st.commit(names, st.write_arrays("state", inv.state_arrays()), moved=moved,
                       vocabulary=vocab_name)
         except BaseException:
-            self._load_index()
+            self.core.load_index()
             raise
-        self.vocabulary, self.inverted, self._segment_names = voc, inv, names
-        self._vocabulary_name = vocab_name
-        self._caches.forget()
+        self.core.vocabulary, self.core.inverted, self.core.segment_names = voc, inv, names
+        self.core.vocabulary_name = vocab_name
+        self.core.caches.forget()
 
     def _requantised(self, voc: Vocabulary, rows: list[ImageRow], show_progress: bool | None,
                      quantize: Callable | None = None) -> tuple[InvertedFile, list[str], Moved]:
         """Every stored feature quantised by ``voc``: the new index (same ids, dead slots stay
         dead), the names of its segment, and where each image's keypoint rows now are."""
-        st, inv = self._st, self.inverted
+        st, inv = self.core.st, self.core.inverted
         empty = (np.zeros(0, np.int32), np.zeros(0, np.uint16))
         bows = [empty] * inv.n_slots
-        ex, beam, size = extractor(voc.feature.kind), self.config.beam, default(AddConfig, "batch_size")
+        ex, beam, size = extractor(voc.feature.kind), self.core.config.beam, default(AddConfig, "batch_size")
         moved: Moved = []
         for start in progress(range(0, len(rows), size), total=-(-len(rows) // size), desc="re-quantise",
                               enabled=show_progress):
             part = rows[start:start + size]
-            if self.compact:  # no descriptors kept: the images' features again
+            if self.stored.compact:  # no descriptors kept: the images' features again
                 feats = [f for _, f in self.reextracted(part)]
                 descs = [f.descriptors for f in feats]
             else:
-                kps = [dict(self._keypoints_of(r)) for r in part]
+                kps = [dict(self.stored.keypoints_of(r)) for r in part]
                 descs = [ex.restored(kp["desc"]) for kp in kps]
             words = quantize(descs) if quantize else [voc.quantize(d, beam) for d in descs]
             for r, w in zip(part, words, strict=True):
-                bows[r.id] = voc.bag(w, self.config.score_levels)
-            if self.compact:
+                bows[r.id] = voc.bag(w, self.core.config.score_levels)
+            if self.stored.compact:
                 arrays = keypoint_arrays(feats, words, voc, True)
             else:
                 for kp, w in zip(kps, words, strict=True):
@@ -177,7 +182,7 @@ class VocabularyUpdate(Writes):
             name = st.write_arrays("kp", arrays)
             offsets = np.concatenate([[0], np.cumsum([r.n_features for r in part])[:-1]])
             moved += [(r.id, name, int(o)) for r, o in zip(part, offsets, strict=True)]
-        new = InvertedFile(voc.n_nodes, self.config.weighting)
+        new = InvertedFile(voc.n_nodes, self.core.config.weighting)
         new.add(bows)
         dead = np.flatnonzero(~inv.alive)
         if len(dead):
@@ -191,10 +196,10 @@ class VocabularyUpdate(Writes):
         as :meth:`locate` does; returns how many were described (0 when the database holds them
         already). Raises :class:`Error` naming an
         image that can no longer be read or has changed since it was added."""
-        st = self._writable()
-        if self.config.whole:
+        st = self.core.writable()
+        if self.core.config.whole:
             return 0
-        whole = self.vocabulary.whole
+        whole = self.core.vocabulary.whole
         by_file: dict[str, list[ImageRow]] = {}
         for r in st.catalog.rows():
             by_file.setdefault(r.keypoints, []).append(r)
@@ -203,23 +208,23 @@ class VocabularyUpdate(Writes):
             for name, rows in progress(by_file.items(), total=len(by_file), desc="describe",
                                        enabled=show_progress):
                 vectors = list(pool.map(lambda r: whole.describe(self._gray_again(r, image_root)), rows))
-                arrays = {k: v for k, v in self._keypoint_file(name).items() if k not in WHOLE_ARRAYS}
+                arrays = {k: v for k, v in self.stored.keypoint_file(name).items() if k not in WHOLE_ARRAYS}
                 arrays |= {"whole_ids": np.array([r.id for r in rows], np.int64), "whole": np.stack(vectors)}
                 new = st.write_arrays("kp", arrays)
                 moved += [(r.id, new, r.kp_offset) for r in rows]
-        st.commit(self._segment_names, st.generation["state"], moved=moved, whole=True)
-        self._follow(st.generation)
-        self._caches.forget()
+        st.commit(self.core.segment_names, st.generation["state"], moved=moved, whole=True)
+        self.core.follow(st.generation)
+        self.core.caches.forget()
         return len(moved)
 
     def _gray_again(self, row: ImageRow, image_root: str | os.PathLike | None) -> np.ndarray:
         """An indexed image read again, refused when its bytes changed since it was added."""
-        src = self.locate(row.id, image_root)
+        src = self.catalogue.locate(row.id, image_root)
         data = read_bytes(src)
         if row.sha256 and hashlib.sha256(data).hexdigest() != row.sha256:
             raise Error(describe(src, "changed since it was added; its whole-image descriptor would "
                                       "describe another picture"))
         try:
-            return decode(data, src, self.vocabulary.feature.max_pixels)
+            return decode(data, src, self.core.vocabulary.feature.max_pixels)
         except ImageError as e:
             raise Error(str(e)) from None

@@ -18,6 +18,7 @@ from ..index import Segment
 from ..progress import progress
 from ..storage import ImageRow
 from ..storage.store import now
+from .core import Core
 from .stored import StoredFeatures, keypoint_arrays, whole_arrays
 
 #: One new image of a batch: its name, what extraction gave, and where it came from.
@@ -89,8 +90,11 @@ def check_lengths(features: Sequence, paths: Sequence, words: Sequence | None) -
         raise ParameterError("add_features: features, paths (and words) differ in length")
 
 
-class Writes(StoredFeatures):
-    """``add``, ``add_features`` and ``remove``."""
+class Writer:
+    """The writing part: ``add``, ``add_features`` and ``remove``."""
+
+    def __init__(self, core: Core, stored: StoredFeatures) -> None:
+        self.core, self.stored = core, stored
 
     def add(self, images: ImageSources, config: AddConfig | None = None, *,
             show_progress: bool | None = None, extract: Callable | None = None, **changes) -> AddReport:
@@ -104,10 +108,11 @@ class Writes(StoredFeatures):
         order): :func:`vocabtree.distributed.dask_extract` runs it on a Dask cluster.
         """
         config = updated(config, AddConfig, changes)
-        st = self._writable()
+        st = self.core.writable()
         report = AddReport()
         known: dict[str, int | str] = dict(st.catalog.hashes())
-        images, results = extracted(images, known, config, self.vocabulary.feature, extract, self.whole)
+        images, results = extracted(images, known, config, self.core.vocabulary.feature, extract,
+                                    self.stored.whole)
         added: dict[str, int] = {}
         for batch in new_content(results, known, report, config.batch_size, len(images), show_progress):
             ids, changed = self.index_batch(batch)
@@ -122,7 +127,7 @@ class Writes(StoredFeatures):
         """Commit one batch of new content (:func:`new_content`): the new ids, and ``(path, old id,
         new id)`` of the file paths whose earlier entries it replaced in the same commit. Uploads
         are kept (their bytes, their metadata) and never replace another entry."""
-        st = self._writable()
+        st = self.core.writable()
         files = [n for n, _, src in batch if is_file(src)]
         old = st.catalog.ids_of_paths(files)
         replace = sorted({i for ids in old.values() for i in ids})
@@ -140,7 +145,7 @@ class Writes(StoredFeatures):
                      words: Sequence[np.ndarray] | None = None) -> list[int]:
         """Index precomputed features (one commit); ``paths`` are what query results report.
         ``words``: the features' word ids when already quantised (with this database's beam)."""
-        self._writable()
+        self.core.writable()
         check_lengths(features, paths, words)
         hashes = sha256 or [""] * len(paths)
         batch = [(p, Extracted(f, h)) for p, f, h in zip(paths, features, hashes, strict=True)]
@@ -149,22 +154,22 @@ class Writes(StoredFeatures):
     def _commit_batch(self, batch: list[tuple[str, Extracted]],
                       words: Sequence[np.ndarray] | None = None, replace: Sequence[int] = (),
                       metadata: Sequence[dict | None] = ()) -> list[int]:
-        st, inv, voc = self._st, self.inverted, self.vocabulary
+        st, inv, voc = self.core.st, self.core.inverted, self.core.vocabulary
         feats = [_features(e) for _, e in batch]
         if words is None:
-            beam = self.config.beam
+            beam = self.core.config.beam
             words = [e.words if e.words is not None else voc.quantize(f.descriptors, beam)
                      for (_, e), f in zip(batch, feats, strict=True)]
-        old_bows = [self._bag(self.keypoints(i)["words"]) for i in replace]
+        old_bows = [self.core.bag(self.stored.keypoints(i)["words"]) for i in replace]
         try:
             if replace:
                 inv.remove(np.asarray(replace), old_bows)
-            ids = inv.add([self._bag(w) for w in words])
+            ids = inv.add([self.core.bag(w) for w in words])
             merged = self._compacted()
             inv.refresh()
-            names = self._segment_names[:merged[0]] + [merged[1]] if merged else \
-                self._segment_names + [st.write_arrays("seg", inv.segments[-1].arrays())]
-            kp_name = st.write_arrays("kp", keypoint_arrays(feats, words, voc, self.compact)
+            names = self.core.segment_names[:merged[0]] + [merged[1]] if merged else \
+                self.core.segment_names + [st.write_arrays("seg", inv.segments[-1].arrays())]
+            kp_name = st.write_arrays("kp", keypoint_arrays(feats, words, voc, self.stored.compact)
                                      | whole_arrays(ids, feats))
             state = st.write_arrays("state", inv.state_arrays())
             offsets = np.concatenate([[0], np.cumsum([len(f) for f in feats])[:-1]])
@@ -175,9 +180,9 @@ class Writes(StoredFeatures):
                       cwd=os.getcwd() if st.root is not None else None,
                       metadata={int(i): m for i, m in zip(ids, metadata, strict=False) if m is not None})
         except BaseException:
-            self._load_index()  # back to what is on disk
+            self.core.load_index()  # back to what is on disk
             raise
-        self._segment_names = names
+        self.core.segment_names = names
         return [int(i) for i in ids]
 
     def _compacted(self, force: bool = False) -> tuple[int, str] | None:
@@ -185,7 +190,7 @@ class Writes(StoredFeatures):
         ``force``: :meth:`InvertedFile.maybe_compact`), streamed through scratch files
         (:meth:`Store.scratch`), and write the merged one: its position and file name, or None
         when nothing was merged. The index then maps the written file."""
-        st, inv = self._st, self.inverted
+        st, inv = self.core.st, self.core.inverted
         with st.scratch() as allocate:
             k = inv.maybe_compact(force, allocate)
             if k is None:
@@ -196,7 +201,7 @@ class Writes(StoredFeatures):
 
     def remove(self, ids: Iterable[int]) -> None:
         """Remove images by id (their postings are dropped at the next merge)."""
-        st = self._writable()
+        st = self.core.writable()
         ids = sorted({int(i) for i in ids})
         rows = st.catalog.rows(ids)
         known = {r.id for r in rows}
@@ -205,17 +210,17 @@ class Writes(StoredFeatures):
             raise NotFound(f"{st.where}: no image with id {', '.join(map(str, missing))}")
         if not ids:
             return
-        bows = [self._bag(self.keypoints(i)["words"]) for i in ids]
-        inv = self.inverted
+        bows = [self.core.bag(self.stored.keypoints(i)["words"]) for i in ids]
+        inv = self.core.inverted
         try:
             inv.remove(np.array(ids), bows)
             merged = self._compacted(force=inv.n_slots > 2 * max(inv.n_images, 1))
             if merged:
-                self._segment_names = [merged[1]]
+                self.core.segment_names = [merged[1]]
             inv.refresh()
-            st.commit(self._segment_names, st.write_arrays("state", inv.state_arrays()), delete=ids)
+            st.commit(self.core.segment_names, st.write_arrays("state", inv.state_arrays()), delete=ids)
         except BaseException:
-            self._load_index()
+            self.core.load_index()
             raise
         st.drop_originals({r.sha256 for r in rows})
 

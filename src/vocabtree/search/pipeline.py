@@ -48,8 +48,11 @@ from .hits import Hit
 class Searchable(Protocol):
     """What the pipeline asks of an index (ids are the index's own)."""
 
-    vocabulary: Vocabulary
-    config: IndexConfig
+    @property
+    def vocabulary(self) -> Vocabulary: ...
+
+    @property
+    def config(self) -> IndexConfig: ...
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None, **changes) -> list[Hit]:
         """The best images for a query given as word ids, by bag-of-words score."""

@@ -51,7 +51,7 @@ def update_sharded(db: ShardsBase, config, changes: dict, show_progress: bool | 
     try:
         _remove_debris(root, names)
         old = writers[0].vocabulary
-        rows = [(k, r) for k, w in enumerate(writers) for r in w.training_rows()]
+        rows = [(k, r) for k, w in enumerate(writers) for r in w.updater.training_rows()]
         rows.sort(key=lambda kr: kr[1].id * len(writers) + kr[0])  # global id order
         voc, train_s = train_on(_descriptors(writers, rows), len(rows), tree_config(old, config, changes),
                                 old.feature, show_progress)
@@ -65,12 +65,12 @@ def update_sharded(db: ShardsBase, config, changes: dict, show_progress: bool | 
     for n in names:
         remove_dir(root / n, lambda: None)
     db.refresh()
-    return figures(len(rows), old, voc, train_s, time.perf_counter() - t1, writers[0].compact)
+    return figures(len(rows), old, voc, train_s, time.perf_counter() - t1, writers[0].stored.compact)
 
 
 def _descriptors(writers: Sequence[Database], rows: list[tuple[int, ImageRow]]) -> Iterator[np.ndarray]:
     for k, row in rows:
-        yield from writers[k].stored_descriptors([row])
+        yield from writers[k].updater.stored_descriptors([row])
 
 
 def _switched_copies(root: Path, writers: Sequence[Database], voc: Vocabulary, generation: int,
@@ -83,9 +83,9 @@ def _switched_copies(root: Path, writers: Sequence[Database], voc: Vocabulary, g
         for k, w in enumerate(writers):
             name = f"{shard_name(k)}-v{generation}"
             tmp = root / f".{name}.building-{os.getpid()}-{os.urandom(4).hex()}"
-            w.clone(tmp)
+            w.updater.clone(tmp)
             with Database.open(tmp, writable=True) as copy:
-                copy.switch_vocabulary(voc, show_progress=show_progress, quantize=quantize,
+                copy.updater.switch_vocabulary(voc, show_progress=show_progress, quantize=quantize,
                                        vocabulary_file=vocab_file)
             os.rename(tmp, root / name)
             out.append(name)
