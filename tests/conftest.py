@@ -251,9 +251,18 @@ def ukb56d(shared_data, tmp_path_factory) -> dict:
             "images": sorted(ukb.glob("*.jpg"))}
 
 
-@pytest.fixture(scope="session")
-def scheduler():
-    """A real ``dask scheduler`` and two ``dask worker --nthreads 1`` on 127.0.0.1."""
+def dask_worker(address: str, nanny: bool = True) -> subprocess.Popen:
+    """A real ``dask worker --nthreads 1`` of the scheduler at ``address``, on 127.0.0.1 (without
+    a nanny, a killed worker stays dead: a lost node)."""
+    bin_dir = sys.executable.rsplit("/", 1)[0]
+    return subprocess.Popen([f"{bin_dir}/dask", "worker", address, "--nthreads", "1", "--no-dashboard",
+                             "--host", "127.0.0.1", *([] if nanny else ["--no-nanny"])],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def dask_cluster(workers: int, nanny: bool = True) -> tuple[str, list[subprocess.Popen]]:
+    """A real ``dask scheduler`` on 127.0.0.1 with ``workers`` workers (:func:`dask_worker`), once
+    they have all joined: its address, and the processes (the scheduler first)."""
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     bin_dir = sys.executable.rsplit("/", 1)[0]
@@ -266,22 +275,37 @@ def scheduler():
             break
         except OSError:
             time.sleep(0.2)
-    procs += [subprocess.Popen([f"{bin_dir}/dask", "worker", address, "--nthreads", "1", "--no-dashboard",
-                                "--host", "127.0.0.1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-              for _ in range(2)]
+    procs += [dask_worker(address, nanny) for _ in range(workers)]
     from dask.distributed import Client
 
     with Client(address, timeout=60) as c:
-        c.wait_for_workers(2, timeout=60)
-    yield address
-    with Client(address, timeout=30) as c:
-        c.shutdown()  # the scheduler stops its workers
+        c.wait_for_workers(workers, timeout=60)
+    return address, procs
+
+
+def stop_cluster(address: str, procs: list[subprocess.Popen]) -> None:
+    """Shut the scheduler down (it stops its workers) and reap every process."""
+    from dask.distributed import Client
+
+    try:
+        with Client(address, timeout=30) as c:
+            c.shutdown()
+    except OSError:
+        pass  # the scheduler is gone already
     for p in procs:
         try:
             p.wait(timeout=30)
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+@pytest.fixture(scope="session")
+def scheduler():
+    """A real ``dask scheduler`` and two ``dask worker --nthreads 1`` on 127.0.0.1."""
+    address, procs = dask_cluster(2)
+    yield address
+    stop_cluster(address, procs)
 
 
 #: The command in a new process (for what only a process shows: a closed pipe, another

@@ -122,7 +122,7 @@ def test_hostile_uploads_get_one_line_4xx_and_change_nothing(served, ukb56d, cas
         body = response.json()
         assert list(body) == ["error"] and "\n" not in body["error"] and body["error"]
     assert state(served.db_path) == before
-    assert served.get("/api/health").json() == {"status": "ok", "images": before[0]}
+    assert served.get("/api/health").json() == {"status": "ok", "images": before[0], "unavailable": []}
     assert post_image(served, ukb56d["images"][1].read_bytes()).status_code == 200
 
 

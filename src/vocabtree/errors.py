@@ -55,6 +55,13 @@ class Busy(Error):
     code = "busy"
 
 
+class Unavailable(Error):
+    """A shard that cannot answer now: the worker holding it was lost and no worker is there
+    to open it again (the service answers 503 with ``Retry-After``)."""
+
+    code = "unavailable"
+
+
 class ReadOnly(Error):
     """A change asked of a database opened for reading (or closed)."""
 

@@ -67,6 +67,8 @@ from .serve import (  # noqa: F401
     DASK_LOCAL_PER_CORE,
     METADATA_DEPTH,
     PAGE_MAX,
+    SHARD_REOPEN_EVERY,
+    SHARD_REOPEN_WAIT,
     ListConfig,
     ServeConfig,
 )

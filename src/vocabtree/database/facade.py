@@ -197,6 +197,11 @@ class Database:
         database was created with; None values are not compared."""
         return differences(self.config, self.vocabulary_digest, vocabulary, settings)
 
+    def unavailable(self) -> list[str]:
+        """Nothing: a plain database has no shard elsewhere that could be lost."""
+        self.core.alive()
+        return []
+
     def __enter__(self) -> Database:
         return self
 

@@ -38,8 +38,11 @@ SIDE_CACHE = 512
 WHOLE_ARRAYS = ("whole_ids", "whole")
 
 
-class VocabularyMoved(Exception):
-    """A reader found stored words of a vocabulary newer than its own (another process updated it)."""
+class VocabularyMoved(Error):
+    """A reader found stored words of a vocabulary newer than its own (another process updated
+    it): the query it answered was overtaken, and every layout answers it again after a refresh."""
+
+    code = "moved"
 
 
 class StoredFeatures:

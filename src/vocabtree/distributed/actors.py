@@ -5,18 +5,30 @@ proxies is the Dask layout: the query is extracted and quantised in the caller, 
 every shard at once, each answers its best (scored with the idf of all shards together), and the
 lists are merged there; verification runs on the worker that holds the candidate's keypoints, and
 writes on the worker that holds the shard (its directory must be visible to that worker).
+
+When the worker holding a shard is lost, the proxy opens the shard again on a live worker (from
+its files, which every worker sees), gives it the collection's idf again and retries the call in
+flight once; a write in flight is not retried (it may have committed: the caller tries again,
+and the image's content hash makes a second try add nothing twice). While no worker can take
+the shard it is :class:`~vocabtree.errors.Unavailable`, and the next call after
+:data:`~vocabtree.config.SHARD_REOPEN_EVERY` seconds tries again.
 """
 
 from __future__ import annotations
 
+import logging
 import os
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..config import IndexConfig
+import numpy as np
+
+from ..config import SHARD_REOPEN_EVERY, SHARD_REOPEN_WAIT, IndexConfig
 from ..database import Database
-from ..errors import FormatError
+from ..errors import FormatError, Unavailable
 from ..features.whole import WholeImage
 from ..sharding import ShardedDatabase
 from ..sharding.files import open_all
@@ -72,23 +84,95 @@ def forwarded(method: str, *listed: int) -> Callable[..., Any]:
     return call
 
 
-class ActorShard:
-    """A :class:`~vocabtree.database.Shard` whose calls run on a :class:`ShardActor`."""
+log = logging.getLogger("vocabtree.distributed")
 
-    def __init__(self, actor: Any, writer: bool = False) -> None:
-        self._actor, self._is_writer = actor, writer
+
+def spawned(client: Any, path: str, wait: float | None) -> Any:
+    """A :class:`ShardActor` of the shard at ``path`` on a worker of ``client``; raises
+    :class:`Unavailable` when no worker takes it within ``wait`` seconds (None: no limit)."""
+    future = client.submit(ShardActor, path, actor=True, pure=False)
+    try:
+        return future.result(timeout=wait)
+    except TimeoutError:
+        future.cancel()
+        raise Unavailable(f"{path}: shard unavailable (its worker was lost and no worker took it "
+                          f"within {wait:g} s)") from None
+
+
+def lost(actor: Any, e: BaseException) -> bool:
+    """Whether ``e``, raised by a call of ``actor``, means that its worker is gone (and not that
+    the shard itself failed)."""
+    if not isinstance(e, OSError | RuntimeError) or isinstance(e, FileNotFoundError | PermissionError):
+        return False
+    future = getattr(actor, "_future", None)
+    return (future is not None and future.status != "finished") or "Actor was lost" in str(e) \
+        or "Unable to contact" in str(e) or type(e).__name__ == "CommClosedError"
+
+
+class ActorShard:
+    """A :class:`~vocabtree.database.Shard` whose calls run on a :class:`ShardActor`, opened
+    again on another worker when its own is lost."""
+
+    def __init__(self, client: Any, path: str | os.PathLike, actor: Any, writer: bool = False) -> None:
+        self._client, self.path, self._actor, self._is_writer = client, str(path), actor, writer
+        self._lock = threading.Lock()
+        self._idf: np.ndarray | None = None  # the collection's, given again to a reopened actor
+        self._down_since: float | None = None
+        self._tried = 0.0
+        self._reopened = False
         self._describe()
 
     @classmethod
     def start(cls, client: Any, path: str | os.PathLike) -> ActorShard:
         """Open the shard at ``path`` on a worker of ``client``."""
-        return cls(client.submit(ShardActor, str(path), actor=True, pure=False).result())
+        return cls(client, path, spawned(client, str(path), None))
 
     def _describe(self) -> None:
-        self.vocabulary, self.config, self._digest = self._actor.described().result()
+        self.vocabulary, self.config, self._digest = self._run(lambda a: a.described().result())
 
     def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
-        return self._actor.call(self._is_writer, method, *args, **kwargs).result()
+        return self._run(lambda a: a.call(self._is_writer, method, *args, **kwargs).result())
+
+    def _run(self, fn: Callable[[Any], Any]) -> Any:
+        """``fn(actor)``; when the actor's worker is lost, the shard opened again on a live
+        worker and ``fn`` retried once (a writer's call is not: it may have committed)."""
+        actor = self._actor
+        try:
+            return fn(actor)
+        except Exception as e:
+            if not lost(actor, e):
+                raise
+            if self._is_writer:
+                raise Unavailable(f"{self.path}: the worker writing to this shard was lost; the write "
+                                  "may not have committed (try again)") from None
+        self._recover(actor)
+        return fn(self._actor)
+
+    def _recover(self, seen: Any) -> None:
+        """Open the shard on a live worker in place of the lost actor ``seen`` (unless another
+        thread did), with the collection's idf; raise :class:`Unavailable` when none takes it."""
+        with self._lock:
+            if self._actor is not seen:
+                return
+            now = time.monotonic()
+            if self._down_since is not None and now - self._tried < SHARD_REOPEN_EVERY:
+                raise Unavailable(f"{self.path}: shard unavailable (its worker was lost "
+                                  f"{now - self._down_since:.0f} s ago; no worker has taken it yet)")
+            self._tried = now
+            try:
+                actor = spawned(self._client, self.path, SHARD_REOPEN_WAIT)
+                if self._idf is not None:
+                    actor.call(False, "set_idf", self._idf).result()
+            except Unavailable:
+                self._down_since = self._down_since or now
+                raise
+            log.warning("%s: its worker was lost; opened again on another worker", self.path)
+            self._actor, self._down_since, self._reopened = actor, None, True
+
+    @property
+    def available(self) -> bool:
+        """False while the shard's worker is lost and no other has taken it."""
+        return self._down_since is None
 
     def __len__(self) -> int:
         return int(self._call("__len__"))
@@ -99,16 +183,27 @@ class ActorShard:
 
     def refresh(self) -> bool:
         changed = bool(self._call("refresh"))
-        if changed and self._actor.digest().result() != self._digest:
+        if changed and self._run(lambda a: a.digest().result()) != self._digest:
             self._describe()  # another process updated the vocabulary
+        # a shard opened again may be at a newer generation: the collection's idf is made again
+        changed, self._reopened = changed or self._reopened, False
         return changed
 
+    def set_idf(self, idf: np.ndarray | None) -> None:
+        self._idf = None if idf is None else np.asarray(idf, np.float32)
+        self._call("set_idf", self._idf)
+
     def close(self) -> None:
-        (self._actor.close_writer() if self._is_writer else self._actor.close()).result()
+        actor = self._actor
+        try:
+            (actor.close_writer() if self._is_writer else actor.close()).result()
+        except Exception as e:
+            if not lost(actor, e):  # a lost worker closed everything it held
+                raise
 
     def writer(self, wait: float | None = None) -> ActorShard:
-        self._actor.open_writer(wait).result()
-        return ActorShard(self._actor, writer=True)
+        self._run(lambda a: a.open_writer(wait).result())
+        return ActorShard(self._client, self.path, self._actor, writer=True)
 
     @property
     def whole(self) -> WholeImage | None:
@@ -117,7 +212,6 @@ class ActorShard:
     # every other call of the Shard roles, forwarded as it is (test_architecture checks that none
     # is missing): the sequences among their arguments sent as lists
     frequencies = forwarded("frequencies")
-    set_idf = forwarded("set_idf")
     scores = forwarded("scores")
     query_words = forwarded("query_words")
     verify = forwarded("verify", 2)

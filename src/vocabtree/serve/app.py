@@ -38,7 +38,7 @@ from .service import VIEW_SIDE, Service
 
 #: HTTP status of each error code (others: 500).
 STATUS = {"image": 400, "parameter": 400, "not_image": 415, "too_large": 413, "not_found": 404,
-          "busy": 503, "read_only": 403, "unauthorized": 401}
+          "busy": 503, "unavailable": 503, "moved": 503, "read_only": 403, "unauthorized": 401}
 STATIC = files("vocabtree.serve") / "static"
 IMAGE_BODY = {"content": {
     "multipart/form-data": {"schema": {"type": "object", "required": ["image"],
@@ -114,9 +114,13 @@ def _errors(app: FastAPI, service: Service) -> None:
 
 
 def _reading(app: FastAPI, service: Service) -> None:
-    @app.get("/api/health", summary="Liveness, and the number of images")
-    def health() -> dict:
-        return {"status": "ok", "images": len(service.current())}
+    @app.get("/api/health", summary="Liveness, the number of images, and the shards that are down")
+    def health() -> JSONResponse:
+        down = service.db.unavailable()
+        if down:  # 503: a balancer sends the traffic elsewhere until the shards are back
+            return JSONResponse({"status": "degraded", "unavailable": [service.public(m) for m in down]},
+                                status_code=503, headers={"Retry-After": str(service.config.retry_after)})
+        return JSONResponse({"status": "ok", "images": len(service.current()), "unavailable": []})
 
     @app.get("/api/info", summary="What `vocabtree info` says, and whether writes are accepted")
     def info() -> dict:

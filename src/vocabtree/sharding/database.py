@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config import INT64_MAX, IndexConfig, QueryConfig, VerifyConfig, updated
-from ..database import Database, Hit
+from ..database import Database, Hit, Shard, VocabularyMoved
+from ..errors import Unavailable
 from ..features import Features
 from ..search import Query, Trace, search
 from ..storage.manifest import read_manifest, shard_name
@@ -194,12 +195,28 @@ class ShardedDatabase(ShardedWrites):
               timings: dict[str, float] | None = None, trace: Trace | None = None,
               **changes) -> list[Hit]:
         """As :meth:`Database.query` (:mod:`vocabtree.search.pipeline`), over the shards; a query
-        that a layout change (a vocabulary update) overtook is answered again from the new shards."""
+        that a vocabulary update overtook is answered again from the new shards (a new layout,
+        or a shard whose stored words moved on: :class:`VocabularyMoved`)."""
         config = updated(config, QueryConfig, changes)
         try:
             return search(self, image, config, timings, trace)
-        except Exception:
-            if not self._layout_changed():
+        except Exception as e:
+            if self._layout_changed():
+                self._reopen()
+            elif isinstance(e, VocabularyMoved):
+                self.refresh()
+            else:
                 raise
-            self._reopen()
             return search(self, image, config, timings, trace)
+
+    def unavailable(self) -> list[str]:
+        """One line for each shard that cannot answer now (its worker lost and none to take it),
+        each asked once: what the service's health route lists."""
+        def probe(_: int, shard: Shard) -> str | None:
+            try:
+                len(shard)
+            except Unavailable as e:
+                return str(e)
+            return None
+
+        return [m for m in self._each(probe) if m]
