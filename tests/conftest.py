@@ -260,14 +260,11 @@ def dask_worker(address: str, nanny: bool = True) -> subprocess.Popen:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def dask_cluster(workers: int, nanny: bool = True) -> tuple[str, list[subprocess.Popen]]:
-    """A real ``dask scheduler`` on 127.0.0.1 with ``workers`` workers (:func:`dask_worker`), once
-    they have all joined: its address, and the processes (the scheduler first)."""
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
+def dask_scheduler(port: int) -> subprocess.Popen:
+    """A real ``dask scheduler`` on 127.0.0.1:``port``, once it accepts connections."""
     bin_dir = sys.executable.rsplit("/", 1)[0]
-    procs = [subprocess.Popen([f"{bin_dir}/dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    proc = subprocess.Popen([f"{bin_dir}/dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                             "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         try:
@@ -275,6 +272,15 @@ def dask_cluster(workers: int, nanny: bool = True) -> tuple[str, list[subprocess
             break
         except OSError:
             time.sleep(0.2)
+    return proc
+
+
+def dask_cluster(workers: int, nanny: bool = True) -> tuple[str, list[subprocess.Popen]]:
+    """A real ``dask scheduler`` on 127.0.0.1 with ``workers`` workers (:func:`dask_worker`), once
+    they have all joined: its address, and the processes (the scheduler first)."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    procs = [dask_scheduler(port)]
     procs += [dask_worker(address, nanny) for _ in range(workers)]
     from dask.distributed import Client
 

@@ -18,20 +18,23 @@ from .vocab import Vocabulary
 
 
 def open_database(path: str | os.PathLike, writable: bool = False, wait: float | None = None,
-                  dask: Any = None) -> Index:
+                  dask: Any = None, replicas: int = 1) -> Index:
     """Open a database of any layout (sharded when ``path`` holds a shard manifest). With
     ``dask`` — a ``dask.distributed.Client``, or an address for :func:`vocabtree.distributed.connect`
     (``local``, ``local:N``, ``tcp://host:port``: connected here, and closed with the database) —
-    its shards are held by actors on the cluster's workers."""
+    its shards are held by actors on the cluster's workers, ``replicas`` of each on distinct
+    workers while there are enough (a shard whose worker is lost opens again on another)."""
+    if replicas != 1 and dask is None:
+        raise ParameterError(f"replicas {replicas}: replicas are actors on a Dask cluster; give dask too")
     if dask is None:
         if kind_of(path) == "sharded":
             return ShardedDatabase.open(path, writable=writable, wait=wait)
         return Database.open(path, writable=writable, wait=wait)
     if not isinstance(dask, str):
-        return dask_database(path, dask, writable, wait)
+        return dask_database(path, dask, writable, wait, replicas)
     stack = ExitStack()
     try:
-        db = dask_database(path, stack.enter_context(connect(dask)), writable, wait)
+        db = dask_database(path, stack.enter_context(connect(dask)), writable, wait, replicas)
     except BaseException:
         stack.close()
         raise

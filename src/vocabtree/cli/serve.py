@@ -31,6 +31,8 @@ def register(sub, common) -> None:
     option(p, "--workers", ServeConfig, "workers", "queries computed at once; none: one per core",
            type=int, metavar="N")
     dask_option(p, "hold the shards (each opened once by an actor on a worker) and answer there")
+    option(p, "--replicas", ServeConfig, "replicas", "with --dask: actors held of each shard, on distinct "
+           "workers while there are enough (a lost one fails over to another)", metavar="R")
     p.set_defaults(run=run)
 
 
@@ -56,6 +58,8 @@ def _loopback(host: str) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.replicas != 1 and not args.dask:
+        raise ParameterError(f"--replicas {args.replicas}: replicas are actors on a Dask cluster (--dask)")
     if kind_of(args.db) not in ("database", "sharded"):
         raise Error(not_a(args.db, "database"))
     try:
@@ -66,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         raise Error(f"serve needs the [serve] extra ({e.name} is missing): pip install 'vocabtree[serve]'") \
             from None
     config = ServeConfig(host=args.host, port=args.port, max_upload_mb=args.max_upload_mb,
-                         write_wait=args.write_wait, workers=args.workers)
+                         write_wait=args.write_wait, workers=args.workers, replicas=args.replicas)
     key = api_key(args)
     service = Service(args.db, config, key, dask=args.dask)
     out = args.out

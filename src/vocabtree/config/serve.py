@@ -35,7 +35,9 @@ class ServeConfig:
     asks the client to wait. thumbnail_side: longer side of thumbnails (made once per image).
     workers: queries computed at once (None: one per core); more wait their turn, so that each
     is answered as fast as the cores allow. page_size: images per page of ``GET /api/images``
-    when no limit is given (the largest limit is 1000).
+    when no limit is given (the largest limit is 1000). replicas: with a Dask cluster, the actors
+    held of each shard, on distinct workers while there are enough (reads spread over them; a
+    lost one fails over to another and is made again).
     """
 
     host: str = "127.0.0.1"
@@ -46,6 +48,7 @@ class ServeConfig:
     thumbnail_side: int = rule(256, 16, 4096)
     workers: int | None = rule(None, 1, 4096)
     page_size: int = rule(100, 1, PAGE_MAX)
+    replicas: int = rule(1, 1, 64)
 
     def __post_init__(self) -> None:
         checked_fields(self)

@@ -16,17 +16,14 @@ the shard it is :class:`~vocabtree.errors.Unavailable`, and the next call after
 
 from __future__ import annotations
 
-import logging
 import os
-import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..config import SHARD_REOPEN_EVERY, SHARD_REOPEN_WAIT, IndexConfig
+from ..config import IndexConfig
 from ..database import Database
 from ..errors import FormatError, Unavailable
 from ..features.whole import WholeImage
@@ -35,6 +32,7 @@ from ..sharding.files import open_all
 from ..storage.manifest import read_manifest
 from ..storage.store import kind_of, not_a
 from ..vocab import Vocabulary
+from .replicas import Replicas, lost
 
 
 class ShardActor:
@@ -84,48 +82,20 @@ def forwarded(method: str, *listed: int) -> Callable[..., Any]:
     return call
 
 
-log = logging.getLogger("vocabtree.distributed")
-
-
-def spawned(client: Any, path: str, wait: float | None) -> Any:
-    """A :class:`ShardActor` of the shard at ``path`` on a worker of ``client``; raises
-    :class:`Unavailable` when no worker takes it within ``wait`` seconds (None: no limit)."""
-    future = client.submit(ShardActor, path, actor=True, pure=False)
-    try:
-        return future.result(timeout=wait)
-    except TimeoutError:
-        future.cancel()
-        raise Unavailable(f"{path}: shard unavailable (its worker was lost and no worker took it "
-                          f"within {wait:g} s)") from None
-
-
-def lost(actor: Any, e: BaseException) -> bool:
-    """Whether ``e``, raised by a call of ``actor``, means that its worker is gone (and not that
-    the shard itself failed)."""
-    if not isinstance(e, OSError | RuntimeError) or isinstance(e, FileNotFoundError | PermissionError):
-        return False
-    future = getattr(actor, "_future", None)
-    return (future is not None and future.status != "finished") or "Actor was lost" in str(e) \
-        or "Unable to contact" in str(e) or type(e).__name__ == "CommClosedError"
-
-
 class ActorShard:
-    """A :class:`~vocabtree.database.Shard` whose calls run on a :class:`ShardActor`, opened
-    again on another worker when its own is lost."""
+    """A :class:`~vocabtree.database.Shard` whose calls run on the :class:`ShardActor` replicas
+    of :class:`Replicas` (reads in turn; a writer's on one actor)."""
 
-    def __init__(self, client: Any, path: str | os.PathLike, actor: Any, writer: bool = False) -> None:
-        self._client, self.path, self._actor, self._is_writer = client, str(path), actor, writer
-        self._lock = threading.Lock()
-        self._idf: np.ndarray | None = None  # the collection's, given again to a reopened actor
-        self._down_since: float | None = None
-        self._tried = 0.0
-        self._reopened = False
+    def __init__(self, replicas: Replicas, writer: bool = False) -> None:
+        self._replicas, self._is_writer = replicas, writer
+        self.path = replicas.path
         self._describe()
 
     @classmethod
-    def start(cls, client: Any, path: str | os.PathLike) -> ActorShard:
-        """Open the shard at ``path`` on a worker of ``client``."""
-        return cls(client, path, spawned(client, str(path), None))
+    def start(cls, client: Any, path: str | os.PathLike, replicas: int = 1) -> ActorShard:
+        """Open the shard at ``path`` on ``replicas`` workers of ``client`` (distinct ones while
+        there are enough)."""
+        return cls(Replicas(client, str(path), replicas))
 
     def _describe(self) -> None:
         self.vocabulary, self.config, self._digest = self._run(lambda a: a.described().result())
@@ -134,9 +104,10 @@ class ActorShard:
         return self._run(lambda a: a.call(self._is_writer, method, *args, **kwargs).result())
 
     def _run(self, fn: Callable[[Any], Any]) -> Any:
-        """``fn(actor)``; when the actor's worker is lost, the shard opened again on a live
-        worker and ``fn`` retried once (a writer's call is not: it may have committed)."""
-        actor = self._actor
+        """``fn(replica)``; when the replica's worker is lost, ``fn`` retried once on another (the
+        shard opened again when it was the last). A writer's call is not retried: it may have
+        committed."""
+        actor = self._replicas.pick()
         try:
             return fn(actor)
         except Exception as e:
@@ -145,34 +116,13 @@ class ActorShard:
             if self._is_writer:
                 raise Unavailable(f"{self.path}: the worker writing to this shard was lost; the write "
                                   "may not have committed (try again)") from None
-        self._recover(actor)
-        return fn(self._actor)
-
-    def _recover(self, seen: Any) -> None:
-        """Open the shard on a live worker in place of the lost actor ``seen`` (unless another
-        thread did), with the collection's idf; raise :class:`Unavailable` when none takes it."""
-        with self._lock:
-            if self._actor is not seen:
-                return
-            now = time.monotonic()
-            if self._down_since is not None and now - self._tried < SHARD_REOPEN_EVERY:
-                raise Unavailable(f"{self.path}: shard unavailable (its worker was lost "
-                                  f"{now - self._down_since:.0f} s ago; no worker has taken it yet)")
-            self._tried = now
-            try:
-                actor = spawned(self._client, self.path, SHARD_REOPEN_WAIT)
-                if self._idf is not None:
-                    actor.call(False, "set_idf", self._idf).result()
-            except Unavailable:
-                self._down_since = self._down_since or now
-                raise
-            log.warning("%s: its worker was lost; opened again on another worker", self.path)
-            self._actor, self._down_since, self._reopened = actor, None, True
+        self._replicas.failed(actor)
+        return fn(self._replicas.pick())
 
     @property
     def available(self) -> bool:
-        """False while the shard's worker is lost and no other has taken it."""
-        return self._down_since is None
+        """False while the shard's workers are lost and no other has taken it."""
+        return self._replicas.available
 
     def __len__(self) -> int:
         return int(self._call("__len__"))
@@ -182,28 +132,41 @@ class ActorShard:
         return self._digest
 
     def refresh(self) -> bool:
-        changed = bool(self._call("refresh"))
+        """Every replica follows the shard's commits (and a missing replica is made again)."""
+        if self._is_writer:
+            changed = bool(self._call("refresh"))
+        else:
+            self._replicas.top_up()
+            changed = any(self._replicas.every(lambda a: a.call(False, "refresh").result()))
         if changed and self._run(lambda a: a.digest().result()) != self._digest:
             self._describe()  # another process updated the vocabulary
-        # a shard opened again may be at a newer generation: the collection's idf is made again
-        changed, self._reopened = changed or self._reopened, False
-        return changed
+        # a replica opened since may be at a newer generation: the collection's idf is made again
+        return changed or self._replicas.reopened()
 
     def set_idf(self, idf: np.ndarray | None) -> None:
-        self._idf = None if idf is None else np.asarray(idf, np.float32)
-        self._call("set_idf", self._idf)
+        self._replicas.idf = None if idf is None else np.asarray(idf, np.float32)
+        self._replicas.every(lambda a: a.call(self._is_writer, "set_idf", self._replicas.idf).result())
 
     def close(self) -> None:
-        actor = self._actor
-        try:
-            (actor.close_writer() if self._is_writer else actor.close()).result()
-        except Exception as e:
-            if not lost(actor, e):  # a lost worker closed everything it held
-                raise
+        for actor in list(self._replicas.actors):
+            try:
+                (actor.close_writer() if self._is_writer else actor.close()).result()
+            except Exception as e:
+                if not lost(actor, e):  # a lost worker closed everything it held
+                    raise
 
     def writer(self, wait: float | None = None) -> ActorShard:
-        self._run(lambda a: a.open_writer(wait).result())
-        return ActorShard(self._client, self.path, self._actor, writer=True)
+        """A writer on one replica's worker; the other replicas follow its commits on refresh."""
+        actor = self._replicas.pick()
+        try:
+            actor.open_writer(wait).result()
+        except Exception as e:
+            if not lost(actor, e):
+                raise
+            self._replicas.failed(actor)
+            actor = self._replicas.pick()
+            actor.open_writer(wait).result()
+        return ActorShard(Replicas(self._replicas.client, self.path, actors=[actor]), writer=True)
 
     @property
     def whole(self) -> WholeImage | None:
@@ -235,21 +198,22 @@ class ActorShard:
     def add_whole(self, *, image_root: str | os.PathLike | None = None,
                   show_progress: bool | None = None) -> int:
         done = int(self._call("add_whole", image_root=image_root, show_progress=False))
-        self.vocabulary, self.config, self._digest = self._actor.described().result()
+        self._describe()
         return done
 
 
 def dask_database(path: str | os.PathLike, client: Any, writable: bool = False,
-                  wait: float | None = None) -> ShardedDatabase:
+                  wait: float | None = None, replicas: int = 1) -> ShardedDatabase:
     """The database at ``path`` (plain: one shard, its own ids; or sharded) with its shards held
-    by actors on ``client``'s workers."""
+    by actors on ``client``'s workers, ``replicas`` of each on distinct workers while there are
+    enough."""
     root = Path(path)
     kind = kind_of(root)
     if kind not in ("sharded", "database"):
         raise FormatError(not_a(root, "database"))
 
     def opener(p: Path) -> ActorShard:
-        return ActorShard.start(client, p)
+        return ActorShard.start(client, p, replicas)
 
     names = read_manifest(root)["shards"] if kind == "sharded" else []
     shards = open_all([root / n for n in names] if names else [root], opener, ActorShard.close)

@@ -52,7 +52,7 @@ class Service:
                  api_key: str | None = None, dask: Any = None) -> None:
         """``dask``: a client or address whose workers hold the shards (see :func:`open_database`)."""
         self.config = config or ServeConfig()
-        self.db: Index = open_database(path, dask=dask)
+        self.db: Index = open_database(path, dask=dask, replicas=self.config.replicas)
         self.api_key = api_key or None
         self._refresh_lock = threading.Lock()
         self._write_lock = threading.Lock()
