@@ -221,3 +221,23 @@ def test_every_command_reads_every_layout(ukb56d, sharded, tmp_path):
     assert [r["id"] for r in listed] == [90, 91, 92]
     r = run("serve", sharded, "--dask", "nowhere", ok=False)
     assert r.returncode == 2 and "tcp://host:port" in r.stderr
+
+
+def test_a_sharded_writer_twin_and_a_refresh_that_changed_nothing_read_no_postings(vocab, image_dir, tmp_path,
+                                                                                    monkeypatch):
+    """Norms are recomputed from the postings only when the idf a shard scores with changes: not
+    for a writer twin (it shares the reader's shards and their idf), nor for a refresh after
+    which every shard scores as before."""
+    from vocabtree import kernels
+
+    db = tmp_path / "db"
+    run("add", db, *[str(p) for p in sorted(image_dir.glob("*.jpg"))], "--vocab", vocab, "--shards", "4")
+    reads = []
+    real = kernels.accumulate_norms
+    monkeypatch.setattr(kernels, "accumulate_norms", lambda *a: (reads.append(a[0].size), real(*a))[1])
+    with vt.open_database(db) as reader:
+        opened = len(reads)
+        with reader.writer():
+            pass
+        reader.refresh()
+        assert opened > 0 and len(reads) == opened

@@ -140,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     handler.setFormatter(_Lowercase("vocabtree: %(levelname)s: %(message)s"))
     level = logging.ERROR if args.quiet else logging.INFO if args.verbose else logging.WARNING
     logging.basicConfig(level=level, handlers=[handler], force=True)  # the command owns its output
+    # Dask's start and stop lines are noise in a command's output (its warnings stay)
+    logging.getLogger("distributed").setLevel(max(level, logging.WARNING))
     try:
         with notify_compiling(_note, not args.quiet and sys.stderr.isatty()):
             return args.run(args)

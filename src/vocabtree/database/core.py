@@ -189,18 +189,20 @@ class Core:
     # ------------------------------------------------------------------ weights and figures
 
     def frequencies(self) -> tuple[int, np.ndarray]:
-        """The images indexed and the document frequency of every index term (int64): what a
-        collection of shards sums for its one idf."""
+        """Images indexed, and the document frequency of every index term (int64)."""
         self.alive()
         return self.inverted.n_images, self.inverted.df.astype(np.int64)
 
     def set_idf(self, idf: np.ndarray | None) -> None:
         """Score with this idf (one weight per tree node) instead of the one this database's own
         images give — a shard of a larger collection scores with the collection's; None goes back
-        to its own. The image norms are recomputed from the postings (which are read once)."""
+        to its own. The image norms are recomputed from the postings (read once) unless it is the
+        idf scored with already."""
         self.alive()
-        self._idf = None if idf is None else np.asarray(idf, np.float32)
-        self.load_index()
+        new = None if idf is None else np.asarray(idf, np.float32)
+        if not same(new, self._idf):
+            self._idf = new
+            self.load_index()
 
     def idf(self) -> np.ndarray:
         """The current idf of every index term (tree node), float32: ``ln(N / N_t)`` over the N
@@ -208,20 +210,26 @@ class Core:
         self.alive()
         return self.inverted.idf.copy()
 
-    def info(self) -> dict:
-        """Counts, sizes and parameters, JSON-ready."""
-        st = self.st
-        vocab_file = st.vocabulary_path() if st.root is not None else None
-        cfg, inv = self.config, self.inverted
-        return {
-            "path": str(st.where), "format_version": st.header["format_version"], "images": inv.n_images,
-            "words": self.vocabulary.n_words, "score_levels": cfg.score_levels, "beam": cfg.beam,
-            "postings": inv.n_postings, "segments": len(inv.segments),
-            "bytes_on_disk": 0 if st.root is None else disk_usage(st.root),
-            "weighting": cfg.weighting, "score": cfg.score,
-            "vocabulary": {**self.vocabulary.info(vocab_file), "sha256": self.vocabulary_digest,
-                           "updated": bool(st.generation.get("vocabulary"))},
-        }
+
+def info(core: Core) -> dict:
+    """A database's counts, sizes and parameters, JSON-ready."""
+    st = core.st
+    vocab_file = st.vocabulary_path() if st.root is not None else None
+    cfg, inv = core.config, core.inverted
+    return {
+        "path": str(st.where), "format_version": st.header["format_version"], "images": inv.n_images,
+        "words": core.vocabulary.n_words, "score_levels": cfg.score_levels, "beam": cfg.beam,
+        "postings": inv.n_postings, "segments": len(inv.segments),
+        "bytes_on_disk": 0 if st.root is None else disk_usage(st.root),
+        "weighting": cfg.weighting, "score": cfg.score,
+        "vocabulary": {**core.vocabulary.info(vocab_file), "sha256": core.vocabulary_digest,
+                       "updated": bool(st.generation.get("vocabulary"))},
+    }
+
+
+def same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    """Whether two given idfs (None: the database's own) are the same."""
+    return a is b or (a is not None and b is not None and np.array_equal(a, b))
 
 
 def differences(config: IndexConfig, digest: str, vocabulary: Vocabulary | str | os.PathLike | None,

@@ -26,7 +26,7 @@ from ..storage import Store
 from ..storage.store import VOCABULARY, Exists, kind_of
 from ..vocab import Vocabulary
 from .catalogue import Catalogue
-from .core import Core, differences, header, open_store
+from .core import Core, differences, header, info, open_store
 from .stored import StoredFeatures, VocabularyMoved
 from .update import VocabularyUpdate
 from .writes import Writer
@@ -94,7 +94,6 @@ class Database:
     frequencies = forwarded("core", Core, "frequencies")
     set_idf = forwarded("core", Core, "set_idf")
     idf = forwarded("core", Core, "idf")
-    info = forwarded("core", Core, "info")
     scores = forwarded("core", Core, "scores")
     hashes = forwarded("catalogue", Catalogue, "hashes")
     ids_of = forwarded("catalogue", Catalogue, "ids_of")
@@ -196,6 +195,10 @@ class Database:
         setting (and ``vocabulary``, compared by content hash) that differs from what this
         database was created with; None values are not compared."""
         return differences(self.config, self.vocabulary_digest, vocabulary, settings)
+
+    def info(self) -> dict:
+        """Counts, sizes and parameters, JSON-ready."""
+        return info(self.core)
 
     def unavailable(self) -> list[str]:
         """Nothing: a plain database has no shard elsewhere that could be lost."""

@@ -75,7 +75,6 @@ def connect(address: str) -> Iterator:
     except ImportError as e:
         raise Error(f"--dask needs the [dask] extra ({e.name} is missing): pip install 'vocabtree[dask]'") \
             from None
-    logging.getLogger("distributed").setLevel(logging.WARNING)  # its start and stop lines are noise here
     if workers:
         if sys.modules.get("__mp_main__", sys.modules["__main__"]) is not sys.modules["__main__"]:
             raise SystemExit(1)  # a worker process running the script again: the parent says why
