@@ -497,3 +497,24 @@ def test_empty_databases_say_so(vocab, image_dir, tmp_path):
     out = run("export-vocab", vocab, "-o", tmp_path / "v.txt", "--database", tmp_path / "db", ok=False)
     assert "holds no images, so every word weight (idf) would be 0" in one_line_error(out, 1)
     assert not (tmp_path / "v.txt").exists()
+
+
+def test_a_query_that_a_delete_overtook_is_answered_from_the_new_generation(vocab, image_dir, tmp_path):
+    """Another process removes an image after a query has shortlisted it and before its stored
+    features are read: the query is answered again after a refresh, without it."""
+    paths = sorted(str(p) for p in image_dir.glob("*.jpg"))
+    run("add", tmp_path / "db", *paths, "--vocab", vocab)
+    with vt.open_database(tmp_path / "db") as reader:
+        gone = reader.query(paths[0], verify=True)[0].id  # the image itself
+        shortlisted = reader.catalogue.paths
+
+        def then_removed(ids):
+            found = shortlisted(ids)
+            if gone in found:
+                with vt.open_database(tmp_path / "db", writable=True) as writer:
+                    writer.remove([gone])
+            return found
+
+        reader.catalogue.paths = then_removed  # the race, at its worst moment
+        hits = reader.query(paths[0], verify=True)
+        assert hits and gone not in [h.id for h in hits] and len(reader) == len(paths) - 1

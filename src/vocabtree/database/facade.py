@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..config import AddConfig, IndexConfig, QueryConfig, default, updated
-from ..errors import FormatError, ParameterError, describe
+from ..errors import FormatError, NotFound, ParameterError, describe
 from ..features import Features
 from ..index import InvertedFile
 from ..search import Hit, Query, Trace, ranked, search
@@ -231,8 +231,8 @@ class Database:
         config = updated(config, QueryConfig, changes)
         try:
             return search(self, image, config, timings, trace)
-        except VocabularyMoved:  # an update committed during this query: answer from it
-            self.refresh()
+        except (VocabularyMoved, NotFound):  # a write committed during this query (the vocabulary
+            self.refresh()  # moved on, or an image it scored was removed): answer from it
             return search(self, image, config, timings, trace)
 
     def query_words(self, words: np.ndarray, config: QueryConfig | None = None,

@@ -129,8 +129,12 @@ class Service:
                                db.whole if config.whole != "off" else None, name)
             timings["extract"] = _ms(t)
             hits = db.query(feats, config, timings=timings)
-        results = [{**self._result(db, h, feats, config.verify), "reranked": why}
-                   for h, why in zip(hits, reranked(hits), strict=True)]
+        results = []
+        for h, why in zip(hits, reranked(hits), strict=True):
+            try:
+                results.append({**self._result(db, h, feats, config.verify), "reranked": why})
+            except NotFound:
+                continue  # removed (by another request) since the query scored it
         timings["total"] = _ms(start)
         return {"query": name, "width": feats.width, "height": feats.height, "features": len(feats),
                 "results": results, "timing_ms": timings}

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..config import INT64_MAX, IndexConfig, QueryConfig, VerifyConfig, updated
 from ..database import Database, Hit, Shard, VocabularyMoved
-from ..errors import Unavailable
+from ..errors import NotFound, Unavailable
 from ..features import Features
 from ..search import Query, Trace, search
 from ..storage.manifest import read_manifest, shard_name
@@ -195,15 +195,15 @@ class ShardedDatabase(ShardedWrites):
               timings: dict[str, float] | None = None, trace: Trace | None = None,
               **changes) -> list[Hit]:
         """As :meth:`Database.query` (:mod:`vocabtree.search.pipeline`), over the shards; a query
-        that a vocabulary update overtook is answered again from the new shards (a new layout,
-        or a shard whose stored words moved on: :class:`VocabularyMoved`)."""
+        that a write overtook is answered again from the new shards (a new layout, a shard whose
+        stored words moved on, :class:`VocabularyMoved`, or an image it scored that was removed)."""
         config = updated(config, QueryConfig, changes)
         try:
             return search(self, image, config, timings, trace)
         except Exception as e:
             if self._layout_changed():
                 self._reopen()
-            elif isinstance(e, VocabularyMoved):
+            elif isinstance(e, VocabularyMoved | NotFound):  # a write committed meanwhile
                 self.refresh()
             else:
                 raise
