@@ -284,8 +284,9 @@ def dask_cluster(workers: int, nanny: bool = True) -> tuple[str, list[subprocess
     procs += [dask_worker(address, nanny) for _ in range(workers)]
     from dask.distributed import Client
 
-    with Client(address, timeout=60) as c:
-        c.wait_for_workers(workers, timeout=60)
+    if workers:
+        with Client(address, timeout=60) as c:
+            c.wait_for_workers(workers, timeout=60)
     return address, procs
 
 

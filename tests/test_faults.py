@@ -23,6 +23,8 @@ from conftest import (
     wait_until,
 )
 
+import vocabtree as vt
+
 pytestmark = pytest.mark.slow  # a cluster and a server
 
 
@@ -119,3 +121,20 @@ def test_replicas_fail_over_shards_reopen_answer_503_while_none_is_left_and_reco
         stop_cluster(address, procs)
     assert "Traceback" not in err, err
     assert "a replica's worker was lost" in err and "made again" in err, err
+
+
+def test_opening_on_a_cluster_without_workers_is_a_one_line_error(vocab, image_dir, tmp_path, monkeypatch):
+    """No worker to take a shard: opening waits SHARD_OPEN_WAIT seconds, then says so in one line
+    (the command's exit status 1), instead of waiting for ever."""
+    from vocabtree.distributed import replicas
+    from vocabtree.errors import Unavailable
+
+    run("add", tmp_path / "db", *images(image_dir)[:2], "--vocab", vocab)
+    address, procs = dask_cluster(0)
+    monkeypatch.setattr(replicas, "SHARD_OPEN_WAIT", 1.0)
+    try:
+        with pytest.raises(Unavailable, match=r"db: shard unavailable \(no Dask worker took it; are workers "
+                                              r"running\? within 1 s\)"):
+            vt.open_database(tmp_path / "db", dask=address)
+    finally:
+        stop_cluster(address, procs)

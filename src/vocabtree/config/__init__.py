@@ -67,6 +67,7 @@ from .serve import (  # noqa: F401
     DASK_LOCAL_PER_CORE,
     METADATA_DEPTH,
     PAGE_MAX,
+    SHARD_OPEN_WAIT,
     SHARD_REOPEN_EVERY,
     SHARD_REOPEN_WAIT,
     ListConfig,

@@ -18,6 +18,8 @@ METADATA_DEPTH = 32
 #: Most worker processes of ``--dask local:N`` per core (each holds a vocabulary and its own
 #: Python; past this a laptop only swaps: start a scheduler and workers for more).
 DASK_LOCAL_PER_CORE = 4
+#: Seconds opening a shard on a Dask cluster waits for a worker to take it.
+SHARD_OPEN_WAIT = 60.0
 #: Seconds a shard whose worker was lost waits for a worker to open it on again (a call in
 #: flight is then retried once); past it the shard is unavailable (503) until the next try.
 SHARD_REOPEN_WAIT = 3.0

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import SHARD_REOPEN_EVERY, SHARD_REOPEN_WAIT
+from ..config import SHARD_OPEN_WAIT, SHARD_REOPEN_EVERY, SHARD_REOPEN_WAIT
 from ..errors import Unavailable
 
 log = logging.getLogger("vocabtree.distributed")
@@ -54,7 +54,7 @@ class Replicas:
         self._turn = 0
         self.actors: list[Any] = list(actors or [])
         while actors is None and len(self.actors) < self.count and (not self.actors or self._worker_for()):
-            self.actors.append(self._spawn(None))  # distinct workers while there are enough
+            self.actors.append(self._spawn(SHARD_OPEN_WAIT, "no Dask worker took it; are workers running?"))
 
     # ------------------------------------------------------------------ placing
 
@@ -70,9 +70,9 @@ class Replicas:
             return None
         return free[zlib.crc32(self.path.encode()) % len(free)]
 
-    def _spawn(self, wait: float | None) -> Any:
+    def _spawn(self, wait: float, why: str = "its worker was lost and no worker took it") -> Any:
         """A new replica (with the collection's idf); :class:`Unavailable` when no worker takes
-        it within ``wait`` seconds (None: no limit)."""
+        it within ``wait`` seconds (``why`` says what happened)."""
         from .actors import ShardActor
 
         worker = self._worker_for()
@@ -82,8 +82,7 @@ class Replicas:
             actor = future.result(timeout=wait)
         except TimeoutError:
             future.cancel()
-            raise Unavailable(f"{self.path}: shard unavailable (its worker was lost and no worker took "
-                              f"it within {wait:g} s)") from None
+            raise Unavailable(f"{self.path}: shard unavailable ({why} within {wait:g} s)") from None
         if self.idf is not None:
             actor.call(False, "set_idf", self.idf).result()
         return actor
