@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from record import record, stamped
+from record import publish, stamped
 
 from vocabtree import QueryConfig, open_database, runtime
 from vocabtree.distributed import connect
@@ -86,14 +86,9 @@ def main() -> None:
                    **fan_out(db, client, features, query)}
             print(json.dumps(row), file=sys.stderr)
             rows.append(row)
-    text = json.dumps(rows, indent=1)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
-    if args.record:
-        record([stamped({"protocol": "fan-out", "system": f"{r['shards']} shards on {r['workers']} local "
-                         "Dask workers", **r}) for r in rows])
-
+    publish(rows, args.json, [stamped({"protocol": "fan-out", "system": f"{r['shards']} shards on "
+                                       f"{r['workers']} local Dask workers", **r}) for r in rows]
+            if args.record else None)
 
 if __name__ == "__main__":
     main()

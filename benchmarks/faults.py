@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
 import shutil
 import signal
 import socket
@@ -30,12 +29,11 @@ import time
 from pathlib import Path
 
 import httpx
-from record import record, stamped
+from record import publish, stamped
+from serve import ENV, KEY, free_port, start_server
 
 from vocabtree import open_database, runtime
 
-KEY = "benchmark-key"
-ENV = {k: v for k, v in os.environ.items() if k != "VOCABTREE_FEATURE_CACHE"}
 BIN = Path(sys.executable).parent
 WORKERS = 3
 
@@ -44,10 +42,13 @@ def vocabtree(*args: str) -> None:
     subprocess.run([sys.executable, "-m", "vocabtree.cli", "--no-progress", "-q", *args], check=True, env=ENV)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def sharded_ukb(work: Path, data: Path, name: str) -> Path:
+    """ukb56+d in 3 shards at ``work / name`` (a depth-4 tree, seed 0), and the API key file."""
+    (work / "key").write_text(KEY + "\n")
+    ukb, dis = data / "ukbench56" / "images", data / "distractors"
+    vocabtree("train", str(ukb), str(dis), "-o", str(work / "v.vtv"), "--depth", "4", "--seed", "0")
+    vocabtree("add", str(work / name), str(ukb), str(dis), "--vocab", str(work / "v.vtv"), "--shards", "3")
+    return work / name
 
 
 def scheduler(port: int) -> subprocess.Popen:
@@ -66,23 +67,6 @@ def worker(address: str) -> subprocess.Popen:
     return subprocess.Popen([str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-dashboard",
                              "--host", "127.0.0.1", "--no-nanny"], env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
-def serve(db: Path, key: Path, address: str, replicas: int) -> tuple[subprocess.Popen, str]:
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "vocabtree.cli", "serve", str(db), "--port", str(port),
-                             "--api-key-file", str(key), "--dask", address, "--replicas", str(replicas)],
-                            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(600):
-        if proc.poll() is not None:
-            raise SystemExit(f"the server did not start: {proc.stderr.read()}")
-        try:
-            if httpx.get(f"{url}/api/health", timeout=2).status_code == 200:
-                return proc, url
-        except httpx.HTTPError:
-            time.sleep(0.3)
-    raise SystemExit("the server did not answer")
 
 
 def killed(procs: list[subprocess.Popen]) -> None:
@@ -193,7 +177,7 @@ def run_one(base: Path, work: Path, data: Path, replicas: int, scheduler_restart
 
     with Client(address, timeout=60) as c:
         c.wait_for_workers(WORKERS, timeout=120)
-    server, url = serve(db, work / "key", address, replicas)
+    server, url = start_server(db, work / "key", "--dask", address, "--replicas", str(replicas))
     ukb = sorted((data / "ukbench56" / "images").glob("*.jpg"))
     uploads = sorted((data / "landmarks" / "images").glob("*.jpg")) + \
         sorted((data / "corridor" / "query").glob("*"))[:60]
@@ -247,26 +231,17 @@ def main() -> None:
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        (work / "key").write_text(KEY + "\n")
-        ukb, dis = args.data / "ukbench56" / "images", args.data / "distractors"
-        vocabtree("train", str(ukb), str(dis), "-o", str(work / "v.vtv"), "--depth", "4", "--seed", "0")
-        vocabtree("add", str(work / "base"), str(ukb), str(dis), "--vocab", str(work / "v.vtv"),
-                  "--shards", "3")
+        base = sharded_ukb(work, args.data, "base")
         plans = [(r, False) for r in args.replicas] + ([(1, True)] if args.scheduler else [])
         for replicas, restart in plans:
             print(f"replicas {replicas}{', scheduler restarted' if restart else ''}", file=sys.stderr)
-            runs.append(run_one(work / "base", work, args.data, replicas, restart, args))
+            runs.append(run_one(base, work, args.data, replicas, restart, args))
             print(json.dumps({k: v for k, v in runs[-1].items() if k != "timeline"}), file=sys.stderr)
-    text = json.dumps(runs, indent=1)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
-    if args.record:
-        record([stamped({"protocol": "cluster faults",
-                         "system": f"serve --dask, 3 shards, --replicas {r['replicas']}"
-                                   + (", scheduler restarted" if r["scheduler_restart"] else ""),
-                         **{k: v for k, v in r.items() if k != "timeline"}}) for r in runs])
-
+    rows = [stamped({"protocol": "cluster faults",
+                     "system": f"serve --dask, 3 shards, --replicas {r['replicas']}"
+                               + (", scheduler restarted" if r["scheduler_restart"] else ""),
+                     **{k: v for k, v in r.items() if k != "timeline"}}) for r in runs]
+    publish(runs, args.json, rows if args.record else None)
 
 if __name__ == "__main__":
     main()

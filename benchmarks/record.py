@@ -40,6 +40,17 @@ def stamped(row: dict, command: str | None = None) -> dict:
     return {**row, "measured": time.strftime("%Y-%m-%d"), "command": line, "versions": versions()}
 
 
+def publish(figures: object, json_path: str | None, rows: list[dict] | None) -> None:
+    """Print a benchmark's figures as JSON, write them to ``json_path`` when given, and record
+    ``rows`` (already stamped) when given (``--record``)."""
+    text = json.dumps(figures, indent=1)
+    print(text)
+    if json_path:
+        Path(json_path).write_text(text + "\n")
+    if rows:
+        record(rows)
+
+
 def per_seed(runs: list[dict], keys: tuple[str, ...]) -> dict[str, list]:
     """Each of ``keys`` over the runs of the seeds, in order."""
     return {k: [r[k] for r in runs] for k in keys}

@@ -48,10 +48,11 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def start_server(db: Path, key_file: Path) -> tuple[subprocess.Popen, str]:
+def start_server(db: Path, key_file: Path, *flags: str) -> tuple[subprocess.Popen, str]:
+    """``vocabtree serve DB`` (with ``flags``) on a free port, once it answers its health route."""
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "vocabtree.cli", "serve", str(db), "--port", str(port),
-                             "--api-key-file", str(key_file)], env=ENV,
+                             "--api-key-file", str(key_file), *flags], env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 120

@@ -22,8 +22,9 @@ import time
 from pathlib import Path
 
 import httpx
-from faults import KEY, free_port, killed, scheduler, serve, vocabtree, worker
-from record import record, stamped
+from faults import KEY, killed, scheduler, sharded_ukb, worker
+from record import publish, stamped
+from serve import free_port, start_server
 
 from vocabtree import runtime
 
@@ -119,13 +120,10 @@ def main() -> None:
     p.add_argument("--json", help="also write the figures to this file")
     p.add_argument("--record", action="store_true", help="write the row into docs/benchmarks.json")
     args = p.parse_args()
+    ukb = args.data / "ukbench56" / "images"
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        (work / "key").write_text(KEY + "\n")
-        ukb, dis = args.data / "ukbench56" / "images", args.data / "distractors"
-        vocabtree("train", str(ukb), str(dis), "-o", str(work / "v.vtv"), "--depth", "4", "--seed", "0")
-        vocabtree("add", str(work / "db"), str(ukb), str(dis), "--vocab", str(work / "v.vtv"),
-                  "--shards", "3")
+        db = sharded_ukb(work, args.data, "db")
         port = free_port()
         address = f"tcp://127.0.0.1:{port}"
         procs = [scheduler(port), *(worker(address) for _ in range(WORKERS))]
@@ -133,7 +131,7 @@ def main() -> None:
 
         with Client(address, timeout=60) as c:
             c.wait_for_workers(WORKERS, timeout=120)
-        server, url = serve(work / "db", work / "key", address, 1)
+        server, url = start_server(db, work / "key", "--dask", address)
         pids = {"server": server.pid, **{f"worker{k}": w.pid for k, w in enumerate(procs[1:])}}
         uploads = sorted((args.data / "landmarks" / "images").glob("*.jpg")) + \
             sorted((args.data / "corridor" / "query").glob("*.jpg"))[:40]
@@ -149,16 +147,11 @@ def main() -> None:
            "uploads_not_found": len(res["missing"]), "deletes_not_gone": len(res["not_gone"]),
            "memory_growth_after_5_min": growth(res["memory"], 300), "memory_mb": res["memory"],
            "server_tracebacks": err.count("Traceback")}
-    text = json.dumps(out, indent=1)
-    print(text)
-    if args.json:
-        Path(args.json).write_text(text + "\n")
-    if args.record:
-        record([stamped({"protocol": "soak", "system": f"serve --dask, 3 shards, {WORKERS} workers, "
-                         f"{args.clients} query clients + a writer",
-                         **{k: v for k, v in out.items() if k != "memory_mb"}})])
-    print(json.dumps({k: v for k, v in out.items() if k != "memory_mb"}), file=sys.stderr)
-
+    summary = {k: v for k, v in out.items() if k != "memory_mb"}
+    row = stamped({"protocol": "soak", "system": f"serve --dask, 3 shards, {WORKERS} workers, {args.clients} "
+                   "query clients + a writer", **summary})
+    publish(out, args.json, [row] if args.record else None)
+    print(json.dumps(summary), file=sys.stderr)
 
 if __name__ == "__main__":
     main()
