@@ -8,7 +8,9 @@ held by an actor on a local cluster's workers, against the same K shards opened 
 Per K: query latency median / p95 through Dask and in process, and Dask's share of the median
 (what the actors' round trips, the serialisation and the scheduler add: the difference over the
 Dask median). The shards are tiny (93 images over K), so a shard's own work is small and what
-grows with K is the fan-out itself.
+grows with K is the fan-out itself. Then, in process: the time to open the K shards and the
+postings their norms were computed from, and after another writer adds one image to one shard,
+the open reader's refresh and first query (time, postings read).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from record import publish, stamped
 
-from vocabtree import QueryConfig, open_database, runtime
+from vocabtree import QueryConfig, kernels, open_database, runtime
 from vocabtree.distributed import connect
 from vocabtree.features import decode, extract_gray
 
@@ -59,6 +61,43 @@ def fan_out(db: Path, client, features: list, query: QueryConfig) -> dict:
             "dask_share_of_median": round((d["median"] - p["median"]) / d["median"], 3)}
 
 
+#: Postings the norms were computed from in this process (counted by :func:`counted`).
+READ = {"postings": 0}
+
+
+def counted() -> None:
+    """Count the postings every norm computation reads (the block and the dense kernels)."""
+    for name, arg in (("accumulate_norms", 1), ("accumulate_norms_dense", 1)):
+        real = getattr(kernels, name)
+
+        def wrapped(*a, _real=real, _arg=arg):
+            READ["postings"] += int(a[_arg].size)
+            return _real(*a)
+
+        setattr(kernels, name, wrapped)
+
+
+def reopening(db: Path, image: Path, feature, query: QueryConfig) -> dict:
+    """In process: opening the K shards (ms, postings read), then one image added to one shard
+    by another writer and the open reader's refresh and first query (ms, postings read)."""
+    READ["postings"] = 0
+    t = time.perf_counter()
+    reader = open_database(db)
+    out = {"open_ms": round((time.perf_counter() - t) * 1e3, 1), "open_postings_read": READ["postings"],
+           "postings": reader.info()["postings"]}
+    with open_database(db, writable=True) as writer:
+        writer.add([str(image)], show_progress=False)
+    f = extract_gray(decode(image.read_bytes(), image), feature)
+    READ["postings"] = 0
+    t = time.perf_counter()
+    reader.refresh()
+    reader.query(f, query)
+    out |= {"first_query_after_upload_ms": round((time.perf_counter() - t) * 1e3, 1),
+            "first_query_postings_read": READ["postings"]}
+    reader.close()
+    return out
+
+
 def main() -> None:
     runtime.configure()
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -69,6 +108,7 @@ def main() -> None:
     p.add_argument("--json", help="also write the figures to this file")
     p.add_argument("--record", action="store_true", help="write the rows into docs/benchmarks.json")
     args = p.parse_args()
+    counted()
     ukb, dis = args.data / "ukbench56" / "images", args.data / "distractors"
     query = QueryConfig(verify=args.verify)
     rows = []
@@ -83,7 +123,9 @@ def main() -> None:
             db = work / f"db{k}"
             vocabtree("add", str(db), str(ukb), str(dis), "--vocab", str(work / "v.vtv"), "--shards", str(k))
             row = {"shards": k, "workers": args.workers, "queries": len(features), "verify": args.verify,
-                   **fan_out(db, client, features, query)}
+                   **fan_out(db, client, features, query),
+                   **reopening(db, sorted((args.data / "landmarks" / "images").glob("*.jpg"))[0], feature,
+                               query)}
             print(json.dumps(row), file=sys.stderr)
             rows.append(row)
     publish(rows, args.json, [stamped({"protocol": "fan-out", "system": f"{r['shards']} shards on "

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..config import AddConfig, IndexConfig, QueryConfig, default, from_dict, updated
 from ..errors import Error, FormatError, ParameterError, ReadOnly, describe
-from ..index import InvertedFile, Segment
+from ..index import InvertedFile, Segment, weights
 from ..storage import Store
 from ..storage.store import disk_usage, now
 from ..vocab import Vocabulary
@@ -164,7 +164,9 @@ class Core:
         a = st.files.read(gen["state"])
         try:
             # stored norms follow the database's own idf; with another one they are recomputed
-            norms = (a["norm1"], a["norm2"]) if self._idf is None else None
+            # (a collection's idf that is this database's own, one shard's, reads no postings)
+            own = self._idf is None or np.array_equal(self._idf, weights.idf(a["df"], int(a["alive"].sum())))
+            norms = (a["norm1"], a["norm2"]) if own else None
             self.inverted = InvertedFile(n_words, self.config.weighting, segments, a["n_features"],
                                       a["alive"], a["df"], norms=norms, idf=self._idf)
         except (KeyError, ValueError):
