@@ -227,7 +227,8 @@ def test_a_sharded_writer_twin_and_a_refresh_that_changed_nothing_read_no_postin
                                                                                     monkeypatch):
     """Norms are recomputed from the postings only when the idf a shard scores with changes: not
     for a writer twin (it shares the reader's shards and their idf), nor for a refresh after
-    which every shard scores as before."""
+    which every shard scores as before, nor when opening one shard (its own idf is the
+    collection's: the stored norms hold)."""
     from vocabtree import kernels
 
     db = tmp_path / "db"
@@ -241,3 +242,8 @@ def test_a_sharded_writer_twin_and_a_refresh_that_changed_nothing_read_no_postin
             pass
         reader.refresh()
         assert opened > 0 and len(reads) == opened
+    run("add", tmp_path / "one", *[str(p) for p in sorted(image_dir.glob("*.jpg"))], "--vocab", vocab,
+        "--shards", "1")
+    before = len(reads)
+    with vt.open_database(tmp_path / "one") as alone:  # the collection's idf is the shard's own
+        assert len(alone) == 8 and len(reads) == before
