@@ -36,7 +36,7 @@ PROTOCOL_NOTE = (
 
 def stamped(row: dict, command: str | None = None) -> dict:
     """``row`` with the date, the command that measured it and the versions it ran with."""
-    line = command or "python " + " ".join(["benchmarks/" + Path(sys.argv[0]).name, *sys.argv[1:]])
+    line = command or "python " + " ".join(["benchmarks/" + Path(sys.argv[0]).name, *canonical(sys.argv[1:])])
     return {**row, "measured": time.strftime("%Y-%m-%d"), "command": line, "versions": versions()}
 
 
@@ -54,6 +54,17 @@ def publish(figures: object, json_path: str | None, rows: list[dict] | None) -> 
 def per_seed(runs: list[dict], keys: tuple[str, ...]) -> dict[str, list]:
     """Each of ``keys`` over the runs of the seeds, in order."""
     return {k: [r[k] for r in runs] for k in keys}
+
+
+def canonical(argv: list[str]) -> list[str]:
+    """A benchmark's arguments without those that only say where its output goes (``--record``,
+    ``--json [FILE]``, ``--out DIR``)."""
+    out: list[str] = []
+    for k, a in enumerate(argv):
+        value_of = k > 0 and argv[k - 1] in ("--json", "--out") and not a.startswith("-")
+        if a not in ("--record", "--json", "--out") and not value_of:
+            out.append(a)
+    return out
 
 
 def record(rows: list[dict], path: Path = SUITE) -> None:
