@@ -433,3 +433,13 @@ def test_the_first_compilation_is_announced_once():
         numba.njit(lambda x: x * 2)(1)
     numba.njit(lambda x: x - 1)(1)  # after the block: not listened to
     assert len(said) == 1 and "compiling" in said[0]
+
+
+def test_replicas_need_a_cluster_and_a_range(vocab, image_dir, tmp_path):
+    """``serve --replicas`` is for shards held on Dask: without ``--dask`` it is refused before
+    anything starts, and outside 1..64 at parse time (both exit 2, one line)."""
+    run("add", tmp_path / "db", *images(image_dir)[:2], "--vocab", vocab)
+    assert "replicas are actors on a Dask cluster (--dask)" in one_line_error(
+        run("serve", tmp_path / "db", "--replicas", "2", ok=False))
+    assert "--replicas: replicas must be in 1..64 (got 0)" in one_line_error(
+        run("serve", tmp_path / "db", "--replicas", "0", "--dask", "local", ok=False))
