@@ -7,11 +7,13 @@ from __future__ import annotations
 import ast
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vocabtree import config
@@ -248,31 +250,65 @@ def test_every_layout_and_proxy_has_every_member_its_role_names():
         assert missing(cls, Index) == [], cls
 
 
-def test_every_figure_names_its_source_and_the_docs_agree():
-    """Every row of the README's table names the command that measured it, and the side-by-side
-    table's every figure is docs/benchmarks.json's (what benchmarks/run.py wrote): each system's
-    headline figure on each protocol, vocabtree's verified ones, its query and extraction times."""
+
+def test_the_database_is_composed_of_parts_that_inherit_nothing():
+    """``Database`` holds its parts instead of inheriting them: no part derives from another,
+    each is given only the parts it uses, and the façade's forwarded calls reach the part's own
+    method (same docstring) on the instance's parts."""
+    import inspect
+
+    from vocabtree import Database, Vocabulary
+    from vocabtree.database.catalogue import Catalogue
+    from vocabtree.database.core import Core
+    from vocabtree.database.stored import StoredFeatures
+    from vocabtree.database.update import VocabularyUpdate
+    from vocabtree.database.writes import Writer
+
+    parts = {"core": Core, "catalogue": Catalogue, "stored": StoredFeatures, "writes": Writer,
+             "updater": VocabularyUpdate}
+    assert Database.__bases__ == (object,) and all(c.__bases__ == (object,) for c in parts.values())
+    given = {name: list(inspect.signature(c.__init__).parameters)[1:] for name, c in parts.items()}
+    assert given["catalogue"] == ["core"] and given["writes"] == ["core", "stored"]
+    assert "updater" not in sum(given.values(), [])  # nothing depends on the vocabulary update
+    rng = np.random.default_rng(0)
+    voc = Vocabulary.train([rng.integers(0, 256, (400, 128)).astype(np.float32)], branching=4, depth=2,
+                           show_progress=False)
+    db = Database.memory(voc)
+    for name, cls in parts.items():
+        assert isinstance(getattr(db, name), cls)
+    assert Database.rows.__doc__ == Catalogue.rows.__doc__ and db.rows() == db.catalogue.rows() == []
+    assert Database.verify.__doc__ == StoredFeatures.verify.__doc__ and len(db) == len(db.core) == 0
+def _numbers(value: object) -> list[float]:
+    """Every number inside a JSON value (nested lists and dicts included)."""
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return []
+    if isinstance(value, int | float):
+        return [float(value)]
+    items = value.values() if isinstance(value, dict) else value
+    return [x for v in items for x in _numbers(v)]  # type: ignore[union-attr]
+
+
+def test_every_readme_figure_is_a_recorded_one_with_its_command():
+    """The README's performance table is read from docs/benchmarks.json: each row's protocol is a
+    recorded one, its command recorded it, and every number in its vocabtree and peer cells is
+    one of that protocol's recorded figures, to the digits shown."""
     root = Path(__file__).resolve().parents[1]
     readme = (root / "README.md").read_text()
-    table = readme.split("| what | figure | how |")[1].split("\n\n")[0].splitlines()[2:]
-    assert len(table) >= 10
-    for row in table:
-        cells = [c.strip() for c in row.strip("|").split(" | ")]
-        assert len(cells) == 3 and cells[2], f"no source for: {row}"
-    assert "~" not in "".join(table)
-    suite = {(r["protocol"], r.get("system")): r
-             for r in json.loads((root / "docs" / "benchmarks.json").read_text())}
-    doc = (root / "docs" / "benchmarks.md").read_text()
-    side = readme.split("| protocol | vocabtree `--no-verify` (verified) |")[1].split("\n\n")[0]
-    for protocol, key in (("ukb56+d", "ns_score"), ("corridor", "recall@1"), ("landmarks+d", "map")):
-        for system in ("vocabtree", "vocabtree, verified", "opencv-bow", "pycolmap"):
-            figure = f"{suite[(protocol, system)][key]:.3f}"
-            assert figure in side and figure in doc, (protocol, system, figure)
-    times = (("vocabtree", "9.8 ms"), ("vocabtree, verified", "45.4 ms"), ("opencv-bow", "76.7 ms"))
-    for system, figure in times:
-        assert f"{suite[('ukb56+d', system)]['query_ms']:.1f} ms" == figure and figure in side, system
-    assert f"{suite[('ukb56+d', 'pycolmap')]['query_ms'] / 1000:.1f} s" in side
-    assert f"{suite[('ukb56+d', 'vocabtree')]['feat_ms']:.0f} ms" in readme
+    table = readme.split("| protocol | vocabtree | peers, same data | how |")[1].split("\n\n")[0]
+    rows = [[c.strip() for c in line.strip().strip("|").split(" | ")] for line in table.splitlines()[2:]]
+    record = json.loads((root / "docs" / "benchmarks.json").read_text())
+    protocols = sorted({r["protocol"] for r in record}, key=len, reverse=True)
+    assert len(rows) >= 10
+    for what, ours, peers, how in rows:
+        protocol = next((p for p in protocols if what.lower().startswith(p.lower())), None)
+        assert protocol, f"no recorded protocol for: {what}"
+        recorded = [r for r in record if r["protocol"] == protocol]
+        command = how.strip("`")
+        assert any(r.get("command", "").startswith(command) for r in recorded), (what, command)
+        values = [v for r in recorded for v in _numbers({k: v for k, v in r.items() if k != "settings"})]
+        for token in re.findall(r"(?<![\w.])\d+(?:\.\d+)?", ours + " " + peers):  # not p95's 95
+            digits = len(token.split(".")[1]) if "." in token else 0
+            assert any(f"{v:.{digits}f}" == token for v in values), (what, token)
 
 
 @pytest.mark.slow  # two pytest runs
