@@ -13,7 +13,8 @@ from conftest import ROUTE_FRAMES, run
 from vocabtree import Database, SequenceMatcher, Vocabulary
 from vocabtree.config import SEQUENCE_WHOLE, QueryConfig, SequenceConfig
 from vocabtree.errors import ParameterError
-from vocabtree.features.whole import WholeImage, fused, hog_length, quantised, vlad
+from vocabtree.features import extract_gray
+from vocabtree.features.whole import WholeImage, described, fused, hog_length, quantised, vlad
 from vocabtree.sharding import ShardedDatabase
 
 ONLY = QueryConfig(whole="only", verify=False, top=100)
@@ -206,8 +207,9 @@ def test_hold_crosses_a_stop_at_the_speed_the_route_was_followed(route, whole_vo
         g = f.copy()
         g[0, k] = 255 - g[0, k]
         db.add([cv2.imencode(".png", g)[1].tobytes()])
-    query = [cv2.imread(str(route / f"b_{k:02d}.jpg"), cv2.IMREAD_GRAYSCALE) for k in range(30)]
-    query = query[:10] + [query[10]] * 15 + query[11:20]
+    grays = [cv2.imread(str(route / f"b_{k:02d}.jpg"), cv2.IMREAD_GRAYSCALE) for k in range(20)]
+    described_once = [described(extract_gray(g, whole_voc.feature), g, db.whole) for g in grays]
+    query = described_once[:10] + [described_once[10]] * 15 + described_once[11:20]  # extracted once
 
     def matches(hold: float) -> list[int | None]:
         cfg = SequenceConfig(**{**SEQUENCE_WHOLE.__dict__, "hold": hold, "length": 5})
