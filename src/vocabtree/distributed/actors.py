@@ -119,11 +119,6 @@ class ActorShard:
         self._replicas.failed(actor)
         return fn(self._replicas.pick())
 
-    @property
-    def available(self) -> bool:
-        """False while the shard's workers are lost and no other has taken it."""
-        return self._replicas.available
-
     def __len__(self) -> int:
         return int(self._call("__len__"))
 
@@ -137,7 +132,7 @@ class ActorShard:
             changed = bool(self._call("refresh"))
         else:
             self._replicas.top_up()
-            changed = any(self._replicas.every(lambda a: a.call(False, "refresh").result()))
+            changed = any(self._replicas.every(lambda a: a.call(False, "refresh")))
         if changed and self._run(lambda a: a.digest().result()) != self._digest:
             self._describe()  # another process updated the vocabulary
         # a replica opened since may be at a newer generation: the collection's idf is made again
@@ -145,7 +140,7 @@ class ActorShard:
 
     def set_idf(self, idf: np.ndarray | None) -> None:
         self._replicas.idf = None if idf is None else np.asarray(idf, np.float32)
-        self._replicas.every(lambda a: a.call(self._is_writer, "set_idf", self._replicas.idf).result())
+        self._replicas.every(lambda a: a.call(self._is_writer, "set_idf", self._replicas.idf))
 
     def close(self) -> None:
         for actor in list(self._replicas.actors):
@@ -157,15 +152,11 @@ class ActorShard:
 
     def writer(self, wait: float | None = None) -> ActorShard:
         """A writer on one replica's worker; the other replicas follow its commits on refresh."""
-        actor = self._replicas.pick()
-        try:
+        def opened(actor: Any) -> Any:
             actor.open_writer(wait).result()
-        except Exception as e:
-            if not lost(actor, e):
-                raise
-            self._replicas.failed(actor)
-            actor = self._replicas.pick()
-            actor.open_writer(wait).result()
+            return actor
+
+        actor = self._run(opened)  # a lost replica's worker: opened on another
         return ActorShard(Replicas(self._replicas.client, self.path, actors=[actor]), writer=True)
 
     @property

@@ -11,7 +11,6 @@ import threading
 import time
 import zlib
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -153,15 +152,13 @@ class Replicas:
         finally:
             self._topping = False
 
-    def every(self, fn: Callable[[Any], Any]) -> list[Any]:
-        """``fn(replica)`` on every replica at once, in order; a replica found lost is dropped
-        (the shard opened again when none is left, ``fn`` run on it)."""
+    def every(self, call: Callable[[Any], Any]) -> list[Any]:
+        """The results of ``call(replica)`` (an actor call's future) sent to every replica at once,
+        in order; a replica found lost is dropped (the shard opened again when none is left, and
+        ``call`` sent to it)."""
         actors = list(self.actors) or [self.pick()]
-        if len(actors) == 1:
-            outcomes = [_outcome(fn, actors[0])]
-        else:
-            with ThreadPoolExecutor(len(actors)) as pool:
-                outcomes = list(pool.map(lambda a: _outcome(fn, a), actors))
+        sent = [_outcome(call, a) for a in actors]  # every call on its way before any is waited for
+        outcomes = [_outcome(lambda f: f.result(), f) if ok else (ok, f) for ok, f in sent]
         done = []
         for actor, (ok, value) in zip(actors, outcomes, strict=True):
             if ok:
@@ -170,17 +167,12 @@ class Replicas:
                 self.failed(actor)
             else:
                 raise value
-        return done or [fn(self.pick())]
+        return done or [call(self.pick()).result()]
 
     def reopened(self) -> bool:
         """Whether a replica was opened since the last call (its generation may be newer)."""
         fresh, self._fresh = self._fresh, False
         return fresh
-
-    @property
-    def available(self) -> bool:
-        """False while no replica is open and no worker has taken the shard."""
-        return self._down_since is None
 
 
 def _outcome(fn: Callable[[Any], Any], actor: Any) -> tuple[bool, Any]:
