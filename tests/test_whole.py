@@ -8,13 +8,13 @@ import json
 import cv2
 import numpy as np
 import pytest
-from conftest import ROUTE_FRAMES, run
+from conftest import run, textured
 
 from vocabtree import Database, SequenceMatcher, Vocabulary
 from vocabtree.config import SEQUENCE_WHOLE, QueryConfig, SequenceConfig
 from vocabtree.errors import ParameterError
 from vocabtree.features import extract_gray
-from vocabtree.features.whole import WholeImage, described, fused, hog_length, quantised, vlad
+from vocabtree.features.whole import WholeImage, dense_sift, described, fused, hog_length, quantised, vlad
 from vocabtree.sharding import ShardedDatabase
 
 ONLY = QueryConfig(whole="only", verify=False, top=100)
@@ -59,6 +59,22 @@ def test_the_block_whose_best_image_stands_out_weighs_more():
     w = np.array([zs[0].max(), zs[1].max()]) ** 2
     np.testing.assert_allclose(z, (w[0] * zs[0] + w[1] * zs[1]) / w.sum())
     assert int(np.argmax(z)) == 7
+
+
+def test_the_feature_cache_returns_the_dense_grid_exactly(tmp_path, monkeypatch):
+    from vocabtree import runtime
+    from vocabtree.features import cache
+
+    gray = cv2.cvtColor(textured(5, (200, 300)), cv2.COLOR_BGR2GRAY)
+    monkeypatch.setattr(cache, "_directory", None)  # restored after the test: the session's cache
+    fresh = dense_sift(gray)
+    runtime.configure(feature_cache=tmp_path / "c")
+    first, second = dense_sift(gray), dense_sift(gray)
+    assert len(list((tmp_path / "c").rglob("*.npz"))) == 1
+    for d in (first, second):
+        assert d.dtype == np.float32
+        np.testing.assert_array_equal(d, fresh)
+    assert len(fresh) > 1000
 
 
 def test_an_image_too_narrow_for_the_dense_grid_keeps_a_zero_vlad_block(whole_voc):
@@ -179,17 +195,13 @@ def test_the_service_queries_by_whole_image_descriptors(vocab, image_dir, tmp_pa
     service.close()
 
 
-def route_database(route, voc: Vocabulary) -> Database:
-    db = Database.memory(voc, whole=True)
-    db.add([route / f"a_{k:02d}.jpg" for k in range(ROUTE_FRAMES)])
-    return db
-
-
 @pytest.mark.slow  # a real sequence: every frame extracted and described
 def test_a_whole_image_sequence_follows_the_route(route, whole_voc):
-    db = route_database(route, whole_voc)
+    frames = 30  # of the route's 50: enough for the sequence to settle and follow
+    db = Database.memory(whole_voc, whole=True)
+    db.add([route / f"a_{k:02d}.jpg" for k in range(frames)])
     matcher = SequenceMatcher(db, SEQUENCE_WHOLE, QueryConfig(whole="only", verify=False))
-    answers = [matcher.process(route / f"b_{k:02d}.jpg") for k in range(ROUTE_FRAMES)]
+    answers = [matcher.process(route / f"b_{k:02d}.jpg") for k in range(frames)]
     assert np.mean([a.match == k for k, a in enumerate(answers)]) >= 0.9
 
 

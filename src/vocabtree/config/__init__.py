@@ -70,6 +70,7 @@ from .serve import (  # noqa: F401
     SHARD_OPEN_WAIT,
     SHARD_REOPEN_EVERY,
     SHARD_REOPEN_WAIT,
+    WORKER_CONNECT_WAIT,
     ListConfig,
     ServeConfig,
 )

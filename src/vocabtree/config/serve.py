@@ -25,6 +25,10 @@ SHARD_OPEN_WAIT = 60.0
 SHARD_REOPEN_WAIT = 3.0
 #: Seconds between two tries to reopen an unavailable shard (calls in between fail at once).
 SHARD_REOPEN_EVERY = 2.0
+#: Seconds a call from this process to a Dask worker keeps trying to connect (Dask's
+#: ``distributed.comm.timeouts.connect``, 30 s by default, retries a refused connection until it
+#: passes): the first call to a lost worker's replica fails over after this, not after 30 s.
+WORKER_CONNECT_WAIT = 3.0
 
 
 @dataclass(frozen=True)

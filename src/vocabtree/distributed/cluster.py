@@ -11,7 +11,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from ..config import DASK_LOCAL_PER_CORE, FeatureConfig
+from ..config import DASK_LOCAL_PER_CORE, WORKER_CONNECT_WAIT, FeatureConfig
 from ..database import Index
 from ..errors import Error, ParameterError
 from ..vocab import Vocabulary
@@ -67,7 +67,8 @@ def local_workers(address: str) -> int:
 @contextmanager
 def connect(address: str) -> Iterator:
     """A ``dask.distributed.Client`` for ``address``; a local cluster is started and stopped with
-    it (its worker processes end with the block), on 127.0.0.1 only."""
+    it (its worker processes end with the block), on 127.0.0.1 only. Inside the block, calls to a
+    worker stop trying to connect after :data:`~vocabtree.config.WORKER_CONNECT_WAIT` seconds."""
     workers = local_workers(address)
     try:
         import dask
@@ -95,7 +96,8 @@ def connect(address: str) -> Iterator:
             nanny.setLevel(level)
         client = Client(cluster)
         try:
-            yield client
+            with dask.config.set({"distributed.comm.timeouts.connect": f"{WORKER_CONNECT_WAIT}s"}):
+                yield client
         finally:
             client.close()
             cluster.close()
@@ -107,6 +109,7 @@ def connect(address: str) -> Iterator:
     except OSError as e:
         raise Error(f"--dask {address}: cannot reach the scheduler ({e})") from None
     try:
-        yield client
+        with dask.config.set({"distributed.comm.timeouts.connect": f"{WORKER_CONNECT_WAIT}s"}):
+            yield client
     finally:
         client.close()

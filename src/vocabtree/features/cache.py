@@ -5,8 +5,9 @@ of the same images, ``loops`` with other thresholds); extraction is most of thei
 environment variable ``VOCABTREE_FEATURE_CACHE=DIR``, features are kept in ``DIR``, one file per
 image and setting, keyed by the sha256 of the decoded gray pixels, the feature settings, the
 detector's starting threshold and the OpenCV version: a hit returns exactly what extraction
-returned. Off by default; :func:`use` (called by :func:`vocabtree.runtime.configure`, which the
-CLI calls from the environment) switches it on. A damaged cache file is a miss.
+returned. The dense SIFT grid of the whole-image descriptor is kept the same way. Off by
+default; :func:`use` (called by :func:`vocabtree.runtime.configure`, which the CLI calls from the
+environment) switches it on. A damaged cache file is a miss.
 """
 
 from __future__ import annotations
@@ -43,10 +44,15 @@ def cache_dir() -> Path | None:
 
 def cache_key(gray: np.ndarray, config: FeatureConfig, start: float | None) -> str:
     """The hex digest naming the features of ``gray`` under ``config`` (and ladder ``start``)."""
+    return settings_key(gray, {"config": config.to_dict(), "start": start})
+
+
+def settings_key(gray: np.ndarray, settings: dict) -> str:
+    """The hex digest naming what ``gray`` gives under ``settings`` (JSON values), with the
+    OpenCV version, the cache's version and the image's shape."""
     h = hashlib.sha256()
-    settings = {"config": config.to_dict(), "start": start, "opencv": cv2.__version__,
-                "version": CACHE_VERSION, "shape": list(gray.shape)}
-    h.update(json.dumps(settings, sort_keys=True).encode())
+    named = {**settings, "opencv": cv2.__version__, "version": CACHE_VERSION, "shape": list(gray.shape)}
+    h.update(json.dumps(named, sort_keys=True).encode())
     h.update(np.ascontiguousarray(gray).data)
     return h.hexdigest()
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from . import cache
 from .extractors import Features
 
 #: The HOG thumbnail (width, height), cell, block and orientation bins.
@@ -71,7 +72,21 @@ def dense_keypoints(width: int, height: int) -> list[cv2.KeyPoint]:
 
 
 def dense_sift(gray: np.ndarray) -> np.ndarray:
-    """SIFT descriptors (float32, OpenCV's scale) on the dense grid of ``gray``."""
+    """SIFT descriptors (float32, OpenCV's scale: whole numbers 0..255) on the dense grid of
+    ``gray``; kept in the feature cache when one is in use (as bytes, exactly)."""
+    root = cache.cache_dir()
+    if root is None:
+        return _dense_sift(gray)
+    key = cache.settings_key(gray, {"dense": [DENSE_WIDTH, DENSE_STEP, list(DENSE_SIZES)]})
+    hit = cache.load(root, key, ("descriptors",))
+    if hit is not None:
+        return hit["descriptors"].astype(np.float32)
+    desc = _dense_sift(gray)
+    cache.store(root, key, {"descriptors": desc.astype(np.uint8)})
+    return desc
+
+
+def _dense_sift(gray: np.ndarray) -> np.ndarray:
     h, w = gray.shape[:2]
     height = max(int(round(DENSE_WIDTH * h / w)), DENSE_STEP + int(max(DENSE_SIZES)))
     small = cv2.resize(gray, (DENSE_WIDTH, height), interpolation=cv2.INTER_AREA)
