@@ -159,6 +159,23 @@ def test_imported_trees_quantise_transform_and_score_as_dbow(tmp_path, fmt, bina
             assert voc.score(a, b) == pytest.approx(_score(ra, rb, scoring), abs=1e-12)
 
 
+def test_an_imported_tree_scores_with_its_leaf_weights_and_their_least_above_them(tmp_path):
+    """A DBoW file weighs words only: as idf, each inner node takes the least weight of its
+    children (it is at least as common as the most common of them), a stopped word (0) included."""
+    nodes = dbow_tree(4, 3, 32, True, np.random.default_rng(2))
+    write(nodes, tmp_path / "v.dbow3")
+    voc = Vocabulary.load(tmp_path / "v.dbow3")
+    idf = voc.idf
+    leaves = voc.word_of >= 0
+    np.testing.assert_allclose(idf[leaves], voc.node_weight[leaves], rtol=1e-6)
+    for node in np.flatnonzero(~leaves)[1:]:  # written out, node by node
+        def least(t):
+            kids = np.flatnonzero(voc.parent == t)
+            return voc.node_weight[t] if not len(kids) else min(least(c) for c in kids)
+        assert idf[node] == pytest.approx(least(node), rel=1e-6)
+    assert idf[0] == 0
+
+
 def _score(a, b, scoring):
     """DBoW's six scores, written out from ScoringObject.cpp."""
     import math

@@ -39,6 +39,23 @@ def test_detector_finds_the_second_traversal(route):
     assert voc.embedding is None
 
 
+def test_a_detector_weighs_words_as_its_vocabulary_does_unless_told_to_follow_the_frames(route):
+    """``LoopDetector(vocab)`` scores with the idf the vocabulary carries from its training frames
+    (the same answers as that idf given by hand); ``idf="frames"`` follows the frames seen."""
+    cfg = FeatureConfig(kind="orb")
+    feats = [extract_gray(fr.image, cfg, fr.name) for fr in frames(str(route), 1)]
+    voc = Vocabulary.train([f.descriptors for f in feats[:N]], feature=cfg, seed=0)
+    loops = LoopConfig(exclude_recent=12, sequence=5)
+    mine, given = LoopDetector(voc, loops), LoopDetector(voc, loops, idf=sample_idf(voc, feats[:N]))
+    followed = LoopDetector(voc, loops, idf="frames")
+    got = [[(r.reason, r.score, r.loop and r.loop.match) for r in map(d.process, feats[:N + 20])]
+           for d in (mine, given, followed)]
+    assert got[0] == got[1] and sum(r[2] is not None for r in got[0]) >= 5
+    assert not np.allclose(followed.db.idf(), mine.db.idf())
+    with pytest.raises(ParameterError, match="idf 'training'"):
+        LoopDetector(voc, idf="training")
+
+
 def test_frames_join_the_database_in_batches_with_the_answers_of_one_at_a_time(route):
     """With a fixed idf a frame cannot match before ``exclude_recent`` more have come, so the
     detector adds them that many at a time (one segment, few merges): every answer, score and

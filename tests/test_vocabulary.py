@@ -126,6 +126,44 @@ def test_reservoir_is_uniform_and_bounded():
     assert 7000 < s.mean() < 13000  # uniform over 0..19999
 
 
+def test_the_reservoir_knows_the_item_of_every_row_it_keeps():
+    r = Reservoir(500, np.random.default_rng(1))
+    for k in range(30):
+        r.add(np.full((100, 1), k, np.float32), owner=k)
+    assert r.filled == 500 and np.array_equal(r.owners[:500], r.sample()[:, 0].astype(np.int64))
+    assert len(np.unique(r.owners)) > 20  # kept from across the stream
+
+
+def test_a_trained_vocabulary_carries_the_idf_of_its_training_images(tmp_path):
+    """Each node weighs ln(N / N_t) over the N training images, N_t of which have a descriptor
+    whose path passes through it: the idf a database of exactly those images scores with; kept
+    in the file. One image gives no weights."""
+    x = blobs(1, 600)
+    items = [x[i * 50:(i + 1) * 50] for i in range(12)]
+    voc = Vocabulary.train(items, branching=8, depth=3, seed=0)
+    assert len(np.unique(voc.level[voc.word_of >= 0])) > 1  # paths of several lengths
+    df = np.zeros(voc.n_nodes)
+    for item in items:  # written out: every node on every descriptor's path, once an image
+        seen = set()
+        for w in voc.quantize(item):
+            node = int(np.flatnonzero(voc.word_of == w)[0])
+            while node > 0:
+                seen.add(node)
+                node = int(voc.parent[node])
+        df[list(seen)] += 1
+    np.testing.assert_allclose(voc.node_weight[1:], np.maximum(np.log(12 / np.maximum(df[1:], 1)), 1e-3),
+                               rtol=1e-6)
+    db = vt.Database.memory(voc)
+    db.add_features([vt.features.Features(np.zeros((50, 2), np.float32), np.ones(50, np.float32),
+                                          np.zeros(50, np.float32), item, 64, 64) for item in items],
+                    [str(k) for k in range(12)])
+    assert voc.idf is not None and voc.idf.dtype == np.float32
+    np.testing.assert_allclose(voc.idf[1:], db.idf()[1:], rtol=1e-6)
+    voc.save(tmp_path / "v.vtv")
+    np.testing.assert_array_equal(Vocabulary.load(tmp_path / "v.vtv").idf, voc.idf)
+    assert Vocabulary.train([x], branching=8, depth=3).idf is None
+
+
 def test_bad_vocabulary_files(tmp_path):
     p = tmp_path / "v.vtv"
     Vocabulary.train([blobs()], branching=4, depth=2).save(p)

@@ -87,18 +87,31 @@ class FrameResult:
         return f"FrameResult({self.frame}, {self.reason!r}, loop={self.loop!r})"
 
 
+def word_weights(vocabulary: Vocabulary, idf: np.ndarray | str | None) -> np.ndarray | None:
+    """The fixed idf a detector scores with (None: it follows the frames), from its ``idf``
+    argument (:class:`LoopDetector`)."""
+    if isinstance(idf, str):
+        if idf != "frames":
+            raise ParameterError(f"idf {idf!r}: give 'frames', one weight per tree node, or None "
+                                 "(the vocabulary's)")
+        return None
+    return vocabulary.idf if idf is None else idf
+
+
 class LoopDetector:
     """Online loop-closure detection over a trained :class:`Vocabulary`."""
 
     def __init__(self, vocabulary: Vocabulary, config: LoopConfig | None = None, *,
                  index: IndexConfig | None = None, keep_scores: bool = False,
-                 idf: np.ndarray | None = None, training: list[Features] | None = None) -> None:
+                 idf: np.ndarray | str | None = None, training: list[Features] | None = None) -> None:
         """``index``: weighting, score, score levels and beam of the frames' database (tf-idf
-        weighting is what the similarity stage assumes). ``idf`` (one weight per tree node, see
-        :func:`~vocabtree.loops.sample_idf`) fixes the word weights, as DBoW2 does with its
-        training images: each frame then costs the same however many came before. Without it
-        idf follows the frames seen, and every frame re-reads all postings. ``training``: the
-        frames FAB-MAP learns its model from (needed with ``method="fabmap"``)."""
+        weighting is what the similarity stage assumes). ``idf``: the word weights, fixed as
+        DBoW2 fixes them from its training images, so that each frame costs the same however
+        many came before: the vocabulary's own (:attr:`Vocabulary.idf`) by default, or one per
+        tree node (such as :func:`~vocabtree.loops.sample_idf` of some frames); ``"frames"`` (or a
+        vocabulary without weights) lets idf follow the frames seen, every frame re-reading all
+        postings. ``training``: the frames FAB-MAP learns from (``method="fabmap"``)."""
+        idf = word_weights(vocabulary, idf)
         self.vocabulary = vocabulary
         self.config = config or LoopConfig()
         self.verify_config = self.config.verify or (LOOP_VERIFY_BINARY if vocabulary.binary else LOOP_VERIFY)

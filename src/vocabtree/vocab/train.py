@@ -31,14 +31,17 @@ class Reservoir:
         self.rng = rng
         self.seen = 0
         self.rows: np.ndarray | None = None
+        #: the item (image) each kept row came from
+        self.owners = np.empty(0, np.int64)
         self.filled = 0
 
-    def add(self, batch: np.ndarray) -> None:
-        """Offer the rows of ``batch`` (copied, never modified)."""
+    def add(self, batch: np.ndarray, owner: int = 0) -> None:
+        """Offer the rows of ``batch`` (copied, never modified), all from item ``owner``."""
         if len(batch) == 0:
             return
         if self.rows is None:
             self.rows = np.empty((self.capacity, batch.shape[1]), dtype=batch.dtype)
+            self.owners = np.empty(self.capacity, np.int64)
         elif batch.shape[1:] != self.rows.shape[1:] or batch.dtype != self.rows.dtype:
             raise ParameterError(
                 f"descriptor arrays differ: {batch.dtype}{batch.shape[1:]} after "
@@ -46,6 +49,7 @@ class Reservoir:
             )
         take = min(len(batch), self.capacity - self.filled)
         self.rows[self.filled : self.filled + take] = batch[:take]
+        self.owners[self.filled : self.filled + take] = owner
         self.filled += take
         rest = batch[take:]
         if len(rest):
@@ -57,6 +61,7 @@ class Reservoir:
             _, first = np.unique(j[rev], return_index=True)
             keep = rev[first]
             self.rows[j[keep]] = rest[keep]
+            self.owners[j[keep]] = owner
         self.seen += len(batch)
 
     def sample(self) -> np.ndarray:
@@ -67,9 +72,10 @@ class Reservoir:
 
 
 def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
-        show_progress: bool | None = None) -> tuple[dict[str, np.ndarray], dict]:
+        show_progress: bool | None = None) -> tuple[dict[str, np.ndarray], dict, Reservoir]:
     """The tree arrays and metadata of a vocabulary trained on ``data`` (images or descriptor
-    arrays, streamed: at most ``config.sample`` descriptors are kept)."""
+    arrays, streamed: at most ``config.sample`` descriptors are kept), and the sample (whose rows
+    know their image: the vocabulary's word weights are counted on it)."""
     _check_centres(config.centres, feature)  # before any work
     rng = np.random.default_rng(config.seed)
     reservoir = Reservoir(config.sample, rng)
@@ -77,7 +83,7 @@ def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
     n_images = 0
     skipped: list[str] = []
     for item in _descriptor_stream(data, feature, show_progress, skipped):
-        reservoir.add(item)
+        reservoir.add(item, n_images)
         n_images += 1
     if reservoir.rows is None:
         why = f" ({len(skipped)} skipped; first: {skipped[0]})" if skipped else ""
@@ -108,7 +114,7 @@ def fit(data: Iterable, config: TreeConfig, feature: FeatureConfig,
         "skipped": skipped,
     }
     log.info("sampled in %.1f s, clustered in %.1f s", t1 - t0, time.perf_counter() - t1)
-    return arrays, meta
+    return arrays, meta, reservoir
 
 
 def _descriptor_stream(data: Iterable, config: FeatureConfig, show_progress: bool | None,

@@ -21,6 +21,7 @@ from . import train as training
 from .arrays import TreeArrays
 from .codes import MatchCodes
 from .embedding import HammingEmbedding
+from .weights import node_idf, training_weights
 
 #: The tree level whose centres DenseVLAD aggregates on.
 WHOLE_LEVEL = 2
@@ -80,7 +81,11 @@ class Vocabulary(TreeArrays):
             feat = feature
         else:
             feat = FeatureConfig() if feature is None else FeatureConfig(kind=feature)
-        return cls(*training.fit(data, config, feat, show_progress))
+        arrays, meta, sample = training.fit(data, config, feat, show_progress)
+        voc = cls(arrays, meta)
+        voc.node_weight = training_weights(voc, sample.sample(), sample.owners[: sample.filled],
+                                           meta["n_train_items"])
+        return voc
 
     # ------------------------------------------------------------------ use
 
@@ -138,6 +143,13 @@ class Vocabulary(TreeArrays):
     def score(self, a: dict[int, float], b: dict[int, float]) -> float:
         """DBoW2's score of two :meth:`transform` vectors, with this tree's scoring type."""
         return dbow.score(a, b, self._dbow_header()[2])
+
+    @property
+    def idf(self) -> np.ndarray | None:
+        """The word weights this vocabulary carries (float32, one per tree node: the idf over its
+        training images, or a DBoW file's; :mod:`vocabtree.vocab.weights`), or None (a
+        vocabulary trained on one image, or saved before it kept them)."""
+        return node_idf(self)
 
     @property
     def embedding(self) -> HammingEmbedding | None:
