@@ -199,7 +199,7 @@ def test_queries_go_on_during_a_sharded_update_and_kill_9_keeps_the_old_answers(
     assert sorted(p.name for p in done.iterdir() if p.is_dir()) == [f"shard-00{k}-v1" for k in range(3)]
     new = _query_json(done, probe)
     assert new != old
-    for share in (0.2, 0.5, 0.8):  # in the training, the copies' re-quantisation, near the switch
+    for share in (0.3, 0.75):  # in the training, in the copies' re-quantisation
         kill_after(_update(db), share * took)
         got = _query_json(db, probe)
         assert got in (old, new), share

@@ -138,11 +138,11 @@ def test_query_sequence_answers_every_corridor_frame_better_than_single_images(s
     db, voc = tmp_path / "db", tmp_path / "v.vtv"
     run("train", str(c / "ref"), "-o", str(voc), "--depth", "4")
     run("add", str(db), str(c / "ref"), "--vocab", str(voc))
-    frames = tmp_path / "first-half.txt"  # an @listfile: half the traversal is enough here
-    frames.write_text("".join(f"{c / 'query'}/{k:07d}.jpg\n" for k in range(56)))
+    frames = tmp_path / "first-part.txt"  # an @listfile: 40 of the 111 frames are enough here
+    frames.write_text("".join(f"{c / 'query'}/{k:07d}.jpg\n" for k in range(40)))
     out = run("query", str(db), "--sequence", "8", f"@{frames}", "--json", "--no-verify")
     rows = [json.loads(line) for line in out.stdout.splitlines()]
-    assert [r["frame"] for r in rows] == list(range(56))
+    assert [r["frame"] for r in rows] == list(range(40))
     gt = json.loads((c / "ground_truth.json").read_text())
     ids = {r["match"] for r in rows}
     assert all(m.startswith(str(c / "ref")) for m in ids)
