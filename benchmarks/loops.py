@@ -21,6 +21,9 @@ loops / 111 query frames.
   sequence and candidate stages), on the corridor's 222 frames and on a sequence of
   ``--long`` frames (default 10,000): the corridor driven again and again, each lap's frames
   shifted by a few pixels and brightened a little, so that no two laps give the same features.
+  Twice: with a tree trained on the first 100 frames and their ``sample_idf``, and as the README
+  writes it, ``LoopDetector(vocab)`` with no other argument on the tree ``vocabtree train
+  corridor/ref --feature orb`` makes (the word weights it carries).
 """
 
 from __future__ import annotations
@@ -85,9 +88,11 @@ def stage_timer(obj: object, name: str, into: dict[str, float]) -> None:
     setattr(obj, name, timed)
 
 
-def per_frame(paths: list[str], n_frames: int) -> dict:
+def per_frame(paths: list[str], n_frames: int, vocabulary: Vocabulary | None = None) -> dict:
     """ORB extraction and ``LoopDetector.process`` ms a frame over ``n_frames`` frames (the
-    sequence ``paths`` lap after lap)."""
+    sequence ``paths`` lap after lap): with a tree trained on the first frames and their
+    ``sample_idf``, or with ``vocabulary`` as ``LoopDetector(vocabulary)`` takes it, no other
+    argument (the word weights it carries)."""
     cfg = FeatureConfig(kind="orb")
     grays = [decode(Path(p).read_bytes(), p) for p in paths]
     feats: list[Features] = []
@@ -98,8 +103,12 @@ def per_frame(paths: list[str], n_frames: int) -> dict:
         t = time.perf_counter()
         feats.append(extract_gray(lap(grays[j], k), cfg, start=start))
         extract_ms.append((time.perf_counter() - t) * 1e3)
-    voc = Vocabulary.train([f.descriptors for f in feats[:TRAIN_FRAMES]], feature=cfg, show_progress=False)
-    det = LoopDetector(voc, idf=sample_idf(voc, feats[:TRAIN_FRAMES]))
+    if vocabulary is None:
+        train = feats[:TRAIN_FRAMES]
+        voc = Vocabulary.train([f.descriptors for f in train], feature=cfg, show_progress=False)
+        det = LoopDetector(voc, idf=sample_idf(voc, train))
+    else:
+        det = LoopDetector(vocabulary)
     stages: dict[str, float] = {}
     stage_timer(det.vocabulary, "quantize", stages)
     for name in ("scores", "verify", "add_features"):
@@ -115,7 +124,8 @@ def per_frame(paths: list[str], n_frames: int) -> dict:
     parts = {k: round(statistics.median(r.get(k, 0.0) for r in rows), 2)
              for k in ("quantize", "scores", "verify", "add_features")}
     last = rows[-len(rows) // 10:]  # how it grows: the last tenth of the sequence
-    return {"frames": n_frames, "loops": loops, "orb_extract_ms_median": round(ext, 2),
+    return {"frames": n_frames, "detector": "sample_idf" if vocabulary is None else "vocabulary",
+            "loops": loops, "orb_extract_ms_median": round(ext, 2),
             "orb_extract_ms_p95": round(float(np.percentile(extract_ms, 95)), 2),
             "process_ms_median": round(statistics.median(ms), 2),
             "process_ms_p95": round(float(np.percentile(ms, 95)), 2),
@@ -157,8 +167,9 @@ def loop_rows(out: dict) -> list[dict]:
     rows = [stamped({"protocol": "corridor loops", "system": system, **out[key]})
             for key, system in systems.items() if key in out]
     for r in out["per_frame"]:
-        figures = {k: v for k, v in r.items() if not isinstance(v, dict)}
-        system = f"LoopDetector, ORB, {r['frames']} frames"
+        figures = {k: v for k, v in r.items() if not isinstance(v, (dict, str))}
+        system = (f"LoopDetector, ORB, {r['frames']} frames" if r["detector"] == "sample_idf" else
+                  f"LoopDetector(vocab), ORB tree of vocabtree train, {r['frames']} frames")
         rows.append(stamped({"protocol": "loops per frame", "system": system, **figures}))
     return rows
 
@@ -176,7 +187,13 @@ def main() -> None:
     c = args.data / "corridor"
     refs, queries = list_images([c / "ref"]), list_images([c / "query"])
     gt = {int(k): set(v) for k, v in json.loads((c / "ground_truth.json").read_text()).items()}
-    out = {"per_frame": [per_frame(refs + queries, n) for n in (len(refs + queries), args.long) if n]}
+    lengths = [n for n in (len(refs + queries), args.long) if n]
+    out = {"per_frame": [per_frame(refs + queries, n) for n in lengths]}
+    with tempfile.TemporaryDirectory() as tmp:  # the README's LoopDetector(vocab), vocab from the CLI
+        subprocess.run([sys.executable, "-m", "vocabtree.cli", "--no-progress", "train", str(c / "ref"),
+                        "--feature", "orb", "-o", f"{tmp}/orb.vtv"], check=True, capture_output=True)
+        trained = Vocabulary.load(f"{tmp}/orb.vtv")
+        out["per_frame"] += [per_frame(refs + queries, n, trained) for n in lengths]
     if args.per_frame_only:
         out["versions"] = versions()
         if args.record:

@@ -26,7 +26,7 @@ from ..config import FeatureConfig
 #: The environment variable the CLI reads the cache directory from.
 ENV = "VOCABTREE_FEATURE_CACHE"
 #: Bumped when what extraction returns changes for the same settings.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 _directory: Path | None = None
 

@@ -29,6 +29,8 @@ if TYPE_CHECKING:
 _CACHED = ("xy", "size", "angle", "descriptors", "width", "height", "threshold")
 #: With a grid, the ``CANDIDATES * max_features`` strongest keypoints are spread over the grid.
 CANDIDATES = 1.5
+#: Layers an octave of OpenCV's SIFT (its default ``nOctaveLayers``).
+SIFT_LAYERS = 3
 
 
 class Extractor(ABC):
@@ -36,14 +38,23 @@ class Extractor(ABC):
 
     ``thresholds`` are tried in order until ``max_features`` are found; the last is the floor.
     ``describes_on_detect``: the detector describes while it detects (one pyramid) and takes a
-    feature cap; the others detect uncapped and describe only the chosen keypoints. ``binary``
-    and ``size`` (values in a descriptor, bytes for binary kinds) are the kind's, from
-    :data:`vocabtree.config.FEATURES`.
+    feature cap; the others detect uncapped and describe only the chosen keypoints. An
+    extractor that can tell from a keypoint's response whether a higher threshold would have
+    found it (:meth:`passes`; SIFT), when the first threshold falls short, detects once more, at
+    the floor, and reads the other steps of the ladder off the responses (a frame short of
+    texture costs two passes, not one a step). ``binary`` and ``size`` (values in a descriptor,
+    bytes for binary kinds) are the kind's, from :data:`vocabtree.config.FEATURES`.
     """
 
     name = ""
     thresholds: tuple[float, ...] = ()
     describes_on_detect = False
+    #: past its first step, the ladder is read off one detection at its floor (:meth:`passes`)
+    one_pass = False
+
+    def passes(self, response: np.ndarray, threshold: float) -> np.ndarray:
+        """Which keypoints of these responses the detector keeps at ``threshold``."""
+        raise NotImplementedError(f"{self.name} tries each threshold of its ladder in turn")
 
     @property
     def binary(self) -> bool:
@@ -102,6 +113,13 @@ class Sift(Extractor):
     name = "sift"
     thresholds = (0.02, 0.01, 0.005)
     describes_on_detect = True
+    one_pass = True
+
+    def passes(self, response: np.ndarray, threshold: float) -> np.ndarray:
+        """OpenCV keeps an extremum whose contrast times the layers an octave reaches the
+        threshold (``|contr| * nOctaveLayers < contrastThreshold`` drops it, in float), and its
+        response is that contrast."""
+        return (np.asarray(response, np.float32) * np.float32(SIFT_LAYERS)).astype(np.float64) >= threshold
 
     def detector(self, threshold: float, n: int, config: FeatureConfig):
         return cv2.SIFT.create(nfeatures=n, contrastThreshold=threshold,
@@ -226,9 +244,13 @@ def spread(xy: np.ndarray, response: np.ndarray, n: int, width: int, height: int
     return order[np.lexsort((np.arange(len(order)), rank))[:n]]
 
 
-def _detect(gray: np.ndarray, config: FeatureConfig, ex: Extractor, threshold: float):
+def _detect(gray: np.ndarray, config: FeatureConfig, ex: Extractor, threshold: float,
+            steps: tuple[float, ...] = ()):
     """Keypoints chosen at one threshold (the strongest candidates, then spread), the detector,
-    and the descriptors when the detector made them on the way (else None)."""
+    and the descriptors when the detector made them on the way (else None). With ``steps`` (an
+    extractor that detects once), ``threshold`` is their floor, and the keypoints are those of
+    the first step at which ``max_features`` of the strongest candidates pass, as if each step had
+    been tried in turn; the threshold chosen is returned last."""
     n = config.max_features
     cand = max(n, int(n * CANDIDATES)) if config.grid > 1 else n
     det = ex.detector(threshold, cand, config)
@@ -236,18 +258,23 @@ def _detect(gray: np.ndarray, config: FeatureConfig, ex: Extractor, threshold: f
     if ex.describes_on_detect:
         kps, desc = det.detectAndCompute(gray, None)
         if desc is None or not kps:
-            return det, (), None
+            return det, (), None, threshold
+        resp = np.array([k.response for k in kps])
+        if steps:  # the strongest candidates that pass a step are the step's own strongest
+            threshold = next((t for t in steps if ex.passes(resp, t).sum() >= n), steps[-1])
+            pool = np.flatnonzero(ex.passes(resp, threshold))
+            kps, desc, resp = [kps[i] for i in pool], desc[pool], resp[pool]
         xy = np.array([k.pt for k in kps], np.float32)
-        keep = spread(xy, np.array([k.response for k in kps]), n, w, h, config.grid)
-        return det, [kps[i] for i in keep], desc[keep]
+        keep = spread(xy, resp, n, w, h, config.grid)
+        return det, [kps[i] for i in keep], desc[keep], threshold
     kps = det.detect(gray, None)
     if not kps:
-        return det, (), None
+        return det, (), None, threshold
     resp = np.array([k.response for k in kps])
     top = np.argsort(-resp, kind="stable")[:cand]
     xy = np.array([kps[i].pt for i in top], np.float32)
     keep = top[spread(xy, resp[top], n, w, h, config.grid)]
-    return det, [kps[i] for i in keep], None
+    return det, [kps[i] for i in keep], None, threshold
 
 
 def work_scale(width: int, height: int, config: FeatureConfig) -> float:
@@ -310,8 +337,11 @@ def _extract_gray(gray: np.ndarray, config: FeatureConfig, name: object, start: 
     ladder = ex.ladder(config)
     if start is not None:
         ladder = tuple(t for t in ladder if t <= start) or ladder[-1:]
-    for threshold in ladder:
-        det, kps, desc = _detect(work, config, ex, threshold)
+    for step, threshold in enumerate(ladder):
+        if step and ex.one_pass:  # the first step fell short: the rest read off one pass at the floor
+            det, kps, desc, threshold = _detect(work, config, ex, ladder[-1], ladder[step:])
+            break
+        det, kps, desc, _ = _detect(work, config, ex, threshold)
         if len(kps) >= config.max_features:
             break
     if desc is None and kps:
