@@ -271,3 +271,30 @@ def test_demo_photos_are_read_without_libpng_chatter(tmp_path, capfd):
     assert len(queries) == 2 * len(db_paths)
     assert cv2.imread(db_paths[0]).ndim == 3  # colour kept
     assert "libpng" not in capfd.readouterr().err
+
+
+@pytest.mark.parametrize("contrast, step", [(0.2, 0.005), (0.3, 0.01)])
+def test_the_sift_ladder_read_off_one_pass_at_its_floor_finds_what_each_step_finds(contrast, step,
+                                                                                    monkeypatch):
+    """A frame short of features at the first contrast step is detected once more at the floor,
+    and the step that suffices is read off the responses: the threshold that trying 0.01 and then
+    0.005 gives, and its features (as a set): all of them at the floor; at 0.01 all but the few
+    that OpenCV's floor pass starts from a fainter pixel (its pre-threshold is half the step's)."""
+    from vocabtree.features import cache, extractors
+
+    monkeypatch.setattr(cache, "_directory", None)  # extraction itself, not the session's cache
+    noise = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 256, (120, 160), dtype=np.uint8),
+                             (0, 0), 1.2)
+    faint = np.clip((noise.astype(np.float32) - 128) * contrast + 128, 0, 255).astype(np.uint8)
+    cfg = FeatureConfig(max_features=300)
+    got = extract_gray(faint, cfg)
+    sift = extractor("sift")
+    work, _ = extractors.work_image(faint, cfg)
+    for t in sift.thresholds:  # the ladder written out: each step a pass of its own
+        _, kps, desc, _ = extractors._detect(work, cfg, sift, t)
+        if len(kps) >= cfg.max_features:
+            break
+    assert got.threshold == t == step and len(got) == len(kps) == cfg.max_features
+    rows = set(map(tuple, np.column_stack([got.angle, got.descriptors]).tolist()))
+    want = set(map(tuple, np.column_stack([[k.angle for k in kps], desc]).tolist()))
+    assert rows == want if step == sift.thresholds[-1] else len(rows & want) >= 0.98 * len(want)

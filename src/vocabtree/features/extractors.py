@@ -108,7 +108,10 @@ class Sift(Extractor):
     ladder would (but for images with between ``n`` and ``CANDIDATES * n`` features at a higher
     step). That doubling is OpenCV's exact one (``enable_precise_upscale``: pixel x at 2x, else
     every keypoint would be half a working pixel off); ``first_octave=-1`` keeps OpenCV's own
-    (a quarter of a working pixel off, in every image alike)."""
+    (a quarter of a working pixel off, in every image alike), and the ladder: an image short of
+    features at 0.02 is detected once more at the floor and the step that suffices read off its
+    responses (:meth:`passes`): the features of trying 0.01 and then 0.005 (all of them at the
+    floor; at 0.01 all but a few that the floor pass starts from a fainter pixel)."""
 
     name = "sift"
     thresholds = (0.02, 0.01, 0.005)
