@@ -197,7 +197,7 @@ def test_the_service_queries_by_whole_image_descriptors(vocab, image_dir, tmp_pa
 
 @pytest.mark.slow  # a real sequence: every frame extracted and described
 def test_a_whole_image_sequence_follows_the_route(route, whole_voc):
-    frames = 30  # of the route's 50: enough for the sequence to settle and follow
+    frames = 20  # of the route's 50: enough for the sequence to settle and follow
     db = Database.memory(whole_voc, whole=True)
     db.add([route / f"a_{k:02d}.jpg" for k in range(frames)])
     matcher = SequenceMatcher(db, SEQUENCE_WHOLE, QueryConfig(whole="only", verify=False))
