@@ -443,3 +443,16 @@ def test_replicas_need_a_cluster_and_a_range(vocab, image_dir, tmp_path):
         run("serve", tmp_path / "db", "--replicas", "2", ok=False))
     assert "--replicas: replicas must be in 1..64 (got 0)" in one_line_error(
         run("serve", tmp_path / "db", "--replicas", "0", "--dask", "local", ok=False))
+
+
+def test_idf_vocabulary_needs_a_vocabulary_that_carries_word_weights(image_dir, tmp_path):
+    one = vt.Vocabulary.train([np.random.default_rng(0).random((500, 128), np.float32) * 100], depth=2,
+                              branching=4)
+    one.save(tmp_path / "one.vtv")  # trained on one image: no weights
+    line = one_line_error(run("add", tmp_path / "db", images(image_dir)[0], "--vocab", tmp_path / "one.vtv",
+                              "--idf", "vocabulary", ok=False))
+    assert "idf 'vocabulary' needs a vocabulary that carries word weights" in line
+    assert not (tmp_path / "db").exists()
+    line = one_line_error(run("add", tmp_path / "db", images(image_dir)[0], "--vocab", tmp_path / "one.vtv",
+                              "--idf", "frames", ok=False))
+    assert "--idf" in line and "vocabulary" in line

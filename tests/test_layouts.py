@@ -223,6 +223,34 @@ def test_every_command_reads_every_layout(ukb56d, sharded, tmp_path):
     assert r.returncode == 2 and "tcp://host:port" in r.stderr
 
 
+def test_shards_weighed_by_their_vocabulary_rank_as_one_database_and_read_no_postings(vocab, image_dir,
+                                                                                       tmp_path, monkeypatch):
+    """``--idf vocabulary``: every shard scores with the word weights the vocabulary carries, so
+    16 shards rank as one database weighed so, and opening them, an upload to one, the refresh
+    and the first query after it read no postings at all (with ``idf images`` the open alone reads
+    every shard's)."""
+    from vocabtree import kernels
+
+    pics = [str(p) for p in sorted(image_dir.glob("*.jpg"))]
+    for name, extra in (("one", []), ("sixteen", ["--shards", "16"])):
+        run("add", tmp_path / name, *pics[:7], "--vocab", vocab, "--idf", "vocabulary", *extra)
+    ranked = [[(r["path"], round(r["score"], 5)) for r in json.loads(
+        run("query", tmp_path / name, pics[7], "--json", "--no-verify").stdout)["results"]]
+        for name in ("one", "sixteen")]
+    assert ranked[0] == ranked[1] and len(ranked[0]) == 7
+    assert json.loads(run("info", tmp_path / "sixteen").stdout)["idf"] == "vocabulary"
+    reads = []
+    real = kernels.accumulate_norms
+    monkeypatch.setattr(kernels, "accumulate_norms", lambda *a: (reads.append(a[0].size), real(*a))[1])
+    with vt.open_database(tmp_path / "sixteen") as reader:
+        with vt.open_database(tmp_path / "sixteen", writable=True) as writer:
+            writer.add([pics[7]])
+        assert reader.refresh() and reader.query(pics[7], verify=False)[0].path == pics[7]
+    assert reads == []
+    with vt.Database.open(tmp_path / "one") as plain:
+        assert plain.config.idf == "vocabulary" and np.array_equal(plain.idf(), vt.Vocabulary.load(vocab).idf)
+
+
 def test_a_sharded_writer_twin_and_a_refresh_that_changed_nothing_read_no_postings(vocab, image_dir, tmp_path,
                                                                                     monkeypatch):
     """Norms are recomputed from the postings only when the idf a shard scores with changes: not

@@ -21,7 +21,9 @@ FIXED = (("--weighting", "weighting", "word weighting"), ("--score", "score", "d
          ("--score-levels", "score_levels", "tree levels scored, deepest first"),
          ("--beam", "beam", "beam width of the tree descent; 1: greedy"),
          ("--keypoints", "keypoints", "what is kept for verification: compact (float descriptors as "
-          "16-byte codes; update-vocab reads the images again) or full (the descriptors)"))
+          "16-byte codes; update-vocab reads the images again) or full (the descriptors)"),
+         ("--idf", "idf", "where word weights come from: images (the database's own, following every "
+          "change) or vocabulary (the weights it carries: fixed, so shards score alone)"))
 
 
 def register(sub, common) -> None:

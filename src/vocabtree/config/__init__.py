@@ -51,6 +51,7 @@ from .search import (  # noqa: F401
     AFFINE_TILT,
     AFFINE_VIEWS_MAX,
     CODE_LEVELS,
+    IDF_SOURCES,
     KEYPOINT_FORMS,
     MERGE_CHUNKS,
     SCORES,

@@ -36,6 +36,8 @@ CODE_LEVELS = 4
 
 #: How a database keeps its features for verification (:class:`IndexConfig` ``keypoints``).
 KEYPOINT_FORMS = ("compact", "full")
+#: Where a database's idf comes from (:class:`IndexConfig` ``idf``).
+IDF_SOURCES = ("images", "vocabulary")
 
 
 #: Most affine views of a query (ASIFT's tilt 2 needs about 5; each view is one more extraction).
@@ -58,6 +60,12 @@ class IndexConfig:
     keeps its whole-image descriptor (HOG and DenseVLAD, :mod:`vocabtree.features.whole`; 16,580
     bytes an image with a SIFT tree of branching 10), which ``QueryConfig.whole`` queries by:
     what holds across seasons and on frames too small for local features (docs/conditions.md).
+    idf (:data:`IDF_SOURCES`): "images" weighs words by ``ln(N / N_t)`` over the database's own
+    images (a sharded database's over all its shards), following every add and remove, so that a
+    change to one shard changes every image's norm; "vocabulary" by the weights the vocabulary
+    carries from its training images (:attr:`~vocabtree.Vocabulary.idf`, as DBoW2 does): fixed, so
+    an image added changes no other image's norm, and the shards of a sharded database score
+    alone (opening or refreshing one reads no postings of the others).
     """
 
     weighting: str = one_of("tf-idf", WEIGHTINGS, "weighting")
@@ -66,6 +74,7 @@ class IndexConfig:
     beam: int = rule(3, 1, 64)
     keypoints: str = one_of("compact", KEYPOINT_FORMS, "keypoints")
     whole: bool = False
+    idf: str = one_of("images", IDF_SOURCES, "idf")
 
     def __post_init__(self) -> None:
         checked_fields(self)

@@ -34,7 +34,9 @@ class Core:
         # headers older than score levels and beams scored leaves only, with a greedy descent
         self.config = from_dict(IndexConfig, {"score_levels": 1, "beam": 1, "keypoints": "full", **st.header,
                                               **({"whole": True} if st.generation.get("whole") else {})})
-        self._idf = idf
+        #: the fixed idf of a database weighed by its vocabulary (None: its images' own)
+        self.own_idf = vocabulary_idf(vocabulary, st.where) if self.config.idf == "vocabulary" else None
+        self._idf = self.own_idf if idf is None else idf
         self.caches = FeatureCaches()
         self._pool: ThreadPoolExecutor | None = None
         #: the vocabulary file of the generation read (None: the one the database was made with)
@@ -165,7 +167,8 @@ class Core:
         try:
             # stored norms follow the database's own idf; with another one they are recomputed
             # (a collection's idf that is this database's own, one shard's, reads no postings)
-            own = self._idf is None or np.array_equal(self._idf, weights.idf(a["df"], int(a["alive"].sum())))
+            own = self._idf is None or same(self._idf, self.own_idf) or \
+                np.array_equal(self._idf, weights.idf(a["df"], int(a["alive"].sum())))
             norms = (a["norm1"], a["norm2"]) if own else None
             self.inverted = InvertedFile(n_words, self.config.weighting, segments, a["n_features"],
                                       a["alive"], a["df"], norms=norms, idf=self._idf)
@@ -201,7 +204,7 @@ class Core:
         to its own. The image norms are recomputed from the postings (read once) unless it is the
         idf scored with already."""
         self.alive()
-        new = None if idf is None else np.asarray(idf, np.float32)
+        new = self.own_idf if idf is None else np.asarray(idf, np.float32)
         if not same(new, self._idf):
             self._idf = new
             self.load_index()
@@ -223,7 +226,7 @@ def info(core: Core) -> dict:
         "words": core.vocabulary.n_words, "score_levels": cfg.score_levels, "beam": cfg.beam,
         "postings": inv.n_postings, "segments": len(inv.segments),
         "bytes_on_disk": 0 if st.root is None else disk_usage(st.root),
-        "weighting": cfg.weighting, "score": cfg.score,
+        "weighting": cfg.weighting, "score": cfg.score, "idf": cfg.idf,
         "vocabulary": {**core.vocabulary.info(vocab_file), "sha256": core.vocabulary_digest,
                        "updated": bool(st.generation.get("vocabulary"))},
     }
@@ -272,12 +275,24 @@ def open_store(path: str | os.PathLike, writable: bool, wait: float | None) -> t
         raise
 
 
+def vocabulary_idf(vocabulary: Vocabulary, where: object) -> np.ndarray:
+    """The word weights of a database weighed by its vocabulary (``IndexConfig.idf``)."""
+    idf = vocabulary.idf
+    if idf is None:
+        raise ParameterError(describe(where, "idf 'vocabulary' needs a vocabulary that carries word "
+                                             "weights (trained on two images or more since 2026-12-24, "
+                                             "or a DBoW file's); train it again, or use idf 'images'"))
+    return idf
+
+
 def header(vocabulary: Vocabulary, config: IndexConfig) -> dict:
     """A new database's header: its index settings, feature settings and vocabulary summary.
     Score levels beyond the tree's depth are refused (the default is capped on shallower trees)."""
     if config.score_levels > max(vocabulary.depth, default(IndexConfig, "score_levels")):
         raise ParameterError(f"score_levels {config.score_levels} is more than the vocabulary tree's "
                              f"depth {vocabulary.depth}")
+    if config.idf == "vocabulary":
+        vocabulary_idf(vocabulary, "idf")
     return {
         "weighting": config.weighting,
         "score": config.score,
@@ -285,6 +300,7 @@ def header(vocabulary: Vocabulary, config: IndexConfig) -> dict:
         "beam": config.beam,
         "keypoints": config.keypoints,
         "whole": config.whole,
+        "idf": config.idf,
         "feature": vocabulary.feature.to_dict(),
         "vocabulary": {**vocabulary.info(), "sha256": vocabulary.digest},
         "created_at": now(),

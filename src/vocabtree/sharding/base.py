@@ -15,7 +15,7 @@ import numpy as np
 
 from ..config import AddConfig, IndexConfig, default
 from ..database import Shard
-from ..database.core import differences
+from ..database.core import differences, vocabulary_idf
 from ..errors import FormatError, NotFound, describe
 from ..features.whole import WholeImage
 from ..index import weights
@@ -127,7 +127,11 @@ class ShardsBase:
         self.config: IndexConfig = replace(self.shards[0].config, whole=whole)
 
     def _globalise(self) -> None:
-        """One idf from all shards' document frequencies; every shard scores with it."""
+        """One idf from all shards' document frequencies; every shard scores with it (shards
+        weighed by their vocabulary score with its weights already: nothing to gather)."""
+        if self.config.idf == "vocabulary":
+            self._idf = vocabulary_idf(self.vocabulary, self.path)
+            return
         counts = self._each(lambda _, s: s.frequencies())
         self._idf = weights.idf(np.sum([df for _, df in counts], axis=0), sum(n for n, _ in counts))
         self._each(lambda _, s: s.set_idf(self._idf))

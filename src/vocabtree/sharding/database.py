@@ -157,7 +157,8 @@ class ShardedDatabase(ShardedWrites):
             "postings": sum(p["postings"] for p in per), "segments": sum(p["segments"] for p in per),
             "bytes_on_disk": disk_usage(self.root) if self.root is not None else
             sum(p["bytes_on_disk"] for p in per),
-            "weighting": first["weighting"], "score": first["score"], "vocabulary": first["vocabulary"],
+            "weighting": first["weighting"], "score": first["score"], "idf": first["idf"],
+            "vocabulary": first["vocabulary"],
             "per_shard": [{"name": n, "images": p["images"], "postings": p["postings"],
                            "bytes_on_disk": p["bytes_on_disk"]} for n, p in zip(names, per, strict=True)],
         }
