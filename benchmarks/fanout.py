@@ -3,14 +3,15 @@ held by an actor on a local cluster's workers, against the same K shards opened 
 (the shards' own threads), interleaved query by query on the same features (extraction apart).
 
     python benchmarks/fanout.py [--data ../shared/data] [--shards 1 4 16 64] [--workers 2]
-                                [--verify] [--json OUT] [--record]
+                                [--verify] [--idf images|vocabulary] [--json OUT] [--record]
 
 Per K: query latency median / p95 through Dask and in process, and Dask's share of the median
 (what the actors' round trips, the serialisation and the scheduler add: the difference over the
 Dask median). The shards are tiny (93 images over K), so a shard's own work is small and what
 grows with K is the fan-out itself. Then, in process: the time to open the K shards and the
 postings their norms were computed from, and after another writer adds one image to one shard,
-the open reader's refresh and first query (time, postings read).
+the open reader's refresh and first query (time, postings read). With ``--idf vocabulary`` the
+shards are weighed by their vocabulary's word weights and score alone (docs/distributed.md).
 """
 
 from __future__ import annotations
@@ -105,6 +106,7 @@ def main() -> None:
     p.add_argument("--shards", type=int, nargs="+", default=[1, 4, 16, 64])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--verify", action="store_true", help="verified queries (default: bag of words)")
+    p.add_argument("--idf", choices=("images", "vocabulary"), default="images", help="the shards' idf")
     p.add_argument("--json", help="also write the figures to this file")
     p.add_argument("--record", action="store_true", help="write the rows into docs/benchmarks.json")
     args = p.parse_args()
@@ -121,15 +123,18 @@ def main() -> None:
         features = [extract_gray(decode(q.read_bytes(), q), feature) for q in sorted(ukb.glob("*.jpg"))]
         for k in args.shards:
             db = work / f"db{k}"
-            vocabtree("add", str(db), str(ukb), str(dis), "--vocab", str(work / "v.vtv"), "--shards", str(k))
+            vocabtree("add", str(db), str(ukb), str(dis), "--vocab", str(work / "v.vtv"), "--shards", str(k),
+                      "--idf", args.idf)
             row = {"shards": k, "workers": args.workers, "queries": len(features), "verify": args.verify,
+                   "idf": args.idf,
                    **fan_out(db, client, features, query),
                    **reopening(db, sorted((args.data / "landmarks" / "images").glob("*.jpg"))[0], feature,
                                query)}
             print(json.dumps(row), file=sys.stderr)
             rows.append(row)
+    weighed = "" if args.idf == "images" else ", idf vocabulary"
     publish(rows, args.json, [stamped({"protocol": "fan-out", "system": f"{r['shards']} shards on "
-                                       f"{r['workers']} local Dask workers", **r}) for r in rows]
+                                       f"{r['workers']} local Dask workers{weighed}", **r}) for r in rows]
             if args.record else None)
 
 if __name__ == "__main__":
