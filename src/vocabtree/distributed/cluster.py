@@ -39,6 +39,9 @@ class DaskWork:
         return dask_database(path, self.client)
 
 
+#: Dask's settings while a client is held: calls to a lost worker fail over after
+#: :data:`~vocabtree.config.WORKER_CONNECT_WAIT` seconds.
+FAILOVER = {"distributed.comm.timeouts.connect": f"{WORKER_CONNECT_WAIT}s"}
 #: Seconds to wait for a scheduler given by address.
 CONNECT_TIMEOUT = 30
 #: Dask's nannies start workers with this variable set (to hand freed memory back to the system
@@ -96,7 +99,7 @@ def connect(address: str) -> Iterator:
             nanny.setLevel(level)
         client = Client(cluster)
         try:
-            with dask.config.set({"distributed.comm.timeouts.connect": f"{WORKER_CONNECT_WAIT}s"}):
+            with dask.config.set(FAILOVER):
                 yield client
         finally:
             client.close()
@@ -109,7 +112,7 @@ def connect(address: str) -> Iterator:
     except OSError as e:
         raise Error(f"--dask {address}: cannot reach the scheduler ({e})") from None
     try:
-        with dask.config.set({"distributed.comm.timeouts.connect": f"{WORKER_CONNECT_WAIT}s"}):
+        with dask.config.set(FAILOVER):
             yield client
     finally:
         client.close()

@@ -39,22 +39,19 @@ class Extractor(ABC):
     ``thresholds`` are tried in order until ``max_features`` are found; the last is the floor.
     ``describes_on_detect``: the detector describes while it detects (one pyramid) and takes a
     feature cap; the others detect uncapped and describe only the chosen keypoints. An
-    extractor that can tell from a keypoint's response whether a higher threshold would have
-    found it (:meth:`passes`; SIFT), when the first threshold falls short, detects once more, at
-    the floor, and reads the other steps of the ladder off the responses (a frame short of
-    texture costs two passes, not one a step). ``binary`` and ``size`` (values in a descriptor,
+    extractor whose keypoint responses tell whether a higher threshold would have found them
+    (``response_scale``; SIFT), when the first threshold falls short, detects once more, at the
+    floor, and reads the other steps of the ladder off the responses (:func:`passes`; a frame
+    short of texture costs two passes, not one a step). ``binary`` and ``size`` (values in a descriptor,
     bytes for binary kinds) are the kind's, from :data:`vocabtree.config.FEATURES`.
     """
 
     name = ""
     thresholds: tuple[float, ...] = ()
     describes_on_detect = False
-    #: past its first step, the ladder is read off one detection at its floor (:meth:`passes`)
-    one_pass = False
-
-    def passes(self, response: np.ndarray, threshold: float) -> np.ndarray:
-        """Which keypoints of these responses the detector keeps at ``threshold``."""
-        raise NotImplementedError(f"{self.name} tries each threshold of its ladder in turn")
+    #: the detector keeps a keypoint at a threshold when its response times this reaches it
+    #: (:func:`passes`; None: the responses do not tell, and each step is a pass of its own)
+    response_scale: float | None = None
 
     @property
     def binary(self) -> bool:
@@ -110,19 +107,15 @@ class Sift(Extractor):
     every keypoint would be half a working pixel off); ``first_octave=-1`` keeps OpenCV's own
     (a quarter of a working pixel off, in every image alike), and the ladder: an image short of
     features at 0.02 is detected once more at the floor and the step that suffices read off its
-    responses (:meth:`passes`): the features of trying 0.01 and then 0.005 (all of them at the
+    responses (:func:`passes`): the features of trying 0.01 and then 0.005 (all of them at the
     floor; at 0.01 all but a few that the floor pass starts from a fainter pixel)."""
 
     name = "sift"
     thresholds = (0.02, 0.01, 0.005)
     describes_on_detect = True
-    one_pass = True
-
-    def passes(self, response: np.ndarray, threshold: float) -> np.ndarray:
-        """OpenCV keeps an extremum whose contrast times the layers an octave reaches the
-        threshold (``|contr| * nOctaveLayers < contrastThreshold`` drops it, in float), and its
-        response is that contrast."""
-        return (np.asarray(response, np.float32) * np.float32(SIFT_LAYERS)).astype(np.float64) >= threshold
+    #: OpenCV drops an extremum when ``|contr| * nOctaveLayers < contrastThreshold`` (in float),
+    #: and its response is that contrast
+    response_scale = SIFT_LAYERS
 
     def detector(self, threshold: float, n: int, config: FeatureConfig):
         return cv2.SIFT.create(nfeatures=n, contrastThreshold=threshold,
@@ -247,6 +240,13 @@ def spread(xy: np.ndarray, response: np.ndarray, n: int, width: int, height: int
     return order[np.lexsort((np.arange(len(order)), rank))[:n]]
 
 
+def passes(ex: Extractor, response: np.ndarray, threshold: float) -> np.ndarray:
+    """Which keypoints of these responses ``ex``'s detector keeps at ``threshold`` (an extractor
+    with a ``response_scale``), in the detector's float arithmetic."""
+    scaled = np.asarray(response, np.float32) * np.float32(ex.response_scale)
+    return scaled.astype(np.float64) >= threshold
+
+
 def _detect(gray: np.ndarray, config: FeatureConfig, ex: Extractor, threshold: float,
             steps: tuple[float, ...] = ()):
     """Keypoints chosen at one threshold (the strongest candidates, then spread), the detector,
@@ -264,8 +264,8 @@ def _detect(gray: np.ndarray, config: FeatureConfig, ex: Extractor, threshold: f
             return det, (), None, threshold
         resp = np.array([k.response for k in kps])
         if steps:  # the strongest candidates that pass a step are the step's own strongest
-            threshold = next((t for t in steps if ex.passes(resp, t).sum() >= n), steps[-1])
-            pool = np.flatnonzero(ex.passes(resp, threshold))
+            threshold = next((t for t in steps if passes(ex, resp, t).sum() >= n), steps[-1])
+            pool = np.flatnonzero(passes(ex, resp, threshold))
             kps, desc, resp = [kps[i] for i in pool], desc[pool], resp[pool]
         xy = np.array([k.pt for k in kps], np.float32)
         keep = spread(xy, resp, n, w, h, config.grid)
@@ -341,7 +341,7 @@ def _extract_gray(gray: np.ndarray, config: FeatureConfig, name: object, start: 
     if start is not None:
         ladder = tuple(t for t in ladder if t <= start) or ladder[-1:]
     for step, threshold in enumerate(ladder):
-        if step and ex.one_pass:  # the first step fell short: the rest read off one pass at the floor
+        if step and ex.response_scale is not None:  # the first step fell short: the rest off the floor
             det, kps, desc, threshold = _detect(work, config, ex, ladder[-1], ladder[step:])
             break
         det, kps, desc, _ = _detect(work, config, ex, threshold)

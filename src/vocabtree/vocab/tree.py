@@ -47,6 +47,7 @@ class Vocabulary(TreeArrays):
         self._embedding: HammingEmbedding | None = None
         self._codes: MatchCodes | None = None
         self._whole: WholeImage | None = None
+        self._idf: np.ndarray | None = None
 
     def __repr__(self) -> str:
         return (
@@ -148,8 +149,12 @@ class Vocabulary(TreeArrays):
     def idf(self) -> np.ndarray | None:
         """The word weights this vocabulary carries (float32, one per tree node: the idf over its
         training images, or a DBoW file's; :mod:`vocabtree.vocab.weights`), or None (a
-        vocabulary trained on one image, or saved before it kept them)."""
-        return node_idf(self)
+        vocabulary trained on one image, or saved before it kept them). Made once, read-only."""
+        if self._idf is None and self.node_weight is not None:
+            self._idf = node_idf(self)
+            if self._idf is not None:
+                self._idf.setflags(write=False)
+        return self._idf
 
     @property
     def embedding(self) -> HammingEmbedding | None:
