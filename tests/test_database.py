@@ -216,7 +216,8 @@ def test_verify_refuses_a_database_without_descriptors(vocab, image_dir, tmp_pat
         stored = db.keypoints(db.rows()[0]["id"])
         assert stored["desc"].dtype == np.uint8 and len(stored["desc"]) == len(stored["xy"])
         read = db.stored.keypoints_of  # as a database of format 1 stores them
-        db.stored.keypoints_of = lambda row: {k: v for k, v in read(row).items() if k != "desc"}
+        db.stored.keypoints_of = lambda row, keys=None: {k: v for k, v in read(row, keys).items()
+                                                         if k != "desc"}
         with pytest.raises(Error, match="without stored descriptors; rebuild it to verify"):
             db.query(img, verify=True)
 
@@ -228,8 +229,8 @@ def test_query_expansion_keeps_the_verified_first(ukb56d):
     verified result is the unexpanded one."""
     with Database.open(ukb56d["db"]) as db:
         for img in ukb56d["images"][:8:3]:
-            plain = db.query(str(img), top=12, expand=0)
-            expanded = db.query(str(img), top=12, expand=5)
+            plain = db.query(str(img), top=12, expand=0, patience=0)
+            expanded = db.query(str(img), top=12, expand=5, patience=0)
             n = sum(h.verification is not None and h.verification.verified for h in plain)
             assert n >= 2
             assert [h.id for h in expanded[:n]] == [h.id for h in plain[:n]]
@@ -260,6 +261,63 @@ class _Lifting:
             lifted = next(h for h in hits if h.id == self.lift)
             hits = [replace(lifted, score=2 * hits[0].score)] + [h for h in hits if h.id != self.lift]
         return hits
+
+
+class _Counting:
+    """A database that counts the candidates it verifies and the bag-of-words queries it answers,
+    and turns the verification of ``ambiguous`` into one with evidence but no model."""
+
+    def __init__(self, db: Database, ambiguous: int | None = None) -> None:
+        self.db, self.ambiguous, self.verified, self.queries = db, ambiguous, [], 0
+        self.vocabulary, self.config = db.vocabulary, db.config
+
+    def __getattr__(self, name: str):
+        return getattr(self.db, name)
+
+    def verify(self, features, words, ids, config=None):
+        self.verified.append(list(ids))
+        out = self.db.verify(features, words, ids, config)
+        if self.ambiguous in out:
+            out[self.ambiguous] = replace(out[self.ambiguous], verified=False, inliers=40, support=None)
+        return out
+
+    def query_words(self, words, config=None, **changes):
+        self.queries += 1
+        return self.db.query_words(words, config, **changes)
+
+
+def test_verification_stops_once_candidates_in_a_row_show_no_evidence(ukb56d):
+    """A photo's mates lead its shortlist: verification tries twice ``patience`` candidates, and
+    the last ``patience`` of them show no evidence, so it stops there, with the answer that
+    verifying all ``verify_top`` gives (the verified first, in the same order), and skips
+    query expansion, which could only re-rank what is settled; ``patience=0`` verifies all and
+    expands."""
+    from vocabtree.search import search
+
+    with Database.open(ukb56d["db"]) as db:
+        for img in ukb56d["images"][:8:4]:
+            quick, full = _Counting(db), _Counting(db)
+            settled = search(quick, str(img), QueryConfig(top=4))
+            every = search(full, str(img), QueryConfig(top=4, patience=0))
+            assert sum(map(len, quick.verified)) == 8 and quick.queries == 1
+            assert len(full.verified[0]) == 20 and full.queries == 2  # then what expansion lifts
+            assert [h.id for h in settled] == [h.id for h in every]
+            assert all(h.verification is not None and h.verification.verified for h in settled)
+            assert {Path(h.path).name[:-5] for h in settled} == {Path(img).name[:-5]}  # its group of 4
+
+
+def test_a_candidate_with_evidence_but_no_model_keeps_query_expansion(ukb56d):
+    """A tried candidate with the evidence of a true mate that failed its model leaves the answer
+    open: verification still stops when candidates in a row show nothing, but the query is
+    expanded (what brings landmarks+d's Sacre-Coeur photos in)."""
+    from vocabtree.search import search
+
+    with Database.open(ukb56d["db"]) as db:
+        img = str(ukb56d["images"][0])
+        tried = [h.id for h in search(db, img, QueryConfig(top=8))]
+        proxy = _Counting(db, ambiguous=tried[5])
+        search(proxy, img, QueryConfig(top=8))
+        assert proxy.queries == 2 and len(proxy.verified[0]) == 8
 
 
 def test_a_candidate_expansion_lifts_into_the_shortlist_is_verified(ukb56d):

@@ -25,6 +25,7 @@ from .options import (
     embed_options,
     feature_options,
     option,
+    patience_option,
     sequence_config,
     tree_options,
     views_option,
@@ -97,6 +98,7 @@ def _shared_options(common: argparse.ArgumentParser) -> None:
                         help="verify the top candidates geometrically and re-rank, as query does "
                              f"(default {verify})")
     option(common, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
+    patience_option(common)
     option(common, "--expand", QueryConfig, "expand", "average query expansion over the best N verified "
            "results (see query)", metavar="N")
     embed_options(common)
@@ -147,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
                           beam=args.beam, whole=args.whole != "off"),
         add=AddConfig(batch_size=args.batch_size),
         sequence=sequence_config(args.sequence, args.whole) if getattr(args, "sequence", None) else None,
-        query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top, expand=args.expand,
+        query=QueryConfig(top=args.top, verify=args.verify, verify_top=args.verify_top,
+                          patience=args.patience, expand=args.expand,
                           affine_views=args.affine_views, **embed_config(args)))
     with ExitStack() as stack:
         cluster = None

@@ -99,11 +99,19 @@ def verify_options(p: argparse.ArgumentParser, verify: bool = default(QueryConfi
                    help="verify the top candidates geometrically (homography or fundamental "
                         f"matrix) and re-rank: verified first, by inliers (default {shown(verify)})")
     option(p, "--verify-top", QueryConfig, "verify_top", "candidates verified", metavar="N")
+    patience_option(p)
     option(p, "--min-inliers", VerifyConfig, "min_inliers", "inliers of a verified homography", metavar="N")
     option(p, "--min-inliers-fundamental", VerifyConfig, "min_inliers_fundamental",
            "inliers of a verified fundamental matrix", metavar="N")
     option(p, "--expand", QueryConfig, "expand", "average query expansion: the query's words and those of "
            "its best N verified results score the database again (0: off)", metavar="N")
+
+
+def patience_option(p: argparse.ArgumentParser) -> None:
+    """--patience: verification stops when it knows (QueryConfig.patience)."""
+    option(p, "--patience", QueryConfig, "patience", "verification stops after N candidates in a row "
+           "without spatial evidence, and query expansion then runs only if a tried candidate had "
+           "evidence but did not verify (0: all --verify-top verified, expansion always)", metavar="N")
 
 
 def embed_options(p: argparse.ArgumentParser) -> None:

@@ -42,8 +42,9 @@ def run(args: argparse.Namespace) -> int:
     verify = args.verify or args.write_matches
     config = PairsConfig(top=args.top, directed=args.directed,
                          query=QueryConfig(min_score=args.min_score, verify=verify,
-                                           verify_top=args.verify_top, verify_config=verify_config(args),
-                                           expand=args.expand, **embed_config(args)))
+                                           verify_top=args.verify_top, patience=args.patience,
+                                           verify_config=verify_config(args), expand=args.expand,
+                                           **embed_config(args)))
     with open_database(args.db) as db:
         if len(db) == 0:
             raise Error(f"{args.db}: the database holds no images; add some first")

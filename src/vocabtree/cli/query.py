@@ -62,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
     elif not (paths := list_images(args.images)):
         raise Error(f"{' '.join(args.images)}: no image files found")
     config = QueryConfig(top=args.top, score=args.score, stop_words=args.stop_words, min_score=args.min_score,
-                         verify=args.verify, verify_top=args.verify_top, verify_config=verify_config(args),
+                         verify=args.verify, verify_top=args.verify_top, patience=args.patience,
+                         verify_config=verify_config(args),
                          expand=args.expand, affine_views=args.affine_views, **embed_config(args))
     with ExitStack() as stack:
         db = stack.enter_context(open_database(args.db, dask=args.dask))

@@ -30,7 +30,7 @@ def register(sub, common) -> None:
 def run(args: argparse.Namespace) -> int:
     check_output(args.output, "image", PICTURES)
     check_database(args.db)
-    config = QueryConfig(top=args.top, verify=True, verify_top=max(args.verify_top, args.top),
+    config = QueryConfig(top=args.top, verify=True, verify_top=max(args.verify_top, args.top), patience=0,
                          verify_config=VerifyConfig(min_inliers=args.min_inliers),
                          affine_views=args.affine_views)
     with open_database(args.db) as db:

@@ -169,7 +169,12 @@ class QueryConfig:
     many of the most frequent terms (faster, no longer exact). min_score: results scoring less
     are dropped (None: keep all). max_id: only images with ids up to this one are candidates
     (DBoW2's ``max_id``; None: all). verify: verify the ``verify_top`` best candidates
-    geometrically and re-rank, verified first. verify_config: how. expand: the words of the best
+    geometrically and re-rank, verified first. patience: verification goes down the candidates
+    in score order and stops once this many in a row show no spatial evidence (fewer than
+    ``min_inliers`` inliers among their matches: unrelated images), and the answer is then
+    settled: query expansion runs only when it was not, or when a tried candidate had that much
+    evidence without being verified (0: every one of ``verify_top`` is verified, and expansion
+    always runs; docs/verification.md). verify_config: how. expand: the words of the best
     this many verified results join the query's to rank the rest (average query expansion; 0:
     off). embed_top: the best this many candidates (at least ``verify_top`` when verifying)
     are scored again with Hamming embedding when the vocabulary's descriptors are float ones
@@ -196,6 +201,7 @@ class QueryConfig:
     max_id: int | None = rule(None, None, INT64_MAX)
     verify: bool = True
     verify_top: int = rule(20, 1, 100_000)
+    patience: int = rule(4, 0, 100_000)
     verify_config: VerifyConfig = field(default_factory=VerifyConfig)
     expand: int = rule(5, 0, 1000)
     embed_top: int = rule(100, 0, 1_000_000)

@@ -36,6 +36,9 @@ SIDE_CACHE = 512
 #: A keypoint file's per-image arrays (the rest are per feature): the ids of the batch's images
 #: that carry a whole-image descriptor, and the descriptors (int8 rows, docs/formats.md).
 WHOLE_ARRAYS = ("whole_ids", "whole")
+#: What the Hamming embedding reads of a stored image (its descriptors, in databases made
+#: before signatures were stored).
+SIGNATURE_ARRAYS = ("words", "sig", "twins", "desc")
 
 
 class VocabularyMoved(Error):
@@ -58,16 +61,19 @@ class StoredFeatures:
         float descriptors their embedding signatures ``sig`` and ``twins`` (docs/formats.md)."""
         return self.keypoints_of(self.catalogue.row(image_id))
 
-    def _keypoints_many(self, ids: Sequence[int]) -> list[dict[str, np.ndarray]]:
-        """:meth:`keypoints` of many images, their rows read in one catalogue query."""
-        return [self.keypoints_of(row) for row in self.catalogue.rows_of(ids)]
+    def _keypoints_many(self, ids: Sequence[int], keys: tuple[str, ...] | None = None
+                        ) -> list[dict[str, np.ndarray]]:
+        """:meth:`keypoints` of many images (only the arrays ``keys``, when given), their rows
+        read in one catalogue query."""
+        return [self.keypoints_of(row, keys) for row in self.catalogue.rows_of(ids)]
 
-    def keypoints_of(self, row: ImageRow) -> dict[str, np.ndarray]:
-        """:meth:`keypoints` of a catalogue row."""
+    def keypoints_of(self, row: ImageRow, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """:meth:`keypoints` of a catalogue row (only the arrays ``keys`` it has, when given)."""
         arrays = self.keypoint_file(row.keypoints)
         n, off = row.n_features, row.kp_offset
-        out = {k: v[off: off + n] for k, v in arrays.items() if k not in WHOLE_ARRAYS}
-        if out["xy"].dtype == np.uint16:
+        wanted = [k for k in (keys or arrays) if k in arrays and k not in WHOLE_ARRAYS]
+        out = {k: arrays[k][off: off + n] for k in wanted}
+        if "xy" in out and out["xy"].dtype == np.uint16:
             out["xy"] = restored_xy(out["xy"], row.width, row.height)
         return out
 
@@ -135,11 +141,20 @@ class StoredFeatures:
         emb, ex = self._embedding(), extractor(self.core.vocabulary.feature.kind)
         return [emb.signatures(None, kp["words"], kp["sig"], kp["twins"]) if "twins" in kp
                 else emb.signatures(ex.restored(self._desc(kp)), kp["words"])
-                for kp in self._keypoints_many(ids)]
+                for kp in self._keypoints_many(ids, SIGNATURE_ARRAYS)]
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
-        """Hamming embedding similarity of a query's signatures to images by id."""
-        sims = self._embedding().similarities(query, self.signatures(ids), self.core.inverted.g)
+        """Hamming embedding similarity of a query's signatures to images by id (their stored
+        signatures compared at once, :meth:`HammingEmbedding.similarities_joined`)."""
+        emb = self._embedding()
+        kps = self._keypoints_many(ids, SIGNATURE_ARRAYS)
+        if kps and all("twins" in kp for kp in kps):
+            words, bits, twins = (np.concatenate([kp[k] for kp in kps]) for k in SIGNATURE_ARRAYS[:3])
+            sizes = np.array([len(kp["words"]) for kp in kps], np.int64)
+            sims = emb.similarities_joined(query, emb.signatures(None, words, bits, twins), sizes,
+                                           self.core.inverted.g)
+        else:  # none, or a database made before signatures were stored
+            sims = emb.similarities(query, self.signatures(ids), self.core.inverted.g)
         return {int(i): float(v) for i, v in zip(ids, sims, strict=True)}
 
     def _embedding(self) -> HammingEmbedding:

@@ -190,14 +190,15 @@ def search(index: Searchable, image: str | os.PathLike | bytes | Features | Quer
         trace.words, trace.shortlist, trace.fusion, trace.whole = words, ranks, fusion, similar
     if not config.verify or (config.whole == "only" and too_small(feats.width)):
         return hits[: config.top]
-    raw = verification(index, feats, words, [h.id for h in hits[: config.verify_top]], config)
+    raw, settled = until_settled(index, feats, words, [h.id for h in hits[: config.verify_top]], config)
     floor = contrast_floor(raw, config.verify_config)
     results = contrast(raw, floor)
     clock.done("verify")
     by_id = {h.id: h for h in hits}
     order = rerank([h.id for h in hits], results, ranks)
     verified = [i for i in order if results.get(i) is not None and results[i].verified]
-    if config.expand and verified and config.whole != "only":  # expansion is the bag of words'
+    if config.expand and verified and config.whole != "only" and \
+            not (settled and explained(results, config.verify_config)):  # expansion is the bag of words'
         more, ranks, results = expansion(index, feats, words, sig, verified, results, floor, p)
         order = rerank([h.id for h in more], results, ranks)
         # the verified keep the score the query gave them (those only the expansion found: its)
@@ -329,6 +330,41 @@ def verification(index: Searchable, feats: Features, words: np.ndarray, ids: lis
     if feats.views and config.affine_views:
         results = through_views(index, feats.views[: config.affine_views], results, cfg)
     return results
+
+
+def until_settled(index: Searchable, feats: Features, words: np.ndarray, ids: list[int],
+                  config: QueryConfig) -> tuple[dict[int, Verification], bool]:
+    """The candidates ``ids`` (best first) verified as :func:`verification` does, in rounds down
+    the list until the answer is settled: the last ``config.patience`` tried show no spatial
+    evidence (:func:`unrelated`); the images after them rank by score, untried. The first round
+    is twice ``patience`` (a photo's few true mates and the unrelated ones after them:
+    ukb56+d's 8 of 20), each next one ``patience``; a round's candidates are verified together,
+    on the index's threads. Returns the results and whether they settled (``patience`` 0: all
+    verified, never settled)."""
+    n = config.patience
+    if not n:
+        return verification(index, feats, words, ids, config), False
+    cfg, start, size = config.verify_config, 0, 2 * n
+    out: dict[int, Verification] = {}
+    while start < len(ids):
+        out |= verification(index, feats, words, ids[start: start + size], config)
+        start, size = start + size, n
+        tail = ids[:start][-n:]
+        if len(tail) == n and all(unrelated(out[i], cfg) for i in tail):
+            return out, True
+    return out, False
+
+
+def unrelated(v: Verification, cfg: VerifyConfig) -> bool:
+    """A tried candidate without spatial evidence: fewer than ``min_inliers`` of its matches
+    agree (an unrelated image reaches a few: 2–5 on ukb56+d)."""
+    return not v.verified and v.evidence < cfg.min_inliers
+
+
+def explained(results: dict[int, Verification], cfg: VerifyConfig) -> bool:
+    """Whether every tried candidate is either verified or unrelated (:func:`unrelated`): none
+    has the evidence of a true mate that failed its model, which query expansion may bring in."""
+    return all(v.verified or unrelated(v, cfg) for v in results.values())
 
 
 def through_views(index: Searchable, views: Sequence[View], results: dict[int, Verification],

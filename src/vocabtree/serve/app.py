@@ -206,6 +206,7 @@ def query_options(
         verify: bool = default(QueryConfig, "verify"),
         verify_top: Annotated[int, ranged(QueryConfig, "verify_top", hi=PAGE_MAX)]
         = default(QueryConfig, "verify_top"),
+        patience: Annotated[int, ranged(QueryConfig, "patience")] = default(QueryConfig, "patience"),
         min_inliers: Annotated[int, ranged(VerifyConfig, "min_inliers")]
         = default(VerifyConfig, "min_inliers"),
         min_inliers_fundamental: Annotated[int, ranged(VerifyConfig, "min_inliers_fundamental")]
@@ -220,7 +221,7 @@ def query_options(
     (a value out of its setting's rule is a 400)."""
     verify_config = VerifyConfig(min_inliers=min_inliers, min_inliers_fundamental=min_inliers_fundamental)
     return QueryConfig(top=top, score=score, stop_words=stop_words, min_score=min_score, embed_top=embed_top,
-                       embed_weight=embed_weight, verify=verify, verify_top=verify_top,
+                       embed_weight=embed_weight, verify=verify, verify_top=verify_top, patience=patience,
                        verify_config=verify_config, expand=expand, affine_views=affine_views, whole=whole)
 
 

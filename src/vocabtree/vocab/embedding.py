@@ -131,18 +131,27 @@ class HammingEmbedding:
         (``factor``: the index's word factor per node, the idf, squared as the weight)."""
         if not images:
             return np.zeros(0)
-        weight = np.asarray(factor, np.float64)[self._nodes] ** 2  # per row: only these nodes
+        joined = Signatures(*(np.concatenate([getattr(s, k) for s in images])
+                              for k in ("nodes", "bits", "twins")))
+        return self.similarities_joined(query, joined, np.array([len(s) for s in images], np.int64), factor)
+
+    def similarities_joined(self, query: Signatures, images: Signatures, sizes: np.ndarray,
+                            factor: np.ndarray) -> np.ndarray:
+        """:meth:`similarities` of images given one after another in ``images``, ``sizes[k]``
+        features the k-th (what a database reads of its candidates, without one
+        :class:`Signatures` an image)."""
+        if not len(sizes):
+            return np.zeros(0)
+        weight = np.asarray(factor)[self._nodes].astype(np.float64) ** 2  # per row: only these nodes
         qrow = self._row[query.nodes]
         order = np.argsort(qrow, kind="stable")
         qstart = np.searchsorted(qrow[order], np.arange(len(self._nodes) + 1)).astype(np.int64)
-        offsets = np.concatenate([[0], np.cumsum([len(s) for s in images])]).astype(np.int64)
-        rows = self._row[np.concatenate([s.nodes for s in images])]
-        bits = np.concatenate([s.bits for s in images])
-        sums = kernels.hamming_votes(qstart, query.bits[order], rows, bits, offsets, weight,
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        rows = self._row[images.nodes]
+        sums = kernels.hamming_votes(qstart, query.bits[order], rows, images.bits, offsets, weight,
                                      self._by_distance)
-        owner = np.repeat(np.arange(len(images)), np.diff(offsets))
-        own = np.bincount(owner, weights=weight[rows] * np.concatenate([s.twins for s in images]),
-                          minlength=len(images))
+        owner = np.repeat(np.arange(len(sizes)), np.diff(offsets))
+        own = np.bincount(owner, weights=weight[rows] * images.twins, minlength=len(sizes))
         with np.errstate(divide="ignore", invalid="ignore"):
             out = sums / np.sqrt(own * float(weight[qrow] @ query.twins))
         return np.where(np.isfinite(out), out, 0.0)
