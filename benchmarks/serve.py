@@ -1,12 +1,13 @@
 """A bounded load test of ``vocabtree serve``, on 127.0.0.1 only.
 
-K query clients post UKBench images to ``/api/query`` as fast as answers come, for ``--duration``
-seconds (and at most ``--max-queries``), while one client uploads new images (landmarks and
-corridor frames, at most ``--max-uploads``). Reports p50/p95/p99 latency, throughput and errors,
-checks at the end that every uploaded image is listed and is its own best match, and compares
-the throughput with ``vocabtree query``'s batch rate on the same images in one process.
+K query clients post UKBench images to ``/api/query`` as fast as answers come (verified with
+``--verify``, else not), for ``--duration`` seconds (and at most ``--max-queries``), while one
+client uploads new images (landmarks and corridor frames, at most ``--max-uploads``). Reports
+p50/p95/p99 latency, throughput and errors, checks at the end that every uploaded image is
+listed and is its own best match, and compares the throughput with ``vocabtree query``'s batch
+rate on the same images in one process.
 
-    python benchmarks/serve.py [--data ../shared/data] [--clients 8] [--duration 60] [--db DB]
+    python benchmarks/serve.py [--data ../shared/data] [--clients 8] [--duration 60] [--db DB] [--verify]
 
 Without ``--db`` the ukb56+d database (depth 4, seed 0) is built first. The server gets a copy,
 so the given database is never changed. The feature cache is switched off for every process.
@@ -87,7 +88,7 @@ async def load(url: str, queries: list[bytes], uploads: list[Path], args) -> dic
             while time.monotonic() < stop and len(latencies) + len(errors) < args.max_queries:
                 t = time.perf_counter()
                 try:
-                    r = await client.post("/api/query", params={"verify": "false"},
+                    r = await client.post("/api/query", params={"verify": str(args.verify).lower()},
                                           files={"image": ("q.jpg", queries[i % len(queries)])})
                     if r.status_code == 200:
                         latencies.append((time.perf_counter() - t) * 1000)
@@ -130,6 +131,8 @@ def main() -> None:
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--max-queries", type=int, default=20_000)
     p.add_argument("--max-uploads", type=int, default=400)
+    p.add_argument("--verify", action="store_true",
+                   help="the clients' queries verified (the service's default query); else not")
     p.add_argument("--json", help="also write the figures to this file")
     p.add_argument("--record", action="store_true", help="write the row into docs/benchmarks.json")
     args = p.parse_args()
@@ -146,7 +149,7 @@ def main() -> None:
             vocabtree("add", str(tmp / "built"), *sources, "--vocab", str(tmp / "v.vtv"))
             args.db = str(tmp / "built")
         t = time.perf_counter()
-        vocabtree("query", args.db, *map(str, ukb), "--json", "--no-verify")
+        vocabtree("query", args.db, *map(str, ukb), "--json", "--verify" if args.verify else "--no-verify")
         cli_rate = len(ukb) / (time.perf_counter() - t)
         shutil.copytree(args.db, tmp / "served")
         (tmp / "key").write_text(KEY + "\n")
@@ -158,7 +161,8 @@ def main() -> None:
             proc.wait(timeout=30)
     lat = res["latencies"]
     figures = {
-        "clients": args.clients, "duration_s": round(res["wall"], 1), "queries": len(lat),
+        "clients": args.clients, "verified": args.verify, "duration_s": round(res["wall"], 1),
+        "queries": len(lat),
         "errors": len(res["errors"]), "uploads": res["uploaded"], "lost_uploads": len(res["lost"]),
         "p50_ms": round(percentile(lat, 50), 1), "p95_ms": round(percentile(lat, 95), 1),
         "p99_ms": round(percentile(lat, 99), 1), "throughput_qps": round(len(lat) / res["wall"], 2),
@@ -174,8 +178,9 @@ def main() -> None:
     if args.json:
         Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
     if args.record:
-        record([stamped({"protocol": "serve", "system": f"vocabtree serve, {args.clients} query clients "
-                         "+ 1 uploader", **{k: v for k, v in figures.items() if k != "versions"}})])
+        system = f"vocabtree serve, {args.clients} query clients + 1 uploader{', verified' * args.verify}"
+        record([stamped({"protocol": "serve", "system": system,
+                         **{k: v for k, v in figures.items() if k != "versions"}})])
 
 
 if __name__ == "__main__":
