@@ -99,11 +99,15 @@ def test_a_candidate_verified_again_reuses_its_side_until_its_vocabulary_moves(v
         for a, b in zip(first, again, strict=True):
             assert (a.id, a.verification.inliers) == (b.id, b.verification.inliers)
             assert np.array_equal(a.verification.matrix, b.verification.matrix)
-        monkeypatch.setattr(stored, "SIDE_CACHE", 2)
         side = db.stored.sides([1])[0]
         assert db.stored.sides([1])[0] is side  # kept, with the node order verification sorted once
+        caches = db.core.caches
+        assert caches.side_bytes == sum(s.nbytes for s in caches.sides.values()) <= stored.SIDE_CACHE_BYTES
+        monkeypatch.setattr(stored, "SIDE_CACHE_BYTES", side.nbytes + 1)  # room for about one
         db.stored.sides([2, 3])
         assert db.stored.sides([1])[0] is not side  # the least recently used are dropped
+        assert caches.side_bytes == sum(s.nbytes for s in caches.sides.values())
+        monkeypatch.setattr(stored, "SIDE_CACHE_BYTES", 64 * side.nbytes)
         kept = db.stored.sides([1])[0]
         db.update_vocabulary(branching=6, depth=3, seed=1, show_progress=False)
         moved = db.stored.sides([1])[0]

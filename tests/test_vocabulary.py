@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import gc
 import json
+import weakref
 
 import numpy as np
 import pytest
@@ -132,6 +134,30 @@ def test_the_reservoir_knows_the_item_of_every_row_it_keeps():
         r.add(np.full((100, 1), k, np.float32), owner=k)
     assert r.filled == 500 and np.array_equal(r.owners[:500], r.sample()[:, 0].astype(np.int64))
     assert len(np.unique(r.owners)) > 20  # kept from across the stream
+
+
+def test_a_vocabulary_is_freed_as_soon_as_it_is_dropped_with_its_embedding_and_codes(vocab, image_dir,
+                                                                                     tmp_path):
+    """No reference cycle keeps a vocabulary, or a database that loaded one, until the next full
+    garbage collection: a service's writer loads the vocabulary at every upload, and the cycles
+    through its Hamming embedding and match codes held tens of MB each until then."""
+    gc.disable()
+    try:
+        voc = Vocabulary.load(vocab)
+        assert voc.embedding is not None and voc.codes is not None
+        words = np.arange(voc.n_words)
+        assert np.array_equal(voc.codes.nodes(words), voc.nodes_at(words, 4))
+        ref = weakref.ref(voc)
+        del voc
+        assert ref() is None
+        with vt.Database.create(tmp_path / "db", vocab) as db:
+            db.add(sorted(image_dir.glob("*.jpg"))[:2], show_progress=False)
+            db.query(str(next(image_dir.glob("*.jpg"))))
+            refs = weakref.ref(db), weakref.ref(db.vocabulary)
+        del db
+        assert all(r() is None for r in refs)
+    finally:
+        gc.enable()
 
 
 def test_a_trained_vocabulary_carries_the_idf_of_its_training_images(tmp_path):

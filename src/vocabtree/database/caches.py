@@ -23,6 +23,8 @@ class FeatureCaches:
     files: OrderedDict[str, dict[str, np.ndarray]] = field(default_factory=OrderedDict)
     wholes: WholeVectors = field(default_factory=WholeVectors)
     sides: OrderedDict[tuple[str, int, int, int], Side] = field(default_factory=OrderedDict)
+    #: what the kept sides hold (:attr:`~vocabtree.verify.Side.nbytes`)
+    side_bytes: int = 0
     last_query: tuple[Features, np.ndarray, int, Side] | None = None
     #: the live images of each keypoint file, and the generation they were read at
     by_file: tuple[int, dict[str, list[int]]] | None = None
@@ -34,4 +36,5 @@ class FeatureCaches:
             self.files.clear()
             self.wholes.forget()
             self.sides.clear()
+            self.side_bytes = 0
             self.last_query = None

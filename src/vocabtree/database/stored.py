@@ -29,10 +29,13 @@ KEYPOINT_BYTES = 16
 XY_STEPS = 65535
 #: Keypoint files kept mapped at once (least recently used ones are dropped).
 KEYPOINT_CACHE = 64
-#: Candidates whose verification data are kept at once (:meth:`StoredFeatures.sides`; about 50 kB
-#: each): an image verified again, by another query or by an expanded one, reuses its positions,
-#: nodes and their orders instead of restoring and sorting them again.
-SIDE_CACHE = 512
+#: Bytes of candidates' verification data kept at once (:meth:`StoredFeatures.sides`; about 70 kB
+#: an image of 1,000 features, so about 110 of them): an image verified again, by another query,
+#: reuses its positions, nodes and their orders instead of restoring and sorting them again. A
+#: budget in bytes, not in images: a service's reader kept 512 sides, and filled them for half an
+#: hour with the candidates its uploads became (``benchmarks/soak.py``: a worker holding two
+#: shards grew 11 % after its first 5 minutes).
+SIDE_CACHE_BYTES = 8 * 2**20
 #: A keypoint file's per-image arrays (the rest are per feature): the ids of the batch's images
 #: that carry a whole-image descriptor, and the descriptors (int8 rows, docs/formats.md).
 WHOLE_ARRAYS = ("whole_ids", "whole")
@@ -171,20 +174,24 @@ class StoredFeatures:
 
     def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> list[Side]:
         """The stored data verification needs of database images (no image is read), their rows
-        read in one catalogue query; the last ``SIDE_CACHE`` are kept, with what verification
+        read in one catalogue query; the last ``SIDE_CACHE_BYTES`` of them are kept, with what verification
         computed of them (the order of their nodes, positions at detection resolution)."""
         cfg = cfg or VerifyConfig()
         out = []
         for row in self.catalogue.rows_of(ids):
             key = (row.keypoints, row.kp_offset, row.n_features, self._levels(cfg))
-            with self.core.caches.lock:
-                side = self.core.caches.sides.pop(key, None)
+            caches = self.core.caches
+            with caches.lock:
+                side = caches.sides.pop(key, None)
+                caches.side_bytes -= 0 if side is None else side.nbytes
             if side is None:
                 side = self._side(row, cfg)
-            with self.core.caches.lock:
-                self.core.caches.sides[key] = side  # the most recently used last
-                while len(self.core.caches.sides) > SIDE_CACHE:
-                    self.core.caches.sides.popitem(last=False)
+            with caches.lock:
+                if key not in caches.sides:  # (another thread may have kept it meanwhile)
+                    caches.sides[key] = side  # the most recently used last
+                    caches.side_bytes += side.nbytes
+                while caches.side_bytes > SIDE_CACHE_BYTES and len(caches.sides) > 1:
+                    caches.side_bytes -= caches.sides.popitem(last=False)[1].nbytes
             out.append(side)
         return out
 

@@ -36,6 +36,16 @@ class Side:
     def __repr__(self) -> str:
         return f"Side({len(self.xy)} features, scale {self.scale:g})"
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes the side holds once verification has used it: its arrays, and what it computes of
+        them (the order by node, positions at detection resolution, the order by x, float rows of
+        uint8 descriptors): what a cache of sides counts."""
+        n, d = len(self.xy), self.descriptors
+        own = sum(a.nbytes for a in (self.xy, d, self.nodes, self.size, self.angle))
+        floats = d.size * 4 if d.dtype == np.uint8 else 0
+        return own + n * (8 + self.nodes.itemsize + 16 + 8) + floats
+
     @cached_property
     def by_node(self) -> tuple[np.ndarray, np.ndarray]:
         """The features' order by node, and their nodes in that order (a query's once, for all

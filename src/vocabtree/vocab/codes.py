@@ -29,10 +29,11 @@ class MatchCodes:
     def __init__(self, vocabulary: Vocabulary, rotation: np.ndarray) -> None:
         """``rotation``: the Hamming embedding's (:attr:`HammingEmbedding.rotation`), so that a
         feature's code and signature come from one projection."""
-        self.vocabulary = vocabulary
+        #: each word's matching node (:meth:`Vocabulary.node_table`; not the vocabulary, which holds this)
+        self._node_of = vocabulary.node_table(CODE_LEVELS)
         #: (dim, dim) float32: a random rotation
         self.rotation = rotation
-        nodes = np.unique(vocabulary.nodes_at(np.arange(vocabulary.n_words), CODE_LEVELS))
+        nodes = np.unique(self._node_of)
         self._row = np.full(vocabulary.n_nodes, -1, np.int64)
         self._row[nodes] = np.arange(len(nodes))
         self._thresholds = kernels.project(np.ascontiguousarray(vocabulary.centres[nodes], np.float32),
@@ -45,7 +46,7 @@ class MatchCodes:
 
     def nodes(self, words: np.ndarray) -> np.ndarray:
         """The matching node of each leaf word (the node its code is relative to)."""
-        return self.vocabulary.nodes_at(np.asarray(words), CODE_LEVELS)
+        return self._node_of[np.asarray(words)]
 
     def rotated(self, descriptors: np.ndarray) -> np.ndarray:
         """``(n, dim)`` float32: the descriptors rotated (its first 64 columns are the Hamming

@@ -47,7 +47,6 @@ class HammingEmbedding:
 
     def __init__(self, vocabulary: Vocabulary, config: EmbeddingConfig | None = None) -> None:
         self.config = config or EmbeddingConfig()
-        self.vocabulary = vocabulary
         dim = vocabulary.centres.shape[1]
         rng = np.random.default_rng(self.config.seed)
         q, _ = np.linalg.qr(rng.standard_normal((dim, dim)))
@@ -57,7 +56,9 @@ class HammingEmbedding:
         self.projection = np.ascontiguousarray(self.rotation[: self.config.bits])
         level = int(np.floor(np.log(self.config.level_nodes) / np.log(vocabulary.branching) + 1e-9))
         self._levels_up = max(vocabulary.depth - max(level, 1), 0)
-        nodes = np.unique(vocabulary.nodes_at(np.arange(vocabulary.n_words), self._levels_up))
+        #: each word's node (:meth:`Vocabulary.node_table`; not the vocabulary, which holds this)
+        self._node_of = vocabulary.node_table(self._levels_up)
+        nodes = np.unique(self._node_of)
         self._nodes = nodes  # the nodes signatures are compared in; row r is node nodes[r]
         self._row = np.full(vocabulary.n_nodes, -1, np.int64)
         self._row[nodes] = np.arange(len(nodes))
@@ -74,7 +75,7 @@ class HammingEmbedding:
 
     def nodes(self, words: np.ndarray) -> np.ndarray:
         """The node each leaf word's signature is compared in."""
-        return self.vocabulary.nodes_at(words, self._levels_up)
+        return self._node_of[np.asarray(words)]
 
     def bits(self, descriptors: np.ndarray, words: np.ndarray) -> np.ndarray:
         """Signature (uint64) of each descriptor, quantised to leaf ``words``."""

@@ -208,14 +208,22 @@ class Vocabulary(TreeArrays):
     def nodes_at(self, words: np.ndarray, levels_up: int) -> np.ndarray:
         """Node of each leaf word at tree level ``max(1, depth - levels_up)`` (the leaf itself when
         it is shallower): the direct index that verification matches features within."""
+        return self.node_table(levels_up)[np.asarray(words)]
+
+    def node_table(self, levels_up: int) -> np.ndarray:
+        """:meth:`nodes_at` of every word (int32, by word id; made once a level, read-only): what
+        the embedding and the match codes keep instead of the vocabulary itself, which holds them
+        (no reference cycle, so a vocabulary is freed as soon as it is dropped, not at the next
+        full garbage collection: a service's writer loads one at every upload)."""
         target = max(1, self.depth - levels_up)
         table = self._node_at.get(target)
         if table is None:  # once per level: every word's node, climbed in at most depth steps
             table = self._leaves().copy()
             while (up := self.level[table] > target).any():
                 table = np.where(up, self.parent[table], table).astype(np.int32)
+            table.setflags(write=False)
             self._node_at[target] = table
-        return table[np.asarray(words)]
+        return table
 
     # ------------------------------------------------------------------ files
 
