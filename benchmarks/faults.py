@@ -63,9 +63,16 @@ def scheduler(port: int) -> subprocess.Popen:
     raise SystemExit("the scheduler did not start")
 
 
+#: The workers' environment: Dask's statistical profiler off, as docs/distributed.md advises for a
+#: long-running service. It keeps the last ``distributed.admin.low-level-log-length`` (1,000)
+#: one-second profiles, so that a worker grows for its first 17 minutes whatever it runs (+2 to
+#: +6 % between minutes 5 and 12 of a soak, the worker's own memory flat; benchmarks/soak.py).
+WORKER_ENV = {**ENV, "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"}
+
+
 def worker(address: str) -> subprocess.Popen:
     return subprocess.Popen([str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-dashboard",
-                             "--host", "127.0.0.1", "--no-nanny"], env=ENV,
+                             "--host", "127.0.0.1", "--no-nanny"], env=WORKER_ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
