@@ -429,3 +429,26 @@ def test_guided_matching_finds_what_the_ratio_test_in_the_node_dropped():
     assert guided.support == plain.inliers and guided.evidence == plain.inliers
     assert plain.support is None and plain.evidence == plain.inliers
     assert corner_error(guided.matrix, TRUE_H, 640, 480) < 0.5
+
+
+def test_an_image_against_its_duplicate_draws_no_homography_samples(vocab, image_dir, tmp_path, monkeypatch):
+    """When the homography refined from the best hypothesis already explains every tentative
+    match (an image against its own copy), no sample can explain more: USAC is not run, and
+    the outcome is the one it would have kept; another view of the scene is sampled."""
+    import vocabtree.verify.models as models
+    from vocabtree import Database
+    from vocabtree.features import extract
+
+    a, b = image_dir / "scene0_a.jpg", image_dir / "scene0_b.jpg"
+    with Database.create(tmp_path / "db", vocab) as db:
+        db.add([a], show_progress=False)
+        fits: list[str] = []
+        fit = models._fit
+        monkeypatch.setattr(models, "_fit", lambda kind, *args: fits.append(kind) or fit(kind, *args))
+        for image, sampled in ((a, False), (b, True)):
+            f = extract(image, db.vocabulary.feature)
+            fits.clear()
+            v = db.verify(f, db.vocabulary.quantize(f.descriptors, db.config.beam), [0])[0]
+            assert v.verified and v.model == "homography"
+            assert ("homography" in fits) == sampled
+            assert (v.support == v.matches) != sampled

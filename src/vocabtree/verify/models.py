@@ -195,8 +195,14 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
     turn = shape.turned(sh, rotation, cfg)  # matches turned as the best hypothesis turns them
     fits: dict[str, tuple] = {}
     # the hypothesis refined (LO), and minimal samples of the matches turned alike, which have
-    # far fewer outliers than all matches: the homography with more inliers is kept
-    for h in (shape.refine(p, r, sh, seed, cfg), _fit("homography", p[turn], r[turn], cfg)[0]):
+    # far fewer outliers than all matches: the homography with more inliers is kept (none can
+    # have more than all the matches: then the samples are not drawn, an image's duplicate)
+    fitters = (lambda: shape.refine(p, r, sh, seed, cfg),
+               lambda: _fit("homography", p[turn], r[turn], cfg)[0])
+    for fit in fitters:
+        if "homography" in fits and fits["homography"][1].sum() == len(p):
+            break
+        h = fit()
         if h is not None:
             e2, agree = shape.check(h, p, r, sh, cfg)
             inl = (e2 <= limits["homography"]) & agree
