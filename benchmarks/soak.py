@@ -1,5 +1,6 @@
 """A soak of ``vocabtree serve --dask``: queries, uploads and deletes for ``--minutes`` (default 30)
-over a 3-shard ukb56+d held by a real ``dask scheduler`` and 2 workers, on 127.0.0.1 only.
+over a 3-shard ukb56+d held by a real ``dask scheduler`` and 2 workers (Dask's statistical profiler
+off, ``faults.WORKER_ENV``), on 127.0.0.1 only.
 
     python benchmarks/soak.py [--data ../shared/data] [--minutes 30] [--clients 4] [--json OUT] [--record]
 
