@@ -42,12 +42,14 @@ def test_stored_signatures_are_those_of_the_stored_descriptors(ukb56d, tmp_path,
         stored = db.signatures(ids)
         many = db.stored._keypoints_many
         assert all({"sig", "twins"} <= set(db.keypoints(i)) for i in ids)
+        similar = db.embedding_scores(stored[0], ids)  # the stored signatures compared joined
         # a database written before signatures were stored computes the same ones
-        monkeypatch.setattr(db.stored, "_keypoints_many", lambda ids: [
-            {k: v for k, v in kp.items() if k not in ("sig", "twins")} for kp in many(ids)])
+        monkeypatch.setattr(db.stored, "_keypoints_many", lambda ids, keys=None: [
+            {k: v for k, v in kp.items() if k not in ("sig", "twins")} for kp in many(ids, keys)])
         for a, b in zip(stored, db.signatures(ids), strict=True):
             for x, y in zip((a.nodes, a.bits, a.twins), (b.nodes, b.bits, b.twins), strict=True):
                 np.testing.assert_array_equal(x, y)
+        assert db.embedding_scores(stored[0], ids) == similar  # and compares them one by one alike
 
 
 def test_an_image_is_closest_to_itself_then_to_its_group(ukb56d):

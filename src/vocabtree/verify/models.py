@@ -172,6 +172,26 @@ def symmetric_fit(h: np.ndarray, p: np.ndarray, r: np.ndarray, iterations: int =
                                  np.ascontiguousarray(r, np.float64), iterations)
 
 
+def _homography(p: np.ndarray, r: np.ndarray, sh: shape.Shapes, seed: np.ndarray, turn: np.ndarray,
+                limit: float, cfg: VerifyConfig) -> dict[str, tuple]:
+    """``{"homography": (model, inliers, squared errors)}`` (empty when none was fitted): the
+    best hypothesis refined (LO), and minimal samples of the matches turned alike, which have far
+    fewer outliers than all matches; the one with more inliers is kept. None can have more than
+    all the matches: when the refined one explains them all (an image's duplicate), the samples
+    are not drawn."""
+    fits: dict[str, tuple] = {}
+    for sampled in (False, True):
+        if fits and fits["homography"][1].sum() == len(p):
+            break
+        h = _fit("homography", p[turn], r[turn], cfg)[0] if sampled else shape.refine(p, r, sh, seed, cfg)
+        if h is not None:
+            e2, agree = shape.check(h, p, r, sh, cfg)
+            inl = (e2 <= limit) & agree
+            if not fits or inl.sum() > fits["homography"][1].sum():
+                fits["homography"] = (h, inl, e2)
+    return fits
+
+
 def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Verification:
     """Match ``q`` against ``d``, find the best single-correspondence hypothesis, fit both
     models, choose one, decide acceptance (then guided matching, :func:`_guided`)."""
@@ -193,21 +213,7 @@ def verify_pair(q: Side, d: Side, cfg: VerifyConfig, binary: bool = False) -> Ve
     # distance of t, is a 4-D distance of t / sqrt(2)
     limits = {"homography": cfg.threshold**2 / 2, "fundamental": cfg.threshold_fundamental**2 / 2}
     turn = shape.turned(sh, rotation, cfg)  # matches turned as the best hypothesis turns them
-    fits: dict[str, tuple] = {}
-    # the hypothesis refined (LO), and minimal samples of the matches turned alike, which have
-    # far fewer outliers than all matches: the homography with more inliers is kept (none can
-    # have more than all the matches: then the samples are not drawn, an image's duplicate)
-    fitters = (lambda: shape.refine(p, r, sh, seed, cfg),
-               lambda: _fit("homography", p[turn], r[turn], cfg)[0])
-    for fit in fitters:
-        if "homography" in fits and fits["homography"][1].sum() == len(p):
-            break
-        h = fit()
-        if h is not None:
-            e2, agree = shape.check(h, p, r, sh, cfg)
-            inl = (e2 <= limits["homography"]) & agree
-            if "homography" not in fits or inl.sum() > fits["homography"][1].sum():
-                fits["homography"] = (h, inl, e2)
+    fits: dict[str, tuple] = _homography(p, r, sh, seed, turn, limits["homography"], cfg)
     n_h = int(fits["homography"][1].sum()) if fits else 0
     if n_h < cfg.planar_ratio * turn.sum() and turn.sum() >= cfg.min_inliers_fundamental:
         m, _ = _fit("fundamental", p[turn], r[turn], cfg)
