@@ -30,6 +30,7 @@ import numpy as np
 from record import publish, stamped
 
 from vocabtree import QueryConfig, kernels, open_database, runtime
+from vocabtree.config import IDF_SOURCES, IndexConfig, default
 from vocabtree.distributed import connect
 from vocabtree.features import decode, extract_gray
 
@@ -106,7 +107,7 @@ def main() -> None:
     p.add_argument("--shards", type=int, nargs="+", default=[1, 4, 16, 64])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--verify", action="store_true", help="verified queries (default: bag of words)")
-    p.add_argument("--idf", choices=("images", "vocabulary"), default="images", help="the shards' idf")
+    p.add_argument("--idf", choices=IDF_SOURCES, default=default(IndexConfig, "idf"), help="the shards' idf")
     p.add_argument("--json", help="also write the figures to this file")
     p.add_argument("--record", action="store_true", help="write the rows into docs/benchmarks.json")
     args = p.parse_args()
@@ -132,7 +133,7 @@ def main() -> None:
                                query)}
             print(json.dumps(row), file=sys.stderr)
             rows.append(row)
-    weighed = "" if args.idf == "images" else ", idf vocabulary"
+    weighed = "" if args.idf == default(IndexConfig, "idf") else f", idf {args.idf}"
     publish(rows, args.json, [stamped({"protocol": "fan-out", "system": f"{r['shards']} shards on "
                                        f"{r['workers']} local Dask workers{weighed}", **r}) for r in rows]
             if args.record else None)

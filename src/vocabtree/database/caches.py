@@ -30,6 +30,23 @@ class FeatureCaches:
     by_file: tuple[int, dict[str, list[int]]] | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
 
+    def take_side(self, key: tuple[str, int, int, int]) -> Side | None:
+        """A kept side, out of the cache (:meth:`keep_side` puts it back as the most recent)."""
+        with self.lock:
+            side = self.sides.pop(key, None)
+            self.side_bytes -= 0 if side is None else side.nbytes
+        return side
+
+    def keep_side(self, key: tuple[str, int, int, int], side: Side, budget: int) -> None:
+        """Keep ``side`` as the most recently used one, the least recently used dropped past
+        ``budget`` bytes (one is always kept)."""
+        with self.lock:
+            if key not in self.sides:  # (another thread may have kept it meanwhile)
+                self.sides[key] = side
+                self.side_bytes += side.nbytes
+            while self.side_bytes > budget and len(self.sides) > 1:
+                self.side_bytes -= self.sides.popitem(last=False)[1].nbytes
+
     def forget(self) -> None:
         """Drop everything (the word ids of a vocabulary left behind, a closed database)."""
         with self.lock:

@@ -141,10 +141,13 @@ class StoredFeatures:
     def signatures(self, ids: Sequence[int]) -> list[Signatures]:
         """The embedding signatures of each image's features (stored, or computed from the stored
         descriptors in databases made before signatures were stored)."""
+        return self._signatures_of(self._keypoints_many(ids, SIGNATURE_ARRAYS))
+
+    def _signatures_of(self, kps: list[dict[str, np.ndarray]]) -> list[Signatures]:
+        """:meth:`signatures` of images whose :data:`SIGNATURE_ARRAYS` are read."""
         emb, ex = self._embedding(), extractor(self.core.vocabulary.feature.kind)
         return [emb.signatures(None, kp["words"], kp["sig"], kp["twins"]) if "twins" in kp
-                else emb.signatures(ex.restored(self._desc(kp)), kp["words"])
-                for kp in self._keypoints_many(ids, SIGNATURE_ARRAYS)]
+                else emb.signatures(ex.restored(self._desc(kp)), kp["words"]) for kp in kps]
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
         """Hamming embedding similarity of a query's signatures to images by id (their stored
@@ -157,7 +160,7 @@ class StoredFeatures:
             sims = emb.similarities_joined(query, emb.signatures(None, words, bits, twins), sizes,
                                            self.core.inverted.g)
         else:  # none, or a database made before signatures were stored
-            sims = emb.similarities(query, self.signatures(ids), self.core.inverted.g)
+            sims = emb.similarities(query, self._signatures_of(kps), self.core.inverted.g)
         return {int(i): float(v) for i, v in zip(ids, sims, strict=True)}
 
     def _embedding(self) -> HammingEmbedding:
@@ -174,24 +177,15 @@ class StoredFeatures:
 
     def sides(self, ids: Sequence[int], cfg: VerifyConfig | None = None) -> list[Side]:
         """The stored data verification needs of database images (no image is read), their rows
-        read in one catalogue query; the last ``SIDE_CACHE_BYTES`` of them are kept, with what verification
-        computed of them (the order of their nodes, positions at detection resolution)."""
+        read in one catalogue query; the most recently used are kept, up to ``SIDE_CACHE_BYTES``,
+        with what verification computed of them (the order of their nodes, positions at detection
+        resolution)."""
         cfg = cfg or VerifyConfig()
-        out = []
+        caches, out = self.core.caches, []
         for row in self.catalogue.rows_of(ids):
             key = (row.keypoints, row.kp_offset, row.n_features, self._levels(cfg))
-            caches = self.core.caches
-            with caches.lock:
-                side = caches.sides.pop(key, None)
-                caches.side_bytes -= 0 if side is None else side.nbytes
-            if side is None:
-                side = self._side(row, cfg)
-            with caches.lock:
-                if key not in caches.sides:  # (another thread may have kept it meanwhile)
-                    caches.sides[key] = side  # the most recently used last
-                    caches.side_bytes += side.nbytes
-                while caches.side_bytes > SIDE_CACHE_BYTES and len(caches.sides) > 1:
-                    caches.side_bytes -= caches.sides.popitem(last=False)[1].nbytes
+            side = caches.take_side(key) or self._side(row, cfg)
+            caches.keep_side(key, side, SIDE_CACHE_BYTES)
             out.append(side)
         return out
 
