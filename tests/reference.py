@@ -543,3 +543,20 @@ def symmetric_fit(h: np.ndarray, p: np.ndarray, r: np.ndarray, iterations: int =
         else:
             break
     return np.append(x, 1.0).reshape(3, 3)
+
+
+def loop_paths(history: list[np.ndarray], n_old: int, velocities) -> np.ndarray:
+    """kernels.loop_paths (rows given as a list, newest first): each speed's mean along its path
+    ending at every old frame, -inf where a step leaves its row; the best speed wins."""
+    best = np.full(n_old, -np.inf)
+    ends = np.arange(n_old)
+    for v in velocities:
+        total = np.zeros(n_old)
+        ok = np.ones(n_old, bool)
+        for t, z in enumerate(history):
+            j = np.rint(ends - v * t).astype(np.int64)
+            valid = (j >= 0) & (j < len(z))
+            ok &= valid
+            total[valid] += z[j[valid]]
+        best = np.maximum(best, np.where(ok, total / len(history), -np.inf))
+    return best

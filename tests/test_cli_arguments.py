@@ -19,7 +19,7 @@ from conftest import CLI, ROUTE_FRAMES, debris, one_line_error, run, textured
 
 import vocabtree as vt
 from vocabtree.cli.main import BROKEN_PIPE
-from vocabtree.config import SEED_MAX, QueryConfig, TreeConfig, check
+from vocabtree.config import SEED_MAX, QueryConfig, TreeConfig, check, updated
 from vocabtree.database import Hit, reranked
 from vocabtree.verify import Verification
 
@@ -375,6 +375,22 @@ def test_config_rules_are_the_ones_the_cli_applies():
         assert str(e.value) == str(again.value) and name in str(e.value)
     assert QueryConfig(top=np.int64(3), min_score=np.float32(0.5)).top == 3
     assert TreeConfig(seed=SEED_MAX).seed == SEED_MAX
+
+
+def test_a_change_to_the_value_a_setting_has_builds_no_new_config():
+    """``updated`` returns the config itself when nothing changes (a per-query call builds and
+    checks nothing); a real change is applied and checked, and an equal value of another type
+    is checked as given."""
+    base = QueryConfig()
+    assert updated(base, QueryConfig, {"top": base.top, "score": None}) is base
+    assert updated(None, QueryConfig, {"stop_words": 0}) is updated(None, QueryConfig, {})
+    assert updated(base, QueryConfig, {"top": 3}).top == 3 and base.top != 3
+    with pytest.raises(vt.ParameterError, match="top"):
+        updated(base, QueryConfig, {"top": "3"})
+    with pytest.raises(vt.ParameterError, match="verify"):
+        updated(base, QueryConfig, {"verify": 1})
+    with pytest.raises(vt.ParameterError, match="unknown QueryConfig setting"):
+        updated(base, QueryConfig, {"tpo": 3})
 
 
 def test_swapped_query_arguments_name_the_image(vocab, image_dir, tmp_path):

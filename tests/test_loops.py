@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import ROUTE_FRAMES, run
 from conftest import ROUTE_FRAMES as N
+from reference import loop_paths as loop_paths_ref
 
 from vocabtree import Vocabulary
 from vocabtree.config import FeatureConfig, LoopConfig, TreeConfig
@@ -19,6 +20,7 @@ from vocabtree.index import InvertedFile
 from vocabtree.index import idf as idf_of
 from vocabtree.loops import LoopDetector, sample_idf
 from vocabtree.loops.pipeline import extracted
+from vocabtree.loops.sequence import sequence_scores
 
 
 def test_detector_finds_the_second_traversal(route):
@@ -116,6 +118,19 @@ def test_frames_are_extracted_ahead_in_order_and_alike_on_any_number_of_threads(
     # the first LOOKAHEAD frames start at the top of the ladder, as a lone frame does
     lone = extract_gray(seq[0].image, cfg, seq[0].name)
     np.testing.assert_array_equal(runs[0][0][1].descriptors, lone.descriptors)
+
+
+def test_the_sequence_kernel_scores_every_path_as_its_numpy_twin():
+    """kernels.loop_paths (through sequence_scores) against the NumPy twin: rows of growing
+    length, speeds that land on halves (rounded to even) and paths that leave their rows."""
+    rng = np.random.default_rng(7)
+    for n_old, length, speeds in ((1, 1, (1.0,)), (30, 5, (1.0,)), (200, 20, (0.5, 1.0, 1.5)),
+                                  (57, 8, (2.0, 0.75, 1.25))):
+        rows = [rng.standard_normal(n_old - k) for k in range(length)]  # newest first: longest
+        got = sequence_scores(rows, n_old, length, speeds)
+        np.testing.assert_array_equal(got, loop_paths_ref(rows, n_old, speeds))
+        assert np.isfinite(got).any() and (length == 1 or np.isinf(got).any())
+    assert np.isinf(sequence_scores([np.zeros(4)], 4, 2, (1.0,))).all()  # history still too short
 
 
 def test_a_loop_must_continue_the_last_one_for_a_while():

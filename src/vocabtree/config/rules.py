@@ -146,9 +146,23 @@ def from_dict(cls: type[C], d: dict) -> C:
 
 
 def updated(config: C | None, cls: type[C], changes: dict) -> C:
-    """``config`` (or the defaults of ``cls``) with the non-None ``changes`` applied."""
-    base = config if config is not None else cls()
+    """``config`` (or the defaults of ``cls``) with the non-None ``changes`` applied: ``config``
+    itself when none changes it (a change to the value a field has, of the same type, is none),
+    so that a per-query call builds and checks no object (0.4 ms a query with a QueryConfig)."""
+    base = config if config is not None else _defaults(cls)
     changes = {k: v for k, v in changes.items() if v is not None}
     unknown = set(changes) - set(_fields(cls))
     need(not unknown, f"unknown {cls.__name__} setting(s): {', '.join(sorted(unknown))}")
+    changes = {k: v for k, v in changes.items() if not _same(getattr(base, k), v)}
     return dataclasses.replace(base, **changes) if changes else base
+
+
+def _same(a: object, b: object) -> bool:
+    """Whether setting a field of value ``a`` to ``b`` changes nothing (same type, equal)."""
+    return type(a) is type(b) and isinstance(a, (bool, int, float, str, tuple)) and a == b
+
+
+@functools.cache
+def _defaults(cls: type[C]) -> C:
+    """The default instance of a config class (every one is frozen: one is shared)."""
+    return cls()

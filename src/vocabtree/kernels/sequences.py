@@ -26,3 +26,26 @@ def sequence_paths(history, speeds):
             out[a, j] = total / n
     return out
 
+
+
+@nb.njit(cache=True)
+def loop_paths(history, lengths, n_old, velocities):
+    """A loop detector's sequence evidence: for every old frame ``j < n_old``, the best over
+    ``velocities`` of the mean of ``history[t, round(j - v * t)]`` over its rows ``t`` (newest
+    first; row ``t`` holds ``lengths[t]`` values; ``round`` to even, as ``np.rint``), ``-inf``
+    when a step falls outside its row. Each path is summed in row order."""
+    n = history.shape[0]
+    best = np.full(n_old, -np.inf)
+    for v in velocities:
+        for j in range(n_old):
+            total = 0.0
+            ok = True
+            for t in range(n):
+                i = np.rint(j - v * t)
+                if i < 0 or i >= lengths[t]:
+                    ok = False
+                    break
+                total += history[t, int(i)]
+            if ok and total / n > best[j]:
+                best[j] = total / n
+    return best

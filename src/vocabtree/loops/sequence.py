@@ -6,6 +6,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .. import kernels
+
 
 def sequence_scores(history: Sequence[np.ndarray], n_old: int, length: int,
                     velocities: Sequence[float]) -> np.ndarray:
@@ -13,22 +15,16 @@ def sequence_scores(history: Sequence[np.ndarray], n_old: int, length: int,
 
     ``history`` holds the z-scored similarities of the latest frames, newest first; the path of
     speed ``v`` ending at old frame ``j`` steps back ``v`` old frames per new frame, over the last
-    ``length`` frames. The best speed wins.
+    ``length`` frames. The best speed wins (:func:`~vocabtree.kernels.loop_paths`).
     """
-    best = np.full(n_old, -np.inf)
     if len(history) < length:
-        return best
-    ends = np.arange(n_old)
-    for v in velocities:
-        total = np.zeros(n_old)
-        ok = np.ones(n_old, bool)
-        for t, z in enumerate(history):
-            j = np.rint(ends - v * t).astype(np.int64)
-            valid = (j >= 0) & (j < len(z))
-            ok &= valid
-            total[valid] += z[j[valid]]
-        best = np.maximum(best, np.where(ok, total / length, -np.inf))
-    return best
+        return np.full(n_old, -np.inf)
+    rows = list(history)[:length]
+    lengths = np.array([len(z) for z in rows], np.int64)
+    packed = np.zeros((len(rows), max(int(lengths.max()), 1)))
+    for t, z in enumerate(rows):
+        packed[t, : len(z)] = z
+    return kernels.loop_paths(packed, lengths, n_old, np.asarray(velocities, np.float64))
 
 
 def best_island(values: np.ndarray, need: float, gap: int) -> tuple[int | None, float | None]:
