@@ -27,7 +27,6 @@ def sequence_paths(history, speeds):
     return out
 
 
-
 @nb.njit(cache=True)
 def loop_paths(history, lengths, n_old, velocities):
     """A loop detector's sequence evidence: for every old frame ``j < n_old``, the best over
