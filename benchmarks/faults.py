@@ -219,6 +219,10 @@ def run_one(base: Path, work: Path, data: Path, replicas: int, scheduler_restart
     same = [same_ranking(a, b) for a, b in zip(served, local_rankings(db, ukb), strict=True)]
     out["rankings_equal_one_process"] = f"{sum(same)} of {len(same)}"
     out["server_tracebacks"] = err.count("Traceback")
+    if args.server_log:
+        with open(args.server_log, "a") as log:
+            print(f"===== replicas {replicas}{', scheduler restarted' if scheduler_restart else ''}",
+                  err, sep="\n", file=log)
     return out
 
 
@@ -233,6 +237,7 @@ def main() -> None:
     p.add_argument("--clients", type=int, default=8)
     p.add_argument("--scheduler", action="store_true", help="also a run with the scheduler restarted")
     p.add_argument("--json", help="also write the figures to this file")
+    p.add_argument("--server-log", help="append each run's server log (stderr) to this file")
     p.add_argument("--record", action="store_true", help="write the rows into docs/benchmarks.json")
     args = p.parse_args()
     runs = []

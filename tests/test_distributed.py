@@ -195,3 +195,75 @@ def test_a_script_without_the_main_guard_is_told_why_its_local_cluster_failed(tm
     out = subprocess.run([sys.executable, str(guarded)], capture_output=True, text=True, timeout=180,
                          cwd=tmp_path)
     assert out.returncode == 0 and out.stdout.strip() == "workers 1", out.stderr
+
+
+class _Cancelled:
+    """A Dask future the client cancelled when it lost its scheduler."""
+
+    def result(self, timeout=None):
+        from distributed.client import FutureCancelledError
+
+        raise FutureCancelledError("ShardActor-1", "scheduler-connection-lost")
+
+    def cancel(self) -> None:
+        pass
+
+
+class _NoScheduler:
+    """A Dask client whose scheduler is gone: every submission comes back cancelled."""
+
+    def submit(self, *args, **kwargs) -> _Cancelled:
+        return _Cancelled()
+
+
+def test_a_shard_reopened_while_the_scheduler_is_gone_is_unavailable_not_an_internal_error():
+    """The service answers 503 for ``Unavailable`` and 500 for anything else: a shard whose
+    reopening the lost scheduler cancelled (a real scheduler restart did this) is unavailable,
+    named, and a cancelled actor call counts as a lost worker."""
+    from distributed.client import FutureCancelledError
+
+    from vocabtree.distributed.replicas import Replicas, lost
+
+    actor = object()
+    shard = Replicas(_NoScheduler(), "db/shard-001", actors=[actor])
+    with pytest.raises(vt.errors.Unavailable, match="db/shard-001: shard unavailable .*scheduler was lost"):
+        shard.failed(actor)
+    assert shard.actors == []
+    assert lost(actor, FutureCancelledError("x", "scheduler-connection-lost"))
+    assert not lost(actor, ValueError("the shard's own error"))
+
+
+class _Done:
+    def __init__(self, value=None, error: Exception | None = None) -> None:
+        self.value, self.error = value, error
+
+    def result(self, timeout=None):
+        if self.error is not None:
+            raise self.error
+        return self.value
+
+
+class _LostActor:
+    """An actor that describes its shard, then finds its worker gone at every call."""
+
+    def described(self) -> _Done:
+        return _Done((None, None, None))
+
+    def call(self, *args, **kwargs) -> _Done:
+        return _Done(error=RuntimeError("Worker holding Actor was lost"))
+
+
+class _NoWorkers(_NoScheduler):
+    def scheduler_info(self) -> dict:
+        return {"workers": {}}
+
+
+def test_a_read_whose_retry_finds_its_worker_lost_too_is_unavailable():
+    """A read is retried once on another replica; when that one's worker is lost as well, the
+    caller gets ``Unavailable`` (503), not the worker's error (500)."""
+    from vocabtree.distributed.actors import ActorShard
+    from vocabtree.distributed.replicas import Replicas
+
+    shard = ActorShard(Replicas(_NoWorkers(), "db/shard-002", count=2, actors=[_LostActor(), _LostActor()]))
+    with pytest.raises(vt.errors.Unavailable, match="db/shard-002: shard unavailable"):
+        len(shard)

@@ -105,8 +105,8 @@ class ActorShard:
 
     def _run(self, fn: Callable[[Any], Any]) -> Any:
         """``fn(replica)``; when the replica's worker is lost, ``fn`` retried once on another (the
-        shard opened again when it was the last). A writer's call is not retried: it may have
-        committed."""
+        shard opened again when it was the last), and :class:`Unavailable` when that one is lost
+        too. A writer's call is not retried: it may have committed."""
         actor = self._replicas.pick()
         try:
             return fn(actor)
@@ -117,7 +117,14 @@ class ActorShard:
                 raise Unavailable(f"{self.path}: the worker writing to this shard was lost; the write "
                                   "may not have committed (try again)") from None
         self._replicas.failed(actor)
-        return fn(self._replicas.pick())
+        again = self._replicas.pick()
+        try:
+            return fn(again)
+        except Exception as e:
+            if not lost(again, e):
+                raise
+        self._replicas.failed(again)  # (raises Unavailable itself when no worker takes the shard)
+        raise Unavailable(f"{self.path}: shard unavailable (its workers were lost twice in one call)")
 
     def __len__(self) -> int:
         return int(self._call("__len__"))

@@ -11,6 +11,7 @@ import threading
 import time
 import zlib
 from collections.abc import Callable
+from concurrent.futures import CancelledError
 from typing import Any
 
 import numpy as np
@@ -23,7 +24,10 @@ log = logging.getLogger("vocabtree.distributed")
 
 def lost(actor: Any, e: BaseException) -> bool:
     """Whether ``e``, raised by a call of ``actor``, means that its worker is gone (and not that
-    the shard itself failed)."""
+    the shard itself failed): Dask's errors of a lost worker or connection, or the call cancelled
+    (the client lost its scheduler)."""
+    if isinstance(e, CancelledError):
+        return True
     if not isinstance(e, OSError | RuntimeError) or isinstance(e, FileNotFoundError | PermissionError):
         return False
     future = getattr(actor, "_future", None)
@@ -82,8 +86,17 @@ class Replicas:
         except TimeoutError:
             future.cancel()
             raise Unavailable(f"{self.path}: shard unavailable ({why} within {wait:g} s)") from None
+        except CancelledError:  # the client lost its scheduler while the shard was being opened
+            raise Unavailable(f"{self.path}: shard unavailable ({why}; the connection to the "
+                              "Dask scheduler was lost)") from None
         if self.idf is not None:
-            actor.call(False, "set_idf", self.idf).result()
+            try:
+                actor.call(False, "set_idf", self.idf).result()
+            except Exception as e:
+                if not lost(actor, e):
+                    raise
+                raise Unavailable(f"{self.path}: shard unavailable (the worker it was opened on was "
+                                  "lost at once)") from None
         return actor
 
     # ------------------------------------------------------------------ using
