@@ -108,22 +108,18 @@ class ActorShard:
         shard opened again when it was the last), and :class:`Unavailable` when that one is lost
         too. A writer's call is not retried: it may have committed."""
         actor = self._replicas.pick()
-        try:
-            return fn(actor)
-        except Exception as e:
-            if not lost(actor, e):
-                raise
-            if self._is_writer:
-                raise Unavailable(f"{self.path}: the worker writing to this shard was lost; the write "
-                                  "may not have committed (try again)") from None
-        self._replicas.failed(actor)
-        again = self._replicas.pick()
-        try:
-            return fn(again)
-        except Exception as e:
-            if not lost(again, e):
-                raise
-        self._replicas.failed(again)  # (raises Unavailable itself when no worker takes the shard)
+        for retried in (False, True):
+            try:
+                return fn(actor)
+            except Exception as e:
+                if not lost(actor, e):
+                    raise
+                if self._is_writer:
+                    raise Unavailable(f"{self.path}: the worker writing to this shard was lost; the "
+                                      "write may not have committed (try again)") from None
+            self._replicas.failed(actor)  # (raises Unavailable itself when no worker takes the shard)
+            if not retried:
+                actor = self._replicas.pick()
         raise Unavailable(f"{self.path}: shard unavailable (its workers were lost twice in one call)")
 
     def __len__(self) -> int:
