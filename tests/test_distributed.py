@@ -197,23 +197,25 @@ def test_a_script_without_the_main_guard_is_told_why_its_local_cluster_failed(tm
     assert out.returncode == 0 and out.stdout.strip() == "workers 1", out.stderr
 
 
-class _Cancelled:
-    """A Dask future the client cancelled when it lost its scheduler."""
+class _Done:
+    """A finished Dask future: its value, or the error it raises."""
+
+    def __init__(self, value=None, error: Exception | None = None) -> None:
+        self.value, self.error = value, error
 
     def result(self, timeout=None):
-        from distributed.client import FutureCancelledError
-
-        raise FutureCancelledError("ShardActor-1", "scheduler-connection-lost")
-
-    def cancel(self) -> None:
-        pass
+        if self.error is not None:
+            raise self.error
+        return self.value
 
 
 class _NoScheduler:
     """A Dask client whose scheduler is gone: every submission comes back cancelled."""
 
-    def submit(self, *args, **kwargs) -> _Cancelled:
-        return _Cancelled()
+    def submit(self, *args, **kwargs) -> _Done:
+        from distributed.client import FutureCancelledError
+
+        return _Done(error=FutureCancelledError("ShardActor-1", "scheduler-connection-lost"))
 
 
 def test_a_shard_reopened_while_the_scheduler_is_gone_is_unavailable_not_an_internal_error():
@@ -231,16 +233,6 @@ def test_a_shard_reopened_while_the_scheduler_is_gone_is_unavailable_not_an_inte
     assert shard.actors == []
     assert lost(actor, FutureCancelledError("x", "scheduler-connection-lost"))
     assert not lost(actor, ValueError("the shard's own error"))
-
-
-class _Done:
-    def __init__(self, value=None, error: Exception | None = None) -> None:
-        self.value, self.error = value, error
-
-    def result(self, timeout=None):
-        if self.error is not None:
-            raise self.error
-        return self.value
 
 
 class _LostActor:

@@ -45,6 +45,6 @@ def loop_paths(history, lengths, n_old, velocities):
                     ok = False
                     break
                 total += history[t, int(i)]
-            if ok and total / n > best[j]:
-                best[j] = total / n
+            if ok:
+                best[j] = max(best[j], total / n)
     return best
