@@ -244,6 +244,13 @@ def hamming_votes(qnode, qbits, images, weight, max_distance, sigma):
     return np.array(out)
 
 
+def row_sums(weight, rows, values, sizes):
+    """Reference of ``row_sums``: each image's ``weight[row] * value`` summed (NumPy's bincount,
+    which adds in feature order)."""
+    owner = np.repeat(np.arange(len(sizes)), sizes)
+    return np.bincount(owner, weights=weight[rows] * values, minlength=len(sizes))
+
+
 # --------------------------------------------------------------------------- DBoW2 / DBoW3
 
 def dbow_word(tree: dict, desc: np.ndarray) -> int:

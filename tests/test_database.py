@@ -366,6 +366,30 @@ def test_compaction_streams_through_scratch_files_and_leaves_none(vocab, image_d
         assert [i for i, _ in again] == [i for i, _ in before if i != 5][: len(again)]
 
 
+def test_rows_read_by_id_follow_every_commit_even_another_connections(tmp_path):
+    """The catalogue keeps the rows it read by id for its current generation: a row another
+    connection deletes, moves or adds in a commit is read anew, never answered from before."""
+    from vocabtree.storage import ImageRow
+    from vocabtree.storage.catalog import Catalog
+
+    path = tmp_path / "catalog.sqlite"
+    writer = Catalog.create(path)
+    reader = Catalog.open(path, writable=False)
+
+    def row(i, keypoints="kp-0.npz"):
+        return ImageRow(i, f"img{i}.jpg", 640, 480, 10, f"{i:064x}", "now", keypoints, 10 * i)
+
+    gen = {"number": 1, "segments": [], "state": None}
+    writer.commit(gen, insert=[row(0), row(1), row(2)])
+    assert [r.id for r in reader.rows([2, 0, 0, 7])] == [0, 2]  # sorted, once each, unknown left out
+    assert reader.rows([1])[0].keypoints == "kp-0.npz"
+    writer.commit({**gen, "number": 2}, delete=[0], moved=[(1, "kp-1.npz", 0)], insert=[row(7)])
+    assert [(r.id, r.keypoints) for r in reader.rows([0, 1, 2, 7])] == [
+        (1, "kp-1.npz"), (2, "kp-0.npz"), (7, "kp-0.npz")]
+    writer.close()
+    reader.close()
+
+
 def test_a_catalogue_only_lacks_what_an_older_version_never_wrote():
     """An older catalogue opened read-only has no metadata or origins table: empty answers; any
     other SQLite failure (a locked or damaged database) is raised, never an empty answer."""

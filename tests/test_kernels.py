@@ -246,6 +246,19 @@ def test_hamming_votes_and_twins_match_reference():
     np.testing.assert_allclose(twins, per_feature, rtol=1e-6)
 
 
+def test_row_sums_are_numpys_weighted_bincount_bit_for_bit():
+    rng = np.random.default_rng(15)
+    weight = rng.random(30)
+    sizes = np.array([0, 1, 57, 0, 300, 12])
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    rows = rng.integers(0, 30, offsets[-1]).astype(np.int64)
+    values = rng.random(offsets[-1]).astype(np.float32)
+    got = kernels.row_sums(weight, rows, values, offsets)
+    want = reference.row_sums(weight, rows, values, sizes)
+    assert got.dtype == np.float64 and np.array_equal(got, want)
+    assert got[0] == 0 and got[3] == 0 and got[4] > 0
+
+
 def test_project_is_the_matrix_product():
     rng = np.random.default_rng(21)
     x = rng.integers(0, 256, (300, 128)).astype(np.float32)

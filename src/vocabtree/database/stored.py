@@ -151,14 +151,13 @@ class StoredFeatures:
 
     def embedding_scores(self, query: Signatures, ids: Sequence[int]) -> dict[int, float]:
         """Hamming embedding similarity of a query's signatures to images by id (their stored
-        signatures compared at once, :meth:`HammingEmbedding.similarities_joined`)."""
+        signatures compared at once, :meth:`HammingEmbedding.similarities_stored`)."""
         emb = self._embedding()
         kps = self._keypoints_many(ids, SIGNATURE_ARRAYS)
         if kps and all("twins" in kp for kp in kps):
             words, bits, twins = (np.concatenate([kp[k] for kp in kps]) for k in SIGNATURE_ARRAYS[:3])
             sizes = np.array([len(kp["words"]) for kp in kps], np.int64)
-            sims = emb.similarities_joined(query, emb.signatures(None, words, bits, twins), sizes,
-                                           self.core.inverted.g)
+            sims = emb.similarities_stored(query, words, bits, twins, sizes, self.core.inverted.g)
         else:  # none, or a database made before signatures were stored
             sims = emb.similarities(query, self._signatures_of(kps), self.core.inverted.g)
         return {int(i): float(v) for i, v in zip(ids, sims, strict=True)}

@@ -13,7 +13,7 @@ from .distance import dist, dist2
 from .fabmap import chow_liu_tree
 from .geometry import best_similarity, fit_homography, homography_check, similarity_votes, symmetric_fit
 from .kmeans import kmeans_range_hamming, kmeans_range_l2
-from .matching import guided_match, hamming_twins, hamming_votes, match, project
+from .matching import guided_match, hamming_twins, hamming_votes, match, project, row_sums
 from .sequences import loop_paths, sequence_paths
 from .voting import (
     BHATTACHARYYA,
@@ -40,6 +40,6 @@ __all__ = [
     "best_similarity", "build_csr", "chow_liu_tree", "descend", "descend_beam", "descend_dbow",
     "dist", "dist2", "expand", "expand_dense", "fit_homography", "guided_match", "hamming_twins",
     "hamming_votes", "homography_check", "kmeans_range_hamming", "kmeans_range_l2", "loop_paths", "match",
-    "project", "sequence_paths", "similarity_votes", "symmetric_fit", "threads", "top_k_small",
+    "project", "row_sums", "sequence_paths", "similarity_votes", "symmetric_fit", "threads", "top_k_small",
     "vote", "vote_dense", "vote_dense_serial", "vote_serial",
 ]

@@ -118,6 +118,20 @@ def hamming_votes(qstart, qbits, drow, dbits, doffsets, weight, by_distance):
 
 
 @nb.njit(cache=True, nogil=True)
+def row_sums(weight, rows, values, offsets):
+    """For each image k, the sum of ``weight[rows[p]] * values[p]`` over its features ``p`` in
+    ``offsets[k]:offsets[k + 1]``, in feature order (float64): an image's own embedding kernel
+    sum ``K(d, d)`` from its features' rows and twins."""
+    out = np.zeros(len(offsets) - 1, np.float64)
+    for k in range(len(offsets) - 1):
+        total = 0.0
+        for p in range(offsets[k], offsets[k + 1]):
+            total += weight[rows[p]] * np.float64(values[p])
+        out[k] = total
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
 def hamming_twins(nodes, bits, by_distance):
     """For features sorted by node, each one's ``by_distance`` sum over the features of its node,
     itself included (float32)."""

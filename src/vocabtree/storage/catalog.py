@@ -62,6 +62,8 @@ class ImageRow:
 
 
 _COLUMNS = ", ".join(f.name for f in fields(ImageRow))
+#: Rows a catalogue keeps of those read by id (:meth:`Catalog._known_rows`): a few MB.
+ROW_CACHE = 16_384
 
 
 class Catalog:
@@ -74,6 +76,9 @@ class Catalog:
         self._local = threading.local()
         self._all: list[sqlite3.Connection] = []
         self._guard = threading.Lock()
+        #: rows read by id, and the generation text they were read under (:meth:`_known_rows`)
+        self._rows: dict[int, ImageRow] = {}
+        self._rows_at: str | None = None
 
     @property
     def _conn(self) -> sqlite3.Connection:
@@ -182,13 +187,26 @@ class Catalog:
                                      (-1 if limit is None else min(int(limit), INT64_MAX),
                                       min(max(int(offset), 0), INT64_MAX)))
             return [ImageRow(*r) for r in cur]
-        out: list[ImageRow] = []
-        ids = _stored_ids(ids)
-        for start in range(0, len(ids), _CHUNK):
-            part = ids[start: start + _CHUNK]
-            out += [ImageRow(*r) for r in self._conn.execute(
-                f"SELECT {_COLUMNS} FROM images WHERE id IN ({','.join('?' * len(part))})", part)]
-        return sorted(out, key=lambda r: r.id)
+        wanted = list(dict.fromkeys(_stored_ids(ids)))
+        known = self._known_rows()
+        missing = [i for i in wanted if i not in known]
+        for start in range(0, len(missing), _CHUNK):
+            part = missing[start: start + _CHUNK]
+            for r in self._conn.execute(
+                    f"SELECT {_COLUMNS} FROM images WHERE id IN ({','.join('?' * len(part))})", part):
+                row = ImageRow(*r)
+                known[row.id] = row
+        return sorted((known[i] for i in wanted if i in known), key=lambda r: r.id)
+
+    def _known_rows(self) -> dict[int, ImageRow]:
+        """The rows read by id since the catalogue named its current generation (every change of
+        a row commits a new one, in the same transaction), at most :data:`ROW_CACHE` of them: a
+        reader's queries read their candidates' rows from SQLite once a generation."""
+        (text,) = self._conn.execute("SELECT value FROM meta WHERE key='generation'").fetchone()
+        with self._guard:
+            if text != self._rows_at or len(self._rows) > ROW_CACHE:
+                self._rows, self._rows_at = {}, text
+            return self._rows
 
     def rows_from(self, start: int, limit: int) -> list[ImageRow]:
         """At most ``limit`` rows of ids ``start`` and up, by ascending id (one indexed range read)."""

@@ -62,6 +62,7 @@ class HammingEmbedding:
         self._nodes = nodes  # the nodes signatures are compared in; row r is node nodes[r]
         self._row = np.full(vocabulary.n_nodes, -1, np.int64)
         self._row[nodes] = np.arange(len(nodes))
+        self._word_row = self._row[self._node_of]  # each word's row, in one gather
         self._thresholds = kernels.project(np.ascontiguousarray(vocabulary.centres[nodes], np.float32),
                                            self.projection)
         self._by_distance = np.where(
@@ -132,15 +133,23 @@ class HammingEmbedding:
         (``factor``: the index's word factor per node, the idf, squared as the weight)."""
         if not images:
             return np.zeros(0)
-        joined = Signatures(*(np.concatenate([getattr(s, k) for s in images])
-                              for k in ("nodes", "bits", "twins")))
-        return self.similarities_joined(query, joined, np.array([len(s) for s in images], np.int64), factor)
+        nodes, bits, twins = (np.concatenate([getattr(s, k) for s in images])
+                              for k in ("nodes", "bits", "twins"))
+        return self._similarities(query, self._row[nodes], bits, twins,
+                                  np.array([len(s) for s in images], np.int64), factor)
 
-    def similarities_joined(self, query: Signatures, images: Signatures, sizes: np.ndarray,
-                            factor: np.ndarray) -> np.ndarray:
-        """:meth:`similarities` of images given one after another in ``images``, ``sizes[k]``
-        features the k-th (what a database reads of its candidates, without one
-        :class:`Signatures` an image)."""
+    def similarities_stored(self, query: Signatures, words: np.ndarray, bits: np.ndarray, twins: np.ndarray,
+                            sizes: np.ndarray, factor: np.ndarray) -> np.ndarray:
+        """:meth:`similarities` of images given by the arrays a database stores of them, one
+        image after another (leaf ``words``, signature ``bits``, ``twins``; ``sizes[k]`` features
+        the k-th): what a database reads of its candidates, without a :class:`Signatures` each."""
+        return self._similarities(query, self._word_row[np.asarray(words)],
+                                  np.ascontiguousarray(bits, np.uint64), np.asarray(twins, np.float32),
+                                  sizes, factor)
+
+    def _similarities(self, query: Signatures, rows: np.ndarray, bits: np.ndarray, twins: np.ndarray,
+                      sizes: np.ndarray, factor: np.ndarray) -> np.ndarray:
+        """:meth:`similarities` of images whose features' comparison ``rows`` are known."""
         if not len(sizes):
             return np.zeros(0)
         weight = np.asarray(factor)[self._nodes].astype(np.float64) ** 2  # per row: only these nodes
@@ -148,11 +157,9 @@ class HammingEmbedding:
         order = np.argsort(qrow, kind="stable")
         qstart = np.searchsorted(qrow[order], np.arange(len(self._nodes) + 1)).astype(np.int64)
         offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        rows = self._row[images.nodes]
-        sums = kernels.hamming_votes(qstart, query.bits[order], rows, images.bits, offsets, weight,
+        sums = kernels.hamming_votes(qstart, query.bits[order], rows, bits, offsets, weight,
                                      self._by_distance)
-        owner = np.repeat(np.arange(len(sizes)), np.diff(offsets))
-        own = np.bincount(owner, weights=weight[rows] * images.twins, minlength=len(sizes))
+        own = kernels.row_sums(weight, rows, twins, offsets)
         with np.errstate(divide="ignore", invalid="ignore"):
             out = sums / np.sqrt(own * float(weight[qrow] @ query.twins))
         return np.where(np.isfinite(out), out, 0.0)
