@@ -145,11 +145,13 @@ def test_bytes_per_posting_is_about_three():
     assert size / len(words) < 3.1
 
 
+@pytest.mark.parametrize("removed", [True, False])
 @pytest.mark.parametrize("chunks", [1, 2, 5])
-def test_the_streamed_merge_is_the_merge_array_for_array(monkeypatch, chunks):
-    """Segments of odd sizes over many (here 16-id) chunks, removed images, counts above 255 and
-    words frequent enough to be dense: the bounded-memory merge writes what the whole-index merge
-    writes."""
+def test_the_streamed_merge_is_the_merge_array_for_array(monkeypatch, chunks, removed):
+    """Segments of odd sizes over many (here 16-id) chunks, removed images (or none: then each
+    segment is counted off its layout and its dense rows copied whole), counts above 255 and
+    words frequent enough to be dense: the bounded-memory merge writes what the whole-index
+    merge writes."""
     from vocabtree.index import merge, postings
 
     monkeypatch.setattr(postings, "CHUNK", 16)
@@ -168,7 +170,8 @@ def test_the_streamed_merge_is_the_merge_array_for_array(monkeypatch, chunks):
         segments.append(Segment.build(bows[start:start + size], start, n_words))
         start += size
     alive = np.ones(start, bool)
-    alive[[1, 2, 30, 31, 32, 77, start - 1]] = False
+    if removed:
+        alive[[1, 2, 30, 31, 32, 77, start - 1]] = False
     want = reference.merge(segments, alive, n_words).arrays()
     made: dict[str, np.ndarray] = {}
 
