@@ -2,17 +2,18 @@
 
 Expanding every posting of every segment at once, as the first merge did (``merge`` in
 tests/reference.py, kept as the reference), peaked at about 65 bytes a posting: a 1M-image shard
-did not fit 24 GB. Here the same segment is made where it lies. A first pass counts, segment by
-segment, what the output holds (the live postings of each word, hence which words are stored
-dense, and the wide ones: :func:`kernels.live_counts`). Then :data:`~vocabtree.config.MERGE_CHUNKS`
-chunks of :data:`~vocabtree.index.postings.CHUNK` image ids at a time, the dense rows that stay
-dense are copied whole, and every other posting is read once to count each key and once more to
+did not fit 24 GB. Here the same segment is made where it lies, :data:`~vocabtree.config.MERGE_CHUNKS`
+chunks of :data:`~vocabtree.index.postings.CHUNK` image ids at a time. A first pass counts what the
+output holds (the live postings of each word, hence which words are stored dense, and the wide
+ones: :func:`kernels.live_counts`). Then, chunk by chunk, the dense rows that stay dense are
+copied whole, and every other posting is read once to count each key and once more to
 write it in place (:func:`kernels.lay_out`): no posting is expanded into flat arrays (16 bytes
 each, the earlier merge's cost: 5.9 s for a 10,000-frame loop detector's 26 million postings).
 The output arrays come from ``allocate`` — in a database, files mapped in its data folder — so
 memory is bounded by the chunks in flight, not by the index. The result equals the reference's
 array for array (tests/test_postings.py).
 """
+
 from __future__ import annotations
 
 import mmap
@@ -37,7 +38,7 @@ def merge_streamed(segments: list[Segment], alive: np.ndarray, n_words: int,
                    allocate: Allocate = in_memory, chunks: int = MERGE_CHUNKS) -> Segment:
     """One segment holding the postings of live images from ``segments`` (ascending id ranges),
     written ``chunks`` chunks of image ids at a time."""
-    df, wide_total, lo, hi = _count(segments, alive, n_words)
+    df, wide_total, lo, hi = _count(segments, alive, n_words, chunks)
     base = lo if hi >= lo else 0
     span = hi - lo + 1 if hi >= lo else 0
     n_chunks = max(1, (span - 1) // CHUNK + 1)
@@ -124,9 +125,11 @@ def _inputs(b: Segment, words: np.ndarray | None, rows: np.ndarray | None) -> tu
                _NO_DENSE if rows is None else _read_only(rows))
 
 
-def _count(segments: list[Segment], alive: np.ndarray, n_words: int) -> tuple[np.ndarray, int, int, int]:
+def _count(segments: list[Segment], alive: np.ndarray, n_words: int,
+           chunks: int) -> tuple[np.ndarray, int, int, int]:
     """Live narrow (and dense) postings of each word, live wide postings, and the first and last
-    live id that has a posting (-1 when none has); each segment's pages released once read."""
+    live id that has a posting (-1 when none has), read ``chunks`` chunks of a segment at a time
+    (their pages released once read)."""
     df = np.zeros(n_words, np.int64)
     spare = np.zeros(n_words, np.int64)  # the wide postings' words (not what decides dense rows)
     wide, lo, hi = 0, np.iinfo(np.int64).max, -1
@@ -134,14 +137,15 @@ def _count(segments: list[Segment], alive: np.ndarray, n_words: int) -> tuple[np
         parts = [(s, s.dense_words, s.dense, df)]
         if s.wide is not None:
             parts.append((s.wide, None, None, spare))
-        for b, words, rows, into in parts:
-            offsets, ids, _, words, rows = _inputs(b, words, rows)[1]
-            n, first, last = kernels.live_counts(b.base, offsets, ids, n_words, CHUNK, words, rows,
-                                                 _read_only(alive), into)
-            wide += n if into is spare else 0
-            if n:
-                lo, hi = min(lo, first), max(hi, last)
-        release(_arrays_of([s]))
+        for c0 in range(0, s.n_chunks(n_words), chunks):
+            for b, words, rows, into in parts:
+                offsets, ids, _, words, rows = _inputs(b, words, rows)[1]
+                n, first, last = kernels.live_counts(b.base, offsets, ids, n_words, CHUNK, words, rows,
+                                                     _read_only(alive), into, c0, c0 + chunks)
+                wide += n if into is spare else 0
+                if n:
+                    lo, hi = min(lo, first), max(hi, last)
+            release(_arrays_of([s]))
     return df, wide, lo, hi
 
 

@@ -14,11 +14,12 @@ import numpy as np
 
 
 @nb.njit(cache=True, nogil=True)
-def live_counts(base, offsets, ids, n_words, chunk, dense_words, dense, alive, df):
-    """Add each word's postings of live images in a block (and its dense rows) to ``df``;
-    returns how many there are, and the first and last live id holding one (-1, -1: none)."""
+def live_counts(base, offsets, ids, n_words, chunk, dense_words, dense, alive, df, c0, c1):
+    """Add each word's postings of live images in chunks ``c0 <= c < c1`` of a block (and its
+    dense rows' columns there) to ``df``; returns how many there are, and the first and last live
+    id holding one (-1, -1: none)."""
     n, lo, hi = 0, -1, -1
-    for c in range((offsets.shape[0] - 1) // n_words):
+    for c in range(c0, min(c1, (offsets.shape[0] - 1) // n_words)):
         start = base + c * chunk
         for w in range(n_words):
             k = c * n_words + w
@@ -31,7 +32,7 @@ def live_counts(base, offsets, ids, n_words, chunk, dense_words, dense, alive, d
                     hi = j if j > hi else hi
     for i in range(dense.shape[0]):
         w = dense_words[i]
-        for col in range(dense.shape[1]):
+        for col in range(c0 * chunk, min(c1 * chunk, dense.shape[1])):
             j = base + col
             if dense[i, col] != 0 and alive[j]:
                 df[w] += 1
