@@ -390,6 +390,20 @@ def test_rows_read_by_id_follow_every_commit_even_another_connections(tmp_path):
     reader.close()
 
 
+def test_a_read_of_more_rows_than_the_catalogue_keeps_is_answered_and_not_kept(tmp_path, monkeypatch):
+    from vocabtree.storage import ImageRow, catalog
+
+    monkeypatch.setattr(catalog, "ROW_CACHE", 10)
+    cat = catalog.Catalog.create(tmp_path / "catalog.sqlite")
+    cat.commit({"number": 1, "segments": [], "state": None},
+               insert=[ImageRow(i, f"{i}.jpg", 8, 8, 1, f"{i:064x}", "now", "kp", i) for i in range(40)])
+    assert [r.id for r in cat.rows([3, 1])] == [1, 3]
+    assert [r.id for r in cat.rows(range(40))] == list(range(40))  # answered whole
+    assert len(cat._known_rows()) == 2  # and not kept
+    assert [r.id for r in cat.rows([39, 3, 100])] == [3, 39]
+    cat.close()
+
+
 def test_a_catalogue_only_lacks_what_an_older_version_never_wrote():
     """An older catalogue opened read-only has no metadata or origins table: empty answers; any
     other SQLite failure (a locked or damaged database) is raised, never an empty answer."""

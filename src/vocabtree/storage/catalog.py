@@ -190,13 +190,16 @@ class Catalog:
         wanted = list(dict.fromkeys(_stored_ids(ids)))
         known = self._known_rows()
         missing = [i for i in wanted if i not in known]
+        # rows past what the cache keeps are answered without being kept
+        read: dict[int, ImageRow] = known if len(known) + len(missing) <= ROW_CACHE else {}
         for start in range(0, len(missing), _CHUNK):
             part = missing[start: start + _CHUNK]
             for r in self._conn.execute(
                     f"SELECT {_COLUMNS} FROM images WHERE id IN ({','.join('?' * len(part))})", part):
                 row = ImageRow(*r)
-                known[row.id] = row
-        return sorted((known[i] for i in wanted if i in known), key=lambda r: r.id)
+                read[row.id] = row
+        found = (known.get(i) or read.get(i) for i in wanted)
+        return sorted((r for r in found if r is not None), key=lambda r: r.id)
 
     def _known_rows(self) -> dict[int, ImageRow]:
         """The rows read by id since the catalogue named its current generation (every change of
@@ -204,7 +207,7 @@ class Catalog:
         reader's queries read their candidates' rows from SQLite once a generation."""
         (text,) = self._conn.execute("SELECT value FROM meta WHERE key='generation'").fetchone()
         with self._guard:
-            if text != self._rows_at or len(self._rows) > ROW_CACHE:
+            if text != self._rows_at:
                 self._rows, self._rows_at = {}, text
             return self._rows
 
