@@ -60,12 +60,19 @@ def shortlisted(det: LoopDetector, share: float, k: int, m: int) -> None:
     det.db.scores = scores  # type: ignore[method-assign]
 
 
-def loops_of(feats: list[Features], kind: str, setting: str | None) -> list[tuple[int, int]]:
-    """The loops a detector finds over ``feats`` (tree and ``sample_idf`` from the first frames)."""
+def trained(feats: list[Features], kind: str) -> tuple[Vocabulary, np.ndarray]:
+    """The tree and ``sample_idf`` of a sequence's first frames (each setting's detector's)."""
     train = feats[:TRAIN_FRAMES]
     voc = Vocabulary.train([f.descriptors for f in train], feature=FeatureConfig(kind=kind),
                            show_progress=False)
-    det = LoopDetector(voc, idf=sample_idf(voc, train))
+    return voc, sample_idf(voc, train)
+
+
+def loops_of(feats: list[Features], weights: tuple[Vocabulary, np.ndarray],
+             setting: str | None) -> list[tuple[int, int]]:
+    """The loops a detector over ``weights`` (:func:`trained`) finds over ``feats``."""
+    voc, idf = weights
+    det = LoopDetector(voc, idf=idf)
     if setting is not None:
         share, k, m = setting.split(":")
         shortlisted(det, float(share), int(k), int(m))
@@ -104,17 +111,18 @@ def main() -> None:
     out: dict = {"versions": versions(), "corridor": [], "long": []}
     for kind in ("sift", "orb"):
         feats = _corridor(refs + queries, kind)
+        weights = trained(feats, kind)
         for setting in [None, *a.setting]:
             row = {"feature": kind, "setting": setting or "exact",
-                   **score(loops_of(feats, kind, setting), len(refs), len(queries), gt)}
+                   **score(loops_of(feats, weights, setting), len(refs), len(queries), gt)}
             out["corridor"].append(row)
             print(json.dumps(row), flush=True)
     if a.long:
         feats = _lapped(refs + queries, a.long)
-        right = lap_judge(len(refs), gt)
+        right, weights = lap_judge(len(refs), gt), trained(feats, "orb")
         exact: set[tuple[int, int]] = set()
         for setting in [None, *a.long_setting]:
-            found = loops_of(feats, "orb", setting)
+            found = loops_of(feats, weights, setting)
             exact = exact or set(found)
             row = {"frames": a.long, "setting": setting or "exact", "loops": len(found),
                    "correct": sum(right(f, m) for f, m in found),

@@ -38,7 +38,8 @@ def merge_streamed(segments: list[Segment], alive: np.ndarray, n_words: int,
                    allocate: Allocate = in_memory, chunks: int = MERGE_CHUNKS) -> Segment:
     """One segment holding the postings of live images from ``segments`` (ascending id ranges),
     written ``chunks`` chunks of image ids at a time."""
-    df, wide_total, lo, hi = _count(segments, alive, n_words, chunks)
+    live = _read_only(alive)
+    df, wide_total, lo, hi = _count(segments, live, n_words, chunks)
     base = lo if hi >= lo else 0
     span = hi - lo + 1 if hi >= lo else 0
     n_chunks = max(1, (span - 1) // CHUNK + 1)
@@ -50,17 +51,17 @@ def merge_streamed(segments: list[Segment], alive: np.ndarray, n_words: int,
     wide = _Csr(allocate, "wide_", n_chunks * n_words, wide_total, np.uint32) if wide_total else None
     dense = allocate("dense", np.dtype(np.uint8), (len(dense_words), span)) if len(dense_words) else None
     out_dense = dense if dense is not None else _NO_DENSE
-    jobs = [(narrow, [(s, s.dense_words, s.dense) for s in segments], row_of)]
+    jobs = [(narrow, [_inputs(s, s.dense_words, s.dense) for s in segments], _read_only(row_of))]
     if wide is not None:
-        jobs.append((wide, [(s.wide, None, None) for s in segments if s.wide is not None],
-                     np.full(n_words, -1, np.int64)))
+        jobs.append((wide, [_inputs(s.wide, None, None) for s in segments if s.wide is not None],
+                     _read_only(np.full(n_words, -1, np.int64))))
     for c0 in range(0, n_chunks, chunks):
         c1 = min(c0 + chunks, n_chunks)
         first, last = base + c0 * CHUNK, base + c1 * CHUNK
         if dense is not None:
             _copy_dense_rows(segments, alive, first, last, row_of, dense, base)
         for csr, blocks, rows in jobs:
-            csr.lay_out(blocks, alive, (c0, c1), base, rows, out_dense, n_words)
+            csr.lay_out(blocks, live, (c0, c1), base, rows, out_dense, n_words)
         release([*_arrays_of(segments), narrow.offsets, narrow.ids, narrow.counts,
                  *([] if wide is None else [wide.offsets, wide.ids, wide.counts]),
                  *([] if dense is None else [dense])])
@@ -90,26 +91,24 @@ class _Csr:
         self.ids = allocate(f"{prefix}ids", np.dtype(np.uint16), (n,))
         self.counts = allocate(f"{prefix}counts", np.dtype(count_dtype), (n,))
 
-    def lay_out(self, blocks: list[tuple[Segment, np.ndarray | None, np.ndarray | None]],
-                alive: np.ndarray, chunk_range: tuple[int, int], base: int, row_of: np.ndarray,
-                dense: np.ndarray, n_words: int) -> None:
-        """The postings of the merged chunks ``chunk_range`` from ``blocks`` (each with its
-        dense rows, or None): counted a key each, the offsets set, then written in place
-        (:func:`kernels.lay_out`)."""
+    def lay_out(self, blocks: list[tuple[Segment, _Arrays]], live: np.ndarray,
+                chunk_range: tuple[int, int], base: int, row_of: np.ndarray, dense: np.ndarray,
+                n_words: int) -> None:
+        """The postings of the merged chunks ``chunk_range`` from ``blocks`` (:func:`_inputs`;
+        ``live``, ``row_of`` read-only too): counted a key each, the offsets set, then written
+        in place (:func:`kernels.lay_out`)."""
         c0, c1 = chunk_range
         k0, k1 = c0 * n_words, c1 * n_words
         first, last = base + c0 * CHUNK, base + c1 * CHUNK
         cursor = np.zeros(k1 - k0, np.int64)
         shift = CHUNK.bit_length() - 1  # CHUNK is a power of two: the ids inside a chunk are its low bits
-        parts = [_inputs(b, words, rows) for b, words, rows in blocks]
-        live, row_of = _read_only(alive), _read_only(row_of)
-        for b, arrays in parts:
+        for b, arrays in blocks:
             kernels.key_counts(b.base, *arrays, n_words, shift, live, first, last, base, row_of,
                                cursor, k0)
         # each key's postings start where the ones before it end
         self.offsets[k0 + 1: k1 + 1] = self.offsets[k0] + np.cumsum(cursor)
         cursor = np.array(self.offsets[k0:k1], np.int64)
-        for b, arrays in parts:
+        for b, arrays in blocks:
             kernels.lay_out(b.base, *arrays, n_words, shift, live, first, last, base, row_of, cursor,
                             k0, self.ids, self.counts, dense)
 
@@ -125,23 +124,22 @@ def _inputs(b: Segment, words: np.ndarray | None, rows: np.ndarray | None) -> tu
                _NO_DENSE if rows is None else _read_only(rows))
 
 
-def _count(segments: list[Segment], alive: np.ndarray, n_words: int,
+def _count(segments: list[Segment], live: np.ndarray, n_words: int,
            chunks: int) -> tuple[np.ndarray, int, int, int]:
     """Live narrow (and dense) postings of each word, live wide postings, and the first and last
     live id that has a posting (-1 when none has), read ``chunks`` chunks of a segment at a time
-    (their pages released once read)."""
+    (their pages released once read; ``live`` read-only)."""
     df = np.zeros(n_words, np.int64)
     spare = np.zeros(n_words, np.int64)  # the wide postings' words (not what decides dense rows)
     wide, lo, hi = 0, np.iinfo(np.int64).max, -1
     for s in segments:
-        parts = [(s, s.dense_words, s.dense, df)]
+        parts = [(_inputs(s, s.dense_words, s.dense), df)]
         if s.wide is not None:
-            parts.append((s.wide, None, None, spare))
+            parts.append((_inputs(s.wide, None, None), spare))
         for c0 in range(0, s.n_chunks(n_words), chunks):
-            for b, words, rows, into in parts:
-                offsets, ids, _, words, rows = _inputs(b, words, rows)[1]
+            for (b, (offsets, ids, _, words, rows)), into in parts:
                 n, first, last = kernels.live_counts(b.base, offsets, ids, n_words, CHUNK, words, rows,
-                                                     _read_only(alive), into, c0, c0 + chunks)
+                                                     live, into, c0, c0 + chunks)
                 wide += n if into is spare else 0
                 if n:
                     lo, hi = min(lo, first), max(hi, last)
